@@ -1,0 +1,24 @@
+cmake_minimum_required(VERSION 3.18)
+project(ivpost VERSION 0.1.0 LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+option(IVPOST_BUILD_TESTS "Build the GoogleTest suite" ON)
+option(IVPOST_BUILD_BENCHMARKS "Build the Google Benchmark binaries" ON)
+
+# All third-party code comes from Debian packages; cmake/IvpostDependencies.cmake
+# holds every find_package call in one place.
+include(cmake/IvpostDependencies.cmake)
+
+add_subdirectory(ivpost)
+
+if(IVPOST_BUILD_TESTS)
+  enable_testing()
+  add_subdirectory(tests)
+endif()

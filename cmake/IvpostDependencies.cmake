@@ -1,0 +1,13 @@
+# Every dependency is a Debian bookworm package (see tools/install_deps.sh);
+# nothing is downloaded at configure or build time.
+find_package(Torch REQUIRED)          # libtorch-dev 1.13
+find_package(yaml-cpp REQUIRED)       # libyaml-cpp-dev 0.7
+find_package(spdlog REQUIRED)         # libspdlog-dev 1.10
+find_package(Threads REQUIRED)
+if(IVPOST_BUILD_TESTS)
+  find_package(GTest REQUIRED)        # libgtest-dev 1.12
+endif()
+
+# Torch's exported flags add -D_GLIBCXX_USE_CXX11_ABI; keep them on every target
+# that includes torch headers through the ivpost_core interface.
+string(REPLACE " " ";" IVPOST_TORCH_CXX_FLAGS "${TORCH_CXX_FLAGS}")

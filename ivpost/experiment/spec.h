@@ -1,0 +1,55 @@
+// The experiment spec: every YAML key maps onto a defaulted struct, validated
+// once by ParseSpec before anything runs (docs/specs.md lists every key).
+#pragma once
+
+#include "ivpost/envs/env_options.h"
+#include "ivpost/flows/maf_options.h"
+#include "ivpost/inference/options.h"
+
+#include <cstdint>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace ivpost::experiment {
+
+/// One uniform prior dimension, in simulator units.
+struct ParameterSpec {
+  std::string name;
+  double low = 0.0;
+  double high = 1.0;
+};
+
+struct OutputSpec {
+  std::string dir = "runs";        ///< run directories go to <dir>/<name>/<timestamp>/
+};
+
+struct ExperimentSpec {
+  std::string name;
+  uint64_t seed = 1;
+  std::string device = "cpu";      ///< torch::Device string
+  int64_t threads = 1;             ///< torch intra-op threads
+  std::vector<ParameterSpec> parameters;
+  envs::SimulatorSpec simulator;
+  flows::MafOptions flow;          ///< features/context_features are filled from parameters/simulator
+  SequentialOptions inference;     ///< inference.seed mirrors the top-level seed
+  OutputSpec output;
+  std::string source_path;         ///< the file it was read from (for messages)
+  std::string resolved_yaml;       ///< the spec after base: merging and --set overrides, re-emitted
+};
+
+/// A spec that cannot be used. what() is one line: "<file>:<line>: <key.path>: <problem>".
+class SpecError : public std::runtime_error {
+ public:
+  using std::runtime_error::runtime_error;
+};
+
+/// Reads, merges (`base:`), overrides (`key.path=value`) and validates a spec.
+/// Throws SpecError naming the file, the line, the key path and what was expected.
+ExperimentSpec LoadSpec(const std::string& path, const std::vector<std::string>& overrides = {});
+
+/// Parses a spec from text (tests); `path` is used in messages and to resolve `base:`.
+ExperimentSpec ParseSpec(const std::string& yaml_text, const std::string& path,
+                         const std::vector<std::string>& overrides = {});
+
+}  // namespace ivpost::experiment

@@ -1,0 +1,23 @@
+#pragma once
+
+#include <torch/arg.h>
+
+#include <cstdint>
+
+namespace ivpost::flows {
+
+/// Conditional MAF options; defaults are sbi's build_maf (research/sbi_apt_maf.md §2.1).
+struct MafOptions {
+  MafOptions(int64_t features, int64_t context_features)
+      : features_(features), context_features_(context_features) {}
+  MafOptions() = default;
+  TORCH_ARG(int64_t, features) = 1;          ///< D_theta >= 1
+  TORCH_ARG(int64_t, context_features) = 1;  ///< D_x >= 1
+  TORCH_ARG(int64_t, hidden) = 50;
+  TORCH_ARG(int64_t, transforms) = 5;
+  TORCH_ARG(int64_t, blocks) = 2;            ///< masked hidden layers after the first (3 in all)
+  TORCH_ARG(bool, batch_norm) = false;       ///< sbi HEAD: off; sbi <= 0.17: on
+  TORCH_ARG(uint64_t, seed) = 0;             ///< draws the fixed random permutations
+};
+
+}  // namespace ivpost::flows

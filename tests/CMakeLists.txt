@@ -1,0 +1,23 @@
+include(GoogleTest)
+
+# ivpost_test(<name> <source>...): one gtest binary per area, discovered by ctest.
+# Tests that take more than a few seconds carry the "slow" label.
+function(ivpost_test name)
+  add_executable(${name} ${ARGN})
+  target_link_libraries(${name} PRIVATE ivpost_core GTest::gtest GTest::gtest_main)
+  target_precompile_headers(${name} REUSE_FROM ivpost_core)
+  target_compile_definitions(${name} PRIVATE
+    IVPOST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+    IVPOST_BINARY="$<TARGET_FILE:ivpost>")
+  add_dependencies(${name} ivpost)
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60
+    PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1")
+endfunction()
+
+ivpost_test(test_flows test_flows.cc)
+ivpost_test(test_inference test_inference.cc)
+ivpost_test(test_apt test_apt.cc)
+ivpost_test(test_certificate test_certificate.cc)
+ivpost_test(test_command_simulator test_command_simulator.cc)
+ivpost_test(test_spec test_spec.cc)
+ivpost_test(test_csv test_csv.cc)

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Installs the Debian packages that IV-Posterior builds, tests and runs with.
+# Idempotent: packages already present are skipped, so it is cheap to call
+# from the README commands and from .ci/run.
+set -euo pipefail
+
+PACKAGES=(
+  build-essential cmake ninja-build pkg-config
+  libtorch-dev            # LibTorch 1.13 (CPU)
+  libopenblas0-openmp     # without it torch uses the reference BLAS: ~20x slower dense layers
+  libyaml-cpp-dev libspdlog-dev libfmt-dev
+  libgtest-dev libgmock-dev libbenchmark-dev
+  libmujoco-dev libqhull-dev   # libmujoco-dev's CMake config references libqhull
+  libbox2d-dev
+  python3-torch python3-matplotlib python3-numpy   # tools/ scripts, via /usr/bin/python3
+)
+
+missing=()
+for p in "${PACKAGES[@]}"; do
+  if ! dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed"; then
+    missing+=("$p")
+  fi
+done
+
+if [ ${#missing[@]} -eq 0 ]; then
+  echo "install_deps: all ${#PACKAGES[@]} packages present"
+  exit 0
+fi
+
+echo "install_deps: installing ${missing[*]}"
+SUDO=""
+if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
+export DEBIAN_FRONTEND=noninteractive
+$SUDO apt-get update -qq
+$SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
