@@ -39,7 +39,6 @@ target_link_libraries(ivpost_core PUBLIC ${TORCH_LIBRARIES} yaml-cpp spdlog::spd
 target_compile_options(ivpost_core PUBLIC ${IVPOST_TORCH_CXX_FLAGS})
 target_compile_options(ivpost_core PRIVATE -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(ivpost_core PRIVATE pch.h)
-set_target_properties(ivpost_core PROPERTIES POSITION_INDEPENDENT_CODE ON)
 
 # The fast elementwise kernels are written so that GCC vectorises them; they are
 # the only code compiled with AVX2/FMA, behind a runtime CPU check (fast_math.cc).
@@ -52,4 +51,4 @@ add_executable(ivpost
 )
 target_link_libraries(ivpost PRIVATE ivpost_core)
 target_precompile_headers(ivpost REUSE_FROM ivpost_core)
-set_target_properties(ivpost PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR})
+set_target_properties(ivpost PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)
