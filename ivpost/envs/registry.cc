@@ -1,0 +1,64 @@
+#include "ivpost/envs/registry.h"
+
+#include "ivpost/envs/analytic/linear_gaussian.h"
+#include "ivpost/envs/command/command_simulator.h"
+
+#include <functional>
+#include <stdexcept>
+
+namespace ivpost::envs {
+namespace {
+
+struct Entry {
+  const char* type;
+  std::function<int64_t(const SimulatorSpec&, int64_t)> output_dim;
+  std::function<std::unique_ptr<Simulator>(const SimulatorSpec&, int64_t, const std::string&)> make;
+};
+
+// The registry: one entry per simulator type (style habit 1).
+const std::vector<Entry>& Registry() {
+  static const std::vector<Entry> entries = {
+      {"command",
+       [](const SimulatorSpec& s, int64_t) { return s.command.outputs; },
+       [](const SimulatorSpec& s, int64_t, const std::string& dir) -> std::unique_ptr<Simulator> {
+         return std::make_unique<CommandSimulator>(s.command, dir);
+       }},
+      {"linear_gaussian",
+       [](const SimulatorSpec& s, int64_t d) {
+         return s.linear_gaussian.matrix.empty() ? d
+                                                 : static_cast<int64_t>(s.linear_gaussian.matrix.size());
+       },
+       [](const SimulatorSpec& s, int64_t d, const std::string&) -> std::unique_ptr<Simulator> {
+         return std::make_unique<LinearGaussianSimulator>(s.linear_gaussian, d);
+       }},
+  };
+  return entries;
+}
+
+const Entry& Find(const std::string& type) {
+  for (const auto& e : Registry()) {
+    if (type == e.type) return e;
+  }
+  std::string known;
+  for (const auto& e : Registry()) known += (known.empty() ? "" : ", ") + std::string(e.type);
+  throw std::invalid_argument("unknown simulator type '" + type + "' (known: " + known + ")");
+}
+
+}  // namespace
+
+std::vector<std::string> SimulatorTypes() {
+  std::vector<std::string> out;
+  for (const auto& e : Registry()) out.emplace_back(e.type);
+  return out;
+}
+
+int64_t SimulatorOutputDim(const SimulatorSpec& spec, int64_t parameter_dim) {
+  return Find(spec.type).output_dim(spec, parameter_dim);
+}
+
+std::unique_ptr<Simulator> MakeSimulator(const SimulatorSpec& spec, int64_t parameter_dim,
+                                         const std::string& spec_dir) {
+  return Find(spec.type).make(spec, parameter_dim, spec_dir);
+}
+
+}  // namespace ivpost::envs

@@ -1,0 +1,58 @@
+// q(theta | x) restricted to the prior's support (research/sbi_apt_maf.md §1.6).
+// Multi-round APT can leak mass outside the prior box (sbi issues #287, #1334);
+// samples are therefore drawn by rejection against the support, and log_prob is
+// -inf outside it, optionally minus log of the accepted fraction (the leakage
+// correction) so that it integrates to 1 over the box.
+#pragma once
+
+#include "ivpost/flows/maf.h"
+#include "ivpost/inference/options.h"
+#include "ivpost/inference/parameter_space.h"
+
+#include <map>
+#include <mutex>
+#include <stdexcept>
+#include <vector>
+
+namespace ivpost {
+
+/// Rejection sampling could not produce the requested samples within its limits.
+class SamplingError : public std::runtime_error {
+ public:
+  using std::runtime_error::runtime_error;
+};
+
+class Posterior {
+ public:
+  Posterior(flows::Maf flow, BoxUniform prior, PosteriorSamplingOptions options = {});
+
+  /// n samples [n, D] of q(. | context) inside the prior support. context [C]
+  /// or [1, C]. Batches grow with the observed acceptance (sbi: min(10000,
+  /// max(1.5 remaining / acceptance, 100))); warns once below
+  /// options.warn_acceptance; throws SamplingError past max_proposals draws or
+  /// max_seconds instead of hanging.
+  at::Tensor Sample(int64_t n, const at::Tensor& context, at::Generator generator) const;
+
+  /// log q(theta | context) [N], -inf outside the support. With normalize, minus
+  /// log(acceptance), the acceptance estimated from `normalizer_samples` flow
+  /// draws and cached per context.
+  at::Tensor LogProb(const at::Tensor& theta, const at::Tensor& context, bool normalize = false,
+                     int64_t normalizer_samples = 10000) const;
+
+  /// Fraction of flow draws for `context` that land in the support, from n draws
+  /// (deterministic: its own generator seeded from the context values).
+  double Acceptance(const at::Tensor& context, int64_t n = 10000) const;
+
+  const flows::Maf& flow() const { return flow_; }
+  const BoxUniform& prior() const { return prior_; }
+  const PosteriorSamplingOptions& options() const { return options_; }
+
+ private:
+  flows::Maf flow_;
+  BoxUniform prior_;
+  PosteriorSamplingOptions options_;
+  mutable std::mutex cache_mutex_;
+  mutable std::map<std::vector<float>, double> acceptance_cache_;
+};
+
+}  // namespace ivpost
