@@ -1,0 +1,639 @@
+// Spec parser: values, defaults, every error class with its file:line and key
+// path, base: merging with per-file attribution, --set overrides, and the
+// resolved document round trip.
+#include "ivpost/experiment/spec.h"
+
+#include <gtest/gtest.h>
+
+#include <stdlib.h>
+
+#include <filesystem>
+#include <fstream>
+#include <string>
+#include <vector>
+
+namespace ivpost::experiment {
+namespace {
+
+namespace fs = std::filesystem;
+
+// Line numbers below are asserted in messages; keep them in sync with this text.
+const char* const kFull = R"(name: demo
+seed: 7
+device: cuda:1
+threads: 3
+parameters:
+  - {name: x, low: 1.05, high: 1.45}
+  - name: mass
+    low: 1
+    high: 20
+simulator:
+  type: linear_gaussian
+  workers: 2
+  linear_gaussian: {matrix: [[1, 0], [0, 2], [1, 1]], offset: [0, 0.5, -1], noise_std: 0.2}
+  command: {argv: [python3, sim.py], timeout_s: 30, outputs: 2}
+inference:
+  rounds: 4
+  simulations_per_round: 50
+  condition: {rule: fixed, value: [1.0, 2.0, 3.0]}
+  flow: {transforms: 3, hidden: 20, blocks: 1, batch_norm: true}
+  training:
+    batch_size: 32
+    learning_rate: 1.0e-3
+    validation_fraction: 0.2
+    patience: 5
+    max_epochs: 100
+    clip_norm: 0
+    atoms: 8
+    combined_loss: true
+    discard_prior_samples: true
+    retrain_from_scratch: true
+  sampling: {max_batch: 500, warn_acceptance: 0.05, max_proposals: 1e6, max_seconds: 30.5}
+output: {dir: out/runs}
+)";
+
+const char* const kMin = R"(name: demo
+parameters:
+  - {name: x, low: 0, high: 1}
+simulator:
+  type: linear_gaussian
+)";
+
+/// `text` with the one occurrence of `from` replaced by `to` (fails the test if absent).
+std::string Replace(std::string text, const std::string& from, const std::string& to) {
+  const size_t at = text.find(from);
+  EXPECT_NE(at, std::string::npos) << "test text lacks: " << from;
+  if (at != std::string::npos) text.replace(at, from.size(), to);
+  return text;
+}
+
+/// The SpecError message, or a marker when parsing succeeds.
+std::string ErrorOf(const std::string& text, const std::vector<std::string>& overrides = {},
+                    const std::string& path = "x.yaml") {
+  try {
+    ParseSpec(text, path, overrides);
+  } catch (const SpecError& e) {
+    return e.what();
+  }
+  return "<no error>";
+}
+
+void ExpectSameSpec(const ExperimentSpec& a, const ExperimentSpec& b) {
+  EXPECT_EQ(a.name, b.name);
+  EXPECT_EQ(a.seed, b.seed);
+  EXPECT_EQ(a.device, b.device);
+  EXPECT_EQ(a.threads, b.threads);
+  ASSERT_EQ(a.parameters.size(), b.parameters.size());
+  for (size_t i = 0; i < a.parameters.size(); ++i) {
+    EXPECT_EQ(a.parameters[i].name, b.parameters[i].name);
+    EXPECT_EQ(a.parameters[i].low, b.parameters[i].low);
+    EXPECT_EQ(a.parameters[i].high, b.parameters[i].high);
+  }
+  EXPECT_EQ(a.simulator.type, b.simulator.type);
+  EXPECT_EQ(a.simulator.workers, b.simulator.workers);
+  EXPECT_EQ(a.simulator.policy, b.simulator.policy);
+  EXPECT_EQ(a.simulator.command.argv, b.simulator.command.argv);
+  EXPECT_EQ(a.simulator.command.timeout_s, b.simulator.command.timeout_s);
+  EXPECT_EQ(a.simulator.command.outputs, b.simulator.command.outputs);
+  EXPECT_EQ(a.simulator.linear_gaussian.matrix, b.simulator.linear_gaussian.matrix);
+  EXPECT_EQ(a.simulator.linear_gaussian.offset, b.simulator.linear_gaussian.offset);
+  EXPECT_EQ(a.simulator.linear_gaussian.noise_std, b.simulator.linear_gaussian.noise_std);
+  EXPECT_EQ(a.flow.features(), b.flow.features());
+  EXPECT_EQ(a.flow.context_features(), b.flow.context_features());
+  EXPECT_EQ(a.flow.hidden(), b.flow.hidden());
+  EXPECT_EQ(a.flow.transforms(), b.flow.transforms());
+  EXPECT_EQ(a.flow.blocks(), b.flow.blocks());
+  EXPECT_EQ(a.flow.batch_norm(), b.flow.batch_norm());
+  EXPECT_EQ(a.flow.seed(), b.flow.seed());
+  const SequentialOptions& x = a.inference;
+  const SequentialOptions& y = b.inference;
+  EXPECT_EQ(x.rounds, y.rounds);
+  EXPECT_EQ(x.simulations_per_round, y.simulations_per_round);
+  EXPECT_EQ(x.condition.kind, y.condition.kind);
+  EXPECT_EQ(x.condition.quantile, y.condition.quantile);
+  EXPECT_EQ(x.condition.value, y.condition.value);
+  EXPECT_EQ(x.training.batch_size, y.training.batch_size);
+  EXPECT_EQ(x.training.learning_rate, y.training.learning_rate);
+  EXPECT_EQ(x.training.validation_fraction, y.training.validation_fraction);
+  EXPECT_EQ(x.training.patience, y.training.patience);
+  EXPECT_EQ(x.training.max_epochs, y.training.max_epochs);
+  EXPECT_EQ(x.training.clip_norm, y.training.clip_norm);
+  EXPECT_EQ(x.training.atoms, y.training.atoms);
+  EXPECT_EQ(x.training.combined_loss, y.training.combined_loss);
+  EXPECT_EQ(x.training.discard_prior_samples, y.training.discard_prior_samples);
+  EXPECT_EQ(x.training.retrain_from_scratch, y.training.retrain_from_scratch);
+  EXPECT_EQ(x.sampling.max_batch, y.sampling.max_batch);
+  EXPECT_EQ(x.sampling.warn_acceptance, y.sampling.warn_acceptance);
+  EXPECT_EQ(x.sampling.max_proposals, y.sampling.max_proposals);
+  EXPECT_EQ(x.sampling.max_seconds, y.sampling.max_seconds);
+  EXPECT_EQ(x.seed, y.seed);
+  EXPECT_EQ(a.output.dir, b.output.dir);
+}
+
+/// A fresh directory per test for base files, policies and round trips.
+class SpecFiles : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    std::string tmpl = (fs::temp_directory_path() / "ivpost_spec_XXXXXX").string();
+    ASSERT_NE(mkdtemp(tmpl.data()), nullptr);
+    dir_ = tmpl;
+  }
+  void TearDown() override { fs::remove_all(dir_); }
+  std::string Write(const std::string& name, const std::string& text) {
+    const fs::path p = fs::path(dir_) / name;
+    fs::create_directories(p.parent_path());
+    std::ofstream(p) << text;
+    return p.string();
+  }
+  std::string Path(const std::string& name) const { return (fs::path(dir_) / name).string(); }
+  std::string dir_;
+};
+
+// ---------------------------------------------------------------------------
+// Values and defaults
+// ---------------------------------------------------------------------------
+
+TEST(Spec, FullSpecParsesEveryKey) {
+  const ExperimentSpec s = ParseSpec(kFull, "x.yaml");
+  EXPECT_EQ(s.name, "demo");
+  EXPECT_EQ(s.seed, 7u);
+  EXPECT_EQ(s.device, "cuda:1");
+  EXPECT_EQ(s.threads, 3);
+  ASSERT_EQ(s.parameters.size(), 2u);
+  EXPECT_EQ(s.parameters[0].name, "x");
+  EXPECT_EQ(s.parameters[0].low, 1.05);
+  EXPECT_EQ(s.parameters[0].high, 1.45);
+  EXPECT_EQ(s.parameters[1].name, "mass");
+  EXPECT_EQ(s.parameters[1].low, 1.0);
+  EXPECT_EQ(s.parameters[1].high, 20.0);
+
+  EXPECT_EQ(s.simulator.type, "linear_gaussian");
+  EXPECT_EQ(s.simulator.workers, 2);
+  EXPECT_EQ(s.simulator.policy, "");
+  const std::vector<std::vector<double>> matrix = {{1, 0}, {0, 2}, {1, 1}};
+  EXPECT_EQ(s.simulator.linear_gaussian.matrix, matrix);
+  EXPECT_EQ(s.simulator.linear_gaussian.offset, (std::vector<double>{0, 0.5, -1}));
+  EXPECT_EQ(s.simulator.linear_gaussian.noise_std, 0.2);
+  EXPECT_EQ(s.simulator.command.argv, (std::vector<std::string>{"python3", "sim.py"}));
+  EXPECT_EQ(s.simulator.command.timeout_s, 30.0);
+  EXPECT_EQ(s.simulator.command.outputs, 2);
+
+  EXPECT_EQ(s.inference.rounds, 4);
+  EXPECT_EQ(s.inference.simulations_per_round, 50);
+  EXPECT_EQ(s.inference.condition.kind, ConditionRule::Kind::kFixed);
+  EXPECT_EQ(s.inference.condition.value, (std::vector<double>{1.0, 2.0, 3.0}));
+  EXPECT_EQ(s.flow.transforms(), 3);
+  EXPECT_EQ(s.flow.hidden(), 20);
+  EXPECT_EQ(s.flow.blocks(), 1);
+  EXPECT_TRUE(s.flow.batch_norm());
+  const TrainingOptions& t = s.inference.training;
+  EXPECT_EQ(t.batch_size, 32);
+  EXPECT_EQ(t.learning_rate, 1.0e-3);
+  EXPECT_EQ(t.validation_fraction, 0.2);
+  EXPECT_EQ(t.patience, 5);
+  EXPECT_EQ(t.max_epochs, 100);
+  EXPECT_EQ(t.clip_norm, 0.0);
+  EXPECT_EQ(t.atoms, 8);
+  EXPECT_TRUE(t.combined_loss);
+  EXPECT_TRUE(t.discard_prior_samples);
+  EXPECT_TRUE(t.retrain_from_scratch);
+  EXPECT_EQ(s.inference.sampling.max_batch, 500);
+  EXPECT_EQ(s.inference.sampling.warn_acceptance, 0.05);
+  EXPECT_EQ(s.inference.sampling.max_proposals, 1000000);  // exponent form accepted for counts
+  EXPECT_EQ(s.inference.sampling.max_seconds, 30.5);
+  EXPECT_EQ(s.output.dir, "out/runs");
+
+  // Filled from elsewhere in the spec: D, C (3 matrix rows) and the seed.
+  EXPECT_EQ(s.flow.features(), 2);
+  EXPECT_EQ(s.flow.context_features(), 3);
+  EXPECT_EQ(s.flow.seed(), 7u);
+  EXPECT_EQ(s.inference.seed, 7u);
+  EXPECT_EQ(s.source_path, "x.yaml");
+  EXPECT_EQ(s.resolved_yaml.find("base"), std::string::npos);
+}
+
+TEST(Spec, OmittedKeysTakeTheStructDefaults) {
+  const ExperimentSpec s = ParseSpec(kMin, "min.yaml");
+  const ExperimentSpec d;
+  EXPECT_EQ(s.seed, d.seed);
+  EXPECT_EQ(s.device, "cpu");
+  EXPECT_EQ(s.threads, 1);
+  EXPECT_EQ(s.simulator.workers, 1);
+  EXPECT_TRUE(s.simulator.linear_gaussian.matrix.empty());
+  EXPECT_EQ(s.simulator.linear_gaussian.noise_std, d.simulator.linear_gaussian.noise_std);
+  EXPECT_EQ(s.simulator.command.timeout_s, d.simulator.command.timeout_s);
+  EXPECT_EQ(s.output.dir, "runs");
+  const SequentialOptions o;
+  EXPECT_EQ(s.inference.rounds, o.rounds);
+  EXPECT_EQ(s.inference.simulations_per_round, o.simulations_per_round);
+  EXPECT_EQ(s.inference.condition.kind, ConditionRule::Kind::kMaxReward);
+  EXPECT_EQ(s.inference.training.batch_size, o.training.batch_size);
+  EXPECT_EQ(s.inference.training.learning_rate, o.training.learning_rate);
+  EXPECT_EQ(s.inference.training.max_epochs, o.training.max_epochs);
+  EXPECT_EQ(s.inference.training.atoms, o.training.atoms);
+  EXPECT_EQ(s.inference.sampling.max_proposals, o.sampling.max_proposals);
+  const flows::MafOptions f;
+  EXPECT_EQ(s.flow.transforms(), f.transforms());
+  EXPECT_EQ(s.flow.hidden(), f.hidden());
+  EXPECT_EQ(s.flow.blocks(), f.blocks());
+  EXPECT_EQ(s.flow.batch_norm(), f.batch_norm());
+  EXPECT_EQ(s.flow.features(), 1);
+  EXPECT_EQ(s.flow.context_features(), 1);  // identity: C = D
+}
+
+TEST(Spec, ConditionRuleForms) {
+  auto condition = [](const std::string& c) {
+    return ParseSpec(std::string(kMin) + "inference: {condition: " + c + "}\n", "x.yaml").inference.condition;
+  };
+  EXPECT_EQ(condition("{rule: max_reward}").kind, ConditionRule::Kind::kMaxReward);
+  ConditionRule q = condition("{rule: quantile, quantile: 0.75}");
+  EXPECT_EQ(q.kind, ConditionRule::Kind::kQuantile);
+  EXPECT_EQ(q.quantile, 0.75);
+  EXPECT_EQ(condition("{rule: quantile}").quantile, 0.9);
+  EXPECT_EQ(condition("{quantile: 1}").kind, ConditionRule::Kind::kQuantile);
+  ConditionRule v = condition("{value: [1.5]}");
+  EXPECT_EQ(v.kind, ConditionRule::Kind::kFixed);
+  EXPECT_EQ(v.value, std::vector<double>{1.5});
+  EXPECT_EQ(condition("{rule: fixed, value: [2]}").value, std::vector<double>{2.0});
+}
+
+TEST(Spec, CommandSimulatorOutputsSetTheContextDimension) {
+  const std::string text = Replace(kMin, "type: linear_gaussian",
+                                   "type: command\n  command: {argv: [python3, sim.py], outputs: 4}");
+  const ExperimentSpec s = ParseSpec(text, "x.yaml");
+  EXPECT_EQ(s.simulator.command.outputs, 4);
+  EXPECT_EQ(s.flow.context_features(), 4);
+}
+
+// ---------------------------------------------------------------------------
+// Errors: whole messages
+// ---------------------------------------------------------------------------
+
+TEST(SpecErrors, WholeMessages) {
+  EXPECT_EQ(ErrorOf(Replace(kFull, "batch_size: 32", "batch_size: abc")),
+            "x.yaml:21: inference.training.batch_size: expected an integer >= 2, got 'abc'");
+  EXPECT_EQ(ErrorOf(Replace(kFull, "low: 1\n    high: 20", "low: 3\n    high: 2")),
+            "x.yaml:7: parameters[1]: low (3) must be < high (2)");
+  EXPECT_EQ(ErrorOf(Replace(kFull, "  rounds: 4", "  rouds: 4")),
+            "x.yaml:16: inference.rouds: unknown key 'rouds'; did you mean 'rounds'?");
+  EXPECT_EQ(ErrorOf(Replace(kFull, "batch_size: 32", "batchsize: 32")),
+            "x.yaml:21: inference.training.batchsize: unknown key 'batchsize'; did you mean 'batch_size'?");
+  EXPECT_EQ(ErrorOf(std::string(kFull) + "colour: red\n"),
+            "x.yaml:33: colour: unknown key 'colour' (known keys: name, seed, device, threads, parameters, "
+            "simulator, inference, output)");
+  // A missing key is reported at its parent map: here the root, which starts at `seed`.
+  EXPECT_EQ(ErrorOf(Replace(kFull, "name: demo", "# unnamed")),
+            "x.yaml:2: name: required key is missing; expected a run name matching [A-Za-z0-9_.-]+");
+  EXPECT_EQ(ErrorOf(Replace(kFull, "atoms: 8", "atoms: 64")),
+            "x.yaml:27: inference.training.atoms: atoms (64) must be <= batch_size (32)");
+  EXPECT_EQ(ErrorOf(Replace(kFull, "value: [1.0, 2.0, 3.0]", "value: [1.0]")),
+            "x.yaml:18: inference.condition.value: expected 3 numbers (one per simulator output), got 1");
+  EXPECT_EQ(ErrorOf(Replace(kFull, "patience: 5", "patience: \"5\"")),
+            "x.yaml:24: inference.training.patience: expected an integer >= 1, got the quoted string '5'");
+  EXPECT_EQ(ErrorOf(Replace(kFull, "seed: 7", "seed: 7\nseed: 8")),
+            "x.yaml:3: seed: duplicate key (first given at line 2)");
+}
+
+// ---------------------------------------------------------------------------
+// Errors: every class, asserting file:line + key path, and the problem's gist
+// ---------------------------------------------------------------------------
+
+struct ErrorCase {
+  const char* text;  // kFull or kMin
+  const char* from;
+  const char* to;
+  const char* prefix;  // "<file>:<line>: <key.path>: "
+  const char* gist;    // a fragment of the problem
+};
+
+TEST(SpecErrors, EveryClassNamesFileLineAndKeyPath) {
+  const std::vector<ErrorCase> cases = {
+      {kFull, "name: demo", "name: my run", "x.yaml:1: name: ", "expected a run name matching"},
+      {kFull, "name: demo", "name: ..", "x.yaml:1: name: ", "not . or .."},
+      {kFull, "seed: 7", "seed: -1", "x.yaml:2: seed: ", "expected an unsigned 64-bit integer, got '-1'"},
+      {kFull, "seed: 7", "seed: 99999999999999999999", "x.yaml:2: seed: ", "unsigned 64-bit"},
+      {kFull, "device: cuda:1", "device: gpu", "x.yaml:3: device: ", "expected a torch device: cpu, cuda or cuda:N, got 'gpu'"},
+      {kFull, "threads: 3", "threads: 0", "x.yaml:4: threads: ", "expected an integer >= 1, got '0'"},
+      {kFull, "threads: 3", "threads: {a: 1}", "x.yaml:4: threads: ", "expected an integer >= 1, got a map"},
+      {kFull, "threads: 3", "threads: 2.5", "x.yaml:4: threads: ", "got '2.5'"},
+      {kFull, "{name: x,", "{name: 1x,", "x.yaml:6: parameters[0].name: ", "expected an identifier"},
+      {kFull, "- name: mass", "- name: x", "x.yaml:7: parameters[1].name: ",
+       "duplicate parameter name 'x' (also parameters[0])"},
+      {kFull, "low: 1.05", "low: .inf", "x.yaml:6: parameters[0].low: ", "expected a finite number, got '.inf'"},
+      {kFull, "low: 1.05", "low: abc", "x.yaml:6: parameters[0].low: ", "expected a finite number, got 'abc'"},
+      {kFull, "low: 1.05", "lo: 1.05", "x.yaml:6: parameters[0].lo: ", "did you mean 'low'?"},
+      {kMin, "parameters:\n  - {name: x, low: 0, high: 1}", "parameters: {name: x}", "x.yaml:2: parameters: ",
+       "expected a non-empty sequence of {name, low, high} maps, got a map"},
+      {kMin, "parameters:\n  - {name: x, low: 0, high: 1}", "parameters: []", "x.yaml:2: parameters: ",
+       "got an empty sequence"},
+      {kMin, "{name: x, low: 0, high: 1}", "{name: x, low: 0}", "x.yaml:3: parameters[0].high: ",
+       "required key is missing"},
+      {kMin, "  - {name: x, low: 0, high: 1}", "  - 5", "x.yaml:3: parameters[0]: ", "expected a map"},
+      {kMin, "simulator:\n  type: linear_gaussian", "output: {dir: r}", "x.yaml:1: simulator: ",
+       "required key is missing"},
+      {kMin, "  type: linear_gaussian", "  workers: 2", "x.yaml:4: simulator.type: ", "required key is missing"},
+      {kMin, "type: linear_gaussian", "type: linear_gausian", "x.yaml:5: simulator.type: ",
+       "unknown simulator type 'linear_gausian'; did you mean 'linear_gaussian'?"},
+      {kMin, "type: linear_gaussian", "type: command", "x.yaml:4: simulator.command.argv: ",
+       "required key is missing when simulator.type is command"},
+      {kMin, "type: linear_gaussian", "type: command\n  command: {argv: []}", "x.yaml:6: simulator.command.argv: ",
+       "got an empty sequence"},
+      {kMin, "type: linear_gaussian", "type: linear_gaussian\n  workers: 0", "x.yaml:6: simulator.workers: ",
+       "expected an integer >= 1"},
+      {kMin, "type: linear_gaussian", "type: linear_gaussian\n  policy: nope.pt", "x.yaml:6: simulator.policy: ",
+       "file not found: 'nope.pt'"},
+      {kFull, "noise_std: 0.2", "noise_std: 0", "x.yaml:13: simulator.linear_gaussian.noise_std: ",
+       "expected a number > 0, got '0'"},
+      {kFull, "[0, 2]", "[0, 2, 5]", "x.yaml:13: simulator.linear_gaussian.matrix[1]: ",
+       "expected a row of 2 numbers (one per parameter), got 3"},
+      {kFull, "[0, 2]", "[0, x]", "x.yaml:13: simulator.linear_gaussian.matrix[1][1]: ", "got 'x'"},
+      {kFull, "offset: [0, 0.5, -1]", "offset: [0, 0.5]", "x.yaml:13: simulator.linear_gaussian.offset: ",
+       "expected 3 numbers (one per matrix row), got 2"},
+      {kFull, "timeout_s: 30", "timeout_s: 0", "x.yaml:14: simulator.command.timeout_s: ", "expected a number > 0"},
+      {kFull, "outputs: 2", "outputs: 0", "x.yaml:14: simulator.command.outputs: ", "expected an integer >= 1"},
+      {kFull, "  rounds: 4", "  rounds: 0", "x.yaml:16: inference.rounds: ", "expected an integer >= 1, got '0'"},
+      {kFull, "simulations_per_round: 50", "simulations_per_round: 1", "x.yaml:17: inference.simulations_per_round: ",
+       "expected an integer >= 2"},
+      {kFull, "{rule: fixed, value: [1.0, 2.0, 3.0]}", "{rule: quantile, quantile: 1.5}",
+       "x.yaml:18: inference.condition.quantile: ", "expected a number in (0, 1], got '1.5'"},
+      {kFull, "rule: fixed", "rule: max_rewards", "x.yaml:18: inference.condition.rule: ",
+       "unknown rule 'max_rewards'; did you mean 'max_reward'?"},
+      {kFull, "rule: fixed", "rule: max_reward", "x.yaml:18: inference.condition.value: ", "only used with rule: fixed"},
+      {kFull, "{rule: fixed, value: [1.0, 2.0, 3.0]}", "{rule: fixed}", "x.yaml:18: inference.condition.value: ",
+       "required key is missing for rule: fixed"},
+      {kFull, "{rule: fixed, value: [1.0, 2.0, 3.0]}", "[1]", "x.yaml:18: inference.condition: ",
+       "expected a map with keys rule, quantile, value, got a sequence"},
+      {kFull, "value: [1.0, 2.0, 3.0]", "value: 1.0", "x.yaml:18: inference.condition.value: ",
+       "expected a sequence of 3 numbers"},
+      {kFull, "transforms: 3", "transforms: 0", "x.yaml:19: inference.flow.transforms: ", "expected an integer >= 1"},
+      {kFull, "hidden: 20", "hidden: 0", "x.yaml:19: inference.flow.hidden: ", "expected an integer >= 1"},
+      {kFull, "blocks: 1", "blocks: -1", "x.yaml:19: inference.flow.blocks: ", "expected an integer >= 0"},
+      {kFull, "batch_norm: true", "batch_norm: maybe", "x.yaml:19: inference.flow.batch_norm: ",
+       "expected true or false, got 'maybe'"},
+      {kFull, "learning_rate: 1.0e-3", "learning_rate: -1", "x.yaml:22: inference.training.learning_rate: ",
+       "expected a number > 0"},
+      {kFull, "validation_fraction: 0.2", "validation_fraction: 1", "x.yaml:23: inference.training.validation_fraction: ",
+       "expected a number in (0, 1), got '1'"},
+      {kFull, "max_epochs: 100", "max_epochs: 1.5", "x.yaml:25: inference.training.max_epochs: ",
+       "expected an integer >= 1"},
+      {kFull, "clip_norm: 0", "clip_norm: -1", "x.yaml:26: inference.training.clip_norm: ", "expected a number >= 0"},
+      {kFull, "atoms: 8", "atoms: 1", "x.yaml:27: inference.training.atoms: ", "expected an integer >= 2"},
+      {kFull, "combined_loss: true", "combined_loss: 1", "x.yaml:28: inference.training.combined_loss: ",
+       "expected true or false"},
+      {kFull, "batch_size: 32\n", "batch_size: 4\n", "x.yaml:27: inference.training.atoms: ",
+       "atoms (8) must be <= batch_size (4)"},
+      {kFull, "warn_acceptance: 0.05", "warn_acceptance: 2", "x.yaml:31: inference.sampling.warn_acceptance: ",
+       "expected a number in [0, 1]"},
+      {kFull, "max_batch: 500", "max_batch: 0", "x.yaml:31: inference.sampling.max_batch: ", "expected an integer >= 1"},
+      {kFull, "max_proposals: 1e6", "max_proposals: lots", "x.yaml:31: inference.sampling.max_proposals: ",
+       "got 'lots'"},
+      {kFull, "max_seconds: 30.5", "max_seconds: .nan", "x.yaml:31: inference.sampling.max_seconds: ",
+       "expected a finite number"},
+      {kFull, "{dir: out/runs}", "{dir: [a]}", "x.yaml:32: output.dir: ", "expected a directory path, got a sequence"},
+      {kFull, "{dir: out/runs}", "{dri: out/runs}", "x.yaml:32: output.dri: ", "did you mean 'dir'?"},
+      {kFull, "output: {dir: out/runs}", "output: runs", "x.yaml:32: output: ", "expected a map with keys dir"},
+  };
+  for (const ErrorCase& c : cases) {
+    const std::string message = ErrorOf(Replace(c.text, c.from, c.to));
+    EXPECT_EQ(message.rfind(c.prefix, 0), 0u) << "case '" << c.to << "': " << message;
+    EXPECT_NE(message.find(c.gist), std::string::npos) << "case '" << c.to << "': " << message;
+    EXPECT_EQ(message.find('\n'), std::string::npos) << message;
+  }
+}
+
+TEST(SpecErrors, DefaultAtomsAgainstASmallBatchBlamesBatchSize) {
+  const std::string text = std::string(kMin) + "inference:\n  training: {batch_size: 4}\n";
+  EXPECT_EQ(ErrorOf(text), "x.yaml:7: inference.training.atoms: atoms (10, the default) must be <= batch_size (4)");
+}
+
+TEST(SpecErrors, DocumentLevelProblems) {
+  EXPECT_EQ(ErrorOf(""), "x.yaml:1: the spec is empty; expected a map with at least name, parameters and simulator");
+  EXPECT_EQ(ErrorOf("- a\n- b\n"), "x.yaml:1: expected a map of keys at the top level, got a sequence");
+  EXPECT_EQ(ErrorOf("name: a\n---\nname: b\n"), "x.yaml:3: expected one YAML document, found 2");
+  const std::string syntax = ErrorOf("name: demo\nparameters: [1, 2\nseed: 3\n");
+  EXPECT_EQ(syntax.rfind("x.yaml:", 0), 0u) << syntax;
+  EXPECT_NE(syntax.find(": YAML syntax error: "), std::string::npos) << syntax;
+  EXPECT_EQ(ErrorOf("name: demo\n  bad: indent\n").rfind("x.yaml:2: YAML syntax error:", 0), 0u);
+}
+
+TEST(SpecErrors, UnreadableFile) {
+  try {
+    LoadSpec("/nonexistent/dir/spec.yaml");
+    FAIL() << "no error";
+  } catch (const SpecError& e) {
+    EXPECT_STREQ(e.what(), "/nonexistent/dir/spec.yaml: cannot read spec file: No such file or directory");
+  }
+}
+
+// ---------------------------------------------------------------------------
+// Files: base merging, policy paths, round trip
+// ---------------------------------------------------------------------------
+
+TEST_F(SpecFiles, LoadSpecReadsAFile) {
+  const std::string path = Write("s.yaml", kFull);
+  const ExperimentSpec s = LoadSpec(path);
+  EXPECT_EQ(s.source_path, path);
+  ExpectSameSpec(s, ParseSpec(kFull, path));
+}
+
+TEST_F(SpecFiles, BaseIsDeepMergedUnderTheFile) {
+  Write("common.yaml", R"(name: common
+seed: 3
+parameters:
+  - {name: a, low: 0, high: 1}
+  - {name: b, low: 0, high: 2}
+simulator: {type: linear_gaussian, workers: 4}
+inference:
+  rounds: 2
+  training: {batch_size: 64, patience: 7}
+)");
+  const std::string path = Write("exp/child.yaml", R"(base: ../common.yaml
+name: child
+parameters:
+  - {name: z, low: -1, high: 1}
+inference:
+  training: {batch_size: 16}
+)");
+  const ExperimentSpec s = LoadSpec(path);
+  EXPECT_EQ(s.name, "child");
+  EXPECT_EQ(s.seed, 3u);                    // from the base
+  ASSERT_EQ(s.parameters.size(), 1u);       // sequences replace
+  EXPECT_EQ(s.parameters[0].name, "z");
+  EXPECT_EQ(s.simulator.workers, 4);
+  EXPECT_EQ(s.inference.rounds, 2);
+  EXPECT_EQ(s.inference.training.batch_size, 16);  // maps merge key by key
+  EXPECT_EQ(s.inference.training.patience, 7);
+  EXPECT_EQ(s.resolved_yaml.find("base"), std::string::npos);
+}
+
+TEST_F(SpecFiles, BasesChainAndNullRemovesAKey) {
+  Write("a.yaml", "name: a\nparameters: [{name: x, low: 0, high: 1}]\nsimulator: {type: linear_gaussian}\n"
+                  "inference: {condition: {rule: quantile, quantile: 0.5}}\n");
+  Write("b.yaml", "base: a.yaml\nseed: 11\n");
+  // Without the null the base's quantile would clash with the fixed value.
+  const std::string path = Write("c.yaml", "base: b.yaml\ninference: {condition: {rule: ~, quantile: ~, value: [2]}}\n");
+  const ExperimentSpec s = LoadSpec(path);
+  EXPECT_EQ(s.name, "a");
+  EXPECT_EQ(s.seed, 11u);
+  EXPECT_EQ(s.inference.condition.kind, ConditionRule::Kind::kFixed);
+  EXPECT_EQ(s.inference.condition.value, std::vector<double>{2.0});
+}
+
+TEST_F(SpecFiles, ErrorsPointAtTheFileThatWroteTheValue) {
+  const std::string common = Path("common.yaml");
+  Write("common.yaml", "seed: 3\ninference:\n  rounds: 0\n  trianing: {}\n");
+  const std::string child = Write("child.yaml", std::string("base: common.yaml\n") + kMin);
+  // The unknown key is checked before values: the typo in the base comes first.
+  EXPECT_EQ(ErrorOf(std::string("base: common.yaml\n") + kMin, {}, child),
+            common + ":4: inference.trianing: unknown key 'trianing'; did you mean 'training'?");
+  Write("common.yaml", "seed: 3\ninference:\n  rounds: 0\n");
+  try {
+    LoadSpec(child);
+    FAIL() << "no error";
+  } catch (const SpecError& e) {
+    EXPECT_EQ(std::string(e.what()), common + ":3: inference.rounds: expected an integer >= 1, got '0'");
+  }
+  // A value the child overrides is reported in the child.
+  const std::string fixed = Write("child.yaml", std::string("base: common.yaml\ninference: {rounds: -2}\n") + kMin);
+  EXPECT_EQ(ErrorOf(std::string("base: common.yaml\ninference: {rounds: -2}\n") + kMin, {}, fixed),
+            fixed + ":2: inference.rounds: expected an integer >= 1, got '-2'");
+}
+
+TEST_F(SpecFiles, BaseCycleAndMissingBase) {
+  const std::string a = Write("a.yaml", "base: b.yaml\nname: a\n");
+  const std::string b = Write("b.yaml", "seed: 2\nbase: a.yaml\n");
+  try {
+    LoadSpec(a);
+    FAIL() << "no error";
+  } catch (const SpecError& e) {
+    EXPECT_EQ(std::string(e.what()), b + ":2: base: cycle in base files: " + a + " -> " + b + " -> " + a);
+  }
+  const std::string self = Write("self.yaml", "base: ./self.yaml\n");
+  EXPECT_NE(ErrorOf("base: ./self.yaml\n", {}, self).find(":1: base: cycle in base files: "), std::string::npos);
+
+  const std::string lonely = Write("lonely.yaml", "name: x\nbase: missing.yaml\n");
+  try {
+    LoadSpec(lonely);
+    FAIL() << "no error";
+  } catch (const SpecError& e) {
+    EXPECT_EQ(std::string(e.what()),
+              lonely + ":2: base: cannot read spec file '" + Path("missing.yaml") + "': No such file or directory");
+  }
+  EXPECT_EQ(ErrorOf("base: [a]\n"), "x.yaml:1: base: expected the path of a base spec file, got a sequence");
+}
+
+TEST_F(SpecFiles, PolicyResolvesAgainstTheSpecFolder) {
+  Write("policies/p.pt", "not really torchscript");
+  const std::string text = Replace(kMin, "type: linear_gaussian", "type: linear_gaussian\n  policy: policies/p.pt");
+  const std::string path = Write("s.yaml", text);
+  const ExperimentSpec s = LoadSpec(path);
+  EXPECT_EQ(fs::path(s.simulator.policy), fs::absolute(Path("policies/p.pt")).lexically_normal());
+  // The resolved document keeps what the user wrote.
+  EXPECT_NE(s.resolved_yaml.find("policy: policies/p.pt"), std::string::npos) << s.resolved_yaml;
+  const std::string message = ErrorOf(text, {}, "elsewhere/s.yaml");
+  EXPECT_EQ(message.rfind("elsewhere/s.yaml:6: simulator.policy: file not found: 'policies/p.pt' (looked for ", 0), 0u)
+      << message;
+}
+
+TEST_F(SpecFiles, ResolvedYamlRoundTripsToAnEqualSpec) {
+  Write("common.yaml", kFull);
+  const std::string path = Write("child.yaml", "base: common.yaml\nname: \"123\"\nthreads: 2\n");
+  const ExperimentSpec first =
+      LoadSpec(path, {"parameters[0].high=1.5", "inference.condition.value=[4, 5, 6]", "output.dir=\"a, b\""});
+  EXPECT_EQ(first.name, "123");
+  EXPECT_EQ(first.output.dir, "a, b");
+  const std::string resolved = Write("resolved.yaml", first.resolved_yaml);
+  const ExperimentSpec second = LoadSpec(resolved);
+  ExpectSameSpec(first, second);
+  EXPECT_EQ(second.resolved_yaml, first.resolved_yaml);  // a fixed point
+  EXPECT_EQ(SpecHash(second), SpecHash(first));
+}
+
+// ---------------------------------------------------------------------------
+// --set overrides
+// ---------------------------------------------------------------------------
+
+TEST(SpecOverrides, ScalarsItemsAndNewValueTypes) {
+  const ExperimentSpec s = ParseSpec(kFull, "x.yaml",
+                                     {"inference.rounds=9", "parameters[0].high=2", "seed=42",
+                                      "inference.condition={rule: quantile, quantile: 0.5}",
+                                      "inference.condition.value=~", "inference.condition.rule=quantile",
+                                      "parameters[2]={name: extra, low: 0, high: 1}",
+                                      "simulator.linear_gaussian.matrix=[[1, 1, 1]]",
+                                      "simulator.linear_gaussian.offset=[0]", "inference.training.atoms=3"});
+  EXPECT_EQ(s.inference.rounds, 9);
+  EXPECT_EQ(s.parameters[0].high, 2.0);
+  EXPECT_EQ(s.seed, 42u);
+  EXPECT_EQ(s.flow.seed(), 42u);
+  EXPECT_EQ(s.inference.condition.kind, ConditionRule::Kind::kQuantile);
+  EXPECT_EQ(s.inference.condition.quantile, 0.5);
+  ASSERT_EQ(s.parameters.size(), 3u);  // [2] appended an item
+  EXPECT_EQ(s.parameters[2].name, "extra");
+  EXPECT_EQ(s.flow.features(), 3);
+  EXPECT_EQ(s.flow.context_features(), 1);
+  EXPECT_EQ(s.inference.training.atoms, 3);
+}
+
+TEST(SpecOverrides, CreateMissingSectionsAndSetSequences) {
+  const ExperimentSpec s = ParseSpec(kMin, "x.yaml", {"inference.training.batch_size=50",
+                                                      "inference.condition.value=[1.0]"});
+  EXPECT_EQ(s.inference.training.batch_size, 50);
+  EXPECT_EQ(s.inference.condition.kind, ConditionRule::Kind::kFixed);
+  EXPECT_EQ(s.inference.condition.value, std::vector<double>{1.0});
+  // Overrides can supply everything an empty file lacks.
+  const ExperimentSpec t = ParseSpec("", "x.yaml", {"name=n", "parameters=[{name: a, low: 0, high: 1}]",
+                                                    "simulator.type=linear_gaussian"});
+  EXPECT_EQ(t.name, "n");
+}
+
+TEST(SpecOverrides, Errors) {
+  EXPECT_EQ(ErrorOf(kMin, {"inference.rounds=abc"}),
+            "--set inference.rounds=abc: inference.rounds: expected an integer >= 1, got 'abc'");
+  EXPECT_EQ(ErrorOf(kMin, {"inference.rouds=3"}),
+            "--set inference.rouds=3: inference.rouds: unknown key 'rouds'; did you mean 'rounds'?");
+  EXPECT_EQ(ErrorOf(kMin, {"rounds"}), "--set rounds: expected key.path=value (e.g. inference.rounds=5)");
+  EXPECT_EQ(ErrorOf(kMin, {"parameters[3].low=0"}),
+            "--set parameters[3].low=0: parameters[3]: index out of range: the sequence has 1 items "
+            "(use [1] to append one)");
+  EXPECT_EQ(ErrorOf(kMin, {"name.first=a"}),
+            "--set name.first=a: name: cannot set key 'first' inside 'demo'; expected a map");
+  EXPECT_EQ(ErrorOf(kMin, {"simulator[0]=a"}),
+            "--set simulator[0]=a: simulator: cannot index [0] into a map; expected a sequence");
+  EXPECT_EQ(ErrorOf(kMin, {"inference..rounds=1"}).rfind("--set inference..rounds=1: inference..rounds: bad key path", 0),
+            0u);
+  EXPECT_EQ(ErrorOf(kMin, {"parameters[x].low=1"}).rfind("--set parameters[x].low=1: parameters[x].low: bad key path", 0),
+            0u);
+  EXPECT_EQ(ErrorOf(kMin, {"inference.condition.value=[1.0"})
+                .rfind("--set inference.condition.value=[1.0: inference.condition.value: value is not valid YAML: ", 0),
+            0u);
+  EXPECT_EQ(ErrorOf(kMin, {"base=other.yaml"}),
+            "--set base=other.yaml: base: base: cannot be overridden with --set; edit the spec file");
+  // An override of a key in a map the schema lacks is an unknown key like any other.
+  EXPECT_EQ(ErrorOf(kMin, {"simulator.fetch.mass=2"}).rfind("--set simulator.fetch.mass=2: simulator.fetch: unknown key 'fetch'", 0),
+            0u);
+  // Removing a required key reports it missing at the map that lost it.
+  const std::string missing = ErrorOf(kMin, {"simulator.type=~"});
+  EXPECT_EQ(missing.rfind("x.yaml:4: simulator.type: required key is missing; expected one of: ", 0), 0u) << missing;
+  EXPECT_NE(missing.find("linear_gaussian"), std::string::npos) << missing;
+}
+
+// ---------------------------------------------------------------------------
+// SpecHash
+// ---------------------------------------------------------------------------
+
+TEST(SpecHashTest, StableAndSensitive) {
+  const std::string h = SpecHash(ParseSpec(kFull, "x.yaml"));
+  EXPECT_EQ(h.size(), 16u);
+  EXPECT_EQ(h.find_first_not_of("0123456789abcdef"), std::string::npos);
+  EXPECT_EQ(SpecHash(ParseSpec(kFull, "other/path.yaml")), h);
+  // Comments and layout do not change the resolved document.
+  EXPECT_EQ(SpecHash(ParseSpec(Replace(kFull, "seed: 7", "seed:    7   # lucky"), "x.yaml")), h);
+  EXPECT_EQ(SpecHash(ParseSpec(kFull, "x.yaml", {"seed=7"})), h);
+  EXPECT_NE(SpecHash(ParseSpec(kFull, "x.yaml", {"seed=8"})), h);
+  EXPECT_NE(SpecHash(ParseSpec(Replace(kFull, "hidden: 20", "hidden: 21"), "x.yaml")), h);
+  // FNV-1a 64 of the empty string, the published offset basis.
+  EXPECT_EQ(SpecHash(ExperimentSpec{}), "cbf29ce484222325");
+}
+
+}  // namespace
+}  // namespace ivpost::experiment

@@ -52,4 +52,12 @@ ExperimentSpec LoadSpec(const std::string& path, const std::vector<std::string>&
 ExperimentSpec ParseSpec(const std::string& yaml_text, const std::string& path,
                          const std::vector<std::string>& overrides = {});
 
+// ---- Added by the spec parser (spec.cc) ------------------------------------
+
+/// A stable 16-hex-digit hash (FNV-1a 64) of `spec.resolved_yaml`: equal for
+/// specs that resolve to the same document, different when any value differs.
+std::string SpecHash(const ExperimentSpec& spec);
+
+// ---- End of spec parser additions -------------------------------------------
+
 }  // namespace ivpost::experiment

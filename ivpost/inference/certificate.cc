@@ -1,0 +1,175 @@
+#include "ivpost/inference/certificate.h"
+
+#include "ivpost/util/atomic_file.h"
+
+#include <torch/serialize.h>
+#include <yaml-cpp/yaml.h>
+
+#include <filesystem>
+#include <stdexcept>
+
+namespace ivpost {
+namespace {
+
+constexpr const char* kFormatTag = "ivpost-certificate";
+
+std::string MetadataYaml(const Certificate& c) {
+  YAML::Emitter out;
+  out << YAML::BeginMap;
+  out << YAML::Key << "parameters" << YAML::Value << YAML::BeginSeq;
+  for (int64_t i = 0; i < c.space.dim(); ++i) {
+    out << YAML::Flow << YAML::BeginMap << YAML::Key << "name" << YAML::Value << c.space.names()[i]
+        << YAML::Key << "low" << YAML::Value << c.space.low()[i] << YAML::Key << "high"
+        << YAML::Value << c.space.high()[i] << YAML::EndMap;
+  }
+  out << YAML::EndSeq;
+  out << YAML::Key << "condition" << YAML::Value << YAML::Flow << c.condition;
+  out << YAML::Key << "context_names" << YAML::Value << YAML::Flow << c.context_names;
+  const auto& f = c.flow_options;
+  out << YAML::Key << "flow" << YAML::Value << YAML::BeginMap;
+  out << YAML::Key << "features" << YAML::Value << f.features();
+  out << YAML::Key << "context_features" << YAML::Value << f.context_features();
+  out << YAML::Key << "hidden" << YAML::Value << f.hidden();
+  out << YAML::Key << "transforms" << YAML::Value << f.transforms();
+  out << YAML::Key << "blocks" << YAML::Value << f.blocks();
+  out << YAML::Key << "batch_norm" << YAML::Value << f.batch_norm();
+  out << YAML::Key << "seed" << YAML::Value << f.seed();
+  out << YAML::EndMap;
+  const auto& s = c.sampling;
+  out << YAML::Key << "sampling" << YAML::Value << YAML::BeginMap;
+  out << YAML::Key << "max_batch" << YAML::Value << s.max_batch;
+  out << YAML::Key << "warn_acceptance" << YAML::Value << s.warn_acceptance;
+  out << YAML::Key << "max_proposals" << YAML::Value << s.max_proposals;
+  out << YAML::Key << "max_seconds" << YAML::Value << s.max_seconds;
+  out << YAML::EndMap;
+  const auto& p = c.provenance;
+  out << YAML::Key << "provenance" << YAML::Value << YAML::BeginMap;
+  out << YAML::Key << "name" << YAML::Value << p.name;
+  out << YAML::Key << "spec_hash" << YAML::Value << p.spec_hash;
+  out << YAML::Key << "seed" << YAML::Value << p.seed;
+  out << YAML::Key << "rounds" << YAML::Value << p.rounds;
+  out << YAML::Key << "simulations" << YAML::Value << p.simulations;
+  out << YAML::Key << "simulator" << YAML::Value << p.simulator;
+  out << YAML::Key << "created" << YAML::Value << p.created;
+  out << YAML::Key << "ivpost_version" << YAML::Value << p.ivpost_version;
+  out << YAML::EndMap;
+  out << YAML::EndMap;
+  return out.c_str();
+}
+
+template <typename T>
+T Get(const YAML::Node& node, const char* key, const std::string& path) {
+  const YAML::Node v = node[key];
+  if (!v) throw std::runtime_error(path + ": certificate metadata lacks '" + std::string(key) + "'");
+  try {
+    return v.as<T>();
+  } catch (const YAML::Exception&) {
+    throw std::runtime_error(path + ": certificate metadata '" + std::string(key) +
+                             "' has the wrong type");
+  }
+}
+
+}  // namespace
+
+Posterior Certificate::MakePosterior() const { return Posterior(flow, BoxUniform(space), sampling); }
+
+at::Tensor Certificate::condition_tensor() const {
+  return at::tensor(condition, at::kDouble).to(at::kFloat);
+}
+
+void SaveCertificate(const Certificate& certificate, const std::string& path) {
+  if (!certificate.flow) throw std::invalid_argument("SaveCertificate: the certificate has no flow");
+  torch::serialize::OutputArchive archive;
+  archive.write("format", c10::IValue(std::string(kFormatTag)));
+  archive.write("format_version", c10::IValue(kCertificateFormatVersion));
+  archive.write("metadata", c10::IValue(MetadataYaml(certificate)));
+  torch::serialize::OutputArchive flow_archive;
+  certificate.flow->save(flow_archive);
+  archive.write("flow", flow_archive);
+  util::AtomicWrite(path, [&](const std::string& tmp) { archive.save_to(tmp); });
+}
+
+Certificate LoadCertificate(const std::string& path) {
+  if (!std::filesystem::exists(path)) throw std::runtime_error(path + ": certificate file not found");
+  torch::serialize::InputArchive archive;
+  c10::IValue format, version, metadata;
+  try {
+    archive.load_from(path);
+    archive.read("format", format);
+    archive.read("format_version", version);
+    archive.read("metadata", metadata);
+  } catch (const c10::Error&) {
+    throw std::runtime_error(path + ": not an ivpost certificate (unreadable archive or missing keys)");
+  }
+  if (!format.isString() || format.toStringRef() != kFormatTag) {
+    throw std::runtime_error(path + ": not an ivpost certificate (format tag missing)");
+  }
+  if (!version.isInt() || version.toInt() > kCertificateFormatVersion) {
+    throw std::runtime_error(path + ": certificate format version " +
+                             (version.isInt() ? std::to_string(version.toInt()) : "?") +
+                             " is newer than this ivpost reads (" +
+                             std::to_string(kCertificateFormatVersion) + ")");
+  }
+  YAML::Node meta;
+  try {
+    meta = YAML::Load(metadata.toStringRef());
+  } catch (const YAML::Exception& e) {
+    throw std::runtime_error(path + ": certificate metadata is not valid YAML: " + e.what());
+  }
+  Certificate c;
+  std::vector<std::string> names;
+  std::vector<double> low, high;
+  for (const auto& p : meta["parameters"]) {
+    names.push_back(Get<std::string>(p, "name", path));
+    low.push_back(Get<double>(p, "low", path));
+    high.push_back(Get<double>(p, "high", path));
+  }
+  try {
+    c.space = ParameterSpace(names, low, high);
+  } catch (const std::invalid_argument& e) {
+    throw std::runtime_error(path + ": " + e.what());
+  }
+  c.condition = Get<std::vector<double>>(meta, "condition", path);
+  c.context_names = Get<std::vector<std::string>>(meta, "context_names", path);
+  const YAML::Node f = meta["flow"];
+  if (!f) throw std::runtime_error(path + ": certificate metadata lacks 'flow'");
+  c.flow_options = flows::MafOptions(Get<int64_t>(f, "features", path), Get<int64_t>(f, "context_features", path))
+                       .hidden(Get<int64_t>(f, "hidden", path))
+                       .transforms(Get<int64_t>(f, "transforms", path))
+                       .blocks(Get<int64_t>(f, "blocks", path))
+                       .batch_norm(Get<bool>(f, "batch_norm", path))
+                       .seed(Get<uint64_t>(f, "seed", path));
+  if (c.flow_options.features() != c.space.dim() ||
+      c.flow_options.context_features() != static_cast<int64_t>(c.condition.size())) {
+    throw std::runtime_error(path + ": certificate flow dimensions do not match its parameters / r*");
+  }
+  if (const YAML::Node s = meta["sampling"]) {
+    c.sampling.max_batch = Get<int64_t>(s, "max_batch", path);
+    c.sampling.warn_acceptance = Get<double>(s, "warn_acceptance", path);
+    c.sampling.max_proposals = Get<int64_t>(s, "max_proposals", path);
+    c.sampling.max_seconds = Get<double>(s, "max_seconds", path);
+  }
+  if (const YAML::Node p = meta["provenance"]) {
+    c.provenance.name = Get<std::string>(p, "name", path);
+    c.provenance.spec_hash = Get<std::string>(p, "spec_hash", path);
+    c.provenance.seed = Get<uint64_t>(p, "seed", path);
+    c.provenance.rounds = Get<int64_t>(p, "rounds", path);
+    c.provenance.simulations = Get<int64_t>(p, "simulations", path);
+    c.provenance.simulator = Get<std::string>(p, "simulator", path);
+    c.provenance.created = Get<std::string>(p, "created", path);
+    c.provenance.ivpost_version = Get<std::string>(p, "ivpost_version", path);
+  }
+  c.flow = flows::Maf(c.flow_options);
+  try {
+    torch::serialize::InputArchive flow_archive;
+    archive.read("flow", flow_archive);
+    c.flow->load(flow_archive);
+  } catch (const c10::Error& e) {
+    throw std::runtime_error(path + ": certificate flow weights do not match its options: " +
+                             e.what_without_backtrace());
+  }
+  c.flow->eval();
+  return c;
+}
+
+}  // namespace ivpost

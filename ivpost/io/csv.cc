@@ -1,0 +1,281 @@
+#include "ivpost/io/csv.h"
+
+#include <ATen/ATen.h>
+
+#include <fcntl.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cerrno>
+#include <charconv>
+#include <cmath>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+#include <stdexcept>
+#include <system_error>
+
+namespace ivpost::io {
+namespace {
+
+[[noreturn]] void Fail(const std::string& file, size_t line, const std::string& problem) {
+  throw std::runtime_error(file + ":" + std::to_string(line) + ": " + problem);
+}
+
+std::string Trim(const std::string& s) {
+  const size_t begin = s.find_first_not_of(" \t");
+  if (begin == std::string::npos) return "";
+  const size_t end = s.find_last_not_of(" \t");
+  return s.substr(begin, end - begin + 1);
+}
+
+std::vector<std::string> SplitCells(const std::string& line) {
+  std::vector<std::string> cells;
+  size_t start = 0;
+  while (true) {
+    const size_t comma = line.find(',', start);
+    cells.push_back(Trim(line.substr(start, comma == std::string::npos ? std::string::npos : comma - start)));
+    if (comma == std::string::npos) break;
+    start = comma + 1;
+  }
+  return cells;
+}
+
+/// A whole cell as a double: decimal or exponent form, nan, inf, -inf
+/// (from_chars: locale-independent, and it rejects trailing junk).
+bool ParseNumber(const std::string& cell, double* out) {
+  if (cell.empty()) return false;
+  const char* begin = cell.data();
+  const char* end = cell.data() + cell.size();
+  // from_chars refuses a leading '+', which other writers emit for exponents' sake.
+  if (*begin == '+') {
+    ++begin;
+    if (begin == end || *begin == '-' || *begin == '+') return false;
+  }
+  auto [ptr, ec] = std::from_chars(begin, end, *out);
+  return ec == std::errc() && ptr == end;
+}
+
+std::string Quoted(const std::string& s) {
+  constexpr size_t kMax = 40;  // keep the one-line message short
+  return "'" + (s.size() <= kMax ? s : s.substr(0, kMax) + "...") + "'";
+}
+
+std::string JoinNames(const std::vector<std::string>& names) {
+  std::string out;
+  for (size_t i = 0; i < names.size(); ++i) out += (i ? ", " : "") + names[i];
+  return out;
+}
+
+template <typename T>
+void AppendNumber(std::string* out, T v) {
+  if (std::isnan(v)) {
+    *out += "nan";  // never "-nan": readers disagree about it
+    return;
+  }
+  if (std::isinf(v)) {
+    *out += v < 0 ? "-inf" : "inf";
+    return;
+  }
+  // Shortest text that reads back to exactly v in T (at most 9 significant
+  // digits for float, 17 for double).
+  char buf[64];
+  auto [ptr, ec] = std::to_chars(buf, buf + sizeof(buf), v);
+  out->append(buf, ptr);
+}
+
+void CheckHeaderForWriting(const std::vector<std::string>& header) {
+  for (size_t i = 0; i < header.size(); ++i) {
+    const std::string& name = header[i];
+    const bool bad = name.empty() || name.find_first_of(",\"\r\n") != std::string::npos ||
+                     Trim(name) != name || (i == 0 && name[0] == '#');
+    if (bad) {
+      throw std::invalid_argument("CSV header name " + Quoted(name) + " (column " + std::to_string(i + 1) +
+                                  ") would not read back: names must be non-empty, without ',', '\"', "
+                                  "line breaks, surrounding blanks or a leading '#'");
+    }
+    for (size_t k = 0; k < i; ++k) {
+      if (header[k] == name) {
+        throw std::invalid_argument("duplicate CSV header name " + Quoted(name) + " (columns " +
+                                    std::to_string(k + 1) + " and " + std::to_string(i + 1) + ")");
+      }
+    }
+  }
+}
+
+[[noreturn]] void WriteError(const std::string& path, const std::string& what, int err) {
+  throw std::runtime_error(path + ": cannot write CSV file: " + what + ": " + std::strerror(err));
+}
+
+}  // namespace
+
+CsvTable ParseCsv(const std::string& text, const std::string& name_for_errors) {
+  const std::string& file = name_for_errors;
+  if (text.find_first_not_of(" \t\r\n") == std::string::npos) {
+    Fail(file, 1, "empty file; expected a header row of column names");
+  }
+  CsvTable table;
+  std::vector<double> values;
+  bool have_header = false;
+  size_t columns = 0;
+  size_t rows = 0;
+  size_t line_number = 0;
+  size_t start = 0;
+  while (start < text.size()) {
+    size_t end = text.find('\n', start);
+    if (end == std::string::npos) end = text.size();
+    std::string line = text.substr(start, end - start);
+    start = end + 1;
+    ++line_number;
+    if (!line.empty() && line.back() == '\r') line.pop_back();
+    if (line_number == 1 && line.compare(0, 3, "\xEF\xBB\xBF") == 0) line.erase(0, 3);  // UTF-8 BOM
+    const std::string trimmed = Trim(line);
+    if (trimmed.empty() || trimmed[0] == '#') continue;
+
+    std::vector<std::string> cells = SplitCells(line);
+    if (!have_header) {
+      double unused = 0;
+      if (std::all_of(cells.begin(), cells.end(), [&](const std::string& c) { return ParseNumber(c, &unused); })) {
+        Fail(file, line_number, "missing header row: the first row " + Quoted(trimmed) +
+                                    " holds numbers; expected column names");
+      }
+      for (size_t i = 0; i < cells.size(); ++i) {
+        if (cells[i].empty()) Fail(file, line_number, "empty column name in column " + std::to_string(i + 1));
+        for (size_t k = 0; k < i; ++k) {
+          if (cells[k] == cells[i]) {
+            Fail(file, line_number, "duplicate column name " + Quoted(cells[i]) + " (columns " +
+                                        std::to_string(k + 1) + " and " + std::to_string(i + 1) + ")");
+          }
+        }
+      }
+      table.header = std::move(cells);
+      columns = table.header.size();
+      have_header = true;
+      continue;
+    }
+    if (cells.size() != columns) {
+      Fail(file, line_number, "expected " + std::to_string(columns) + " cells, got " + std::to_string(cells.size()));
+    }
+    for (size_t i = 0; i < columns; ++i) {
+      double v = 0;
+      if (!ParseNumber(cells[i], &v)) {
+        Fail(file, line_number, "column " + Quoted(table.header[i]) + ": expected a number, got " + Quoted(cells[i]));
+      }
+      values.push_back(v);
+    }
+    ++rows;
+  }
+  if (!have_header) Fail(file, 1, "missing header row: the file holds only comments and blank lines");
+  table.values = at::empty({static_cast<int64_t>(rows), static_cast<int64_t>(columns)}, at::kDouble);
+  std::copy(values.begin(), values.end(), table.values.data_ptr<double>());
+  return table;
+}
+
+CsvTable ReadCsv(const std::string& path) {
+  std::error_code ec;
+  if (std::filesystem::is_directory(path, ec)) {
+    throw std::runtime_error(path + ": cannot read CSV file: is a directory");
+  }
+  std::ifstream in(path, std::ios::binary);
+  if (!in) throw std::runtime_error(path + ": cannot read CSV file: " + std::strerror(errno));
+  std::ostringstream buffer;
+  buffer << in.rdbuf();
+  if (in.bad()) throw std::runtime_error(path + ": cannot read CSV file: " + std::strerror(errno));
+  return ParseCsv(buffer.str(), path);
+}
+
+std::string FormatCsv(const std::vector<std::string>& header, const at::Tensor& values) {
+  if (!values.defined() || values.dim() != 2 || !at::isFloatingType(values.scalar_type())) {
+    throw std::invalid_argument("CSV values must be a 2-D floating-point tensor, got " +
+                                (values.defined() ? std::to_string(values.dim()) + "-D " +
+                                                        std::string(c10::toString(values.scalar_type()))
+                                                  : std::string("an undefined tensor")));
+  }
+  if (static_cast<int64_t>(header.size()) != values.size(1)) {
+    throw std::invalid_argument("CSV header has " + std::to_string(header.size()) + " names but the values have " +
+                                std::to_string(values.size(1)) + " columns");
+  }
+  CheckHeaderForWriting(header);
+  std::string out;
+  for (size_t i = 0; i < header.size(); ++i) out += (i ? "," : "") + header[i];
+  out += '\n';
+
+  const int64_t rows = values.size(0);
+  const int64_t cols = values.size(1);
+  // float64 keeps its precision; every narrower float type is exact in float32.
+  const bool is_double = values.scalar_type() == at::kDouble;
+  at::Tensor v = values.detach().to(at::kCPU, is_double ? at::kDouble : at::kFloat).contiguous();
+  out.reserve(out.size() + static_cast<size_t>(rows * cols) * (is_double ? 20 : 12));
+  const double* d = is_double ? v.data_ptr<double>() : nullptr;
+  const float* f = is_double ? nullptr : v.data_ptr<float>();
+  for (int64_t r = 0; r < rows; ++r) {
+    for (int64_t c = 0; c < cols; ++c) {
+      if (c) out += ',';
+      if (is_double) {
+        AppendNumber(&out, d[r * cols + c]);
+      } else {
+        AppendNumber(&out, f[r * cols + c]);
+      }
+    }
+    out += '\n';
+  }
+  return out;
+}
+
+void WriteCsv(const std::string& path, const std::vector<std::string>& header, const at::Tensor& values) {
+  const std::string text = FormatCsv(header, values);
+  const std::string tmp = path + ".tmp";
+  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+  if (fd < 0) WriteError(path, "open " + tmp, errno);
+  const auto abandon = [&](const std::string& what) {
+    const int err = errno;
+    ::close(fd);
+    ::unlink(tmp.c_str());
+    WriteError(path, what, err);
+  };
+  size_t done = 0;
+  while (done < text.size()) {
+    const ssize_t n = ::write(fd, text.data() + done, text.size() - done);
+    if (n < 0) {
+      if (errno == EINTR) continue;
+      abandon("write " + tmp);
+    }
+    done += static_cast<size_t>(n);
+  }
+  if (::fsync(fd) != 0) abandon("fsync " + tmp);
+  if (::close(fd) != 0) {
+    const int err = errno;
+    ::unlink(tmp.c_str());
+    WriteError(path, "close " + tmp, err);
+  }
+  if (::rename(tmp.c_str(), path.c_str()) != 0) {
+    const int err = errno;
+    ::unlink(tmp.c_str());
+    WriteError(path, "rename " + tmp, err);
+  }
+  // Make the rename itself durable; a failure here loses nothing already written.
+  std::string dir = std::filesystem::path(path).parent_path().string();
+  if (dir.empty()) dir = ".";
+  const int dir_fd = ::open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+  if (dir_fd >= 0) {
+    ::fsync(dir_fd);
+    ::close(dir_fd);
+  }
+}
+
+at::Tensor SelectColumns(const CsvTable& table, const std::vector<std::string>& names, const std::string& path) {
+  std::vector<int64_t> index;
+  for (const auto& name : names) {
+    auto it = std::find(table.header.begin(), table.header.end(), name);
+    if (it == table.header.end()) {
+      throw std::runtime_error(path + ": no column " + Quoted(name) + " (columns: " + JoinNames(table.header) + ")");
+    }
+    index.push_back(it - table.header.begin());
+  }
+  at::Tensor idx = at::tensor(index, at::kLong);
+  return table.values.to(at::kDouble).index_select(1, idx);
+}
+
+}  // namespace ivpost::io

@@ -1,0 +1,54 @@
+// A policy certificate: the posterior q(theta | r*) with everything needed to
+// use it alone — flow options and weights (z-score statistics and
+// permutations are buffers of the flow), parameter names and ranges, r*, and
+// provenance. One file, a torch archive: format tag, a YAML metadata text, and
+// the flow's parameters and buffers.
+#pragma once
+
+#include "ivpost/flows/maf.h"
+#include "ivpost/inference/options.h"
+#include "ivpost/inference/parameter_space.h"
+#include "ivpost/inference/posterior.h"
+
+#include <string>
+#include <vector>
+
+namespace ivpost {
+
+/// Bumped whenever the on-disk layout changes; loaders refuse newer files.
+constexpr int64_t kCertificateFormatVersion = 1;
+
+struct CertificateProvenance {
+  std::string name;              ///< experiment name
+  std::string spec_hash;         ///< hash of the resolved spec
+  uint64_t seed = 0;
+  int64_t rounds = 0;            ///< rounds of training behind it
+  int64_t simulations = 0;       ///< pooled simulations
+  std::string simulator;         ///< simulator type
+  std::string created;           ///< UTC time, ISO 8601
+  std::string ivpost_version;
+};
+
+struct Certificate {
+  ParameterSpace space;
+  flows::MafOptions flow_options;
+  flows::Maf flow{nullptr};
+  std::vector<double> condition;             ///< r*, one entry per context column
+  std::vector<std::string> context_names;    ///< e.g. {"reward"}
+  PosteriorSamplingOptions sampling;
+  CertificateProvenance provenance;
+
+  /// The support-aware posterior over this certificate's flow.
+  Posterior MakePosterior() const;
+  /// r* as a float32 tensor [C].
+  at::Tensor condition_tensor() const;
+};
+
+/// Writes atomically. Throws std::runtime_error naming the path.
+void SaveCertificate(const Certificate& certificate, const std::string& path);
+
+/// Throws std::runtime_error "<path>: <what is wrong>" for a missing file, a
+/// file that is not a certificate, a newer format, or inconsistent contents.
+Certificate LoadCertificate(const std::string& path);
+
+}  // namespace ivpost
