@@ -47,6 +47,20 @@ void Restore(torch::nn::Module& m, const std::vector<at::Tensor>& state) {
 
 }  // namespace
 
+void InitializeFlowParameters(flows::MafImpl& flow, at::Generator generator) {
+  torch::NoGradGuard no_grad;
+  int64_t layers = 0;
+  for (const auto& module : flow.modules(/*include_self=*/false)) {
+    if (auto* linear = module->as<torch::nn::Linear>()) {
+      const double bound = 1.0 / std::sqrt(static_cast<double>(linear->weight.size(1)));
+      linear->weight.uniform_(-bound, bound, generator);
+      if (linear->bias.defined()) linear->bias.uniform_(-bound, bound, generator);
+      ++layers;
+    }
+  }
+  if (layers == 0) throw std::logic_error("InitializeFlowParameters: the flow has no Linear layers");
+}
+
 at::Tensor DrawAtoms(int64_t batch, int64_t atoms, at::Generator generator) {
   if (atoms < 2 || atoms > batch) {
     throw std::invalid_argument("APT atoms: need 2 <= M <= batch, got M = " +
@@ -164,8 +178,7 @@ TrainResult AptTrainer::Train(const Dataset& data, int64_t round, uint64_t seed,
   const at::Tensor prior_row = data.round().eq(0).to(device_);
 
   if (options_.retrain_from_scratch && standardized_) {
-    torch::manual_seed(StreamSeed(seed, round, Stream::kInit));
-    flow_->ResetParameters();
+    InitializeFlowParameters(*flow_, MakeGenerator(seed, round, Stream::kInit));
     standardized_ = false;
   }
   if (!standardized_) {

@@ -65,6 +65,11 @@ at::Tensor MaximumLikelihoodLoss(const flows::Maf& flow, const at::Tensor& theta
 /// uniformly without replacement (sbi: multinomial over (1 - I) / (B - 1)).
 at::Tensor DrawAtoms(int64_t batch, int64_t atoms, at::Generator generator);
 
+/// Draws every Linear layer's weights and biases from torch's default law,
+/// U(-1/sqrt(fan_in), 1/sqrt(fan_in)), with `generator` instead of the global
+/// torch RNG, so that initialisation is a pure function of the seed.
+void InitializeFlowParameters(flows::MafImpl& flow, at::Generator generator);
+
 class AptTrainer {
  public:
   AptTrainer(flows::Maf flow, BoxUniform prior, TrainingOptions options,

@@ -1,0 +1,207 @@
+#include "ivpost/inference/sequential.h"
+
+#include "ivpost/inference/random_streams.h"
+#include "ivpost/util/atomic_file.h"
+
+#include <spdlog/spdlog.h>
+#include <torch/serialize.h>
+
+#include <chrono>
+#include <cmath>
+#include <stdexcept>
+
+namespace ivpost {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+double SecondsSince(Clock::time_point t0) {
+  return std::chrono::duration<double>(Clock::now() - t0).count();
+}
+
+flows::Maf MakeInitializedFlow(const flows::MafOptions& options, uint64_t seed) {
+  flows::Maf flow(options);
+  InitializeFlowParameters(*flow, MakeGenerator(seed, 0, Stream::kInit));
+  return flow;
+}
+
+constexpr int64_t kCheckpointVersion = 1;
+
+}  // namespace
+
+std::vector<double> ChooseCondition(const ConditionRule& rule, const Dataset& data) {
+  if (rule.kind == ConditionRule::Kind::kFixed) return rule.value;
+  const at::Tensor valid = data.ValidIndices(0);
+  if (valid.numel() == 0) {
+    throw std::runtime_error("cannot choose r*: no simulation so far returned a finite result");
+  }
+  const at::Tensor x = data.x().index_select(0, valid).to(at::kDouble);
+  at::Tensor r;
+  if (rule.kind == ConditionRule::Kind::kMaxReward) {
+    // The row with the largest reward (column 0); for C > 1 its whole x.
+    r = x[x.select(1, 0).argmax().item<int64_t>()];
+  } else {
+    r = at::quantile(x, rule.quantile, /*dim=*/0);
+  }
+  return std::vector<double>(r.data_ptr<double>(), r.data_ptr<double>() + r.numel());
+}
+
+SequentialInference::SequentialInference(ParameterSpace space, Simulator& simulator,
+                                         flows::MafOptions flow_options, SequentialOptions options,
+                                         c10::Device device)
+    : prior_(std::move(space)),
+      simulator_(simulator),
+      flow_options_(flow_options),
+      options_(std::move(options)),
+      device_(device),
+      flow_(MakeInitializedFlow(flow_options_, options_.seed)),
+      trainer_(flow_, prior_, options_.training, device_),
+      data_(prior_.space().dim(), simulator.output_dim()) {
+  if (flow_options_.features() != prior_.space().dim() ||
+      flow_options_.context_features() != simulator.output_dim()) {
+    throw std::invalid_argument(
+        "sequential inference: flow is " + std::to_string(flow_options_.features()) + " -> " +
+        std::to_string(flow_options_.context_features()) + " but the problem has " +
+        std::to_string(prior_.space().dim()) + " parameters and " +
+        std::to_string(simulator.output_dim()) + " simulator outputs");
+  }
+}
+
+Posterior SequentialInference::posterior() const {
+  if (next_round_ == 0) throw std::logic_error("posterior: no round has completed yet");
+  return Posterior(flow_, prior_, options_.sampling);
+}
+
+at::Tensor SequentialInference::DrawProposal(int64_t round) const {
+  at::Generator gen = MakeGenerator(options_.seed, round, Stream::kProposal);
+  const int64_t b = options_.simulations_per_round;
+  if (round == 0) return prior_.Sample(b, gen);
+  const at::Tensor r = at::tensor(condition_, at::kDouble).to(at::kFloat);
+  return posterior().Sample(b, r, gen);
+}
+
+std::vector<RoundSummary> SequentialInference::Run(SequentialObserver* observer) {
+  std::vector<RoundSummary> out;
+  for (int64_t k = next_round_; k < options_.rounds; ++k) {
+    const auto t_round = Clock::now();
+    RoundSummary s;
+    s.round = k;
+    s.simulations = options_.simulations_per_round;
+    if (observer) observer->OnRoundStart(k, s.simulations);
+
+    const at::Tensor theta = DrawProposal(k);
+    const auto t_sim = Clock::now();
+    BatchInfo batch;
+    batch.seed = options_.seed;
+    batch.round = k;
+    batch.first_row = data_.size();
+    const at::Tensor x = simulator_.simulate(theta, batch);
+    if (x.dim() != 2 || x.size(0) != theta.size(0) || x.size(1) != simulator_.output_dim()) {
+      throw SimulatorError(simulator_.name() + " simulator returned x of the wrong shape in round " +
+                           std::to_string(k));
+    }
+    s.simulate_seconds = SecondsSince(t_sim);
+    const int64_t first = data_.size();
+    s.invalid = data_.Append(theta, x, k);
+    if (observer) observer->OnSimulated(k, theta, x);
+
+    const at::Tensor xs = data_.x().slice(0, first, data_.size()).select(1, 0).to(at::kDouble);
+    const at::Tensor ok = at::isfinite(xs);
+    if (ok.any().item<bool>()) {
+      const at::Tensor v = xs.index({ok});
+      s.reward_mean = v.mean().item<double>();
+      s.reward_min = v.min().item<double>();
+      s.reward_max = v.max().item<double>();
+      s.reward_std = v.numel() > 1 ? v.std().item<double>() : 0.0;
+    } else {
+      s.reward_mean = s.reward_min = s.reward_max = s.reward_std = std::nan("");
+    }
+    if (s.invalid > 0) {
+      spdlog::warn("round {}: {} of {} simulations failed (NaN/inf); kept on disk, excluded from "
+                   "training", k, s.invalid, s.simulations);
+    }
+
+    const auto t_train = Clock::now();
+    s.training = trainer_.Train(data_, k, options_.seed, [&](const EpochRecord& rec) {
+      if (observer) observer->OnEpoch(k, rec);
+    });
+    s.train_seconds = SecondsSince(t_train);
+
+    condition_ = ChooseCondition(options_.condition, data_);
+    s.condition = condition_;
+    next_round_ = k + 1;
+    s.acceptance = posterior().Acceptance(at::tensor(condition_, at::kDouble).to(at::kFloat));
+    s.round_seconds = SecondsSince(t_round);
+    out.push_back(s);
+    if (observer) observer->OnRoundEnd(s, *this);
+  }
+  return out;
+}
+
+void SequentialInference::SaveCheckpoint(const std::string& path) const {
+  torch::serialize::OutputArchive archive;
+  archive.write("version", c10::IValue(kCheckpointVersion));
+  archive.write("next_round", c10::IValue(next_round_));
+  archive.write("seed", c10::IValue(static_cast<int64_t>(options_.seed)));
+  archive.write("condition", at::tensor(condition_, at::kDouble));
+  archive.write("theta", data_.theta());
+  archive.write("x", data_.x());
+  archive.write("round", data_.round());
+  archive.write("valid", data_.valid());
+  torch::serialize::OutputArchive flow_archive;
+  flow_->save(flow_archive);
+  archive.write("flow", flow_archive);
+  util::AtomicWrite(path, [&](const std::string& tmp) { archive.save_to(tmp); });
+}
+
+void SequentialInference::LoadCheckpoint(const std::string& path) {
+  torch::serialize::InputArchive archive;
+  c10::IValue version, next_round, seed;
+  at::Tensor condition, theta, x, round, valid;
+  try {
+    archive.load_from(path);
+    archive.read("version", version);
+    archive.read("next_round", next_round);
+    archive.read("seed", seed);
+    archive.read("condition", condition);
+    archive.read("theta", theta);
+    archive.read("x", x);
+    archive.read("round", round);
+    archive.read("valid", valid);
+  } catch (const c10::Error&) {
+    throw std::runtime_error(path + ": not a readable ivpost checkpoint");
+  }
+  if (!version.isInt() || version.toInt() != kCheckpointVersion) {
+    throw std::runtime_error(path + ": unsupported checkpoint version");
+  }
+  if (static_cast<uint64_t>(seed.toInt()) != options_.seed) {
+    throw std::runtime_error(path + ": checkpoint was written with seed " +
+                             std::to_string(seed.toInt()) + ", the spec says " +
+                             std::to_string(options_.seed));
+  }
+  if (theta.dim() != 2 || theta.size(1) != data_.theta_dim() || x.dim() != 2 ||
+      x.size(1) != data_.x_dim()) {
+    throw std::runtime_error(path + ": checkpoint dimensions do not match the spec");
+  }
+  Dataset restored(data_.theta_dim(), data_.x_dim());
+  // Rebuild through Append so the validity mask is recomputed, not trusted.
+  const at::Tensor rounds = round.to(at::kLong);
+  const int64_t max_round = rounds.numel() ? rounds.max().item<int64_t>() : -1;
+  for (int64_t k = 0; k <= max_round; ++k) {
+    const at::Tensor idx = at::nonzero(rounds.eq(k)).flatten();
+    restored.Append(theta.index_select(0, idx), x.index_select(0, idx), k);
+  }
+  try {
+    torch::serialize::InputArchive flow_archive;
+    archive.read("flow", flow_archive);
+    flow_->load(flow_archive);
+  } catch (const c10::Error& e) {
+    throw std::runtime_error(path + ": checkpoint flow does not match the spec's flow options");
+  }
+  data_ = std::move(restored);
+  next_round_ = next_round.toInt();
+  condition_.assign(condition.data_ptr<double>(), condition.data_ptr<double>() + condition.numel());
+  trainer_.set_standardized(next_round_ > 0);
+}
+
+}  // namespace ivpost
