@@ -1,1 +1,242 @@
-int main() { return 0; }  // replaced by the CLI
+// The ivpost command: thin argument parsing over the library (no logic a test
+// would want to reach lives here).
+#include "ivpost/cli/commands.h"
+
+#include "ivpost/envs/registry.h"
+#include "ivpost/experiment/run.h"
+#include "ivpost/experiment/spec.h"
+#include "ivpost/inference/certificate.h"
+#include "ivpost/inference/random_streams.h"
+#include "ivpost/io/csv.h"
+#include "ivpost/io/log.h"
+
+#include <ATen/Parallel.h>
+#include <malloc.h>
+
+#include <filesystem>
+#include <iostream>
+#include <map>
+#include <set>
+#include <sstream>
+#include <stdexcept>
+
+namespace ivpost::cli {
+namespace {
+
+/// Bad command-line usage (exit 2), as opposed to bad input data (exit 1).
+struct UsageError : std::runtime_error {
+  using std::runtime_error::runtime_error;
+};
+
+struct Parsed {
+  std::vector<std::string> positional;
+  std::map<std::string, std::vector<std::string>> values;
+  std::set<std::string> flags;
+  bool has(const std::string& k) const { return values.count(k) || flags.count(k); }
+  std::string get(const std::string& k, const std::string& fallback = "") const {
+    auto it = values.find(k);
+    return it == values.end() ? fallback : it->second.back();
+  }
+};
+
+// `with_value` options take the next argument; `flags` take none.
+Parsed Parse(const Args& args, const std::set<std::string>& with_value,
+             const std::set<std::string>& flags) {
+  Parsed p;
+  for (size_t i = 0; i < args.size(); ++i) {
+    const std::string& a = args[i];
+    if (a.size() > 1 && a[0] == '-' && !(a.size() > 1 && (std::isdigit(a[1]) || a[1] == '.'))) {
+      if (with_value.count(a)) {
+        if (i + 1 >= args.size()) throw UsageError(a + " needs a value");
+        p.values[a].push_back(args[++i]);
+      } else if (flags.count(a)) {
+        p.flags.insert(a);
+      } else {
+        throw UsageError("unknown option '" + a + "'");
+      }
+    } else {
+      p.positional.push_back(a);
+    }
+  }
+  return p;
+}
+
+int64_t ParseInt(const std::string& text, const std::string& what) {
+  try {
+    size_t used = 0;
+    const long long v = std::stoll(text, &used);
+    if (used == text.size()) return v;
+  } catch (const std::exception&) {
+  }
+  throw UsageError(what + ": expected an integer, got '" + text + "'");
+}
+
+std::vector<double> ParseNumbers(const std::string& text, const std::string& what) {
+  std::vector<double> out;
+  std::stringstream ss(text);
+  std::string item;
+  while (std::getline(ss, item, ',')) {
+    try {
+      size_t used = 0;
+      out.push_back(std::stod(item, &used));
+      if (used != item.size()) throw std::invalid_argument(item);
+    } catch (const std::exception&) {
+      throw UsageError(what + ": cannot parse '" + item + "' as a number");
+    }
+  }
+  if (out.empty()) throw UsageError(what + ": no values");
+  return out;
+}
+
+void Emit(const std::string& out_path, const std::vector<std::string>& header, const at::Tensor& t) {
+  if (out_path.empty() || out_path == "-") {
+    std::cout << io::FormatCsv(header, t);
+  } else {
+    io::WriteCsv(out_path, header, t);
+    std::cerr << "wrote " << t.size(0) << " rows to " << out_path << "\n";
+  }
+}
+
+at::Tensor ContextFor(const Certificate& cert, const Parsed& p) {
+  if (!p.has("--context")) return cert.condition_tensor();
+  const std::vector<double> v = ParseNumbers(p.get("--context"), "--context");
+  if (static_cast<int64_t>(v.size()) != cert.flow_options.context_features()) {
+    throw UsageError("--context: the certificate takes " +
+                     std::to_string(cert.flow_options.context_features()) + " values, got " +
+                     std::to_string(v.size()));
+  }
+  return at::tensor(v, at::kDouble).to(at::kFloat);
+}
+
+int Usage() {
+  std::cerr << "usage: ivpost <command> ...\n"
+               "  run SPEC [--set key.path=value ...] [--out RUN_DIR]   run an experiment\n"
+               "  run --resume RUN_DIR                                  continue a stopped run\n"
+               "  validate SPEC [--set key.path=value ...]              check a spec, run nothing\n"
+               "  sample CERT [--context V[,V...]] [-n N] [--seed S] [--out F.csv]\n"
+               "  log-prob CERT --theta F.csv [--context V[,V...]] [--normalize] [--out F.csv]\n"
+               "  simulate SPEC|TYPE --theta F.csv [--seed S] [--out F.csv]\n"
+               "  bench apt [--threads 1,2] [--rows N] [--epochs E]\n";
+  return 2;
+}
+
+}  // namespace
+
+int Run(const Args& args) {
+  const Parsed p = Parse(args, {"--set", "--out", "--resume"}, {});
+  if (p.has("--resume")) {
+    if (!p.positional.empty() || p.has("--set")) throw UsageError("--resume takes only RUN_DIR");
+    const auto out = experiment::ResumeExperiment(p.get("--resume"));
+    std::cout << out.run_dir << "\n";
+    return 0;
+  }
+  if (p.positional.size() != 1) throw UsageError("run needs exactly one SPEC");
+  const auto spec = experiment::LoadSpec(p.positional[0], p.values.count("--set") ? p.values.at("--set") : Args{});
+  const auto out = experiment::RunExperiment(spec, p.get("--out"));
+  std::cout << out.run_dir << "\n";
+  return 0;
+}
+
+int Validate(const Args& args) {
+  const Parsed p = Parse(args, {"--set"}, {});
+  if (p.positional.size() != 1) throw UsageError("validate needs exactly one SPEC");
+  const auto spec = experiment::LoadSpec(p.positional[0], p.values.count("--set") ? p.values.at("--set") : Args{});
+  std::cout << p.positional[0] << ": ok (" << spec.name << ": " << spec.parameters.size()
+            << " parameters, simulator " << spec.simulator.type << ", " << spec.inference.rounds
+            << " rounds x " << spec.inference.simulations_per_round << " simulations)\n";
+  return 0;
+}
+
+int Sample(const Args& args) {
+  const Parsed p = Parse(args, {"--context", "-n", "--seed", "--out"}, {});
+  if (p.positional.size() != 1) throw UsageError("sample needs exactly one CERT");
+  const Certificate cert = LoadCertificate(p.positional[0]);
+  const int64_t n = ParseInt(p.get("-n", "1000"), "-n");
+  if (n < 1) throw UsageError("-n must be >= 1");
+  const uint64_t seed = static_cast<uint64_t>(ParseInt(p.get("--seed", "0"), "--seed"));
+  const at::Tensor samples = cert.MakePosterior().Sample(
+      n, ContextFor(cert, p), MakeGenerator(seed, 0, Stream::kSampling));
+  Emit(p.get("--out"), cert.space.names(), samples);
+  return 0;
+}
+
+int LogProb(const Args& args) {
+  const Parsed p = Parse(args, {"--context", "--theta", "--out"}, {"--normalize"});
+  if (p.positional.size() != 1 || !p.has("--theta")) throw UsageError("log-prob needs CERT and --theta F.csv");
+  const Certificate cert = LoadCertificate(p.positional[0]);
+  const std::string theta_path = p.get("--theta");
+  const io::CsvTable table = io::ReadCsv(theta_path);
+  const at::Tensor theta = io::SelectColumns(table, cert.space.names(), theta_path).to(at::kFloat);
+  const at::Tensor lp = cert.MakePosterior().LogProb(theta, ContextFor(cert, p), p.has("--normalize"));
+  Emit(p.get("--out"), {"log_prob"}, lp.unsqueeze(1));
+  return 0;
+}
+
+int Simulate(const Args& args) {
+  const Parsed p = Parse(args, {"--theta", "--seed", "--out"}, {});
+  if (p.positional.size() != 1 || !p.has("--theta")) throw UsageError("simulate needs SPEC|TYPE and --theta F.csv");
+  const std::string theta_path = p.get("--theta");
+  const io::CsvTable table = io::ReadCsv(theta_path);
+  envs::SimulatorSpec sim_spec;
+  std::string spec_dir = ".";
+  at::Tensor theta;
+  uint64_t seed = 1;
+  const std::string target = p.positional[0];
+  if (std::filesystem::is_regular_file(target)) {
+    const auto spec = experiment::LoadSpec(target);
+    sim_spec = spec.simulator;
+    spec_dir = std::filesystem::absolute(target).parent_path().string();
+    std::vector<std::string> names;
+    for (const auto& q : spec.parameters) names.push_back(q.name);
+    theta = io::SelectColumns(table, names, theta_path);
+    seed = spec.seed;
+  } else {
+    sim_spec.type = target;  // an env type with its default options
+    theta = table.values;
+  }
+  if (p.has("--seed")) seed = static_cast<uint64_t>(ParseInt(p.get("--seed"), "--seed"));
+  auto sim = envs::MakeSimulator(sim_spec, theta.size(1), spec_dir);
+  BatchInfo batch;
+  batch.seed = seed;
+  const at::Tensor x = sim->simulate(theta.to(at::kFloat), batch);
+  Emit(p.get("--out"), experiment::ContextNames(x.size(1)), x);
+  return 0;
+}
+
+}  // namespace ivpost::cli
+
+int main(int argc, char** argv) {
+  // Flow training allocates many ~400 KB tensors per step; above glibc's mmap
+  // threshold each one is a fresh mmap with page faults. Keeping them on the
+  // heap made atomic APT epochs ~30% faster here (ivpost bench apt).
+  mallopt(M_MMAP_THRESHOLD, 1 << 30);
+  mallopt(M_TRIM_THRESHOLD, 1 << 30);
+  mallopt(M_TOP_PAD, 256 << 20);
+
+  using namespace ivpost::cli;
+  const std::vector<std::string> all(argv + 1, argv + argc);
+  if (all.empty() || all[0] == "-h" || all[0] == "--help" || all[0] == "help") return Usage();
+  const std::string command = all[0];
+  const Args args(all.begin() + 1, all.end());
+  ivpost::io::SetupLogging();
+  const std::map<std::string, int (*)(const Args&)> commands = {
+      {"run", Run}, {"validate", Validate}, {"sample", Sample}, {"log-prob", LogProb},
+      {"simulate", Simulate}, {"bench", Bench}};
+  auto it = commands.find(command);
+  if (it == commands.end()) {
+    std::cerr << "ivpost: unknown command '" << command << "'\n";
+    return Usage();
+  }
+  try {
+    return it->second(args);
+  } catch (const UsageError& e) {
+    std::cerr << "ivpost " << command << ": " << e.what() << "\n";
+    return 2;
+  } catch (const c10::Error& e) {
+    std::cerr << "ivpost " << command << ": " << e.what_without_backtrace() << "\n";
+    return 1;
+  } catch (const std::exception& e) {
+    std::cerr << "ivpost " << command << ": " << e.what() << "\n";
+    return 1;
+  }
+}

@@ -1,0 +1,31 @@
+// Orchestration of one experiment: the run directory of docs/architecture.md,
+// the simulator from the registry, the sequential loop, and what each round
+// leaves on disk (metrics, samples, checkpoint, certificate, summary).
+#pragma once
+
+#include "ivpost/experiment/spec.h"
+#include "ivpost/inference/sequential.h"
+
+#include <string>
+#include <vector>
+
+namespace ivpost::experiment {
+
+struct RunOutcome {
+  std::string run_dir;
+  std::string certificate_path;
+  std::vector<RoundSummary> rounds;  ///< the rounds run by this call
+};
+
+/// Creates <output.dir>/<name>/<YYYYmmdd-HHMMSS>/ (or `run_dir` when given) and
+/// runs the experiment. A failure mid-run leaves the completed rounds on disk
+/// and resumable; the error propagates.
+RunOutcome RunExperiment(const ExperimentSpec& spec, const std::string& run_dir = "");
+
+/// Continues a run from RUN_DIR/checkpoint/state.pt with RUN_DIR/spec.yaml.
+RunOutcome ResumeExperiment(const std::string& run_dir);
+
+/// Names of the x columns in files: "reward" for C = 1, x0..x(C-1) otherwise.
+std::vector<std::string> ContextNames(int64_t c);
+
+}  // namespace ivpost::experiment
