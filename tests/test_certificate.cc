@@ -1,0 +1,196 @@
+// Certificates on disk, and the ivpost command line run as a separate process
+// (what users do): bit-identical log_prob in a fresh process, clear errors,
+// finished rounds kept when a simulator dies, and resume.
+#include "ivpost/inference/apt_trainer.h"
+#include "ivpost/inference/certificate.h"
+#include "ivpost/inference/random_streams.h"
+#include "ivpost/io/csv.h"
+
+#include <gtest/gtest.h>
+#include <torch/serialize.h>
+
+#include <array>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+
+namespace ivpost {
+namespace {
+namespace fs = std::filesystem;
+
+struct Result {
+  int code;
+  std::string out, err;
+};
+
+// Runs the ivpost binary with `args`; stdout and stderr captured separately.
+Result Ivpost(const std::string& args) {
+  const fs::path err_file = fs::temp_directory_path() / ("ivpost_err_" + std::to_string(::getpid()));
+  const std::string cmd = std::string(IVPOST_BINARY) + " " + args + " 2>" + err_file.string();
+  Result r{};
+  FILE* pipe = ::popen(cmd.c_str(), "r");
+  std::array<char, 4096> buf{};
+  while (size_t n = std::fread(buf.data(), 1, buf.size(), pipe)) r.out.append(buf.data(), n);
+  const int status = ::pclose(pipe);
+  r.code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+  std::ifstream in(err_file);
+  std::stringstream ss;
+  ss << in.rdbuf();
+  r.err = ss.str();
+  fs::remove(err_file);
+  return r;
+}
+
+fs::path TempDir(const std::string& name) {
+  const fs::path d = fs::temp_directory_path() / ("ivpost_" + name + "_" + std::to_string(::getpid()));
+  fs::remove_all(d);
+  fs::create_directories(d);
+  return d;
+}
+
+Certificate MakeCertificate() {
+  Certificate c;
+  c.space = ParameterSpace({"mass", "width"}, {1.0, 0.02}, {20.0, 0.045});
+  c.flow_options = flows::MafOptions(2, 1).hidden(16).transforms(3).seed(4);
+  c.flow = flows::Maf(c.flow_options);
+  InitializeFlowParameters(*c.flow, MakeGenerator(4, 0, Stream::kInit));
+  c.flow->FitStandardization(at::rand({50, 2}) * at::tensor(std::vector<float>{19.0f, 0.025f}) +
+                                 at::tensor(std::vector<float>{1.0f, 0.02f}),
+                             at::rand({50, 1}));
+  c.condition = {1.0};
+  c.context_names = {"reward"};
+  c.provenance.name = "unit";
+  c.provenance.spec_hash = "abc";
+  c.provenance.seed = 4;
+  c.provenance.rounds = 2;
+  return c;
+}
+
+TEST(Certificate, RoundTripKeepsEverythingAndLogProbIsBitIdentical) {
+  const fs::path dir = TempDir("cert");
+  const Certificate c = MakeCertificate();
+  SaveCertificate(c, (dir / "c.pt").string());
+  const Certificate back = LoadCertificate((dir / "c.pt").string());
+  EXPECT_EQ(back.space.names(), c.space.names());
+  EXPECT_EQ(back.space.high(), c.space.high());
+  EXPECT_EQ(back.condition, c.condition);
+  EXPECT_EQ(back.provenance.spec_hash, "abc");
+  EXPECT_EQ(back.flow_options.transforms(), 3);
+  const at::Tensor theta = at::rand({100, 2}) * 20;
+  const at::Tensor r = at::ones({1});
+  EXPECT_TRUE(at::equal(c.MakePosterior().LogProb(theta, r), back.MakePosterior().LogProb(theta, r)));
+  fs::remove_all(dir);
+}
+
+TEST(Certificate, FreshProcessLogProbIsBitIdentical) {
+  const fs::path dir = TempDir("cert_cli");
+  const Certificate c = MakeCertificate();
+  SaveCertificate(c, (dir / "c.pt").string());
+  at::Tensor theta = c.space.low_tensor() + at::rand({64, 2}) * (c.space.high_tensor() - c.space.low_tensor());
+  // Columns in a different order than the certificate's: they are matched by name.
+  io::WriteCsv((dir / "theta.csv").string(), {"width", "mass"}, theta.index_select(1, at::tensor(std::vector<int64_t>{1, 0})));
+  const Result r = Ivpost("log-prob " + (dir / "c.pt").string() + " --theta " +
+                          (dir / "theta.csv").string() + " --context 1.0");
+  ASSERT_EQ(r.code, 0) << r.err;
+  const io::CsvTable out = io::ParseCsv(r.out, "stdout");
+  ASSERT_EQ(out.header, std::vector<std::string>{"log_prob"});
+  const at::Tensor expected = c.MakePosterior().LogProb(theta, at::ones({1}));
+  EXPECT_TRUE(at::equal(out.values.select(1, 0).to(at::kFloat), expected));
+  fs::remove_all(dir);
+}
+
+TEST(Certificate, BadFilesGiveOneClearError) {
+  const fs::path dir = TempDir("cert_bad");
+  auto message = [](const std::string& path) {
+    try {
+      LoadCertificate(path);
+    } catch (const std::runtime_error& e) {
+      return std::string(e.what());
+    }
+    return std::string("no error");
+  };
+  EXPECT_EQ(message((dir / "missing.pt").string()), (dir / "missing.pt").string() + ": certificate file not found");
+  std::ofstream(dir / "text.pt") << "hello";
+  EXPECT_NE(message((dir / "text.pt").string()).find("not an ivpost certificate"), std::string::npos);
+  // A torch archive that is some other file (a dataset).
+  torch::serialize::OutputArchive other;
+  other.write("theta", at::zeros({2, 2}));
+  other.save_to((dir / "other.pt").string());
+  EXPECT_NE(message((dir / "other.pt").string()).find("not an ivpost certificate"), std::string::npos)
+      << message((dir / "other.pt").string());
+  // A truncated certificate.
+  SaveCertificate(MakeCertificate(), (dir / "c.pt").string());
+  const auto size = fs::file_size(dir / "c.pt");
+  fs::copy_file(dir / "c.pt", dir / "cut.pt");
+  fs::resize_file(dir / "cut.pt", size / 2);
+  EXPECT_NE(message((dir / "cut.pt").string()).find((dir / "cut.pt").string()), std::string::npos);
+  fs::remove_all(dir);
+}
+
+TEST(Cli, SampleWritesNamedColumnsInsideTheSupportAndRefusesBadContexts) {
+  const fs::path dir = TempDir("cli_sample");
+  SaveCertificate(MakeCertificate(), (dir / "c.pt").string());
+  const Result ok = Ivpost("sample " + (dir / "c.pt").string() + " -n 500 --out " + (dir / "s.csv").string());
+  ASSERT_EQ(ok.code, 0) << ok.err;
+  const io::CsvTable t = io::ReadCsv((dir / "s.csv").string());
+  EXPECT_EQ(t.header, (std::vector<std::string>{"mass", "width"}));
+  EXPECT_EQ(t.values.size(0), 500);
+  EXPECT_TRUE(MakeCertificate().space.Contains(t.values.to(at::kFloat)).all().item<bool>());
+  // Same seed, same samples; stdout when no --out.
+  const Result a = Ivpost("sample " + (dir / "c.pt").string() + " -n 20 --seed 3");
+  const Result b = Ivpost("sample " + (dir / "c.pt").string() + " -n 20 --seed 3");
+  EXPECT_EQ(a.out, b.out);
+  const Result bad = Ivpost("sample " + (dir / "c.pt").string() + " --context 1,2");
+  EXPECT_EQ(bad.code, 2);
+  EXPECT_EQ(bad.err, "ivpost sample: --context: the certificate takes 1 values, got 2\n");
+  const Result missing = Ivpost("sample " + (dir / "nope.pt").string());
+  EXPECT_EQ(missing.code, 1);
+  EXPECT_EQ(missing.err, "ivpost sample: " + (dir / "nope.pt").string() + ": certificate file not found\n");
+  fs::remove_all(dir);
+}
+
+TEST(Cli, ValidateRefusesABadSpecWithFileLineAndKey) {
+  const fs::path dir = TempDir("cli_validate");
+  std::ofstream(dir / "bad.yaml") << "name: x\nparameters:\n  - {name: a, low: 0, high: 1}\n"
+                                     "simulator: {type: linear_gaussian}\n"
+                                     "inference: {rounds: zero}\n";
+  const Result r = Ivpost("validate " + (dir / "bad.yaml").string());
+  EXPECT_EQ(r.code, 1);
+  EXPECT_NE(r.err.find((dir / "bad.yaml").string() + ":5: inference.rounds"), std::string::npos) << r.err;
+  EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 1) << r.err;
+  fs::remove_all(dir);
+}
+
+TEST(CliSlow, CrashedSimulatorKeepsFinishedRoundsAndResumeCompletesTheRun) {
+  const fs::path dir = TempDir("cli_resume");
+  const std::string script = std::string(IVPOST_SOURCE_DIR) + "/tests/data/cli/crash_on_second_batch.py";
+  std::ofstream(dir / "spec.yaml")
+      << "name: crash\nseed: 3\nparameters:\n  - {name: a, low: -1, high: 1}\n"
+         "  - {name: b, low: -1, high: 1}\n"
+         "simulator:\n  type: command\n  command: {argv: [" << script << "], timeout_s: 20}\n"
+         "inference:\n  rounds: 3\n  simulations_per_round: 100\n"
+         "  flow: {hidden: 10, transforms: 2}\n  training: {max_epochs: 5}\n";
+  const fs::path run = dir / "run";
+  const Result first = Ivpost("run " + (dir / "spec.yaml").string() + " --out " + run.string());
+  EXPECT_EQ(first.code, 1);
+  EXPECT_NE(first.err.find("batch 2"), std::string::npos) << first.err;
+  EXPECT_NE(first.err.find("status 7"), std::string::npos) << first.err;
+  EXPECT_TRUE(fs::exists(run / "round_0" / "simulations.csv"));
+  EXPECT_FALSE(fs::exists(run / "round_1"));
+  EXPECT_TRUE(fs::exists(run / "certificate.pt"));
+  EXPECT_EQ(io::ReadCsv((run / "metrics.csv").string()).values.size(0), 1);
+
+  const Result resumed = Ivpost("run --resume " + run.string());
+  // The restarted program fails again at its second batch (round 2 of 3).
+  EXPECT_EQ(resumed.code, 1) << resumed.err;
+  EXPECT_TRUE(fs::exists(run / "round_1" / "simulations.csv"));
+  const Result last = Ivpost("run --resume " + run.string());
+  ASSERT_EQ(last.code, 0) << last.err;
+  EXPECT_EQ(io::ReadCsv((run / "metrics.csv").string()).values.size(0), 3);
+  EXPECT_EQ(LoadCertificate((run / "certificate.pt").string()).provenance.rounds, 3);
+  fs::remove_all(dir);
+}
+
+}  // namespace
+}  // namespace ivpost

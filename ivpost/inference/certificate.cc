@@ -98,7 +98,7 @@ Certificate LoadCertificate(const std::string& path) {
     archive.read("format", format);
     archive.read("format_version", version);
     archive.read("metadata", metadata);
-  } catch (const c10::Error&) {
+  } catch (const std::exception&) {  // c10::Error, or jit errors for missing attributes
     throw std::runtime_error(path + ": not an ivpost certificate (unreadable archive or missing keys)");
   }
   if (!format.isString() || format.toStringRef() != kFormatTag) {
@@ -167,6 +167,8 @@ Certificate LoadCertificate(const std::string& path) {
   } catch (const c10::Error& e) {
     throw std::runtime_error(path + ": certificate flow weights do not match its options: " +
                              e.what_without_backtrace());
+  } catch (const std::exception& e) {
+    throw std::runtime_error(path + ": certificate flow weights do not match its options: " + e.what());
   }
   c.flow->eval();
   return c;

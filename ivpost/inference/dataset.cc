@@ -67,8 +67,8 @@ Dataset Dataset::Load(const std::string& path) {
     archive.read("x", d.x_);
     archive.read("round", d.round_);
     archive.read("valid", d.valid_);
-  } catch (const c10::Error& e) {
-    throw std::runtime_error(path + ": not a readable dataset file: " + e.what_without_backtrace());
+  } catch (const std::exception&) {  // c10::Error, or jit errors for missing attributes
+    throw std::runtime_error(path + ": not a readable dataset file");
   }
   const int64_t n = d.theta_.size(0);
   if (d.theta_.dim() != 2 || d.x_.dim() != 2 || d.x_.size(0) != n || d.round_.size(0) != n ||

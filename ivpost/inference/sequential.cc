@@ -168,7 +168,7 @@ void SequentialInference::LoadCheckpoint(const std::string& path) {
     archive.read("x", x);
     archive.read("round", round);
     archive.read("valid", valid);
-  } catch (const c10::Error&) {
+  } catch (const std::exception&) {  // c10::Error, or jit errors for missing attributes
     throw std::runtime_error(path + ": not a readable ivpost checkpoint");
   }
   if (!version.isInt() || version.toInt() != kCheckpointVersion) {
@@ -195,7 +195,7 @@ void SequentialInference::LoadCheckpoint(const std::string& path) {
     torch::serialize::InputArchive flow_archive;
     archive.read("flow", flow_archive);
     flow_->load(flow_archive);
-  } catch (const c10::Error& e) {
+  } catch (const std::exception&) {
     throw std::runtime_error(path + ": checkpoint flow does not match the spec's flow options");
   }
   data_ = std::move(restored);
