@@ -1,7 +1,7 @@
 include(GoogleTest)
 
 # ivpost_test(<name> <source>...): one gtest binary per area, discovered by ctest.
-# Tests that take more than a few seconds carry the "slow" label.
+# Oracle tests that train flows are named *Slow (ctest -E Slow skips them).
 function(ivpost_test name)
   add_executable(${name} ${ARGN})
   target_link_libraries(${name} PRIVATE ivpost_core GTest::gtest GTest::gtest_main)
