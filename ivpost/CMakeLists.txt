@@ -25,6 +25,7 @@ set(IVPOST_EXPERIMENT_SOURCES
 set(IVPOST_IO_SOURCES
   io/csv.cc
   io/log.cc
+  io/tfevents.cc
   util/atomic_file.cc
 )
 
