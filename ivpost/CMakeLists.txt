@@ -21,10 +21,12 @@ set(IVPOST_ENVS_SOURCES
 set(IVPOST_EXPERIMENT_SOURCES
   experiment/spec.cc
   experiment/run.cc
+  experiment/report.cc
 )
 set(IVPOST_IO_SOURCES
   io/csv.cc
   io/log.cc
+  io/progress.cc
   io/tfevents.cc
   util/atomic_file.cc
 )
@@ -41,6 +43,9 @@ target_link_libraries(ivpost_core PUBLIC ${TORCH_LIBRARIES} yaml-cpp spdlog::spd
 target_compile_options(ivpost_core PUBLIC ${IVPOST_TORCH_CXX_FLAGS})
 target_compile_options(ivpost_core PRIVATE -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(ivpost_core PRIVATE pch.h)
+# tools/ scripts (plots) are found in the source tree unless IVPOST_TOOLS_DIR says otherwise.
+set_source_files_properties(experiment/report.cc PROPERTIES
+  COMPILE_DEFINITIONS "IVPOST_SOURCE_DIR=\"${PROJECT_SOURCE_DIR}\"")
 
 # The fast elementwise kernels are written so that GCC vectorises them; they are
 # the only code compiled with AVX2/FMA, behind a runtime CPU check (fast_math.cc).

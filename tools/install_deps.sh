@@ -13,6 +13,7 @@ PACKAGES=(
   libmujoco-dev libqhull-dev   # libmujoco-dev's CMake config references libqhull
   libbox2d-dev
   python3-torch python3-matplotlib python3-numpy   # tools/ scripts, via /usr/bin/python3
+  python3-yaml
   python3-protobuf protobuf-compiler   # the independent TensorBoard event-file check (tools/check_tfevents.py)
 )
 

@@ -15,5 +15,6 @@ int Sample(const Args& args);
 int LogProb(const Args& args);
 int Simulate(const Args& args);
 int Bench(const Args& args);
+int Report(const Args& args);
 
 }  // namespace ivpost::cli

@@ -3,6 +3,7 @@
 #include "ivpost/cli/commands.h"
 
 #include "ivpost/envs/registry.h"
+#include "ivpost/experiment/report.h"
 #include "ivpost/experiment/run.h"
 #include "ivpost/experiment/spec.h"
 #include "ivpost/inference/certificate.h"
@@ -116,6 +117,7 @@ int Usage() {
                "  sample CERT [--context V[,V...]] [-n N] [--seed S] [--out F.csv]\n"
                "  log-prob CERT --theta F.csv [--context V[,V...]] [--normalize] [--out F.csv]\n"
                "  simulate SPEC|TYPE --theta F.csv [--seed S] [--out F.csv]\n"
+               "  report RUN_DIR                                        plots and summary.md\n"
                "  bench apt [--threads 1,2] [--rows N] [--epochs E]\n";
   return 2;
 }
@@ -203,6 +205,15 @@ int Simulate(const Args& args) {
   return 0;
 }
 
+int Report(const Args& args) {
+  const Parsed p = Parse(args, {}, {});
+  if (p.positional.size() != 1) throw UsageError("report needs exactly one RUN_DIR");
+  const auto r = experiment::WriteReport(p.positional[0]);
+  for (const auto& img : r.images) std::cout << img << "\n";
+  std::cout << p.positional[0] << "/summary.md\n";
+  return 0;
+}
+
 }  // namespace ivpost::cli
 
 int main(int argc, char** argv) {
@@ -221,7 +232,7 @@ int main(int argc, char** argv) {
   ivpost::io::SetupLogging();
   const std::map<std::string, int (*)(const Args&)> commands = {
       {"run", Run}, {"validate", Validate}, {"sample", Sample}, {"log-prob", LogProb},
-      {"simulate", Simulate}, {"bench", Bench}};
+      {"simulate", Simulate}, {"bench", Bench}, {"report", Report}};
   auto it = commands.find(command);
   if (it == commands.end()) {
     std::cerr << "ivpost: unknown command '" << command << "'\n";

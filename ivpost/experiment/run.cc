@@ -5,6 +5,9 @@
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/io/csv.h"
 #include "ivpost/io/log.h"
+#include "ivpost/io/progress.h"
+#include "ivpost/io/tfevents.h"
+#include "ivpost/experiment/report.h"
 #include "ivpost/util/atomic_file.h"
 
 #include <ATen/Parallel.h>
@@ -72,47 +75,71 @@ std::string SpecDir(const ExperimentSpec& spec) {
   return fs::absolute(fs::path(spec.source_path)).parent_path().string();
 }
 
+SummaryInfo SummaryInfoOf(const ExperimentSpec& spec) {
+  return {spec.name, SpecHash(spec), spec.seed, spec.simulator.type};
+}
+
 // Everything a round leaves in the run directory. The order matters for
 // resume: round files, metrics and certificate first, the checkpoint last, so
 // a checkpoint always describes files that exist.
 class RunWriter : public SequentialObserver {
  public:
-  RunWriter(const ExperimentSpec& spec, std::string run_dir, std::vector<std::vector<double>> rows)
-      : spec_(spec), run_dir_(std::move(run_dir)), metrics_rows_(std::move(rows)) {}
+  RunWriter(const ExperimentSpec& spec, std::string run_dir, std::vector<std::vector<double>> rows,
+            int64_t epoch_offset)
+      : spec_(spec),
+        run_dir_(std::move(run_dir)),
+        metrics_rows_(std::move(rows)),
+        events_(run_dir_),
+        global_epoch_(epoch_offset) {
+    events_.AddText("spec", 0, "```yaml\n" + spec_.resolved_yaml + "\n```");
+    events_.Flush();
+  }
 
   void OnRoundStart(int64_t round, int64_t simulations) override {
     spdlog::info("round {}/{}: simulating {} parameter sets", round + 1, spec_.inference.rounds,
                  simulations);
+    sim_progress_ = std::make_unique<io::Progress>(
+        "round " + std::to_string(round + 1) + " rollouts", simulations, "rollouts");
+  }
+  void OnSimulationProgress(int64_t, int64_t done, int64_t) override {
+    if (sim_progress_) sim_progress_->Update(done);
+  }
+  void OnSimulated(int64_t round, const at::Tensor& theta, const at::Tensor&) override {
+    if (sim_progress_) {
+      sim_progress_->Update(theta.size(0));
+      sim_progress_->Finish();
+    }
+    epoch_progress_ = std::make_unique<io::Progress>("round " + std::to_string(round + 1) + " training",
+                                                     -1, "epochs");
   }
   void OnEpoch(int64_t round, const EpochRecord& r) override {
-    if (r.epoch % 25 == 0) {
-      spdlog::info("round {}: epoch {} train {:.4f} validation {:.4f} ({:.3f} s/epoch)", round + 1,
-                   r.epoch, r.train_loss, r.validation_loss, r.seconds);
+    ++global_epoch_;
+    events_.AddScalar("training/train_loss", global_epoch_, r.train_loss);
+    events_.AddScalar("training/validation_loss", global_epoch_, r.validation_loss);
+    events_.AddScalar("training/round", global_epoch_, static_cast<double>(round + 1));
+    if (epoch_progress_) {
+      char note[96];
+      std::snprintf(note, sizeof note, "train %.4f | validation %.4f", r.train_loss, r.validation_loss);
+      epoch_progress_->Update(r.epoch, note);
     }
   }
   void OnRoundEnd(const RoundSummary& s, const SequentialInference& state) override;
 
   std::string certificate_path() const { return (fs::path(run_dir_) / "certificate.pt").string(); }
+  io::EventWriter& events() { return events_; }
 
  private:
   void WriteMetrics() const;
-  void WriteSummary() const;
+  void LogTensorBoard(const RoundSummary& s, const SequentialInference& state,
+                      const at::Tensor& samples, double success_rate);
 
   const ExperimentSpec& spec_;
   std::string run_dir_;
   std::vector<std::vector<double>> metrics_rows_;
+  io::EventWriter events_;
+  int64_t global_epoch_;
+  std::unique_ptr<io::Progress> sim_progress_, epoch_progress_;
 };
-
-std::vector<std::string> MetricsHeader(int64_t c) {
-  std::vector<std::string> h = {"round", "simulations", "invalid", "reward_mean", "reward_std",
-                                "reward_min", "reward_max"};
-  for (const auto& n : ContextNames(c)) h.push_back("r_star_" + n);
-  for (const char* n : {"acceptance", "epochs", "best_epoch", "best_validation_loss",
-                        "final_train_loss", "simulate_seconds", "train_seconds", "round_seconds"}) {
-    h.emplace_back(n);
-  }
-  return h;
-}
 
 void RunWriter::OnRoundEnd(const RoundSummary& s, const SequentialInference& state) {
   const fs::path round_dir = fs::path(run_dir_) / ("round_" + std::to_string(s.round));
@@ -131,11 +158,33 @@ void RunWriter::OnRoundEnd(const RoundSummary& s, const SequentialInference& sta
   const at::Tensor samples = post.Sample(kPosteriorSamplesPerRound, r,
                                          MakeGenerator(spec_.seed, s.round, Stream::kSampling));
   io::WriteCsv((round_dir / "posterior_samples.csv").string(), state.space().names(), samples);
+  if (epoch_progress_) {
+    epoch_progress_->Finish("best epoch " + std::to_string(s.training.best_epoch));
+    epoch_progress_.reset();
+  }
+  at::Tensor curve = at::empty({static_cast<int64_t>(s.training.history.size()), 4}, at::kDouble);
+  for (size_t i = 0; i < s.training.history.size(); ++i) {
+    const auto& e = s.training.history[i];
+    curve[i][0] = static_cast<double>(e.epoch);
+    curve[i][1] = e.train_loss;
+    curve[i][2] = e.validation_loss;
+    curve[i][3] = e.seconds;
+  }
+  io::WriteCsv((round_dir / "training.csv").string(),
+               {"epoch", "train_loss", "validation_loss", "seconds"}, curve);
+
+  // Success: a simulation of this round whose reward reaches r* (for
+  // success/failure tasks with r* = 1 this is the success rate).
+  const at::Tensor xr = state.data().x().slice(0, begin, end).select(1, 0).to(at::kDouble);
+  const double success_rate =
+      xr.ge(s.condition[0] - 1e-9).to(at::kDouble).mean().item<double>();
+  LogTensorBoard(s, state, samples, success_rate);
 
   std::vector<double> m = {static_cast<double>(s.round), static_cast<double>(s.simulations),
                            static_cast<double>(s.invalid), s.reward_mean, s.reward_std,
                            s.reward_min, s.reward_max};
   m.insert(m.end(), s.condition.begin(), s.condition.end());
+  m.push_back(success_rate);
   const double final_train = s.training.history.empty() ? std::nan("") : s.training.history.back().train_loss;
   for (double v : {s.acceptance, static_cast<double>(s.training.epochs),
                    static_cast<double>(s.training.best_epoch), s.training.best_validation_loss,
@@ -161,7 +210,7 @@ void RunWriter::OnRoundEnd(const RoundSummary& s, const SequentialInference& sta
   cert.provenance.created = UtcNow("%Y-%m-%dT%H:%M:%SZ");
   cert.provenance.ivpost_version = IVPOST_VERSION;
   SaveCertificate(cert, certificate_path());
-  WriteSummary();
+  WriteSummary(run_dir_, SummaryInfoOf(spec_), metrics_rows_, {});
 
   fs::create_directories(fs::path(run_dir_) / "checkpoint");
   state.SaveCheckpoint((fs::path(run_dir_) / "checkpoint" / "state.pt").string());
@@ -171,6 +220,34 @@ void RunWriter::OnRoundEnd(const RoundSummary& s, const SequentialInference& sta
                s.train_seconds, s.acceptance, s.round_seconds);
 }
 
+void RunWriter::LogTensorBoard(const RoundSummary& s, const SequentialInference& state,
+                               const at::Tensor& samples, double success_rate) {
+  const int64_t step = s.round + 1;
+  events_.AddScalar("round/reward_mean", step, s.reward_mean);
+  events_.AddScalar("round/reward_std", step, s.reward_std);
+  events_.AddScalar("round/reward_min", step, s.reward_min);
+  events_.AddScalar("round/reward_max", step, s.reward_max);
+  events_.AddScalar("round/success_rate", step, success_rate);
+  events_.AddScalar("round/invalid", step, static_cast<double>(s.invalid));
+  events_.AddScalar("round/proposal_acceptance", step, s.acceptance);
+  events_.AddScalar("round/epochs", step, static_cast<double>(s.training.epochs));
+  events_.AddScalar("round/best_validation_loss", step, s.training.best_validation_loss);
+  const auto names = ContextNames(static_cast<int64_t>(s.condition.size()));
+  for (size_t i = 0; i < s.condition.size(); ++i) {
+    events_.AddScalar("round/r_star_" + names[i], step, s.condition[i]);
+  }
+  events_.AddScalar("time/simulate_seconds", step, s.simulate_seconds);
+  events_.AddScalar("time/train_seconds", step, s.train_seconds);
+  events_.AddScalar("time/round_seconds", step, s.round_seconds);
+  const at::Tensor sd = samples.to(at::kDouble).contiguous();
+  for (int64_t j = 0; j < sd.size(1); ++j) {
+    const at::Tensor col = sd.select(1, j).contiguous();
+    events_.AddHistogram("posterior/" + state.space().names()[j], step,
+                         std::vector<double>(col.data_ptr<double>(), col.data_ptr<double>() + col.numel()));
+  }
+  events_.Flush();
+}
+
 void RunWriter::WriteMetrics() const {
   const int64_t cols = static_cast<int64_t>(metrics_rows_.front().size());
   at::Tensor t = at::empty({static_cast<int64_t>(metrics_rows_.size()), cols}, at::kDouble);
@@ -178,30 +255,7 @@ void RunWriter::WriteMetrics() const {
     for (int64_t j = 0; j < cols; ++j) t[i][j] = metrics_rows_[i][j];
   }
   io::WriteCsv((fs::path(run_dir_) / "metrics.csv").string(),
-               MetricsHeader(cols - 15), t);  // 7 + C + 8 columns
-}
-
-void RunWriter::WriteSummary() const {
-  std::ostringstream md;
-  md << "# " << spec_.name << "\n\n";
-  md << "Spec: `spec.yaml` (hash " << SpecHash(spec_) << "), seed " << spec_.seed
-     << ", simulator `" << spec_.simulator.type << "`.\n\n";
-  md << "| round | sims | invalid | reward mean | reward max | r* | acceptance | epochs | seconds |\n";
-  md << "|---|---|---|---|---|---|---|---|---|\n";
-  const size_t c = metrics_rows_.front().size() - 15;
-  for (const auto& m : metrics_rows_) {
-    std::vector<double> r(m.begin() + 7, m.begin() + 7 + c);
-    md << "| " << static_cast<int64_t>(m[0]) + 1 << " | " << static_cast<int64_t>(m[1]) << " | "
-       << static_cast<int64_t>(m[2]) << " | " << Fmt(m[3]) << " | " << Fmt(m[6]) << " | "
-       << Join(r) << " | " << Fmt(m[7 + c]) << " | " << static_cast<int64_t>(m[8 + c]) << " | "
-       << Fmt(m[14 + c]) << " |\n";
-  }
-  md << "\nCertificate: `certificate.pt`. Query it with\n\n"
-     << "    ivpost sample " << certificate_path() << " -n 1000 --out samples.csv\n\n"
-     << "Per-round files: `round_<k>/simulations.csv` (what was simulated), "
-        "`round_<k>/posterior_samples.csv` (1000 draws of q(theta | r*) after round k); "
-        "`metrics.csv`; `log.txt`. Resume with `ivpost run --resume " << run_dir_ << "`.\n";
-  util::AtomicWriteText((fs::path(run_dir_) / "summary.md").string(), md.str());
+               MetricsHeader(cols - kMetricsFixedColumns), t);
 }
 
 RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool resume) {
@@ -237,7 +291,9 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
                  run_dir, spec.inference.rounds, spec.inference.simulations_per_round, space.dim(),
                  spec.simulator.type, spec.seed);
   }
-  RunWriter writer(spec, run_dir, previous_rows);
+  int64_t epoch_offset = 0;
+  for (const auto& row : previous_rows) epoch_offset += static_cast<int64_t>(row[MetricsColumn(row, "epochs")]);
+  RunWriter writer(spec, run_dir, previous_rows, epoch_offset);
   RunOutcome out;
   out.run_dir = run_dir;
   out.certificate_path = writer.certificate_path();
@@ -250,6 +306,18 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
     throw;
   }
   spdlog::info("done: certificate {}", out.certificate_path);
+  const ReportResult report = WriteReport(run_dir);
+  for (const auto& png : report.images) {
+    std::ifstream in(png, std::ios::binary);
+    const std::string bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+    try {
+      writer.events().AddImagePng("plots/" + fs::path(png).stem().string(), spec.inference.rounds, bytes);
+    } catch (const std::invalid_argument& e) {
+      spdlog::warn("{}: {}", png, e.what());
+    }
+  }
+  writer.events().Flush();
+  spdlog::info("summary: {}/summary.md; TensorBoard: tensorboard --logdir {}", run_dir, run_dir);
   return out;
 }
 

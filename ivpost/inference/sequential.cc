@@ -95,6 +95,10 @@ std::vector<RoundSummary> SequentialInference::Run(SequentialObserver* observer)
     batch.seed = options_.seed;
     batch.round = k;
     batch.first_row = data_.size();
+    if (observer) {
+      const int64_t rows = theta.size(0);
+      batch.progress = [observer, k, rows](int64_t done) { observer->OnSimulationProgress(k, done, rows); };
+    }
     const at::Tensor x = simulator_.simulate(theta, batch);
     if (x.dim() != 2 || x.size(0) != theta.size(0) || x.size(1) != simulator_.output_dim()) {
       throw SimulatorError(simulator_.name() + " simulator returned x of the wrong shape in round " +

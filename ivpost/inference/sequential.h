@@ -46,6 +46,8 @@ class SequentialObserver {
  public:
   virtual ~SequentialObserver() = default;
   virtual void OnRoundStart(int64_t round, int64_t simulations) {}
+  /// Forwarded from simulators that report rows done (BatchInfo::progress); any thread.
+  virtual void OnSimulationProgress(int64_t round, int64_t rows_done, int64_t rows) {}
   virtual void OnSimulated(int64_t round, const at::Tensor& theta, const at::Tensor& x) {}
   virtual void OnEpoch(int64_t round, const EpochRecord& record) {}
   /// After round `summary.round` is complete; `state` is everything a resume needs.
