@@ -1,5 +1,6 @@
 // The TensorBoard writer against the documented test vectors and the golden
 // first record (research/tfevents.md §1), and a reader that checks every CRC.
+#include "ivpost/io/progress.h"
 #include "ivpost/io/tfevents.h"
 
 #include <gtest/gtest.h>
@@ -149,6 +150,16 @@ TEST(TfEvents, PythonProtobufReaderAgrees) {
                           " --expect-scalar loss=7:0.25 --expect-text spec=hello > /dev/null";
   EXPECT_EQ(std::system(cmd.c_str()), 0) << cmd;
   fs::remove_all(dir);
+}
+
+TEST(Progress, LinesShowCountRateAndEta) {
+  EXPECT_EQ(Progress::Format("round 2 rollouts", 30, 120, "rollouts", 3.0, ""),
+            "round 2 rollouts 30/120 rollouts | 10 rollouts/s | ETA 0:09");
+  EXPECT_EQ(Progress::Format("round 2 rollouts", 120, 120, "rollouts", 61.0, ""),
+            "round 2 rollouts 120/120 rollouts | 1.97 rollouts/s | done in 1:01");
+  EXPECT_EQ(Progress::Format("training", 40, -1, "epochs", 3725.0, "loss 1.2"),
+            "training 40 epochs | 0.0107 epochs/s | 1:02:05 | loss 1.2");
+  EXPECT_EQ(Progress::Format("x", 0, 10, "it", 0.0, ""), "x 0/10 it | 0 it/s | ETA ?");
 }
 
 }  // namespace

@@ -1,0 +1,141 @@
+// A run killed with SIGKILL at random moments and resumed (as often as it takes)
+// ends with exactly the certificate of an uninterrupted run with the same seed.
+#include "ivpost/inference/certificate.h"
+#include "ivpost/io/csv.h"
+#include "ivpost/io/tfevents.h"
+
+#include <gtest/gtest.h>
+#include <fcntl.h>
+#include <signal.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <filesystem>
+#include <fstream>
+#include <random>
+#include <set>
+#include <thread>
+
+namespace ivpost {
+namespace {
+namespace fs = std::filesystem;
+
+// Starts ivpost with `args`, output to /dev/null; returns the pid.
+pid_t Start(const std::vector<std::string>& args) {
+  const pid_t pid = ::fork();
+  if (pid == 0) {
+    std::vector<char*> argv;
+    std::string bin = IVPOST_BINARY;
+    argv.push_back(bin.data());
+    std::vector<std::string> copy = args;
+    for (auto& a : copy) argv.push_back(a.data());
+    argv.push_back(nullptr);
+    const int devnull = ::open("/dev/null", O_WRONLY);
+    ::dup2(devnull, 1);
+    ::dup2(devnull, 2);
+    ::execv(bin.c_str(), argv.data());
+    ::_exit(127);
+  }
+  return pid;
+}
+
+// Waits up to `seconds`; returns the exit code, or -1 after killing it with SIGKILL.
+int WaitOrKill(pid_t pid, double seconds) {
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
+  int status = 0;
+  while (std::chrono::steady_clock::now() < deadline) {
+    if (::waitpid(pid, &status, WNOHANG) == pid) return WIFEXITED(status) ? WEXITSTATUS(status) : -2;
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  }
+  ::kill(pid, SIGKILL);
+  ::waitpid(pid, &status, 0);
+  return -1;
+}
+
+TEST(ResumeSlow, SigkillAtRandomPointsThenResumeGivesTheUninterruptedCertificate) {
+  const fs::path dir = fs::temp_directory_path() / ("ivpost_kill_" + std::to_string(::getpid()));
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  const fs::path spec = dir / "spec.yaml";
+  std::ofstream(spec) << "name: kill\nseed: 9\nparameters:\n  - {name: a, low: -3, high: 3}\n"
+                         "  - {name: b, low: -3, high: 3}\n"
+                         "simulator: {type: linear_gaussian, linear_gaussian: {noise_std: 0.3}}\n"
+                         "inference:\n  rounds: 4\n  simulations_per_round: 300\n"
+                         "  condition: {value: [0.5, -0.5]}\n"
+                         "  flow: {hidden: 20, transforms: 3}\n  training: {max_epochs: 40}\n";
+  const fs::path ref = dir / "ref";
+  ASSERT_EQ(WaitOrKill(Start({"run", spec.string(), "--out", ref.string()}), 300), 0);
+
+  const fs::path run = dir / "killed";
+  std::mt19937 rng(20261214);  // fixed: the kill times are part of the test
+  std::uniform_real_distribution<double> delay(0.05, 1.2);
+  int kills = 0, code = -1;
+  for (int attempt = 0; attempt < 40 && code != 0; ++attempt) {
+    const bool resumable = fs::exists(run / "checkpoint" / "state.pt");
+    const std::vector<std::string> args =
+        resumable ? std::vector<std::string>{"run", "--resume", run.string()}
+                  : std::vector<std::string>{"run", spec.string(), "--out", run.string()};
+    const double budget = kills < 4 ? delay(rng) : 300.0;  // then let it finish
+    code = WaitOrKill(Start(args), budget);
+    if (code == -1) ++kills;
+    else ASSERT_EQ(code, 0) << "attempt " << attempt;
+  }
+  ASSERT_EQ(code, 0);
+  EXPECT_GE(kills, 1);
+
+  const Certificate a = LoadCertificate((ref / "certificate.pt").string());
+  const Certificate b = LoadCertificate((run / "certificate.pt").string());
+  EXPECT_EQ(b.provenance.rounds, 4);
+  EXPECT_EQ(a.condition, b.condition);
+  const at::Tensor probe = at::rand({200, 2}) * 6 - 3;
+  const at::Tensor r = a.condition_tensor();
+  EXPECT_TRUE(at::equal(a.MakePosterior().LogProb(probe, r), b.MakePosterior().LogProb(probe, r)));
+  const io::CsvTable ma = io::ReadCsv((ref / "metrics.csv").string());
+  const io::CsvTable mb = io::ReadCsv((run / "metrics.csv").string());
+  ASSERT_EQ(mb.values.size(0), 4);
+  // Everything but the timing columns agrees.
+  const int64_t timing = 3;
+  EXPECT_TRUE(at::equal(ma.values.narrow(1, 0, ma.values.size(1) - timing),
+                        mb.values.narrow(1, 0, mb.values.size(1) - timing)));
+  for (int k = 0; k < 4; ++k) {
+    const std::string f = "round_" + std::to_string(k) + "/posterior_samples.csv";
+    EXPECT_TRUE(at::equal(io::ReadCsv((ref / f).string()).values, io::ReadCsv((run / f).string()).values)) << f;
+  }
+  fs::remove_all(dir);
+}
+
+TEST(RunDirectory, EventFileHoldsTheDocumentedTagsWithValidCrcs) {
+  const fs::path dir = fs::temp_directory_path() / ("ivpost_tb_run_" + std::to_string(::getpid()));
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  std::ofstream(dir / "spec.yaml") << "name: tb\nseed: 2\nparameters:\n  - {name: a, low: -3, high: 3}\n"
+                                      "simulator: {type: linear_gaussian}\n"
+                                      "inference:\n  rounds: 2\n  simulations_per_round: 100\n"
+                                      "  condition: {value: [0.5]}\n"
+                                      "  flow: {hidden: 8, transforms: 1}\n  training: {max_epochs: 3}\n";
+  ASSERT_EQ(WaitOrKill(Start({"run", (dir / "spec.yaml").string(), "--out", (dir / "run").string()}), 120), 0);
+  std::string events;
+  for (const auto& e : fs::directory_iterator(dir / "run")) {
+    if (e.path().filename().string().rfind("events.out.tfevents.", 0) == 0) events = e.path().string();
+  }
+  ASSERT_FALSE(events.empty());
+  std::set<std::string> tags;
+  int64_t epochs = 0;
+  for (const auto& rec : io::ReadRecords(events)) {
+    for (const auto& v : io::DecodeEvent(rec).values) {
+      tags.insert(v.tag);
+      epochs += v.tag == "training/train_loss";
+    }
+  }
+  for (const char* t : {"spec", "training/train_loss", "training/validation_loss", "round/reward_mean",
+                        "round/success_rate", "round/proposal_acceptance", "time/train_seconds",
+                        "posterior/a"}) {
+    EXPECT_TRUE(tags.count(t)) << t;
+  }
+  EXPECT_EQ(epochs, 6);  // 2 rounds x 3 epochs
+  fs::remove_all(dir);
+}
+
+}  // namespace
+}  // namespace ivpost
