@@ -13,6 +13,7 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -138,6 +139,17 @@ TEST(CommandSimulator, SumsRowsExactlyOverSeveralBatchesIncludingALargeOne) {
     row += n;
   }
   EXPECT_GT(sim.child_pid(), 0);
+}
+
+TEST(CommandSimulator, ReportsRowsAnsweredThroughTheProgressHook) {
+  CommandSimulator sim(Spec({"sum_rows.py"}), kDataDir);
+  BatchInfo batch{1, 0, 0};
+  std::vector<int64_t> seen;
+  batch.progress = [&](int64_t done) { seen.push_back(done); };
+  sim.simulate(QuarterTheta(5000, 2, 1), batch);
+  ASSERT_FALSE(seen.empty());
+  EXPECT_EQ(seen.back(), 5000);
+  EXPECT_TRUE(std::is_sorted(seen.begin(), seen.end()));
 }
 
 TEST(CommandSimulator, EchoRoundTripsFloatsExactlyWithoutDeadlock) {

@@ -36,6 +36,7 @@
 #include <mutex>
 #include <stdexcept>
 #include <sstream>
+#include <functional>
 #include <string>
 #include <string_view>
 #include <thread>
@@ -532,7 +533,7 @@ struct CommandSimulator::Impl {
     }
   }
 
-  at::Tensor RunBatch(const at::Tensor& theta) {
+  at::Tensor RunBatch(const at::Tensor& theta, const std::function<void(int64_t)>& progress) {
     const int64_t n = theta.size(0), d = theta.size(1);
     const float* tp = theta.data_ptr<float>();
 
@@ -598,6 +599,7 @@ struct CommandSimulator::Impl {
                       xp + lines * outputs);
             ++lines;
           }
+          if (progress) progress(lines);
           out_buf.erase(0, start);
           if (out_buf.size() > kMaxLineBytes) {
             FailNow(fmt::format("{}, row {}: answer line longer than {} bytes", BatchPrefix(),
@@ -775,7 +777,7 @@ at::Tensor CommandSimulator::simulate(const at::Tensor& theta, const BatchInfo& 
     } else {
       s.CheckQuietBetweenBatches();
     }
-    at::Tensor x = s.RunBatch(t);
+    at::Tensor x = s.RunBatch(t, batch.progress);
     s.next_row += n;
     return x;
   } catch (const std::exception& e) {
