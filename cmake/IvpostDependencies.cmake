@@ -4,6 +4,8 @@ find_package(Torch REQUIRED)          # libtorch-dev 1.13
 find_package(yaml-cpp REQUIRED)       # libyaml-cpp-dev 0.7
 find_package(spdlog REQUIRED)         # libspdlog-dev 1.10
 find_package(Threads REQUIRED)
+find_package(box2d 2.4.1 REQUIRED)    # libbox2d-dev 2.4.1 (envs/kitchen2d)
+find_package(ZLIB REQUIRED)           # zlib1g-dev (kitchen2d PNG snapshots)
 if(IVPOST_BUILD_TESTS)
   find_package(GTest REQUIRED)        # libgtest-dev 1.12
 endif()

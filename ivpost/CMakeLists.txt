@@ -17,6 +17,15 @@ set(IVPOST_ENVS_SOURCES
   envs/registry.cc
   envs/analytic/linear_gaussian.cc
   envs/command/command_simulator.cc
+  envs/kitchen2d/kitchen2d_simulator.cc
+  envs/kitchen2d/snapshot.cc
+)
+# The only sources that include Box2D (see ivpost_box2d below).
+set(IVPOST_BOX2D_SOURCES
+  envs/kitchen2d/pour.cc
+)
+set(IVPOST_ROLLOUT_SOURCES
+  rollout/worker_pool.cc
 )
 set(IVPOST_EXPERIMENT_SOURCES
   experiment/spec.cc
@@ -31,15 +40,27 @@ set(IVPOST_IO_SOURCES
   util/atomic_file.cc
 )
 
+# Box2D code is compiled apart: box2d::box2d's usage requirements (B2_SHARED,
+# only visibility attributes on Linux) would otherwise reach ivpost_core's
+# precompiled header and make it unusable for every target that reuses it.
+add_library(ivpost_box2d OBJECT ${IVPOST_BOX2D_SOURCES})
+target_include_directories(ivpost_box2d PRIVATE ${PROJECT_SOURCE_DIR})
+target_link_libraries(ivpost_box2d PRIVATE box2d::box2d)
+target_compile_options(ivpost_box2d PRIVATE ${IVPOST_TORCH_CXX_FLAGS} -Wall -Wextra -Wno-unused-parameter)
+
 add_library(ivpost_core STATIC
   ${IVPOST_FLOWS_SOURCES}
   ${IVPOST_INFERENCE_SOURCES}
   ${IVPOST_ENVS_SOURCES}
+  ${IVPOST_ROLLOUT_SOURCES}
+  $<TARGET_OBJECTS:ivpost_box2d>
   ${IVPOST_EXPERIMENT_SOURCES}
   ${IVPOST_IO_SOURCES}
 )
 target_include_directories(ivpost_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(ivpost_core PUBLIC ${TORCH_LIBRARIES} yaml-cpp spdlog::spdlog Threads::Threads)
+# envs/kitchen2d: the Box2D library file only (no usage requirements, see above), zlib for PNGs.
+target_link_libraries(ivpost_core PRIVATE $<TARGET_LINKER_FILE:box2d::box2d> ZLIB::ZLIB)
 target_compile_options(ivpost_core PUBLIC ${IVPOST_TORCH_CXX_FLAGS})
 target_compile_options(ivpost_core PRIVATE -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(ivpost_core PRIVATE pch.h)
@@ -55,6 +76,8 @@ set_source_files_properties(flows/fast_math.cc PROPERTIES
 add_executable(ivpost
   cli/main.cc
   cli/bench.cc
+  cli/bench_pour.cc
+  cli/bench_memory.cc
 )
 target_link_libraries(ivpost PRIVATE ivpost_core)
 target_precompile_headers(ivpost REUSE_FROM ivpost_core)

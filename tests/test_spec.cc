@@ -265,6 +265,77 @@ TEST(Spec, CommandSimulatorOutputsSetTheContextDimension) {
   EXPECT_EQ(s.flow.context_features(), 4);
 }
 
+const char* const kKitchen2d = R"(name: pour
+parameters:
+  - {name: grasp_ratio, low: 0, high: 1}
+  - {name: rel_x, low: -10, high: 10}
+  - {name: rel_y, low: 1, high: 10}
+  - {name: dangle, low: 1.5707963, high: 3.1415926}
+simulator:
+  type: kitchen2d_pour
+  workers: 2
+  kitchen2d: {target_width: 4.5, target_height: 4.2, source_width: 3.9, source_height: 4.8, literal: true, snapshot_png: out.png, snapshot_row: 3}
+)";
+
+TEST(Spec, Kitchen2dSectionParsesEveryKeyAndDefaults) {
+  const ExperimentSpec s = ParseSpec(kKitchen2d, "k.yaml");
+  const envs::Kitchen2dSpec& k = s.simulator.kitchen2d;
+  EXPECT_EQ(s.simulator.type, "kitchen2d_pour");
+  EXPECT_EQ(k.target_width, 4.5);
+  EXPECT_EQ(k.target_height, 4.2);
+  EXPECT_EQ(k.source_width, 3.9);
+  EXPECT_EQ(k.source_height, 4.8);
+  EXPECT_TRUE(k.literal);
+  EXPECT_EQ(k.snapshot_png, "out.png");
+  EXPECT_EQ(k.snapshot_row, 3);
+  EXPECT_EQ(s.flow.context_features(), 1);  // x = [reward]
+  // Without the section: Kitchen2D's stored context, the fast path, no snapshot.
+  const std::string text = std::string(kKitchen2d).substr(0, std::string(kKitchen2d).find("  kitchen2d:"));
+  const envs::Kitchen2dSpec d = ParseSpec(text, "k.yaml").simulator.kitchen2d;
+  EXPECT_EQ(d.target_width, 4.174);
+  EXPECT_EQ(d.target_height, 4.060);
+  EXPECT_EQ(d.source_width, 3.614);
+  EXPECT_EQ(d.source_height, 4.511);
+  EXPECT_FALSE(d.literal);
+  EXPECT_EQ(d.snapshot_png, "");
+}
+
+TEST(SpecErrors, Kitchen2dKeysNameFileLineAndKeyPath) {
+  EXPECT_EQ(ErrorOf(Replace(kKitchen2d, "target_width: 4.5", "target_width: 0")),
+            "x.yaml:10: simulator.kitchen2d.target_width: expected a number > 0 (metres), got '0'");
+  EXPECT_EQ(ErrorOf(Replace(kKitchen2d, "literal: true", "literal: 1")),
+            "x.yaml:10: simulator.kitchen2d.literal: expected true or false, got '1'");
+  EXPECT_EQ(ErrorOf(Replace(kKitchen2d, "snapshot_row: 3", "snapshot_row: -1")),
+            "x.yaml:10: simulator.kitchen2d.snapshot_row: expected an integer >= 0, got '-1'");
+  EXPECT_EQ(ErrorOf(Replace(kKitchen2d, "literal: true", "literall: true")),
+            "x.yaml:10: simulator.kitchen2d.literall: unknown key 'literall'; did you mean 'literal'?");
+  // Kitchen2D's liquid fit check refuses a 3 m source cup.
+  const std::string narrow = ErrorOf(Replace(kKitchen2d, "source_width: 3.9", "source_width: 3"));
+  EXPECT_EQ(narrow.rfind("x.yaml:10: simulator.kitchen2d: the source cup cannot hold 500 particles", 0), 0u) << narrow;
+  const std::string wide = ErrorOf(Replace(kKitchen2d, "source_width: 3.9", "source_width: 5.5"));
+  EXPECT_NE(wide.find("simulator.kitchen2d: the source cup must fit the open gripper"), std::string::npos) << wide;
+  // kitchen2d_pour needs exactly the four action parameters.
+  EXPECT_EQ(ErrorOf(Replace(kKitchen2d, "  - {name: dangle, low: 1.5707963, high: 3.1415926}\n", "")),
+            "x.yaml:7: simulator.type: kitchen2d_pour takes 4 parameters (grasp_ratio, rel_x, rel_y, dangle), "
+            "the spec has 3");
+}
+
+TEST(Spec, Kitchen2dExperimentFilesValidate) {
+  const std::string dir = std::string(IVPOST_SOURCE_DIR) + "/experiments/";
+  const ExperimentSpec full = LoadSpec(dir + "kitchen2d_pour.yaml");
+  EXPECT_EQ(full.simulator.type, "kitchen2d_pour");
+  EXPECT_EQ(full.inference.rounds, 10);
+  EXPECT_EQ(full.inference.simulations_per_round, 300);
+  EXPECT_EQ(full.inference.condition.kind, ConditionRule::Kind::kMaxReward);
+  ASSERT_EQ(full.parameters.size(), 4u);
+  EXPECT_EQ(full.parameters[3].name, "dangle");
+  EXPECT_DOUBLE_EQ(full.parameters[3].high, 3.141592653589793);
+  const ExperimentSpec small = LoadSpec(dir + "kitchen2d_pour_small.yaml");
+  EXPECT_EQ(small.inference.rounds, 3);
+  EXPECT_EQ(small.inference.simulations_per_round, 60);
+  EXPECT_EQ(small.simulator.kitchen2d.source_width, 3.614);
+}
+
 // ---------------------------------------------------------------------------
 // Errors: whole messages
 // ---------------------------------------------------------------------------

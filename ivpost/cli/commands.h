@@ -2,6 +2,7 @@
 // each returns the process exit code and prints one clear line on bad input.
 #pragma once
 
+#include <cstdint>
 #include <string>
 #include <vector>
 
@@ -16,5 +17,13 @@ int LogProb(const Args& args);
 int Simulate(const Args& args);
 int Bench(const Args& args);
 int Report(const Args& args);
+
+/// Part of `ivpost bench apt`: RSS after each round of a sequential run (theta
+/// dim 4, context dim 1) and the peak; prints, returns 0.
+int BenchAptMemory(int64_t rounds = 10, int64_t simulations = 300, int64_t max_epochs = 30);
+
+/// `ivpost bench pour [...]` (cli/bench_pour.cc): Kitchen2D pour cost, fast vs
+/// literal path, and their x on a fixed set of feasible pours. args exclude "pour".
+int BenchPour(const Args& args);
 
 }  // namespace ivpost::cli

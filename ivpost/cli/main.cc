@@ -14,6 +14,7 @@
 #include <ATen/Parallel.h>
 #include <malloc.h>
 
+#include <algorithm>
 #include <filesystem>
 #include <iostream>
 #include <map>
@@ -116,9 +117,12 @@ int Usage() {
                "  validate SPEC [--set key.path=value ...]              check a spec, run nothing\n"
                "  sample CERT [--context V[,V...]] [-n N] [--seed S] [--out F.csv]\n"
                "  log-prob CERT --theta F.csv [--context V[,V...]] [--normalize] [--out F.csv]\n"
-               "  simulate SPEC|TYPE --theta F.csv [--seed S] [--out F.csv]\n"
+               "  simulate SPEC|TYPE --theta F.csv [--seed S] [--out F.csv] [--png F.png]\n"
+               "                       (TYPE may be a unique family prefix: kitchen2d = kitchen2d_pour;\n"
+               "                        --png: kitchen2d's final state of row 0)\n"
                "  report RUN_DIR                                        plots and summary.md\n"
-               "  bench apt [--threads 1,2] [--rows N] [--epochs E]\n";
+               "  bench apt [--threads 1,2] [--rows N] [--epochs E]\n"
+               "  bench pour [--n N | --compare K] [--seed S] [--workers W]   Kitchen2D pour cost, fast vs literal\n";
   return 2;
 }
 
@@ -175,7 +179,7 @@ int LogProb(const Args& args) {
 }
 
 int Simulate(const Args& args) {
-  const Parsed p = Parse(args, {"--theta", "--seed", "--out"}, {});
+  const Parsed p = Parse(args, {"--theta", "--seed", "--out", "--png"}, {});
   if (p.positional.size() != 1 || !p.has("--theta")) throw UsageError("simulate needs SPEC|TYPE and --theta F.csv");
   const std::string theta_path = p.get("--theta");
   const io::CsvTable table = io::ReadCsv(theta_path);
@@ -194,7 +198,22 @@ int Simulate(const Args& args) {
     seed = spec.seed;
   } else {
     sim_spec.type = target;  // an env type with its default options
+    // A family name stands for its only registered type ("kitchen2d" -> "kitchen2d_pour").
+    const std::vector<std::string> types = envs::SimulatorTypes();
+    if (std::find(types.begin(), types.end(), target) == types.end()) {
+      std::vector<std::string> family;
+      for (const auto& t : types) {
+        if (t.rfind(target + "_", 0) == 0) family.push_back(t);
+      }
+      if (family.size() == 1) sim_spec.type = family[0];
+    }
     theta = table.values;
+  }
+  if (p.has("--png")) {
+    // The env-specific snapshot hook (envs::Kitchen2dSpec::snapshot_png), row 0.
+    if (sim_spec.type != "kitchen2d_pour") throw UsageError("--png is only for kitchen2d_pour");
+    sim_spec.kitchen2d.snapshot_png = p.get("--png");
+    sim_spec.kitchen2d.snapshot_row = 0;
   }
   if (p.has("--seed")) seed = static_cast<uint64_t>(ParseInt(p.get("--seed"), "--seed"));
   auto sim = envs::MakeSimulator(sim_spec, theta.size(1), spec_dir);

@@ -2,6 +2,7 @@
 
 #include "ivpost/envs/analytic/linear_gaussian.h"
 #include "ivpost/envs/command/command_simulator.h"
+#include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
 
 #include <functional>
 #include <stdexcept>
@@ -30,6 +31,11 @@ const std::vector<Entry>& Registry() {
        },
        [](const SimulatorSpec& s, int64_t d, const std::string&) -> std::unique_ptr<Simulator> {
          return std::make_unique<LinearGaussianSimulator>(s.linear_gaussian, d);
+       }},
+      {"kitchen2d_pour",  // Kitchen2D pouring, docs/kitchen2d.md: x = [reward]
+       [](const SimulatorSpec&, int64_t) -> int64_t { return 1; },
+       [](const SimulatorSpec& s, int64_t d, const std::string&) -> std::unique_ptr<Simulator> {
+         return std::make_unique<Kitchen2dPourSimulator>(s.kitchen2d, s.workers, d);
        }},
   };
   return entries;

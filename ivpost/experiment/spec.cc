@@ -5,6 +5,7 @@
 // then is the tree validated against the schema, once, key by key.
 #include "ivpost/experiment/spec.h"
 
+#include "ivpost/envs/kitchen2d/pour.h"
 #include "ivpost/envs/registry.h"
 
 #include <yaml-cpp/yaml.h>
@@ -681,7 +682,7 @@ void ParseSimulator(const Doc& root, size_t parameter_dim, const std::string& sp
                     envs::SimulatorSpec* sim) {
   const std::string p = "simulator";
   const Doc& s = Require(root, "", p, "a map with at least 'type'");
-  CheckMap(s, p, {"type", "workers", "policy", "command", "linear_gaussian"});
+  CheckMap(s, p, {"type", "workers", "policy", "command", "linear_gaussian", "kitchen2d"});
 
   const std::vector<std::string> types = envs::SimulatorTypes();
   const Doc& type = Require(s, p, "type", "one of: " + JoinList(types));
@@ -756,6 +757,30 @@ void ParseSimulator(const Doc& root, size_t parameter_dim, const std::string& sp
     if (const Doc* d = lg->Find("noise_std")) {
       sim->linear_gaussian.noise_std = GetNumber(*d, lp + ".noise_std", "a number > 0", [](double v) { return v > 0; });
     }
+  }
+
+  const std::string kp = p + ".kitchen2d";
+  if (const Doc* k = s.Find("kitchen2d")) {
+    envs::Kitchen2dSpec& o = sim->kitchen2d;
+    CheckMap(*k, kp, {"target_width", "target_height", "source_width", "source_height", "literal", "snapshot_png",
+                      "snapshot_row"});
+    const auto positive = [](double v) { return v > 0; };
+    const std::string metres = "a number > 0 (metres)";
+    if (const Doc* d = k->Find("target_width")) o.target_width = GetNumber(*d, kp + ".target_width", metres, positive);
+    if (const Doc* d = k->Find("target_height")) o.target_height = GetNumber(*d, kp + ".target_height", metres, positive);
+    if (const Doc* d = k->Find("source_width")) o.source_width = GetNumber(*d, kp + ".source_width", metres, positive);
+    if (const Doc* d = k->Find("source_height")) o.source_height = GetNumber(*d, kp + ".source_height", metres, positive);
+    if (const Doc* d = k->Find("literal")) o.literal = GetBool(*d, kp + ".literal");
+    if (const Doc* d = k->Find("snapshot_png")) o.snapshot_png = GetString(*d, kp + ".snapshot_png", "a PNG file path");
+    if (const Doc* d = k->Find("snapshot_row")) o.snapshot_row = GetInt(*d, kp + ".snapshot_row", 0);
+    // The cups together: the walls, the gripper's opening, Kitchen2D's liquid fit check.
+    const envs::kitchen2d::CupContext cups{o.target_width, o.target_height, o.source_width, o.source_height};
+    if (const std::string why = envs::kitchen2d::CheckContext(cups); !why.empty()) Fail(k->origin, kp, why);
+  }
+  if (sim->type == "kitchen2d_pour" && parameter_dim != 4) {
+    Fail(s.Find("type")->origin, p + ".type",
+         "kitchen2d_pour takes 4 parameters (grasp_ratio, rel_x, rel_y, dangle), the spec has " +
+             std::to_string(parameter_dim));
   }
 }
 
