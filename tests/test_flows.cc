@@ -1,5 +1,6 @@
 // Oracle tests for the conditional MADE / MAF (style habit 9).
 #include "ivpost/flows/fast_math.h"
+#include "ivpost/flows/fused_flow.h"
 #include "ivpost/flows/maf.h"
 
 #include <ATen/CPUGeneratorImpl.h>
@@ -7,8 +8,11 @@
 #include <torch/autograd.h>
 #include <torch/serialize.h>
 
+#include <ATen/Parallel.h>
+
 #include <cmath>
 #include <sstream>
+#include <tuple>
 
 namespace ivpost::flows {
 namespace {
@@ -39,6 +43,33 @@ TEST(FastTanh, MatchesStdTanhEverywhere) {
   }
   EXPECT_LT(max_abs, 3e-7);
   EXPECT_LT(max_rel_small, 1e-6);  // no cancellation near 0
+}
+
+TEST(FastTanh, WideKernelMatchesStdTanhEverywhere) {
+  std::vector<float> xs;
+  for (float x = -30.0f; x <= 30.0f; x += 0.00137f) xs.push_back(x);
+  for (float x : {0.0f, -0.0f, 1e-30f, -1e-8f, 3.99e-4f, 4e-4f, 4.01e-4f, 7.9f, 8.0f, 1e30f,
+                  -1e30f}) {
+    xs.push_back(x);
+  }
+  const int64_t n = static_cast<int64_t>(xs.size());
+  std::vector<float> ys(n);
+  if (!detail::WideTanhKernel(xs.data(), ys.data(), n)) GTEST_SKIP() << "no AVX-512F";
+  double max_abs = 0.0, max_rel_small = 0.0;
+  for (int64_t i = 0; i < n; ++i) {
+    const double ref = std::tanh(static_cast<double>(xs[i]));
+    max_abs = std::max(max_abs, std::abs(ys[i] - ref));
+    if (std::abs(xs[i]) < 0.2 && ref != 0.0) {
+      max_rel_small = std::max(max_rel_small, std::abs(ys[i] - ref) / std::abs(ref));
+    }
+    ASSERT_LE(std::abs(ys[i]), 1.0f) << xs[i];
+  }
+  EXPECT_LT(max_abs, 3e-7);
+  EXPECT_LT(max_rel_small, 1e-6);
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  float y = 0.0f;
+  detail::WideTanhKernel(&nan, &y, 1);
+  EXPECT_TRUE(std::isnan(y));
 }
 
 TEST(FastTanh, GradientIsOneMinusYSquared) {
@@ -180,6 +211,166 @@ TEST(Maf, OneDimensionalThetaWorksAsConditionalGaussian) {
   Maf flow = MakeFlow(1, 2);
   const at::Tensor lp = flow->LogProb(at::randn({10, 1}), at::randn({10, 2}));
   EXPECT_TRUE(at::isfinite(lp).all().item<bool>());
+}
+
+// Restores the fused-path switches when a test ends.
+class FusedSettings {
+ public:
+  FusedSettings()
+      : enabled_(detail::FusedFlowEnabled()),
+        blocks_(detail::FusedHiddenBlocks()),
+        min_rows_(detail::FusedChunkRows()),
+        threads_(at::get_num_threads()),
+        wide_(detail::FusedWideKernels()) {}
+  ~FusedSettings() {
+    detail::SetFusedFlowEnabled(enabled_);
+    detail::SetFusedHiddenBlocks(blocks_);
+    detail::SetFusedChunkRows(min_rows_);
+    at::set_num_threads(threads_);
+    detail::SetFusedWideKernels(wide_);
+  }
+
+ private:
+  bool enabled_;
+  int blocks_;
+  int64_t min_rows_;
+  int threads_;
+  bool wide_;
+};
+
+double MaxRelDiff(const at::Tensor& a, const at::Tensor& b) {
+  const double scale = std::max(b.abs().max().item<double>(), 1e-30);
+  return (a - b).abs().max().item<double>() / scale;
+}
+
+// An atomic-APT-shaped loss (log-softmax over M atoms) and its gradients with
+// respect to every parameter, theta and the context.
+struct LossAndGrads {
+  double loss = 0.0;
+  std::vector<at::Tensor> grads;
+};
+
+LossAndGrads AtomicLikeLoss(Maf& flow, const at::Tensor& theta, const at::Tensor& ctx,
+                            const at::Tensor& ti, const at::Tensor& ci, int64_t m) {
+  const at::Tensor th = theta.clone().set_requires_grad(true);
+  const at::Tensor cx = ctx.clone().set_requires_grad(true);
+  flow->zero_grad();
+  const at::Tensor lq = flow->LogProbPairs(th, cx, ti, ci).view({-1, m});
+  const at::Tensor loss = -(lq.select(1, 0) - at::logsumexp(lq, 1)).mean() - 0.1 * lq.mean();
+  loss.backward();
+  LossAndGrads out;
+  out.loss = loss.item<double>();
+  for (const auto& p : flow->parameters()) {
+    out.grads.push_back(p.grad().defined() ? p.grad().clone() : at::zeros_like(p));
+  }
+  out.grads.push_back(th.grad().clone());
+  out.grads.push_back(cx.grad().clone());
+  return out;
+}
+
+// The fused pass (hand-written backward, hidden units sorted by degree and
+// block-triangular GEMMs, rows split over threads) against autograd of the
+// plain per-layer ops: loss and every gradient to 1e-5 relative.
+TEST(FusedFlow, MatchesAutogradOfThePlainPath) {
+  FusedSettings restore;
+  // d = 1 (theta masked out), d = 2 (one degree), 4 (3 blocks), 7 (6 degrees).
+  for (auto [d, c, hidden, blocks] : {std::tuple<int64_t, int64_t, int64_t, int64_t>{4, 1, 50, 2},
+                                      {1, 2, 8, 2}, {2, 1, 20, 1}, {7, 3, 30, 3}, {4, 2, 50, 0}}) {
+    torch::manual_seed(11 + d);
+    Maf flow(MafOptions(d, c).hidden(hidden).blocks(blocks).seed(5));
+    flow->FitStandardization(at::randn({64, d}) * 2 + 1, at::randn({64, c}));
+    const int64_t b = 37, m = 5;
+    const at::Tensor theta = at::randn({b, d}) * 2 + 1;
+    const at::Tensor ctx = at::randn({b, c});
+    const at::Tensor ti = at::randint(0, b, {b * m}, at::kLong);
+    const at::Tensor ci = at::arange(b, at::kLong).repeat_interleave(m);
+    detail::SetFusedFlowEnabled(false);
+    const LossAndGrads plain = AtomicLikeLoss(flow, theta, ctx, ti, ci, m);
+    detail::SetFusedFlowEnabled(true);
+    for (int variant = 0; variant < 6; ++variant) {
+      const int diag = 1 + variant % 3;
+      const bool wide = variant >= 3;  // AVX-512 hidden-layer kernels (where the CPU has them)
+      std::vector<at::Tensor> one_thread;
+      for (int threads : {1, 2}) {
+        detail::SetFusedHiddenBlocks(diag);
+        detail::SetFusedWideKernels(wide);
+        at::set_num_threads(threads);
+        detail::SetFusedChunkRows(16);
+        const LossAndGrads fused = AtomicLikeLoss(flow, theta, ctx, ti, ci, m);
+        const std::string where = "d=" + std::to_string(d) + " blocks=" + std::to_string(diag) +
+                                  " wide=" + std::to_string(wide) +
+                                  " threads=" + std::to_string(threads);
+        EXPECT_NEAR(fused.loss, plain.loss, 1e-5 * std::abs(plain.loss)) << where;
+        ASSERT_EQ(fused.grads.size(), plain.grads.size());
+        for (size_t i = 0; i < plain.grads.size(); ++i) {
+          if (plain.grads[i].abs().max().item<double>() == 0.0) {
+            EXPECT_EQ(fused.grads[i].abs().max().item<double>(), 0.0) << where << " grad " << i;
+          } else {
+            EXPECT_LT(MaxRelDiff(fused.grads[i], plain.grads[i]), 1e-5) << where << " grad " << i;
+          }
+          // Fixed chunking: the thread count does not change a single bit.
+          if (threads == 1) one_thread.push_back(fused.grads[i]);
+          if (threads == 2) EXPECT_TRUE(at::equal(fused.grads[i], one_thread[i])) << where;
+        }
+      }
+    }
+  }
+}
+
+TEST(FusedFlow, ForwardLogProbAndSampleMatchThePlainPath) {
+  FusedSettings restore;
+  Maf flow = MakeFlow(4, 1);
+  flow->FitStandardization(at::randn({64, 4}) * 3, at::randn({64, 1}));
+  const at::Tensor theta = at::randn({300, 4}) * 3;
+  const at::Tensor ctx = at::randn({300, 1});
+  detail::SetFusedFlowEnabled(false);
+  auto [z0, ld0] = flow->Forward(theta, ctx);
+  const at::Tensor lp0 = flow->LogProb(theta, at::full({1}, 0.7));
+  const at::Tensor s0 = flow->Sample(500, at::full({1}, 0.7), at::detail::createCPUGenerator(3));
+  detail::SetFusedFlowEnabled(true);
+  at::set_num_threads(2);
+  detail::SetFusedChunkRows(16);
+  auto [z1, ld1] = flow->Forward(theta, ctx);
+  const at::Tensor lp1 = flow->LogProb(theta, at::full({1}, 0.7));
+  const at::Tensor s1 = flow->Sample(500, at::full({1}, 0.7), at::detail::createCPUGenerator(3));
+  EXPECT_LT(MaxRelDiff(z1, z0), 1e-5);
+  EXPECT_LT(MaxRelDiff(ld1, ld0), 1e-5);
+  EXPECT_LT(MaxRelDiff(lp1, lp0), 1e-5);
+  EXPECT_LT(MaxRelDiff(s1, s0), 1e-4);
+}
+
+TEST(FusedFlow, ThreadsScopeKeepsOtherOpsSerialAndTheResultUnchanged) {
+  FusedSettings restore;
+  at::set_num_threads(2);
+  detail::SetFusedChunkRows(64);
+  Maf flow = MakeFlow(4, 1);
+  const at::Tensor theta = at::randn({500, 4});
+  const at::Tensor ctx = at::randn({500, 1});
+  const at::Tensor outside = flow->LogProb(theta, ctx);
+  {
+    FusedThreadsScope scope;
+    EXPECT_EQ(at::get_num_threads(), 1);  // ATen/BLAS on this thread: serial
+    EXPECT_TRUE(at::equal(flow->LogProb(theta, ctx), outside));  // the pass: 2 workers
+  }
+  EXPECT_EQ(at::get_num_threads(), 2);
+}
+
+TEST(FusedFlow, SoftplusKernelsPropagateNonFiniteValues) {
+  Maf flow = MakeFlow(3, 1);
+  const at::Tensor theta = at::randn({20, 3});
+  theta[3][1] = std::numeric_limits<float>::quiet_NaN();
+  const at::Tensor lp = flow->LogProb(theta, at::randn({20, 1}));
+  EXPECT_TRUE(std::isnan(lp[3].item<float>()));
+  EXPECT_TRUE(at::isfinite(lp.narrow(0, 4, 16)).all().item<bool>());
+}
+
+TEST(FusedFlow, BatchNormUsesThePlainPathAndStillWorks) {
+  torch::manual_seed(2);
+  Maf flow(MafOptions(3, 1).batch_norm(true).seed(2));
+  const at::Tensor theta = at::randn({40, 3}).set_requires_grad(true);
+  const at::Tensor lp = flow->LogProb(theta, at::randn({40, 1}));
+  lp.sum().backward();
+  EXPECT_TRUE(at::isfinite(theta.grad()).all().item<bool>());
 }
 
 }  // namespace

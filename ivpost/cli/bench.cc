@@ -1,0 +1,217 @@
+// `ivpost bench apt`: seconds per epoch of round-0 (NLL) and atomic APT
+// training, samples/s, and memory over a 10-round run. Figures are printed,
+// never asserted (the machines are shared and noisy).
+#include "ivpost/cli/commands.h"
+
+#include "ivpost/flows/fast_math.h"
+#include "ivpost/flows/fused_flow.h"
+#include "ivpost/inference/apt_trainer.h"
+#include "ivpost/inference/random_streams.h"
+
+#include <ATen/Parallel.h>
+
+#include <unistd.h>
+
+#include <chrono>
+#include <cstdio>
+#include <map>
+#include <sstream>
+#include <fstream>
+#include <iostream>
+#include <numeric>
+#include <string>
+
+namespace ivpost::cli {
+namespace {
+
+struct AptBenchConfig {
+  int64_t rows = 3000;
+  int64_t theta_dim = 4;
+  int64_t epochs = 6;  // the first is dropped as warm-up
+  std::vector<int> threads{1, 2};
+  bool reference = false;  // also run tools/bench_apt_reference.py (nflows + sbi in PyTorch)
+};
+
+// The issue's reference (Python nflows + sbi, OpenBLAS, one thread, this machine class).
+constexpr double kIssueNllSeconds = 0.073;
+constexpr double kIssueAtomicSeconds = 0.37;
+
+struct ReferenceFigures {
+  double nll = 0.0, atomic = 0.0;
+};
+
+// tools/bench_apt_reference.py next to the sources: from the working directory
+// or from the executable (build/bin/ivpost -> ../../tools).
+std::string FindReferenceScript() {
+  std::vector<std::string> candidates{"tools/bench_apt_reference.py"};
+  char exe[4096];
+  const ssize_t len = readlink("/proc/self/exe", exe, sizeof(exe) - 1);
+  if (len > 0) {
+    std::string dir(exe, static_cast<size_t>(len));
+    dir = dir.substr(0, dir.find_last_of('/'));
+    candidates.push_back(dir + "/../tools/bench_apt_reference.py");
+    candidates.push_back(dir + "/../../tools/bench_apt_reference.py");
+  }
+  for (const auto& c : candidates) {
+    if (std::ifstream(c).good()) return c;
+  }
+  return "";
+}
+
+// Runs the Python reference with the same rows, epochs and thread counts;
+// returns figures per thread count (empty if it could not run).
+std::map<int, ReferenceFigures> RunReference(const AptBenchConfig& cfg) {
+  std::map<int, ReferenceFigures> out;
+  const std::string python = "/usr/bin/python3";
+  const std::string script = FindReferenceScript();
+  if (access(python.c_str(), X_OK) != 0 || script.empty()) return out;
+  std::string threads;
+  for (size_t i = 0; i < cfg.threads.size(); ++i) {
+    threads += (i ? "," : "") + std::to_string(cfg.threads[i]);
+  }
+  const std::string cmd = python + " '" + script + "' --threads " + threads + " --rows " +
+                          std::to_string(cfg.rows) + " --epochs " + std::to_string(cfg.epochs) +
+                          " --dim " + std::to_string(cfg.theta_dim) + " 2>&1";
+  FILE* pipe = popen(cmd.c_str(), "r");
+  if (pipe == nullptr) return out;
+  char line[1024];
+  while (std::fgets(line, sizeof(line), pipe) != nullptr) {
+    int t = 0;
+    double nll = 0.0, atomic = 0.0;
+    if (std::sscanf(line, "REFERENCE threads=%d nll_epoch_s=%lf atomic_epoch_s=%lf", &t, &nll,
+                    &atomic) == 3) {
+      out[t] = {nll, atomic};
+    } else {
+      std::fputs(line, stderr);
+    }
+  }
+  pclose(pipe);
+  return out;
+}
+
+// A 4-parameter box and a 1-d reward-like context: enough structure that the
+// flow trains normally; the figures do not depend on the values.
+Dataset MakeBenchData(const BoxUniform& prior, int64_t rows, int64_t round) {
+  at::Generator gen = MakeGenerator(17, round, Stream::kProposal);
+  const at::Tensor theta = prior.Sample(rows, gen);
+  const at::Tensor x = (theta.sum(1, true) + 0.1 * at::randn({rows, 1}, gen));
+  Dataset d(theta.size(1), 1);
+  d.Append(theta, x, round);
+  return d;
+}
+
+double MeanEpochSeconds(const TrainResult& r) {
+  double s = 0.0;
+  for (size_t i = 1; i < r.history.size(); ++i) s += r.history[i].seconds;
+  return s / static_cast<double>(r.history.size() - 1);
+}
+
+int BenchApt(const AptBenchConfig& cfg) {
+  std::vector<std::string> names;
+  for (int64_t i = 0; i < cfg.theta_dim; ++i) names.push_back("p" + std::to_string(i));
+  BoxUniform prior(ParameterSpace(names, std::vector<double>(cfg.theta_dim, 0.0),
+                                  std::vector<double>(cfg.theta_dim, 1.0)));
+  const Dataset round0 = MakeBenchData(prior, cfg.rows, 0);
+  Dataset pooled = round0;
+  // Atomic epochs are timed on N rows too: the data is marked as round 1.
+  const Dataset round1 = MakeBenchData(prior, cfg.rows, 1);
+
+  std::printf("ivpost bench apt: N = %lld, theta dim %lld, context dim 1, batch 200, M = 10, "
+              "MAF 5 x 50 hidden, AVX2 kernels: %s, fused pass: %s (AVX-512 hidden layers: %s)\n",
+              static_cast<long long>(cfg.rows), static_cast<long long>(cfg.theta_dim),
+              flows::FastMathUsesAvx2() ? "yes" : "no",
+              flows::detail::FusedFlowEnabled() ? "yes" : "no",
+              flows::detail::FusedWideKernels() ? "yes" : "no");
+  std::map<int, ReferenceFigures> reference;
+  if (cfg.reference) {
+    std::printf("  running the Python reference (tools/bench_apt_reference.py) ...\n");
+    std::fflush(stdout);
+    reference = RunReference(cfg);
+    if (reference.empty()) {
+      std::printf("  the Python reference could not run here (needs /usr/bin/python3 with torch)\n");
+    }
+  }
+  for (int threads : cfg.threads) {
+    at::set_num_threads(threads);
+    TrainingOptions opt;
+    opt.max_epochs = cfg.epochs;
+    opt.patience = cfg.epochs + 1;
+    torch::manual_seed(1);
+    flows::Maf flow(flows::MafOptions(cfg.theta_dim, 1).seed(1));
+    AptTrainer trainer(flow, prior, opt);
+    TrainResult nll, atomic;
+    {
+      // Threads only inside the fused flow pass; every other op single-threaded
+      // (see flows::FusedThreadsScope; AptTrainer::Train should hold one too).
+      flows::FusedThreadsScope scope(threads);
+      nll = trainer.Train(round0, 0, 1);
+      atomic = trainer.Train(round1, 1, 1);
+    }
+
+    flow->eval();
+    const at::Tensor ctx = at::full({1}, 2.0f);
+    flow->Sample(1000, ctx, MakeGenerator(1, 0, Stream::kSampling));
+    const auto t0 = std::chrono::steady_clock::now();
+    const int64_t n_samples = 100000;
+    flow->Sample(n_samples, ctx, MakeGenerator(1, 1, Stream::kSampling));
+    const double ss = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+
+    const double nll_s = MeanEpochSeconds(nll), atomic_s = MeanEpochSeconds(atomic);
+    std::printf("  threads %d: NLL epoch %.4f s | atomic epoch %.4f s | sample %.0f /s\n", threads,
+                nll_s, atomic_s, n_samples / ss);
+    const auto ref = reference.find(threads);
+    if (ref != reference.end()) {
+      std::printf("    Python nflows+sbi reference, measured here, %d thread(s): NLL %.4f s, atomic "
+                  "%.4f s -> ivpost is %.2fx (NLL) and %.2fx (atomic) faster\n",
+                  threads, ref->second.nll, ref->second.atomic, ref->second.nll / nll_s,
+                  ref->second.atomic / atomic_s);
+    }
+    std::printf("    vs the issue's reference figures (nflows, 1 thread, NOT measured here: NLL %.3f s, "
+                "atomic %.3f s): %.2fx (NLL), %.2fx (atomic)\n",
+                kIssueNllSeconds, kIssueAtomicSeconds, kIssueNllSeconds / nll_s,
+                kIssueAtomicSeconds / atomic_s);
+  }
+  return 0;
+}
+
+}  // namespace
+
+std::vector<int> ParseIntList(const std::string& text) {
+  std::vector<int> out;
+  size_t pos = 0;
+  while (pos <= text.size()) {
+    const size_t comma = text.find(',', pos);
+    const std::string item = text.substr(pos, comma == std::string::npos ? std::string::npos : comma - pos);
+    out.push_back(std::stoi(item));
+    if (comma == std::string::npos) break;
+    pos = comma + 1;
+  }
+  return out;
+}
+
+int Bench(const Args& args) {
+  if (!args.empty() && args[0] == "pour") return BenchPour(Args(args.begin() + 1, args.end()));
+  if (args.empty() || args[0] != "apt") {
+    std::cerr << "usage: ivpost bench apt [--threads 1,2] [--rows N] [--epochs E] [--reference]\n";
+    return 2;
+  }
+  AptBenchConfig cfg;
+  for (size_t i = 1; i < args.size(); ++i) {
+    const bool has_value = i + 1 < args.size();
+    if (args[i] == "--threads" && has_value) {
+      cfg.threads = ParseIntList(args[++i]);
+    } else if (args[i] == "--rows" && has_value) {
+      cfg.rows = std::stoll(args[++i]);
+    } else if (args[i] == "--epochs" && has_value) {
+      cfg.epochs = std::stoll(args[++i]);
+    } else if (args[i] == "--reference") {
+      cfg.reference = true;
+    } else {
+      std::cerr << "ivpost bench apt: unknown argument '" << args[i] << "'\n";
+      return 2;
+    }
+  }
+  return BenchApt(cfg);
+}
+
+}  // namespace ivpost::cli

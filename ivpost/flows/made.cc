@@ -79,11 +79,35 @@ std::pair<at::Tensor, at::Tensor> MadeImpl::ScaleShift(const at::Tensor& theta,
   return {out.narrow(1, 0, d), out.narrow(1, d, d)};
 }
 
+void MadeImpl::ResetParameters() {
+  input_layer_->reset_parameters();
+  context_layer_->reset_parameters();
+  for (auto& layer : hidden_layers_) layer->reset_parameters();
+  for (auto& bn : batch_norms_) bn->reset_parameters();
+  output_layer_->reset_parameters();
+}
+
 std::vector<at::Tensor> MadeImpl::Masks() const {
   std::vector<at::Tensor> masks{input_mask_};
   masks.insert(masks.end(), hidden_masks_.begin(), hidden_masks_.end());
   masks.push_back(output_mask_);
   return masks;
+}
+
+MadeTensors MadeImpl::Tensors() const {
+  MadeTensors t;
+  t.input_weight = input_layer_->weight;
+  t.input_bias = input_layer_->bias;
+  for (const auto& layer : hidden_layers_) {
+    t.hidden_weights.push_back(layer->weight);
+    t.hidden_biases.push_back(layer->bias);
+  }
+  t.output_weight = output_layer_->weight;
+  t.output_bias = output_layer_->bias;
+  t.input_mask = input_mask_;
+  t.hidden_masks = hidden_masks_;
+  t.output_mask = output_mask_;
+  return t;
 }
 
 }  // namespace ivpost::flows

@@ -9,6 +9,7 @@
 // first, then all shifts (nflows interleaves them; the function is the same).
 #pragma once
 
+#include "ivpost/flows/fused_flow.h"
 #include "ivpost/flows/maf_options.h"
 
 #include <torch/nn/cloneable.h>
@@ -36,8 +37,15 @@ class MadeImpl : public torch::nn::Cloneable<MadeImpl> {
   std::pair<at::Tensor, at::Tensor> ScaleShift(const at::Tensor& theta,
                                                const at::Tensor& context_term) const;
 
+  /// Re-draws every weight with torch's default initialisation (retrain_from_scratch).
+  void ResetParameters();
+
   /// The masks, for tests: hidden-layer masks then the output mask, each [out, in].
   std::vector<at::Tensor> Masks() const;
+
+  /// Weights, biases and masks (the module's own tensors, not copies), for the
+  /// fused flow pass (fused_flow.h).
+  MadeTensors Tensors() const;
 
   const MafOptions& options() const { return options_; }
 

@@ -6,6 +6,7 @@
 #include <torch/autograd.h>
 
 #include <cmath>
+#include <optional>
 #include <sstream>
 #include <stdexcept>
 #include <string>
@@ -76,6 +77,10 @@ void MafImpl::reset() {
   context_std_ = register_buffer("context_std", at::ones({options_.context_features()}));
 }
 
+void MafImpl::ResetParameters() {
+  for (auto& made : mades_) made->ResetParameters();
+}
+
 void MafImpl::FitStandardization(const at::Tensor& theta, const at::Tensor& context) {
   CheckShape2d(theta, -1, options_.features(), "MAF standardization theta");
   CheckShape2d(context, theta.size(0), options_.context_features(), "MAF standardization context");
@@ -111,8 +116,24 @@ std::vector<at::Tensor> MafImpl::ContextTerms(const at::Tensor& standardized_con
   return terms;
 }
 
+bool MafImpl::UseFused(const at::Tensor& y, const std::vector<at::Tensor>& context_terms,
+                       std::vector<MadeTensors>* tensors) const {
+  // Batch norm (train-mode batch statistics) stays on the plain path.
+  if (options_.batch_norm() || !detail::FusedFlowEnabled()) return false;
+  tensors->clear();
+  for (const auto& made : mades_) tensors->push_back(made->Tensors());
+  return FusedFlowApplicable(y, context_terms, *tensors);
+}
+
 std::pair<at::Tensor, at::Tensor> MafImpl::ForwardStandardized(
-    at::Tensor y, const std::vector<at::Tensor>& context_terms) const {
+    at::Tensor y, std::vector<at::Tensor> context_terms, const at::Tensor& context_index) const {
+  std::vector<MadeTensors> tensors;
+  if (UseFused(y, context_terms, &tensors)) {
+    return FusedFlowForward(y, context_terms, context_index, tensors, permutations_);
+  }
+  if (context_index.defined()) {
+    for (auto& term : context_terms) term = term.index_select(0, context_index);
+  }
   at::Tensor logdet;
   for (const auto k : c10::irange(mades_.size())) {
     auto [a, t] = mades_[k]->ScaleShift(y, context_terms[k]);
@@ -133,7 +154,7 @@ std::pair<at::Tensor, at::Tensor> MafImpl::Forward(const at::Tensor& theta,
     CheckShape2d(c, th.size(0), options_.context_features(), "MAF forward context");
   }
   const at::Tensor y = (th - theta_mean_) / theta_std_;
-  auto [z, logdet] = ForwardStandardized(y, ContextTerms(StandardizeContext(c)));
+  auto [z, logdet] = ForwardStandardized(y, ContextTerms(StandardizeContext(c)), at::Tensor());
   return {z, logdet - at::log(theta_std_).sum()};
 }
 
@@ -157,9 +178,7 @@ at::Tensor MafImpl::LogProbPairs(const at::Tensor& theta, const at::Tensor& cont
   const at::Tensor ti = theta_index.to(th.device(), at::kLong);
   const at::Tensor ci = context_index.to(th.device(), at::kLong);
   const at::Tensor y = ((th - theta_mean_) / theta_std_).index_select(0, ti);
-  std::vector<at::Tensor> terms = ContextTerms(StandardizeContext(c));
-  for (auto& term : terms) term = term.index_select(0, ci);
-  auto [z, logdet] = ForwardStandardized(y, terms);
+  auto [z, logdet] = ForwardStandardized(y, ContextTerms(StandardizeContext(c)), ci);
   const int64_t d = options_.features();
   return -0.5 * z.pow(2).sum(1) - d * kHalfLog2Pi + logdet - at::log(theta_std_).sum();
 }
@@ -171,13 +190,20 @@ at::Tensor MafImpl::Inverse(const at::Tensor& z, const at::Tensor& context) cons
   const std::vector<at::Tensor> terms = ContextTerms(StandardizeContext(c));
   at::Tensor y = z.to(theta_mean_.device(), at::kFloat);
   const int64_t d = options_.features();
+  std::vector<MadeTensors> tensors;
+  const bool fused = UseFused(y, terms, &tensors);
+  // Threads only inside the fused MADE passes; the elementwise ops between
+  // them stay on this thread (no OpenMP spin-waits, see FusedThreadsScope).
+  std::optional<FusedThreadsScope> scope;
+  if (fused) scope.emplace();
   for (int64_t k = static_cast<int64_t>(mades_.size()) - 1; k >= 0; --k) {
     const at::Tensor target = y.index_select(1, inverse_permutations_[k]);
     // Output i of a MADE depends on inputs < i only, so after pass i the first
     // i + 1 coordinates are final; D passes invert the layer exactly.
     at::Tensor x = at::zeros_like(target);
     for (int64_t i = 0; i < d; ++i) {
-      auto [a, t] = mades_[k]->ScaleShift(x, terms[k]);
+      auto [a, t] = fused ? FusedMadeScaleShift(x, terms[k], tensors[k])
+                          : mades_[k]->ScaleShift(x, terms[k]);
       x = (target - t) / (at::softplus(a) + kScaleEpsilon);
     }
     y = x;

@@ -37,6 +37,10 @@ class MafImpl : public torch::nn::Cloneable<MafImpl> {
   /// theta [N, D], context [N, C], N >= 1 (N = 1 gives std 1).
   void FitStandardization(const at::Tensor& theta, const at::Tensor& context);
 
+  /// Re-draws all MADE weights (torch default init, global torch RNG); keeps
+  /// the permutations and the z-score statistics.
+  void ResetParameters();
+
   /// log q(theta | context) [N]. theta [N, D]; context [N, C] or [1, C] / [C]
   /// (one context for all rows).
   at::Tensor LogProb(const at::Tensor& theta, const at::Tensor& context) const;
@@ -70,9 +74,16 @@ class MafImpl : public torch::nn::Cloneable<MafImpl> {
  private:
   at::Tensor CheckTheta(const at::Tensor& theta, const char* what) const;
   at::Tensor CheckContext(const at::Tensor& context, const char* what) const;
-  // Forward over already-standardised theta rows with per-row context terms.
-  std::pair<at::Tensor, at::Tensor> ForwardStandardized(
-      at::Tensor y, const std::vector<at::Tensor>& context_terms) const;
+  // Forward over already-standardised theta rows. context_terms[k] [Nc, H];
+  // context_index [N] picks each row's context (undefined: Nc == N row by row,
+  // or Nc == 1 for all rows). Takes the fused CPU pass (fused_flow.h) when it
+  // applies (float32 CPU, no batch norm), the plain autograd ops otherwise.
+  std::pair<at::Tensor, at::Tensor> ForwardStandardized(at::Tensor y,
+                                                        std::vector<at::Tensor> context_terms,
+                                                        const at::Tensor& context_index) const;
+  // True when the fused pass may run on these inputs.
+  bool UseFused(const at::Tensor& y, const std::vector<at::Tensor>& context_terms,
+                std::vector<MadeTensors>* tensors) const;
   std::vector<at::Tensor> ContextTerms(const at::Tensor& standardized_context) const;
   at::Tensor StandardizeContext(const at::Tensor& context) const;
 

@@ -146,6 +146,10 @@ double AptTrainer::RunEpoch(const at::Tensor& theta, const at::Tensor& x,
 TrainResult AptTrainer::Train(const Dataset& data, int64_t round, uint64_t seed,
                               const EpochCallback& on_epoch) {
   const auto t0 = Clock::now();
+  // Only the fused flow passes use threads; every other op of a training step
+  // stays on this thread, so libgomp workers never spin-wait against it on a
+  // loaded machine (flows/fused_flow.h).
+  flows::FusedThreadsScope threads_scope;
   TrainResult result;
   result.round = round;
   result.atomic = round > 0;
