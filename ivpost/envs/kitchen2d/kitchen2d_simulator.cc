@@ -4,6 +4,7 @@
 
 #include <spdlog/spdlog.h>
 
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <limits>
@@ -50,7 +51,8 @@ at::Tensor Kitchen2dPourSimulator::simulate(const at::Tensor& theta, const Batch
   last_.assign(static_cast<size_t>(rows), kitchen2d::PourResult{});
   const auto start = std::chrono::steady_clock::now();
   // Each item owns its PourResult slot; SimulatePour builds its own world, so
-  // the workers share nothing but read-only inputs.
+  // the workers share nothing but read-only inputs (and the progress count).
+  std::atomic<int64_t> done{0};
   pool_->ParallelFor(rows, [&](int64_t i, int64_t /*worker*/) {
     kitchen2d::PourOptions opt;
     opt.literal = spec_.literal;
@@ -64,6 +66,8 @@ at::Tensor Kitchen2dPourSimulator::simulate(const at::Tensor& theta, const Batch
       r = kitchen2d::PourResult{};
       r.reward = std::numeric_limits<double>::quiet_NaN();
     }
+    const int64_t finished = ++done;
+    if (batch.progress) batch.progress(finished);
   });
   const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
 
