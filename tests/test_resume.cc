@@ -137,5 +137,27 @@ TEST(RunDirectory, EventFileHoldsTheDocumentedTagsWithValidCrcs) {
   fs::remove_all(dir);
 }
 
+TEST(RunDirectory, MissingPlotToolsAreAWarningNotAFailure) {
+  const fs::path dir = fs::temp_directory_path() / ("ivpost_noplot_" + std::to_string(::getpid()));
+  fs::remove_all(dir);
+  fs::create_directories(dir / "no_tools");
+  std::ofstream(dir / "spec.yaml") << "name: np\nseed: 2\nparameters:\n  - {name: a, low: -3, high: 3}\n"
+                                      "simulator: {type: linear_gaussian}\n"
+                                      "inference:\n  rounds: 1\n  simulations_per_round: 50\n"
+                                      "  condition: {value: [0.5]}\n"
+                                      "  flow: {hidden: 8, transforms: 1}\n  training: {max_epochs: 2}\n";
+  ::setenv("IVPOST_TOOLS_DIR", (dir / "no_tools").c_str(), 1);
+  const int code = WaitOrKill(Start({"run", (dir / "spec.yaml").string(), "--out", (dir / "run").string()}), 120);
+  ::unsetenv("IVPOST_TOOLS_DIR");
+  EXPECT_EQ(code, 0);
+  EXPECT_TRUE(fs::exists(dir / "run" / "certificate.pt"));
+  EXPECT_TRUE(fs::exists(dir / "run" / "summary.md"));
+  EXPECT_FALSE(fs::exists(dir / "run" / "plots" / "pairs.png"));
+  std::ifstream log(dir / "run" / "log.txt");
+  const std::string text((std::istreambuf_iterator<char>(log)), std::istreambuf_iterator<char>());
+  EXPECT_NE(text.find("plot_run.py not found: plots skipped"), std::string::npos) << text;
+  fs::remove_all(dir);
+}
+
 }  // namespace
 }  // namespace ivpost
