@@ -2,6 +2,8 @@
 # (docs/architecture.md has the module map and what each may include).
 set(IVPOST_FLOWS_SOURCES
   flows/fast_math.cc
+  flows/fused_adam.cc
+  flows/fused_flow.cc
   flows/made.cc
   flows/maf.cc
 )
@@ -70,7 +72,7 @@ set_source_files_properties(experiment/report.cc PROPERTIES
 
 # The fast elementwise kernels are written so that GCC vectorises them; they are
 # the only code compiled with AVX2/FMA, behind a runtime CPU check (fast_math.cc).
-set_source_files_properties(flows/fast_math.cc PROPERTIES
+set_source_files_properties(flows/fast_math.cc flows/fused_adam.cc flows/fused_flow.cc PROPERTIES
   COMPILE_OPTIONS "-O3;-fno-math-errno" SKIP_PRECOMPILE_HEADERS ON)
 
 add_executable(ivpost

@@ -317,6 +317,44 @@ TEST(FusedFlow, MatchesAutogradOfThePlainPath) {
   }
 }
 
+// The own kernels for the thin backward GEMMs (output layer, layer-0 weight
+// gradient) against BLAS for them and against autograd of the plain path, for
+// widths that fill 1..4 AVX-512 groups and row counts off the 6-row tiles.
+TEST(FusedFlow, SmallBackwardKernelsMatchBlasAndThePlainPath) {
+  if (!detail::FusedWideKernels()) GTEST_SKIP() << "no AVX-512F";
+  FusedSettings restore;
+  for (auto [d, c, hidden, rows] : {std::tuple<int64_t, int64_t, int64_t, int64_t>{4, 1, 50, 37},
+                                    {3, 2, 20, 41}, {7, 1, 64, 23}, {2, 1, 9, 13}}) {
+    torch::manual_seed(21 + d);
+    Maf flow(MafOptions(d, c).hidden(hidden).seed(6));
+    flow->FitStandardization(at::randn({64, d}), at::randn({64, c}));
+    const int64_t m = 4;
+    const at::Tensor theta = at::randn({rows, d});
+    const at::Tensor ctx = at::randn({rows, c});
+    const at::Tensor ti = at::randint(0, rows, {rows * m}, at::kLong);
+    const at::Tensor ci = at::arange(rows, at::kLong).repeat_interleave(m);
+    detail::SetFusedFlowEnabled(false);
+    const LossAndGrads plain = AtomicLikeLoss(flow, theta, ctx, ti, ci, m);
+    detail::SetFusedFlowEnabled(true);
+    detail::SetFusedChunkRows(50);
+    detail::SetFusedSmallKernels(false);
+    const LossAndGrads blas = AtomicLikeLoss(flow, theta, ctx, ti, ci, m);
+    detail::SetFusedSmallKernels(true);
+    const LossAndGrads own = AtomicLikeLoss(flow, theta, ctx, ti, ci, m);
+    const std::string where = "d=" + std::to_string(d) + " hidden=" + std::to_string(hidden);
+    EXPECT_NEAR(own.loss, blas.loss, 1e-6 * std::abs(blas.loss)) << where;
+    EXPECT_NEAR(own.loss, plain.loss, 1e-5 * std::abs(plain.loss)) << where;
+    ASSERT_EQ(own.grads.size(), plain.grads.size());
+    for (size_t i = 0; i < plain.grads.size(); ++i) {
+      EXPECT_LT(MaxRelDiff(own.grads[i], blas.grads[i]), 1e-5) << where << " grad " << i;
+      if (plain.grads[i].abs().max().item<double>() > 0) {
+        EXPECT_LT(MaxRelDiff(own.grads[i], plain.grads[i]), 1e-5) << where << " grad " << i;
+      }
+    }
+  }
+  detail::SetFusedSmallKernels(true);
+}
+
 TEST(FusedFlow, ForwardLogProbAndSampleMatchThePlainPath) {
   FusedSettings restore;
   Maf flow = MakeFlow(4, 1);

@@ -192,10 +192,12 @@ std::vector<int> ParseIntList(const std::string& text) {
 int Bench(const Args& args) {
   if (!args.empty() && args[0] == "pour") return BenchPour(Args(args.begin() + 1, args.end()));
   if (args.empty() || args[0] != "apt") {
-    std::cerr << "usage: ivpost bench apt [--threads 1,2] [--rows N] [--epochs E] [--reference]\n";
+    std::cerr << "usage: ivpost bench apt [--threads 1,2] [--rows N] [--epochs E] [--reference] [--no-memory]\n"
+                 "       ivpost bench pour ...\n";
     return 2;
   }
   AptBenchConfig cfg;
+  bool memory = true;
   for (size_t i = 1; i < args.size(); ++i) {
     const bool has_value = i + 1 < args.size();
     if (args[i] == "--threads" && has_value) {
@@ -206,12 +208,17 @@ int Bench(const Args& args) {
       cfg.epochs = std::stoll(args[++i]);
     } else if (args[i] == "--reference") {
       cfg.reference = true;
+    } else if (args[i] == "--no-memory") {
+      memory = false;
     } else {
       std::cerr << "ivpost bench apt: unknown argument '" << args[i] << "'\n";
       return 2;
     }
   }
-  return BenchApt(cfg);
+  const int rc = BenchApt(cfg);
+  if (rc != 0 || !memory) return rc;
+  at::set_num_threads(1);
+  return BenchAptMemory();
 }
 
 }  // namespace ivpost::cli

@@ -47,7 +47,10 @@ int BenchAptMemory(int64_t rounds, int64_t simulations, int64_t max_epochs) {
   SequentialOptions opt;
   opt.rounds = rounds;
   opt.simulations_per_round = simulations;
-  opt.condition.kind = ConditionRule::Kind::kMaxReward;
+  // A fixed x inside the range: with max_reward, r* lands on the support's
+  // corner (sum = 4) and the posterior leaks, which is not what this measures.
+  opt.condition.kind = ConditionRule::Kind::kFixed;
+  opt.condition.value = {2.0};
   opt.training.max_epochs = max_epochs;
   SequentialInference inference(ParameterSpace({"p0", "p1", "p2", "p3"}, {0, 0, 0, 0}, {1, 1, 1, 1}),
                                 sim, flows::MafOptions(4, 1).seed(1), opt);

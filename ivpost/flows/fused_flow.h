@@ -1,7 +1,7 @@
 // Fused CPU pass of the whole conditional MAF (data -> noise) with a
 // hand-written backward, used by MafImpl for float32 CPU tensors without batch
 // norm (the plain autograd path remains for everything else). Implemented in
-// fast_math.cc next to the vector kernels it uses.
+// fused_flow.cc.
 //
 // The math is exactly MadeImpl::ScaleShift + the affine step of MafImpl; only
 // the way it is computed differs:
@@ -105,6 +105,11 @@ bool FusedFlowUsesBlas();
 /// BLAS for every GEMM.
 void SetFusedWideKernels(bool enabled);
 bool FusedWideKernels();  ///< enabled and supported by the CPU
+/// With the AVX-512 kernels, also the thin GEMMs of the backward (output layer
+/// input gradient and weight gradient, layer-0 weight gradient) by own kernels
+/// (default on); off: BLAS for those.
+void SetFusedSmallKernels(bool enabled);
+bool FusedSmallKernels();
 /// The AVX-512 tanh of the fused pass (rational approximation), for tests;
 /// false (nothing written) where the CPU lacks AVX-512F.
 bool WideTanhKernel(const float* x, float* y, int64_t n);

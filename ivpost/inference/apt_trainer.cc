@@ -1,5 +1,6 @@
 #include "ivpost/inference/apt_trainer.h"
 
+#include "ivpost/flows/fused_adam.h"
 #include "ivpost/inference/random_streams.h"
 
 #include <spdlog/spdlog.h>
@@ -25,7 +26,15 @@ double SecondsSince(Clock::time_point t0) {
 void CheckFinite(const at::Tensor& t, const char* what) {
   // sbi asserts the same (assert_all_finite) on both log-prob terms: a
   // non-finite value here means the flow has diverged or an atom left the prior.
-  if (!at::isfinite(t).all().item<bool>()) {
+  bool finite = true;
+  if (t.device().is_cpu() && t.scalar_type() == at::kFloat && t.is_contiguous()) {
+    // One loop instead of three ATen ops and a reduction per training step.
+    const float* p = t.data_ptr<float>();
+    for (int64_t i = 0, n = t.numel(); i < n; ++i) finite = finite && std::isfinite(p[i]);
+  } else {
+    finite = at::isfinite(t).all().item<bool>();
+  }
+  if (!finite) {
     throw std::runtime_error(std::string("APT: non-finite ") + what +
                              " (the flow diverged or a training row lies outside the prior)");
   }
@@ -132,7 +141,12 @@ double AptTrainer::RunEpoch(const at::Tensor& theta, const at::Tensor& x,
     }
     const double value = loss.item<double>();
     if (!std::isfinite(value)) throw std::runtime_error("APT: training loss is not finite");
-    if (optimizer != nullptr) {
+    if (auto* fused = dynamic_cast<flows::FusedAdam*>(optimizer); fused != nullptr) {
+      // clip_grad_norm_ + Adam in a few loops over the parameters (fused_adam.h).
+      fused->ZeroGrad();
+      loss.backward();
+      fused->ClipAndStep(options_.clip_norm > 0 ? options_.clip_norm : 0.0);
+    } else if (optimizer != nullptr) {
       optimizer->zero_grad();
       loss.backward();
       if (options_.clip_norm > 0) torch::nn::utils::clip_grad_norm_(flow_->parameters(), options_.clip_norm);
@@ -200,8 +214,8 @@ TrainResult AptTrainer::Train(const Dataset& data, int64_t round, uint64_t seed,
   const int64_t val_atoms = std::min(atoms, val_batch);
 
   // A new optimiser each round, as sbi does; the weights are warm-started.
-  torch::optim::Adam optimizer(flow_->parameters(),
-                               torch::optim::AdamOptions(options_.learning_rate));
+  flows::FusedAdam optimizer(flow_->parameters(),
+                             torch::optim::AdamOptions(options_.learning_rate));
   at::Generator shuffle_gen = MakeGenerator(seed, round, Stream::kShuffle);
   at::Generator val_gen = MakeGenerator(seed, round, Stream::kValidation);
   double best = std::numeric_limits<double>::infinity();
