@@ -135,6 +135,27 @@ TEST(Apt, AtomsAreDistinctOtherRowsAndRowZeroIsSelf) {
   EXPECT_THROW(DrawAtoms(5, 1, at::detail::createCPUGenerator(1)), std::invalid_argument);
 }
 
+TEST(Apt, AtomsAreUniformOverTheOtherRows) {
+  // Each other row is an atom of row i with probability (M-1)/(B-1).
+  const int64_t b = 20, m = 5, draws = 4000;
+  at::Generator gen = at::detail::createCPUGenerator(6);
+  std::vector<std::vector<int64_t>> count(b, std::vector<int64_t>(b, 0));
+  for (int64_t d = 0; d < draws; ++d) {
+    const at::Tensor a = DrawAtoms(b, m, gen);
+    for (int64_t i = 0; i < b; ++i) {
+      for (int64_t j = 1; j < m; ++j) ++count[i][a[i][j].item<int64_t>()];
+    }
+  }
+  const double p = static_cast<double>(m - 1) / (b - 1);
+  const double sd = std::sqrt(draws * p * (1 - p));
+  for (int64_t i = 0; i < b; ++i) {
+    EXPECT_EQ(count[i][i], 0);
+    for (int64_t j = 0; j < b; ++j) {
+      if (j != i) EXPECT_NEAR(count[i][j], draws * p, 5 * sd) << i << " " << j;
+    }
+  }
+}
+
 TEST(Apt, AtomicLossWithOneAtomSetEqualsTheSoftmaxFormula) {
   flows::Maf flow = NewFlow(7);
   BoxUniform prior(Space());

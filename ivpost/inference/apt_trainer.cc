@@ -3,6 +3,7 @@
 #include "ivpost/flows/fused_adam.h"
 #include "ivpost/inference/random_streams.h"
 
+#include <ATen/CPUGeneratorImpl.h>
 #include <spdlog/spdlog.h>
 #include <torch/autograd.h>
 #include <torch/nn/utils/clip_grad.h>
@@ -12,6 +13,7 @@
 #include <chrono>
 #include <cmath>
 #include <limits>
+#include <mutex>
 #include <stdexcept>
 
 namespace ivpost {
@@ -75,13 +77,30 @@ at::Tensor DrawAtoms(int64_t batch, int64_t atoms, at::Generator generator) {
     throw std::invalid_argument("APT atoms: need 2 <= M <= batch, got M = " +
                                 std::to_string(atoms) + ", batch = " + std::to_string(batch));
   }
-  // The M-1 smallest of B-1 i.i.d. uniforms (own row excluded by a key above
-  // every uniform) are a uniform draw without replacement, the same law as
-  // sbi's multinomial over (1 - I) / (B - 1).
-  at::Tensor keys = at::rand({batch, batch}, generator);
-  keys.diagonal().fill_(2.0);
-  const at::Tensor others = std::get<1>(keys.topk(atoms - 1, 1, /*largest=*/false, /*sorted=*/false));
-  return at::cat({at::arange(batch, at::kLong).unsqueeze(1), others}, 1);
+  // Row i gets M-1 distinct rows other than i, a uniform draw without
+  // replacement (the law of sbi's multinomial over (1 - I) / (B - 1)), by
+  // Floyd's algorithm over the B-1 candidates: k = M-1 integer draws per row
+  // instead of a B x B key matrix and a top-k (that cost ~7% of an atomic
+  // step at B = 200). Candidate c stands for row c < i ? c : c + 1.
+  const int64_t n = batch - 1, k = atoms - 1;
+  at::Tensor out = at::empty({batch, atoms}, at::kLong);
+  int64_t* o = out.data_ptr<int64_t>();
+  auto* gen = at::check_generator<at::CPUGeneratorImpl>(generator);
+  std::lock_guard<std::mutex> lock(generator.mutex());
+  for (int64_t i = 0; i < batch; ++i) {
+    int64_t* row = o + i * atoms;
+    row[0] = i;
+    int64_t filled = 0;
+    for (int64_t j = n - k; j < n; ++j) {
+      // Uniform in [0, j]; the modulo bias of a 64-bit draw is below 2^-56.
+      const int64_t t = static_cast<int64_t>(gen->random64() % static_cast<uint64_t>(j + 1));
+      bool seen = false;
+      for (int64_t q = 0; q < filled; ++q) seen |= (row[1 + q] == t);
+      row[1 + filled++] = seen ? j : t;
+    }
+    for (int64_t q = 1; q < atoms; ++q) row[q] += row[q] >= i ? 1 : 0;
+  }
+  return out;
 }
 
 at::Tensor MaximumLikelihoodLoss(const flows::Maf& flow, const at::Tensor& theta,
