@@ -6,6 +6,7 @@ find_package(spdlog REQUIRED)         # libspdlog-dev 1.10
 find_package(Threads REQUIRED)
 find_package(box2d 2.4.1 REQUIRED)    # libbox2d-dev 2.4.1 (envs/kitchen2d)
 find_package(ZLIB REQUIRED)           # zlib1g-dev (kitchen2d PNG snapshots)
+find_package(mujoco 2.2.2 REQUIRED)   # libmujoco-dev 2.2.2 (its config needs libqhull-dev)
 if(IVPOST_BUILD_TESTS)
   find_package(GTest REQUIRED)        # libgtest-dev 1.12
 endif()

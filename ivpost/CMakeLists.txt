@@ -21,10 +21,22 @@ set(IVPOST_ENVS_SOURCES
   envs/command/command_simulator.cc
   envs/kitchen2d/kitchen2d_simulator.cc
   envs/kitchen2d/snapshot.cc
+  envs/fetch/fetch_env.cc
 )
 # The only sources that include Box2D (see ivpost_box2d below).
 set(IVPOST_BOX2D_SOURCES
   envs/kitchen2d/pour.cc
+)
+set(IVPOST_POLICIES_SOURCES
+  policies/torchscript_policy.cc
+)
+set(IVPOST_RL_SOURCES
+  rl/normalizer.cc
+  rl/replay_buffer.cc
+  rl/networks.cc
+  rl/ddpg.cc
+  rl/her_trainer.cc
+  rl/evaluate.cc
 )
 set(IVPOST_ROLLOUT_SOURCES
   rollout/worker_pool.cc
@@ -55,19 +67,21 @@ add_library(ivpost_core STATIC
   ${IVPOST_INFERENCE_SOURCES}
   ${IVPOST_ENVS_SOURCES}
   ${IVPOST_ROLLOUT_SOURCES}
+  ${IVPOST_POLICIES_SOURCES}
+  ${IVPOST_RL_SOURCES}
   $<TARGET_OBJECTS:ivpost_box2d>
   ${IVPOST_EXPERIMENT_SOURCES}
   ${IVPOST_IO_SOURCES}
 )
 target_include_directories(ivpost_core PUBLIC ${PROJECT_SOURCE_DIR})
-target_link_libraries(ivpost_core PUBLIC ${TORCH_LIBRARIES} yaml-cpp spdlog::spdlog Threads::Threads)
+target_link_libraries(ivpost_core PUBLIC ${TORCH_LIBRARIES} yaml-cpp spdlog::spdlog Threads::Threads mujoco::mujoco)
 # envs/kitchen2d: the Box2D library file only (no usage requirements, see above), zlib for PNGs.
 target_link_libraries(ivpost_core PRIVATE $<TARGET_LINKER_FILE:box2d::box2d> ZLIB::ZLIB)
 target_compile_options(ivpost_core PUBLIC ${IVPOST_TORCH_CXX_FLAGS})
 target_compile_options(ivpost_core PRIVATE -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(ivpost_core PRIVATE pch.h)
 # tools/ scripts (plots) are found in the source tree unless IVPOST_TOOLS_DIR says otherwise.
-set_source_files_properties(experiment/report.cc PROPERTIES
+set_source_files_properties(experiment/report.cc envs/fetch/fetch_env.cc PROPERTIES
   COMPILE_DEFINITIONS "IVPOST_SOURCE_DIR=\"${PROJECT_SOURCE_DIR}\"")
 
 # The fast elementwise kernels are written so that GCC vectorises them; they are
@@ -80,6 +94,7 @@ add_executable(ivpost
   cli/bench.cc
   cli/bench_pour.cc
   cli/bench_memory.cc
+  cli/bench_her.cc
 )
 target_link_libraries(ivpost PRIVATE ivpost_core)
 target_precompile_headers(ivpost REUSE_FROM ivpost_core)

@@ -17,6 +17,8 @@ int LogProb(const Args& args);
 int Simulate(const Args& args);
 int Bench(const Args& args);
 int Report(const Args& args);
+int Her(const Args& args);        ///< her train SPEC [--set ...] [--fresh]
+int PolicyCmd(const Args& args);  ///< policy eval POLICY --task T ...
 
 /// Part of `ivpost bench apt`: RSS after each round of a sequential run (theta
 /// dim 4, context dim 1) and the peak; prints, returns 0.
@@ -25,5 +27,8 @@ int BenchAptMemory(int64_t rounds = 10, int64_t simulations = 300, int64_t max_e
 /// `ivpost bench pour [...]` (cli/bench_pour.cc): Kitchen2D pour cost, fast vs
 /// literal path, and their x on a fixed set of feasible pours. args exclude "pour".
 int BenchPour(const Args& args);
+
+/// `ivpost bench her [...]` (cli/bench_her.cc): DDPG update cost, Fetch env steps/s.
+int BenchHer(const Args& args);
 
 }  // namespace ivpost::cli

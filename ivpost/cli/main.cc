@@ -3,6 +3,7 @@
 #include "ivpost/cli/commands.h"
 
 #include "ivpost/envs/registry.h"
+#include "ivpost/experiment/her_spec.h"
 #include "ivpost/experiment/report.h"
 #include "ivpost/experiment/run.h"
 #include "ivpost/experiment/spec.h"
@@ -10,11 +11,14 @@
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/io/csv.h"
 #include "ivpost/io/log.h"
+#include "ivpost/rl/evaluate.h"
+#include "ivpost/rl/her_trainer.h"
 
 #include <ATen/Parallel.h>
 #include <malloc.h>
 
 #include <algorithm>
+#include <cmath>
 #include <filesystem>
 #include <iostream>
 #include <map>
@@ -121,8 +125,13 @@ int Usage() {
                "                       (TYPE may be a unique family prefix: kitchen2d = kitchen2d_pour;\n"
                "                        --png: kitchen2d's final state of row 0)\n"
                "  report RUN_DIR                                        plots and summary.md\n"
+               "  her train SPEC [--set key.path=value ...] [--fresh]  DDPG+HER on a Fetch task; resumes\n"
+               "                       from the spec's training_dir unless --fresh\n"
+               "  policy eval POLICY.pt --task reach|push|pickplace [--episodes N] [--seed S] [--workers W]\n"
+               "                       [--model MJCF] [--json]        success rate of a TorchScript policy\n"
                "  bench apt [--threads 1,2] [--rows N] [--epochs E]\n"
-               "  bench pour [--n N | --compare K] [--seed S] [--workers W]   Kitchen2D pour cost, fast vs literal\n";
+               "  bench pour [--n N | --compare K] [--seed S] [--workers W]   Kitchen2D pour cost, fast vs literal\n"
+               "  bench her [--batch 256,2048] [--threads 1,2]         DDPG update cost, Fetch env steps/s\n";
   return 2;
 }
 
@@ -233,6 +242,64 @@ int Report(const Args& args) {
   return 0;
 }
 
+int Her(const Args& args) {
+  if (args.empty() || args[0] != "train") throw UsageError("expected 'her train SPEC'");
+  const Parsed p = Parse(Args(args.begin() + 1, args.end()), {"--set"}, {"--fresh"});
+  if (p.positional.size() != 1) throw UsageError("her train needs exactly one SPEC");
+  std::vector<std::string> overrides;
+  if (auto it = p.values.find("--set"); it != p.values.end()) overrides = it->second;
+  const rl::HerConfig config = experiment::LoadHerSpec(p.positional[0], overrides);
+  const rl::TrainResult r = rl::HerTrainer(config).Train(p.has("--fresh"));
+  if (!r.history.empty()) {
+    const rl::EpochRecord& last = r.history.back();
+    std::cout << "epochs " << last.epoch << ", env steps " << last.env_steps << ", evaluation success "
+              << last.success_rate << ", wall " << last.wall_s << " s\n";
+  }
+  if (!r.policy_path.empty()) {
+    std::cout << "policy " << r.policy_path;
+    if (r.final_success >= 0) std::cout << ": success " << r.final_success << " over " << config.final_eval_episodes
+                                        << " episodes";
+    std::cout << "\n";
+  }
+  return 0;
+}
+
+int PolicyCmd(const Args& args) {
+  if (args.empty() || args[0] != "eval") throw UsageError("expected 'policy eval POLICY --task T'");
+  const Parsed p = Parse(Args(args.begin() + 1, args.end()), {"--task", "--episodes", "--seed", "--workers", "--model"},
+                         {"--json"});
+  if (p.positional.size() != 1 || !p.has("--task")) throw UsageError("policy eval needs POLICY and --task");
+  envs::fetch::Task task;
+  try {
+    task = envs::fetch::ParseTask(p.get("--task"));
+  } catch (const std::invalid_argument& e) {
+    throw UsageError(std::string("--task: ") + e.what());
+  }
+  const int64_t episodes = ParseInt(p.get("--episodes", "1000"), "--episodes");
+  const int64_t workers = ParseInt(p.get("--workers", "2"), "--workers");
+  const int64_t seed = ParseInt(p.get("--seed", "0"), "--seed");
+  if (episodes < 1) throw UsageError("--episodes must be >= 1");
+  if (workers < 1) throw UsageError("--workers must be >= 1");
+  const rl::PolicyEvalResult r = rl::EvaluatePolicyFile(p.positional[0], task, episodes,
+                                                        static_cast<uint64_t>(seed), workers, p.get("--model"));
+  // Wilson 95% interval: honest at rates near 0 or 1, where the normal one is not.
+  const double n = static_cast<double>(r.episodes), ph = r.success_rate, z = 1.959964;
+  const double centre = (ph + z * z / (2 * n)) / (1 + z * z / n);
+  const double half = z * std::sqrt(ph * (1 - ph) / n + z * z / (4 * n * n)) / (1 + z * z / n);
+  if (p.has("--json")) {
+    std::cout << "{\"policy\": \"" << p.positional[0] << "\", \"task\": \"" << envs::fetch::TaskName(task)
+              << "\", \"episodes\": " << r.episodes << ", \"successes\": " << r.successes
+              << ", \"success_rate\": " << r.success_rate << ", \"ci95\": [" << centre - half << ", " << centre + half
+              << "], \"diverged\": " << r.diverged << ", \"seed\": " << seed << ", \"seconds\": " << r.seconds
+              << "}\n";
+  } else {
+    std::cout << p.positional[0] << " on " << envs::fetch::TaskName(task) << ": success " << r.success_rate << " ("
+              << r.successes << "/" << r.episodes << ", 95% CI " << centre - half << ".." << centre + half
+              << "), diverged " << r.diverged << ", " << r.seconds << " s\n";
+  }
+  return 0;
+}
+
 }  // namespace ivpost::cli
 
 int main(int argc, char** argv) {
@@ -251,7 +318,7 @@ int main(int argc, char** argv) {
   ivpost::io::SetupLogging();
   const std::map<std::string, int (*)(const Args&)> commands = {
       {"run", Run}, {"validate", Validate}, {"sample", Sample}, {"log-prob", LogProb},
-      {"simulate", Simulate}, {"bench", Bench}, {"report", Report}};
+      {"simulate", Simulate}, {"bench", Bench}, {"report", Report}, {"her", Her}, {"policy", PolicyCmd}};
   auto it = commands.find(command);
   if (it == commands.end()) {
     std::cerr << "ivpost: unknown command '" << command << "'\n";

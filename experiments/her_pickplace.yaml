@@ -1,0 +1,21 @@
+# DDPG + HER on our Fetch-like PickAndPlace (docs/her.md). One process standing
+# in for N = 16 MPI workers (TD's PickAndPlace setting; research/fetch_her.md
+# §2.6: ~0.76 success at epoch 20, ~0.9 at 33-35, ~2.7M env steps to 90%).
+name: her_pickplace
+seed: 1
+threads: 1
+workers: 2
+task: pickplace
+her:
+  epochs: 60
+  cycles: 50
+  batches: 40
+  rollouts_per_cycle: 32
+  batch_size: 4096
+  test_rollouts: 100
+  stop_success: 0.9
+  stop_epochs: 3
+output:
+  training_dir: policies/training/pickplace
+  policy: policies/fetch_pickplace.pt
+  final_eval_episodes: 1000

@@ -1,0 +1,123 @@
+#include "ivpost/rl/evaluate.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <stdexcept>
+#include <string>
+
+namespace ivpost::rl {
+
+namespace fetch = envs::fetch;
+
+EpisodeRunner::EpisodeRunner(std::shared_ptr<const fetch::FetchModel> model, fetch::Task task, int64_t envs,
+                             int64_t workers, const fetch::PuckParams& puck)
+    : pool_(std::max<int64_t>(1, std::min(workers, envs))) {
+  if (envs < 1) throw std::invalid_argument("EpisodeRunner: envs must be >= 1");
+  envs_.reserve(envs);
+  for (int64_t i = 0; i < envs; ++i) {
+    envs_.push_back(std::make_unique<fetch::FetchEnv>(model, task));
+    envs_.back()->SetPuck(puck);
+  }
+}
+
+void EpisodeRunner::Run(int64_t n, uint64_t seed, uint64_t first_episode, const BatchActFn& act,
+                        EpisodeBatch* out) {
+  if (n < 1 || n > envs()) {
+    throw std::invalid_argument("EpisodeRunner::Run: n must be in [1, " + std::to_string(envs()) + "], got " +
+                                std::to_string(n));
+  }
+  constexpr int64_t T = fetch::kEpisodeSteps, od = fetch::kObsDim, gd = fetch::kGoalDim, ad = fetch::kActionDim;
+  out->Resize(n, T, od, gd, ad);
+  at::Tensor obs = at::empty({n, od}, at::kFloat);
+  at::Tensor goal = at::empty({n, gd}, at::kFloat);
+  float* obs_p = obs.data_ptr<float>();
+  float* goal_p = goal.data_ptr<float>();
+  const int64_t slices = pool_.size();
+  // Each worker takes one contiguous slice of envs per phase; which worker runs
+  // which slice cannot change any env's numbers.
+  auto for_each_env = [&](const std::function<void(int64_t)>& fn) {
+    pool_.ParallelFor(slices, [&](int64_t s, int64_t) {
+      const int64_t lo = n * s / slices, hi = n * (s + 1) / slices;
+      for (int64_t i = lo; i < hi; ++i) fn(i);
+    });
+  };
+  auto record = [&](int64_t i, int64_t t, const fetch::Observation& o) {
+    std::memcpy(out->obs.data() + (i * (T + 1) + t) * od, o.obs.data(), sizeof(float) * od);
+    std::memcpy(out->ag.data() + (i * (T + 1) + t) * gd, o.achieved_goal.data(), sizeof(float) * gd);
+    std::memcpy(obs_p + i * od, o.obs.data(), sizeof(float) * od);
+    std::memcpy(goal_p + i * gd, o.desired_goal.data(), sizeof(float) * gd);
+  };
+  for_each_env([&](int64_t i) { record(i, 0, envs_[i]->Reset(seed, first_episode + static_cast<uint64_t>(i))); });
+
+  for (int64_t t = 0; t < T; ++t) {
+    at::Tensor actions = act(obs, goal, t).to(at::kFloat).contiguous();
+    if (actions.dim() != 2 || actions.size(0) != n || actions.size(1) != ad) {
+      std::string shape;
+      for (int64_t d = 0; d < actions.dim(); ++d) shape += (d ? ", " : "") + std::to_string(actions.size(d));
+      throw std::runtime_error("policy returned actions of shape [" + shape + "], expected [" + std::to_string(n) +
+                               ", " + std::to_string(ad) + "]");
+    }
+    const float* a = actions.data_ptr<float>();
+    for (int64_t i = 0; i < n; ++i) {
+      std::memcpy(out->g.data() + (i * T + t) * gd, goal_p + i * gd, sizeof(float) * gd);
+      std::memcpy(out->actions.data() + (i * T + t) * ad, a + i * ad, sizeof(float) * ad);
+    }
+    for_each_env([&](int64_t i) {
+      std::array<float, ad> action;
+      std::memcpy(action.data(), a + i * ad, sizeof(float) * ad);
+      record(i, t + 1, envs_[i]->Step(action));
+    });
+  }
+  diverged_ = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    const float* ag = out->ag.data() + (i * (T + 1) + T) * gd;
+    const bool bad = envs_[i]->diverged();
+    diverged_ += bad ? 1 : 0;
+    out->success[i] = !bad && fetch::FetchEnv::IsSuccess(ag, goal_p + i * gd) ? 1 : 0;
+  }
+}
+
+double EpisodeRunner::SuccessRate(int64_t episodes, uint64_t seed, uint64_t first_episode, const BatchActFn& act) {
+  if (episodes < 1) throw std::invalid_argument("EpisodeRunner::SuccessRate: episodes must be >= 1");
+  EpisodeBatch batch;
+  int64_t successes = 0, total_diverged = 0;
+  for (int64_t done = 0; done < episodes;) {
+    const int64_t n = std::min(envs(), episodes - done);
+    Run(n, seed, first_episode + static_cast<uint64_t>(done), act, &batch);
+    for (int64_t i = 0; i < n; ++i) successes += batch.success[i];
+    total_diverged += diverged_;
+    done += n;
+  }
+  diverged_ = total_diverged;
+  return static_cast<double>(successes) / static_cast<double>(episodes);
+}
+
+}  // namespace ivpost::rl
+
+#include "ivpost/policies/torchscript_policy.h"
+
+#include <chrono>
+
+namespace ivpost::rl {
+
+PolicyEvalResult EvaluatePolicyFile(const std::string& policy_path, envs::fetch::Task task, int64_t episodes,
+                                    uint64_t seed, int64_t workers, const std::string& model_path,
+                                    const envs::fetch::PuckParams& puck, int64_t envs_per_batch) {
+  const auto start = std::chrono::steady_clock::now();
+  const policies::Policy policy = policies::Policy::Load(policy_path);
+  auto model = envs::fetch::FetchModel::Load(model_path.empty() ? envs::fetch::DefaultTabletopPath() : model_path);
+  EpisodeRunner runner(model, task, std::min(episodes, envs_per_batch), workers, puck);
+  const BatchActFn act = [&](const at::Tensor& obs, const at::Tensor& goal, int64_t) {
+    return policy.Act(obs, goal);
+  };
+  PolicyEvalResult r;
+  r.episodes = episodes;
+  r.success_rate = runner.SuccessRate(episodes, seed, 0, act);
+  r.successes = static_cast<int64_t>(std::llround(r.success_rate * static_cast<double>(episodes)));
+  r.diverged = runner.diverged();
+  r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  return r;
+}
+
+}  // namespace ivpost::rl

@@ -1,0 +1,68 @@
+// Lockstep episodes over a fixed set of Fetch envs: every env step is one
+// batched action call for all live envs, then the envs step in parallel on a
+// worker pool (contiguous slices, one per worker). Used for HER exploration,
+// per-epoch evaluation and `ivpost policy eval`.
+//
+// Determinism: episode i of a call is reset from (seed, first_episode + i) and
+// the action function sees the whole batch, so results do not depend on the
+// worker count (tests/test_rl.cc).
+#pragma once
+
+#include "ivpost/envs/fetch/fetch_env.h"
+#include "ivpost/rl/replay_buffer.h"
+#include "ivpost/rollout/worker_pool.h"
+
+#include <ATen/ATen.h>
+
+#include <functional>
+#include <string>
+#include <memory>
+#include <vector>
+
+namespace ivpost::rl {
+
+/// (obs [n, 25], goal [n, 3], t) -> actions [n, 4] float32. Called once per env step.
+using BatchActFn = std::function<at::Tensor(const at::Tensor& obs, const at::Tensor& goal, int64_t t)>;
+
+class EpisodeRunner {
+ public:
+  /// `envs` env copies of `task` with puck `puck`, stepped by `workers` threads.
+  EpisodeRunner(std::shared_ptr<const envs::fetch::FetchModel> model, envs::fetch::Task task, int64_t envs,
+                int64_t workers, const envs::fetch::PuckParams& puck = {});
+
+  int64_t envs() const { return static_cast<int64_t>(envs_.size()); }
+
+  /// Runs n <= envs() episodes of kEpisodeSteps steps; fills `out` (resized to n).
+  void Run(int64_t n, uint64_t seed, uint64_t first_episode, const BatchActFn& act, EpisodeBatch* out);
+
+  /// Runs `episodes` episodes in chunks of envs() and returns the fraction that
+  /// succeed at the last step (gym's evaluation, research §2.7).
+  double SuccessRate(int64_t episodes, uint64_t seed, uint64_t first_episode, const BatchActFn& act);
+
+  /// Episodes whose physics diverged in the last Run (their success counts as 0).
+  int64_t diverged() const { return diverged_; }
+
+ private:
+  std::vector<std::unique_ptr<envs::fetch::FetchEnv>> envs_;
+  rollout::WorkerPool pool_;
+  int64_t diverged_ = 0;
+};
+
+}  // namespace ivpost::rl
+
+namespace ivpost::rl {
+
+/// `ivpost policy eval`: loads a TorchScript policy and returns its success rate
+/// over `episodes` episodes of `task` (episodes keyed by (seed, 0..episodes-1)),
+/// `envs_per_batch` envs in lockstep. Throws std::runtime_error naming the file
+/// for a policy that cannot be loaded or returns bad actions.
+struct PolicyEvalResult {
+  double success_rate = 0;
+  int64_t episodes = 0, successes = 0, diverged = 0;
+  double seconds = 0;
+};
+PolicyEvalResult EvaluatePolicyFile(const std::string& policy_path, envs::fetch::Task task, int64_t episodes,
+                                    uint64_t seed, int64_t workers, const std::string& model_path = "",
+                                    const envs::fetch::PuckParams& puck = {}, int64_t envs_per_batch = 100);
+
+}  // namespace ivpost::rl
