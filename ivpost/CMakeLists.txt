@@ -14,6 +14,7 @@ set(IVPOST_INFERENCE_SOURCES
   inference/posterior.cc
   inference/sequential.cc
   inference/certificate.cc
+  inference/certificate_export.cc
 )
 set(IVPOST_ENVS_SOURCES
   envs/registry.cc
@@ -22,6 +23,8 @@ set(IVPOST_ENVS_SOURCES
   envs/kitchen2d/kitchen2d_simulator.cc
   envs/kitchen2d/snapshot.cc
   envs/fetch/fetch_env.cc
+  envs/fetchbox/fetchbox.cc
+  envs/fetchbox/fetchbox_simulator.cc
 )
 # The only sources that include Box2D (see ivpost_box2d below).
 set(IVPOST_BOX2D_SOURCES
@@ -40,6 +43,10 @@ set(IVPOST_RL_SOURCES
 )
 set(IVPOST_ROLLOUT_SOURCES
   rollout/worker_pool.cc
+  rollout/fetch_rollout.cc
+)
+set(IVPOST_SELECTION_SOURCES
+  selection/selection.cc
 )
 set(IVPOST_EXPERIMENT_SOURCES
   experiment/spec.cc
@@ -69,6 +76,7 @@ add_library(ivpost_core STATIC
   ${IVPOST_ROLLOUT_SOURCES}
   ${IVPOST_POLICIES_SOURCES}
   ${IVPOST_RL_SOURCES}
+  ${IVPOST_SELECTION_SOURCES}
   $<TARGET_OBJECTS:ivpost_box2d>
   ${IVPOST_EXPERIMENT_SOURCES}
   ${IVPOST_IO_SOURCES}
@@ -81,7 +89,7 @@ target_compile_options(ivpost_core PUBLIC ${IVPOST_TORCH_CXX_FLAGS})
 target_compile_options(ivpost_core PRIVATE -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(ivpost_core PRIVATE pch.h)
 # tools/ scripts (plots) are found in the source tree unless IVPOST_TOOLS_DIR says otherwise.
-set_source_files_properties(experiment/report.cc envs/fetch/fetch_env.cc PROPERTIES
+set_source_files_properties(experiment/report.cc envs/fetch/fetch_env.cc envs/fetchbox/fetchbox.cc PROPERTIES
   COMPILE_DEFINITIONS "IVPOST_SOURCE_DIR=\"${PROJECT_SOURCE_DIR}\"")
 
 # The fast elementwise kernels are written so that GCC vectorises them; they are
@@ -95,6 +103,7 @@ add_executable(ivpost
   cli/bench_pour.cc
   cli/bench_memory.cc
   cli/bench_her.cc
+  cli/bench_rollout.cc
 )
 target_link_libraries(ivpost PRIVATE ivpost_core)
 target_precompile_headers(ivpost REUSE_FROM ivpost_core)

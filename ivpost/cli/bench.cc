@@ -192,10 +192,12 @@ std::vector<int> ParseIntList(const std::string& text) {
 int Bench(const Args& args) {
   if (!args.empty() && args[0] == "pour") return BenchPour(Args(args.begin() + 1, args.end()));
   if (!args.empty() && args[0] == "her") return BenchHer(Args(args.begin() + 1, args.end()));
+  if (!args.empty() && args[0] == "rollout") return BenchRollout(Args(args.begin() + 1, args.end()));
   if (args.empty() || args[0] != "apt") {
     std::cerr << "usage: ivpost bench apt [--threads 1,2] [--rows N] [--epochs E] [--reference] [--no-memory]\n"
                  "       ivpost bench pour ...\n"
-                 "       ivpost bench her [--batch 256,2048] [--threads 1,2] [--steps N]\n";
+                 "       ivpost bench her [--batch 256,2048] [--threads 1,2] [--steps N]\n"
+                 "       ivpost bench rollout [--workers 1,2] [--envs E] [--rollouts N] [--policy P.pt] [--task T]\n";
     return 2;
   }
   AptBenchConfig cfg;

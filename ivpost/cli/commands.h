@@ -31,4 +31,7 @@ int BenchPour(const Args& args);
 /// `ivpost bench her [...]` (cli/bench_her.cc): DDPG update cost, Fetch env steps/s.
 int BenchHer(const Args& args);
 
+/// `ivpost bench rollout [...]` (cli/bench_rollout.cc): FetchBox env steps/s, raw physics vs full rollouts.
+int BenchRollout(const Args& args);
+
 }  // namespace ivpost::cli

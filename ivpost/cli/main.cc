@@ -8,11 +8,13 @@
 #include "ivpost/experiment/run.h"
 #include "ivpost/experiment/spec.h"
 #include "ivpost/inference/certificate.h"
+#include "ivpost/inference/certificate_export.h"
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/io/csv.h"
 #include "ivpost/io/log.h"
 #include "ivpost/rl/evaluate.h"
 #include "ivpost/rl/her_trainer.h"
+#include "ivpost/selection/selection.h"
 
 #include <ATen/Parallel.h>
 #include <malloc.h>
@@ -121,10 +123,13 @@ int Usage() {
                "  validate SPEC [--set key.path=value ...]              check a spec, run nothing\n"
                "  sample CERT [--context V[,V...]] [-n N] [--seed S] [--out F.csv]\n"
                "  log-prob CERT --theta F.csv [--context V[,V...]] [--normalize] [--out F.csv]\n"
+               "  export-cert CERT OUT.pt                               self-contained TorchScript certificate\n"
                "  simulate SPEC|TYPE --theta F.csv [--seed S] [--out F.csv] [--png F.png]\n"
                "                       (TYPE may be a unique family prefix: kitchen2d = kitchen2d_pour;\n"
                "                        --png: kitchen2d's final state of row 0)\n"
                "  report RUN_DIR                                        plots and summary.md\n"
+               "  select CERT... --belief BELIEF.yaml [--criterion logprob|success] [--samples N] [--seed S] [--json]\n"
+               "                       choose the policy for an uncertain object\n"
                "  her train SPEC [--set key.path=value ...] [--fresh]  DDPG+HER on a Fetch task; resumes\n"
                "                       from the spec's training_dir unless --fresh\n"
                "  policy eval POLICY.pt --task reach|push|pickplace [--episodes N] [--seed S] [--workers W]\n"
@@ -242,6 +247,41 @@ int Report(const Args& args) {
   return 0;
 }
 
+int Select(const Args& args) {
+  const Parsed p = Parse(args, {"--belief", "--samples", "--seed", "--criterion"}, {"--json"});
+  if (p.positional.empty() || !p.has("--belief")) throw UsageError("select needs CERT... and --belief BELIEF.yaml");
+  int64_t samples = 0;
+  const selection::Belief belief = selection::LoadBelief(p.get("--belief"), &samples);
+  if (p.has("--samples")) samples = ParseInt(p.get("--samples"), "--samples");
+  if (samples < 1) throw UsageError("--samples must be >= 1");
+  selection::Criterion criterion = selection::Criterion::kLogProb;
+  if (p.has("--criterion")) {
+    try {
+      criterion = selection::ParseCriterion(p.get("--criterion"));
+    } catch (const std::invalid_argument& e) {
+      throw UsageError(std::string("--criterion: ") + e.what());
+    }
+  }
+  std::vector<selection::Candidate> candidates;
+  for (const std::string& path : p.positional) {
+    candidates.push_back({std::filesystem::path(path).stem().string(), LoadCertificate(path)});
+  }
+  // The belief is truncated to the box of the first certificate, per name.
+  const ParameterSpace& box = candidates.front().certificate.space;
+  std::vector<double> low, high;
+  for (const std::string& name : belief.names) {
+    const auto& names = box.names();
+    auto it = std::find(names.begin(), names.end(), name);
+    if (it == names.end()) throw UsageError("belief parameter '" + name + "' is not a parameter of " + p.positional[0]);
+    low.push_back(box.low()[it - names.begin()]);
+    high.push_back(box.high()[it - names.begin()]);
+  }
+  const at::Tensor theta = belief.Sample(samples, low, high, static_cast<uint64_t>(ParseInt(p.get("--seed", "0"), "--seed")));
+  const selection::Selection s = selection::Select(candidates, theta, belief.names, criterion);
+  std::cout << (p.has("--json") ? selection::FormatSelectionJson(s) : selection::FormatSelectionTable(s));
+  return 0;
+}
+
 int Her(const Args& args) {
   if (args.empty() || args[0] != "train") throw UsageError("expected 'her train SPEC'");
   const Parsed p = Parse(Args(args.begin() + 1, args.end()), {"--set"}, {"--fresh"});
@@ -300,6 +340,15 @@ int PolicyCmd(const Args& args) {
   return 0;
 }
 
+// export-cert CERT OUT.pt: the certificate as a TorchScript module (docs/certificates.md).
+int ExportCert(const Args& args) {
+  const Parsed p = Parse(args, {}, {});
+  if (p.positional.size() != 2) throw UsageError("export-cert needs CERT and OUT.pt");
+  ExportCertificate(LoadCertificate(p.positional[0]), p.positional[1]);
+  std::cerr << "wrote " << p.positional[1] << "\n";
+  return 0;
+}
+
 }  // namespace ivpost::cli
 
 int main(int argc, char** argv) {
@@ -318,7 +367,8 @@ int main(int argc, char** argv) {
   ivpost::io::SetupLogging();
   const std::map<std::string, int (*)(const Args&)> commands = {
       {"run", Run}, {"validate", Validate}, {"sample", Sample}, {"log-prob", LogProb},
-      {"simulate", Simulate}, {"bench", Bench}, {"report", Report}, {"her", Her}, {"policy", PolicyCmd}};
+      {"simulate", Simulate}, {"bench", Bench}, {"report", Report}, {"her", Her}, {"policy", PolicyCmd},
+      {"export-cert", ExportCert}, {"select", Select}};
   auto it = commands.find(command);
   if (it == commands.end()) {
     std::cerr << "ivpost: unknown command '" << command << "'\n";

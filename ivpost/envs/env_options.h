@@ -36,13 +36,44 @@ struct Kitchen2dSpec {
   int64_t snapshot_row = 0;      ///< the global row index whose final state is drawn
 };
 
+/// `simulator.fetchbox.puck`: the puck's values for every parameter that theta
+/// does not name. Defaults: the puck the HER policies were trained on
+/// (docs/her.md `puck.*`; gym's object0, research/fetch_her.md §1.1).
+struct FetchBoxPuckSpec {
+  double mass = 2.0;                  ///< kg
+  double radius = 0.025;              ///< m (the paper's w)
+  double half_height = 0.025;         ///< m (the paper's h)
+  double sliding_friction = 1.0;      ///< MuJoCo geom_friction[0]
+  double torsional_friction = 0.005;  ///< geom_friction[1]
+  double rolling_friction = 0.0001;   ///< geom_friction[2]
+};
+
+/// `simulator.fetchbox`: the paper's FetchBox (docs/fetchbox.md). theta columns
+/// are matched by name (SimulatorSpec::parameter_names) against x, y,
+/// mass, radius, half_height, sliding_friction, torsional_friction,
+/// rolling_friction; x = [reward] in {0, 1}, NaN for a failed rollout.
+struct FetchBoxSpec {
+  std::string model;                   ///< MJCF; empty = assets/fetchbox/fetchbox.xml (resolved by the parser)
+  std::string task;                    ///< push | pickplace; empty = the policy's metadata task
+  std::vector<double> start = {1.345, 0.64};  ///< puck (x, y) when theta has no x / y: the start region's centre
+  FetchBoxPuckSpec puck;
+  int64_t settle_steps = 20;           ///< at most this many env steps (0.04 s each) after the 50 policy steps: 0.8 s
+  int64_t settle_rest_steps = 3;       ///< stop settling after this many steps at rest (0: always settle_steps)
+  double pickplace_goal_height = 0.18; ///< pick-and-place goal z above the table top (0.4): 0.58
+  int64_t envs_per_worker = 32;        ///< lockstep envs per worker (memory ~2.5 MB each; results do not depend on it)
+};
+
 struct SimulatorSpec {
   std::string type;                ///< a name in the env registry: "command", "linear_gaussian", ...
   int64_t workers = 1;
   std::string policy;              ///< TorchScript policy file, for envs that take one
+  /// The theta column names, in order (filled by the spec parser from
+  /// `parameters[i].name`), for simulators that map columns by name (fetchbox).
+  std::vector<std::string> parameter_names;
   CommandSimulatorSpec command;
   LinearGaussianSpec linear_gaussian;
   Kitchen2dSpec kitchen2d;
+  FetchBoxSpec fetchbox;
 };
 
 }  // namespace ivpost::envs

@@ -2,6 +2,7 @@
 
 #include "ivpost/envs/analytic/linear_gaussian.h"
 #include "ivpost/envs/command/command_simulator.h"
+#include "ivpost/envs/fetchbox/fetchbox_simulator.h"
 #include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
 
 #include <functional>
@@ -36,6 +37,17 @@ const std::vector<Entry>& Registry() {
        [](const SimulatorSpec&, int64_t) -> int64_t { return 1; },
        [](const SimulatorSpec& s, int64_t d, const std::string&) -> std::unique_ptr<Simulator> {
          return std::make_unique<Kitchen2dPourSimulator>(s.kitchen2d, s.workers, d);
+       }},
+      {"fetchbox",  // FetchBox push / pick-and-place, docs/fetchbox.md: x = [reward in {0, 1}]
+       [](const SimulatorSpec&, int64_t) -> int64_t { return 1; },
+       [](const SimulatorSpec& s, int64_t d, const std::string&) -> std::unique_ptr<Simulator> {
+         if (static_cast<int64_t>(s.parameter_names.size()) != d) {
+           // FetchBox maps theta columns by name; the spec parser fills the names.
+           throw std::invalid_argument("fetchbox: theta has " + std::to_string(d) + " columns but " +
+                                       std::to_string(s.parameter_names.size()) +
+                                       " parameter names are known; run it from a spec (its parameters name the columns)");
+         }
+         return std::make_unique<FetchBoxSimulator>(s.fetchbox, s.workers, s.parameter_names, s.policy);
        }},
   };
   return entries;

@@ -209,7 +209,23 @@ void RunWriter::OnRoundEnd(const RoundSummary& s, const SequentialInference& sta
   cert.provenance.simulator = spec_.simulator.type;
   cert.provenance.created = UtcNow("%Y-%m-%dT%H:%M:%SZ");
   cert.provenance.ivpost_version = IVPOST_VERSION;
+  if (c == 1 && state.data().size() > 0) {
+    // P(x >= r* | theta ~ prior), from the prior round's valid simulations.
+    const Dataset& d = state.data();
+    const at::Tensor prior_rows = d.round().eq(0).logical_and(d.valid());
+    const int64_t n = prior_rows.sum().item<int64_t>();
+    if (n > 0) {
+      const float r_star = static_cast<float>(s.condition[0]);
+      const at::Tensor hits = d.x().select(1, 0).ge(r_star).logical_and(prior_rows);
+      cert.calibration.prior_success_rate = static_cast<double>(hits.sum().item<int64_t>()) / n;
+      cert.calibration.prior_simulations = n;
+    }
+  }
   SaveCertificate(cert, certificate_path());
+  // Each round's certificate too (~0.3 MB): plots of the posterior at chosen
+  // rounds (tools/plot_fetchbox.py draws 5000 samples at rounds 1, 7, 15) and
+  // counterfactual queries against earlier rounds need them.
+  SaveCertificate(cert, (round_dir / "certificate.pt").string());
   WriteSummary(run_dir_, SummaryInfoOf(spec_), metrics_rows_, {});
 
   fs::create_directories(fs::path(run_dir_) / "checkpoint");

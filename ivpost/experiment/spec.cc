@@ -7,6 +7,7 @@
 
 #include "ivpost/experiment/her_spec.h"
 
+#include "ivpost/envs/fetchbox/fetchbox.h"
 #include "ivpost/envs/kitchen2d/pour.h"
 #include "ivpost/envs/registry.h"
 
@@ -680,11 +681,89 @@ std::string ResolveExisting(const std::string& relative, const std::string& spec
   return looked;
 }
 
-void ParseSimulator(const Doc& root, size_t parameter_dim, const std::string& spec_dir,
+/// `simulator.fetchbox` (docs/fetchbox.md), and the checks that type fetchbox
+/// puts on the parameters and the policy.
+void ParseFetchBox(const Doc& root, const Doc& s, const std::vector<ParameterSpec>& parameters,
+                   const std::string& spec_dir, envs::SimulatorSpec* sim) {
+  const std::string p = "simulator";
+  const std::string fp = p + ".fetchbox";
+  envs::FetchBoxSpec& o = sim->fetchbox;
+  if (const Doc* f = s.Find("fetchbox")) {
+    CheckMap(*f, fp, {"model", "task", "start", "puck", "settle_steps", "settle_rest_steps", "pickplace_goal_height",
+                      "envs_per_worker"});
+    if (const Doc* d = f->Find("model")) {
+      o.model = GetString(*d, fp + ".model", "the path of a FetchBox MJCF file");
+      bool found = false;
+      const std::string resolved = ResolveExisting(o.model, spec_dir, &found);
+      if (!found) Fail(d->origin, fp + ".model", "file not found: " + Quote(o.model) + " (looked for " + resolved + ")");
+      o.model = resolved;
+    }
+    if (const Doc* d = f->Find("task")) {
+      const std::vector<std::string> tasks = {"push", "pickplace"};
+      o.task = GetString(*d, fp + ".task", "one of: " + JoinList(tasks));
+      if (std::find(tasks.begin(), tasks.end(), o.task) == tasks.end()) {
+        Fail(d->origin, fp + ".task",
+             "unknown task " + Quote(o.task) + Suggestion(o.task, tasks) + " (known tasks: " + JoinList(tasks) + ")");
+      }
+    }
+    if (const Doc* d = f->Find("start")) {
+      const std::string expected = "[x, y]: the puck's start on the table when theta has no x / y";
+      o.start = GetNumbers(*d, fp + ".start", expected);
+      if (o.start.size() != 2) Fail(d->origin, fp + ".start", "expected " + expected + ", got " + std::to_string(o.start.size()) + " numbers");
+      for (int i = 0; i < 2; ++i) {
+        const std::string why = envs::fetchbox::CheckParameter(i == 0 ? "x" : "y", o.start[i], o.start[i]);
+        if (!why.empty()) Fail(d->origin, fp + ".start", why);
+      }
+    }
+    if (const Doc* pk = f->Find("puck")) {
+      const std::string pp = fp + ".puck";
+      CheckMap(*pk, pp, {"mass", "radius", "half_height", "sliding_friction", "torsional_friction", "rolling_friction"});
+      const auto positive = [](double v) { return v > 0; };
+      const std::pair<const char*, double*> fields[] = {
+          {"mass", &o.puck.mass}, {"radius", &o.puck.radius}, {"half_height", &o.puck.half_height},
+          {"sliding_friction", &o.puck.sliding_friction}, {"torsional_friction", &o.puck.torsional_friction},
+          {"rolling_friction", &o.puck.rolling_friction}};
+      for (const auto& [key, field] : fields) {
+        if (const Doc* d = pk->Find(key)) *field = GetNumber(*d, pp + "." + key, "a number > 0", positive);
+      }
+    }
+    if (const Doc* d = f->Find("settle_steps")) o.settle_steps = GetInt(*d, fp + ".settle_steps", 0);
+    if (const Doc* d = f->Find("settle_rest_steps")) o.settle_rest_steps = GetInt(*d, fp + ".settle_rest_steps", 0);
+    if (const Doc* d = f->Find("pickplace_goal_height")) {
+      o.pickplace_goal_height = GetNumber(*d, fp + ".pickplace_goal_height", "a number > 0 (metres above the table top)",
+                                          [](double v) { return v > 0; });
+    }
+    if (const Doc* d = f->Find("envs_per_worker")) o.envs_per_worker = GetInt(*d, fp + ".envs_per_worker", 1);
+  }
+  if (sim->type != "fetchbox") return;
+  if (sim->policy.empty()) {
+    Fail(s.key_origin, p + ".policy",
+         "required key is missing when simulator.type is fetchbox; expected the path of a TorchScript policy file");
+  }
+  // Columns are matched by name: every name must be one FetchBox knows, with a usable range.
+  const Doc& seq = *root.Find("parameters");
+  for (size_t i = 0; i < parameters.size(); ++i) {
+    const ParameterSpec& q = parameters[i];
+    const std::string why = envs::fetchbox::CheckParameter(q.name, q.low, q.high);
+    if (why.empty()) continue;
+    const Doc& item = seq.items[i];
+    const bool name_problem = why.rfind("unknown", 0) == 0;
+    const Doc* name = item.Find("name");
+    if (name_problem && name != nullptr) {
+      Fail(name->origin, Index("parameters", i) + ".name", why + Suggestion(q.name, envs::fetchbox::ParameterNames()));
+    }
+    Fail(item.origin, Index("parameters", i), why);
+  }
+}
+
+void ParseSimulator(const Doc& root, const std::vector<ParameterSpec>& parameters, const std::string& spec_dir,
                     envs::SimulatorSpec* sim) {
+  const size_t parameter_dim = parameters.size();
   const std::string p = "simulator";
   const Doc& s = Require(root, "", p, "a map with at least 'type'");
-  CheckMap(s, p, {"type", "workers", "policy", "command", "linear_gaussian", "kitchen2d"});
+  CheckMap(s, p, {"type", "workers", "policy", "command", "linear_gaussian", "kitchen2d", "fetchbox"});
+  sim->parameter_names.clear();
+  for (const auto& q : parameters) sim->parameter_names.push_back(q.name);
 
   const std::vector<std::string> types = envs::SimulatorTypes();
   const Doc& type = Require(s, p, "type", "one of: " + JoinList(types));
@@ -784,6 +863,7 @@ void ParseSimulator(const Doc& root, size_t parameter_dim, const std::string& sp
          "kitchen2d_pour takes 4 parameters (grasp_ratio, rel_x, rel_y, dangle), the spec has " +
              std::to_string(parameter_dim));
   }
+  ParseFetchBox(root, s, parameters, spec_dir, sim);
 }
 
 void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim, ConditionRule* rule) {
@@ -933,7 +1013,7 @@ ExperimentSpec Validate(const Doc& root, const std::string& path) {
   ParseParameters(root, &spec.parameters);
   const int64_t parameter_dim = static_cast<int64_t>(spec.parameters.size());
   const std::string spec_dir = fs::path(path).parent_path().string();
-  ParseSimulator(root, spec.parameters.size(), spec_dir, &spec.simulator);
+  ParseSimulator(root, spec.parameters, spec_dir, &spec.simulator);
 
   int64_t context_dim = 0;
   const Doc& type = *root.Find("simulator")->Find("type");

@@ -53,6 +53,10 @@ std::string MetadataYaml(const Certificate& c) {
   out << YAML::Key << "created" << YAML::Value << p.created;
   out << YAML::Key << "ivpost_version" << YAML::Value << p.ivpost_version;
   out << YAML::EndMap;
+  out << YAML::Key << "calibration" << YAML::Value << YAML::BeginMap;
+  out << YAML::Key << "prior_success_rate" << YAML::Value << c.calibration.prior_success_rate;
+  out << YAML::Key << "prior_simulations" << YAML::Value << c.calibration.prior_simulations;
+  out << YAML::EndMap;
   out << YAML::EndMap;
   return out.c_str();
 }
@@ -158,6 +162,11 @@ Certificate LoadCertificate(const std::string& path) {
     c.provenance.simulator = Get<std::string>(p, "simulator", path);
     c.provenance.created = Get<std::string>(p, "created", path);
     c.provenance.ivpost_version = Get<std::string>(p, "ivpost_version", path);
+  }
+  // Optional (certificates written before it existed lack it: unknown).
+  if (const YAML::Node k = meta["calibration"]) {
+    c.calibration.prior_success_rate = Get<double>(k, "prior_success_rate", path);
+    c.calibration.prior_simulations = Get<int64_t>(k, "prior_simulations", path);
   }
   c.flow = flows::Maf(c.flow_options);
   try {

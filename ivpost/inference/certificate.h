@@ -29,6 +29,14 @@ struct CertificateProvenance {
   std::string ivpost_version;
 };
 
+/// What the calibrated selection criterion needs (selection/selection.h): the
+/// success rate under the prior. APT targets the posterior under the prior, so
+/// q(theta | r*) / p(theta) * P(success) = P(success | theta) (Bayes' rule).
+struct CertificateCalibration {
+  double prior_success_rate = -1.0;  ///< fraction of round-0 (prior) simulations with x >= r*; < 0: unknown
+  int64_t prior_simulations = 0;     ///< how many valid round-0 simulations it is measured on
+};
+
 struct Certificate {
   ParameterSpace space;
   flows::MafOptions flow_options;
@@ -37,6 +45,7 @@ struct Certificate {
   std::vector<std::string> context_names;    ///< e.g. {"reward"}
   PosteriorSamplingOptions sampling;
   CertificateProvenance provenance;
+  CertificateCalibration calibration;
 
   /// The support-aware posterior over this certificate's flow.
   Posterior MakePosterior() const;

@@ -100,6 +100,7 @@ struct Ids {
   int finger_act[2] = {-1, -1};
   int object_body = -1, object_site = -1, object_geom = -1;
   int object_qpos = -1;               // object0:joint (free, 7 qpos)
+  int object_dof = -1;                // its 6 dofs: linear (world axes), then angular
   int weld = -1;
 };
 
@@ -132,6 +133,7 @@ Ids ResolveIds(const mjModel* m, const std::string& path) {
   const int oj = RequireId(m, mjOBJ_JOINT, "object0:joint", path);
   if (m->jnt_type[oj] != mjJNT_FREE) throw std::runtime_error(path + ": joint 'object0:joint' must be free");
   ids.object_qpos = m->jnt_qposadr[oj];
+  ids.object_dof = m->jnt_dofadr[oj];
   ids.weld = WeldBetween(m, ids.mocap_body, ids.gripper_body);
   if (ids.weld < 0) throw std::runtime_error(path + ": the Fetch env needs a weld between 'robot0:mocap' and 'robot0:gripper_link'");
   return ids;
@@ -494,6 +496,27 @@ Observation FetchEnv::Settle(int steps) {
   for (int i = 0; i < steps && !diverged_; ++i) {
     ++steps_;
     Simulate(zero, 1.0, /*reset_mocap=*/i == 0);
+  }
+  return Observe();
+}
+
+Observation FetchEnv::SettleUntilRest(int max_steps, int rest_steps, double rest_speed) {
+  // The same physics as Settle (mocap put on the gripper once, then held;
+  // fingers commanded open), with a stop test after every step.
+  constexpr double kFingerOpen = 0.045;  // of the finger joints' range 0 .. 0.05 (research §1.1)
+  const Ids& ids = impl_->ids;
+  const double zero[3] = {0.0, 0.0, 0.0};
+  int calm = 0;
+  for (int i = 0; i < max_steps && !diverged_; ++i) {
+    ++steps_;
+    Simulate(zero, 1.0, /*reset_mocap=*/i == 0);
+    if (rest_steps <= 0 || diverged_) continue;
+    const mjtNum* v = d_->qvel + ids.object_dof;
+    const bool still = mju_norm3(v) < rest_speed && mju_norm3(v + 3) < 10.0 * rest_speed;
+    const bool released = task_ != Task::kPickAndPlace || (d_->qpos[ids.finger_qpos[0]] > kFingerOpen &&
+                                                           d_->qpos[ids.finger_qpos[1]] > kFingerOpen);
+    calm = still && released ? calm + 1 : 0;
+    if (calm >= rest_steps) break;
   }
   return Observe();
 }

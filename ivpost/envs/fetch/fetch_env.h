@@ -117,6 +117,14 @@ class FetchEnv {
   /// (FetchBox's settle phase after the 50 policy steps).
   Observation Settle(int steps);
 
+  /// Settle, stopping early once the scene is at rest: after `rest_steps`
+  /// consecutive env steps with the puck's linear speed below `rest_speed` (m/s),
+  /// its angular speed below 10 x rest_speed (rad/s) and, for PickAndPlace, both
+  /// fingers opened past 0.045 (so a held puck has been let go). At most
+  /// `max_steps` steps; rest_steps <= 0 runs all of them (= Settle(max_steps)).
+  /// The steps run are counted in steps(). Added for FetchBox's settle phase.
+  Observation SettleUntilRest(int max_steps, int rest_steps = 3, double rest_speed = 0.01);
+
   Observation Observe() const;
   int steps() const { return steps_; }
   bool diverged() const { return diverged_; }

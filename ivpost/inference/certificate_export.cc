@@ -1,0 +1,502 @@
+#include "ivpost/inference/certificate_export.h"
+
+#include "ivpost/util/atomic_file.h"
+
+#include <c10/util/Exception.h>
+#include <torch/nn/modules/batchnorm.h>
+
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <sstream>
+#include <stdexcept>
+#include <vector>
+
+namespace ivpost {
+namespace {
+
+constexpr const char* kClassName = "IvpostCertificate";
+/// Posterior::LogProb's default normaliser sample count (and sbi's).
+constexpr int64_t kAcceptanceSamples = 10000;
+
+// Philox4x32-10 (Salmon et al., SC'11): multipliers and Weyl key increments.
+constexpr uint64_t kPhiloxM0 = 0xD2511F53ULL;
+constexpr uint64_t kPhiloxM1 = 0xCD9E8D57ULL;
+constexpr uint64_t kPhiloxW0 = 0x9E3779B9ULL;
+constexpr uint64_t kPhiloxW1 = 0xBB67AE85ULL;
+constexpr int kPhiloxRounds = 10;
+
+std::string ShapeString(at::IntArrayRef sizes) {
+  std::ostringstream s;
+  s << "[";
+  for (size_t i = 0; i < sizes.size(); ++i) s << (i ? ", " : "") << sizes[i];
+  s << "]";
+  return s.str();
+}
+
+// A TorchScript float literal that reads back to exactly `v` (a literal
+// without '.' or an exponent would be an int).
+std::string FloatLiteral(double v) {
+  char buf[40];
+  std::snprintf(buf, sizeof(buf), "%.17g", v);
+  std::string s = buf;
+  if (s.find_first_of(".e") == std::string::npos) s += ".0";
+  return s;
+}
+
+// What the module stores from the flow, per MADE; weights already masked.
+struct MadeBuffers {
+  at::Tensor input_weight, input_bias;     // [H, D], [H]
+  at::Tensor context_weight, context_bias; // [H, C], [H]
+  std::vector<at::Tensor> hidden_weights, hidden_biases;  // blocks x [H, H], [H]
+  std::vector<at::Tensor> bn_scales, bn_shifts;           // blocks x [H] (batch norm only)
+  at::Tensor output_weight, output_bias;   // [2D, H], [2D]
+};
+
+// A detached, contiguous float32 CPU copy, checked finite.
+at::Tensor FloatCopy(const at::Tensor& t, const std::string& name) {
+  if (!t.defined()) throw std::invalid_argument("ExportCertificateModule: " + name + " is undefined");
+  at::Tensor copy = t.detach().to(at::kCPU, at::kFloat).contiguous().clone();
+  if (!at::isfinite(copy).all().item<bool>()) {
+    throw std::invalid_argument("ExportCertificateModule: " + name + " has non-finite values");
+  }
+  return copy;
+}
+
+at::Tensor Named(const torch::OrderedDict<std::string, at::Tensor>& dict, const std::string& key,
+                 const std::string& owner) {
+  const at::Tensor* t = dict.find(key);
+  if (!t) throw std::invalid_argument("ExportCertificateModule: " + owner + " has no tensor '" + key + "'");
+  return *t;
+}
+
+// nflows' BatchNorm1d at the input of each block, in eval mode:
+//   y = (h - running_mean) / sqrt(running_var + eps) * gamma + beta = h * scale + shift,
+//   scale = gamma / sqrt(running_var + eps), shift = beta - running_mean * scale
+// (the same two terms ATen's CPU batch_norm inference kernel forms).
+std::pair<at::Tensor, at::Tensor> BatchNormAffine(const flows::MadeImpl& made, int64_t block,
+                                                  const std::string& owner) {
+  const std::string name = "batch_norm_" + std::to_string(block);
+  for (const auto& child : made.named_children()) {
+    if (child.key() != name) continue;
+    const auto* bn = child.value()->as<torch::nn::BatchNorm1dImpl>();
+    if (!bn) break;
+    if (!bn->running_mean.defined() || !bn->running_var.defined()) {
+      throw std::invalid_argument("ExportCertificateModule: " + owner + "." + name +
+                                  " has no running statistics (track_running_stats off), so it has "
+                                  "no eval-mode form to export");
+    }
+    const at::Tensor mean = bn->running_mean.detach().to(at::kCPU, at::kDouble);
+    const at::Tensor var = bn->running_var.detach().to(at::kCPU, at::kDouble);
+    const at::Tensor gamma = bn->weight.defined() ? bn->weight.detach().to(at::kCPU, at::kDouble)
+                                                  : at::ones_like(mean);
+    const at::Tensor beta = bn->bias.defined() ? bn->bias.detach().to(at::kCPU, at::kDouble)
+                                               : at::zeros_like(mean);
+    const at::Tensor scale = gamma / at::sqrt(var + bn->options.eps());
+    return {FloatCopy(scale, owner + "." + name + " scale"),
+            FloatCopy(beta - mean * scale, owner + "." + name + " shift")};
+  }
+  throw std::invalid_argument("ExportCertificateModule: " + owner + " has no BatchNorm1d '" + name + "'");
+}
+
+MadeBuffers ExtractMade(const flows::MadeImpl& made, int64_t blocks, bool batch_norm, int64_t k) {
+  const std::string owner = "made_" + std::to_string(k);
+  const flows::MadeTensors t = made.Tensors();
+  const auto params = made.named_parameters(/*recurse=*/true);
+  MadeBuffers b;
+  b.input_weight = FloatCopy(t.input_weight * t.input_mask, owner + " input weight");
+  b.input_bias = FloatCopy(t.input_bias, owner + " input bias");
+  b.context_weight = FloatCopy(Named(params, "context.weight", owner), owner + " context weight");
+  b.context_bias = FloatCopy(Named(params, "context.bias", owner), owner + " context bias");
+  if (static_cast<int64_t>(t.hidden_weights.size()) != blocks) {
+    throw std::invalid_argument("ExportCertificateModule: " + owner + " has " +
+                                std::to_string(t.hidden_weights.size()) + " hidden layers, the options say " +
+                                std::to_string(blocks));
+  }
+  for (int64_t j = 0; j < blocks; ++j) {
+    const std::string layer = owner + " hidden_" + std::to_string(j);
+    b.hidden_weights.push_back(FloatCopy(t.hidden_weights[j] * t.hidden_masks[j], layer + " weight"));
+    b.hidden_biases.push_back(FloatCopy(t.hidden_biases[j], layer + " bias"));
+    if (batch_norm) {
+      auto [scale, shift] = BatchNormAffine(made, j, owner);
+      b.bn_scales.push_back(scale);
+      b.bn_shifts.push_back(shift);
+    }
+  }
+  b.output_weight = FloatCopy(t.output_weight * t.output_mask, owner + " output weight");
+  b.output_bias = FloatCopy(t.output_bias, owner + " output bias");
+  return b;
+}
+
+at::Tensor CheckedPermutation(const at::Tensor& p, int64_t d, const std::string& name) {
+  if (!p.defined() || p.dim() != 1 || p.size(0) != d) {
+    throw std::invalid_argument("ExportCertificateModule: " + name + ": expected [" + std::to_string(d) +
+                                "], got " + (p.defined() ? ShapeString(p.sizes()) : "undefined"));
+  }
+  const at::Tensor copy = p.detach().to(at::kCPU, at::kLong).contiguous().clone();
+  if (!at::equal(std::get<0>(copy.sort()), at::arange(d, at::kLong))) {
+    throw std::invalid_argument("ExportCertificateModule: " + name + " is not a permutation of 0.." +
+                                std::to_string(d - 1));
+  }
+  return copy;
+}
+
+// ---------------------------------------------------------------------------
+// The TorchScript source. Shapes: D = features, C = context features,
+// H = hidden, K = transforms, B = blocks. Everything mirrors flows/maf.cc and
+// flows/made.cc term by term (see the comments there for the maths):
+//   y = (theta - theta_mean) / theta_std
+//   per MADE k: h = tanh(W0' y + b0 + tanh(Wc c' + bc)),
+//               [h = h * bn_scale + bn_shift], h = tanh(Wj' h + bj) (j < B),
+//               [a, t] = Wf' h + bf;  s = softplus(a) + 1e-3;  y = s y + t;
+//               logdet += sum log s;  y = y[:, perm_k]
+//   log q = -0.5 |z|^2 - D/2 log(2 pi) + logdet - sum log theta_std
+// with W' = W * mask and c' = (r - context_mean) / context_std.
+struct Layout {
+  int64_t d, c, k, blocks;
+  bool batch_norm;
+};
+
+void EmitMade(std::ostringstream& s, const Layout& l, int64_t k) {
+  const std::string m = "self.made_" + std::to_string(k) + "_";
+  s << "def _made_" << k << "(self, y: Tensor, context_term: Tensor) -> Tuple[Tensor, Tensor]:\n"
+    << "    h = torch.tanh(torch.addmm(" << m << "input_bias, y, " << m << "input_weight.t()) + context_term)\n";
+  for (int64_t j = 0; j < l.blocks; ++j) {
+    const std::string hj = m + "hidden_" + std::to_string(j) + "_";
+    if (l.batch_norm) {
+      const std::string bj = m + "bn_" + std::to_string(j) + "_";
+      s << "    h = h * " << bj << "scale + " << bj << "shift\n";
+    }
+    s << "    h = torch.tanh(torch.addmm(" << hj << "bias, h, " << hj << "weight.t()))\n";
+  }
+  s << "    out = torch.addmm(" << m << "output_bias, h, " << m << "output_weight.t())\n"
+    << "    return out.narrow(1, 0, " << l.d << "), out.narrow(1, " << l.d << ", " << l.d << ")\n\n";
+}
+
+std::string ModuleSource(const Layout& l) {
+  const std::string d = std::to_string(l.d), c = std::to_string(l.c);
+  constexpr const char* kMask32 = "4294967295";
+  std::ostringstream s;
+
+  // --- input checks -------------------------------------------------------
+  s << "def _theta(self, theta: Tensor) -> Tensor:\n"
+       "    t = theta\n"
+       "    if t.dim() == 1:\n"
+       "        t = t.unsqueeze(0)\n"
+       "    assert t.dim() == 2 and t.size(1) == " << d << ", "
+       "\"theta: expected [N, " << d << "] or [" << d << "], got {}\".format(theta.shape)\n"
+       "    return t.to(self.theta_mean.device).float()\n\n";
+  s << "def _context(self, r: Tensor, rows: int) -> Tensor:\n"
+       "    c = r\n"
+       "    if c.dim() == 1:\n"
+       "        c = c.unsqueeze(0)\n"
+       "    ok = c.dim() == 2 and c.size(1) == " << c << " and (c.size(0) == 1 or c.size(0) == rows)\n"
+       "    if rows == 1:\n"
+       "        assert ok, \"r: expected [" << c << "] or [1, " << c << "] (one context), got {}\".format(r.shape)\n"
+       "    else:\n"
+       "        assert ok, \"r: expected [" << c << "], [1, " << c << "] or [{}, " << c << "] "
+       "(one row per theta row), got {}\".format(rows, r.shape)\n"
+       "    return c.to(self.theta_mean.device).float()\n\n";
+  s << "def _inside(self, theta: Tensor) -> Tensor:\n"
+       "    return ((theta >= self.box_low) & (theta <= self.box_high)).all(1)\n\n";
+
+  // --- the flow -------------------------------------------------------------
+  s << "def _context_terms(self, c: Tensor) -> List[Tensor]:\n"
+       "    x = (c - self.context_mean) / self.context_std\n"
+       "    return [";
+  for (int64_t k = 0; k < l.k; ++k) {
+    const std::string m = "self.made_" + std::to_string(k) + "_";
+    s << (k ? ",\n            " : "") << "torch.tanh(torch.addmm(" << m << "context_bias, x, " << m
+      << "context_weight.t()))";
+  }
+  s << "]\n\n";
+  for (int64_t k = 0; k < l.k; ++k) EmitMade(s, l, k);
+
+  s << "def _forward(self, y: Tensor, terms: List[Tensor]) -> Tuple[Tensor, Tensor]:\n"
+       "    logdet = torch.zeros([y.size(0)], dtype=y.dtype, device=y.device)\n";
+  for (int64_t k = 0; k < l.k; ++k) {
+    s << "    a, t = self._made_" << k << "(y, terms[" << k << "])\n"
+         "    s = torch.softplus(a) + " << FloatLiteral(flows::kScaleEpsilon) << "\n"
+         "    y = s * y + t\n"
+         "    logdet = logdet + torch.log(s).sum(1)\n"
+         "    y = y.index_select(1, self.permutation_" << k << ")\n";
+  }
+  s << "    return y, logdet\n\n";
+
+  // Noise -> data: output i of a MADE depends on inputs < i only, so D passes
+  // invert one affine layer exactly (MafImpl::Inverse).
+  s << "def _inverse(self, z: Tensor, terms: List[Tensor]) -> Tensor:\n"
+       "    y = z\n";
+  for (int64_t k = l.k - 1; k >= 0; --k) {
+    s << "    target = y.index_select(1, self.inverse_permutation_" << k << ")\n"
+         "    x = torch.zeros_like(target)\n"
+         "    for i in range(" << d << "):\n"
+         "        a, t = self._made_" << k << "(x, terms[" << k << "])\n"
+         "        x = (target - t) / (torch.softplus(a) + " << FloatLiteral(flows::kScaleEpsilon) << ")\n"
+         "    y = x\n";
+  }
+  s << "    return y * self.theta_std + self.theta_mean\n\n";
+
+  // --- densities ------------------------------------------------------------
+  constexpr double kHalfLog2Pi = 0.91893853320467274178;
+  s << "def log_prob(self, theta: Tensor, r: Tensor) -> Tensor:\n"
+       "    th = self._theta(theta)\n"
+       "    c = self._context(r, th.size(0))\n"
+       "    z, logdet = self._forward((th - self.theta_mean) / self.theta_std, self._context_terms(c))\n"
+       "    logdet = logdet - torch.log(self.theta_std).sum()\n"
+       "    lp = -0.5 * z.pow(2).sum(1) - " << FloatLiteral(static_cast<double>(l.d) * kHalfLog2Pi)
+    << " + logdet\n"
+       "    return torch.where(self._inside(th), lp, torch.full_like(lp, -float(\"inf\")))\n\n";
+  s << "def forward(self, theta: Tensor, r: Tensor) -> Tensor:\n"
+       "    return self.log_prob(theta, r)\n\n";
+
+  // --- random numbers -------------------------------------------------------
+  // Philox4x32-10 on int64 tensors holding uint32 words. mulhilo(a, b) = the
+  // high and low words of a * b without int64 overflow: with b = bh 2^16 + bl,
+  // a * b = p2 2^16 + p1 (p1 = a bl, p2 = a bh < 2^48) = (p2 >> 16) 2^32 + s,
+  // s = (p2 & 0xffff) 2^16 + p1 < 2^49.
+  s << "def _mulhilo(self, a: int, b: Tensor) -> Tuple[Tensor, Tensor]:\n"
+       "    p1 = (b & 65535) * a\n"
+       "    p2 = (b >> 16) * a\n"
+       "    s = ((p2 & 65535) << 16) + p1\n"
+       "    return (p2 >> 16) + (s >> 32), s & " << kMask32 << "\n\n";
+  s << "def _philox(self, c0: Tensor, c1: Tensor, c2: Tensor, c3: Tensor, k0: int, k1: int) -> "
+       "Tuple[Tensor, Tensor, Tensor, Tensor]:\n"
+       "    for i in range(" << kPhiloxRounds << "):\n"
+       "        if i > 0:\n"
+       "            k0 = (k0 + " << kPhiloxW0 << ") & " << kMask32 << "\n"
+       "            k1 = (k1 + " << kPhiloxW1 << ") & " << kMask32 << "\n"
+       "        hi0, lo0 = self._mulhilo(" << kPhiloxM0 << ", c0)\n"
+       "        hi1, lo1 = self._mulhilo(" << kPhiloxM1 << ", c2)\n"
+       "        c0, c1, c2, c3 = hi1 ^ c1 ^ k0, lo1, hi0 ^ c3 ^ k1, lo0\n"
+       "    return c0, c1, c2, c3\n\n";
+  // rows x D standard normals. seed >= 0: Philox block b (counter words
+  // b_lo, b_hi, stream, 0; key = the seed's two words) gives two doubles of
+  // 53 bits, u1 in (0, 1] and u2 in [0, 1), and Box-Muller turns them into
+  // normal 2b and 2b + 1 (row-major over [rows, D]). Returns the next block.
+  s << "def _normal(self, rows: int, seed: int, block: int, stream: int) -> Tuple[Tensor, int]:\n"
+       "    if seed < 0:\n"
+       "        return torch.randn([rows, " << d << "], device=self.theta_mean.device), block\n"
+       "    count = rows * " << d << "\n"
+       "    blocks = (count + 1) // 2\n"
+       "    b = torch.arange(block, block + blocks)\n"  // int arguments: int64
+       "    x0, x1, x2, x3 = self._philox(b & " << kMask32 << ", b >> 32, torch.full_like(b, stream), "
+       "torch.zeros_like(b), seed & " << kMask32 << ", (seed >> 32) & " << kMask32 << ")\n"
+       "    u1 = 1.0 - ((x0 >> 5) * 67108864 + (x1 >> 6)).double() * 1.1102230246251565e-16\n"
+       "    u2 = ((x2 >> 5) * 67108864 + (x3 >> 6)).double() * 1.1102230246251565e-16\n"
+       "    radius = torch.sqrt(-2.0 * torch.log(u1))\n"
+       "    angle = 6.283185307179586 * u2\n"
+       "    normals = torch.stack([radius * torch.cos(angle), radius * torch.sin(angle)], 1).reshape([-1])\n"
+       "    z = normals.narrow(0, 0, count).reshape([rows, " << d << "]).float()\n"
+       "    return z.to(self.theta_mean.device), block + blocks\n\n";
+
+  // --- sampling -------------------------------------------------------------
+  // Posterior::Sample: flow draws in batches, keep those inside the box; the
+  // first batch is min(n, max_batch), later ones min(max_batch,
+  // max(1.5 remaining / acceptance, 100)) (sbi's accept_reject_sample).
+  s << "def sample(self, n: int, r: Tensor, seed: int = -1, max_proposals: int = -1) -> Tensor:\n"
+       "    assert n >= 0, \"sample: n must be >= 0, got {}\".format(n)\n"
+       "    limit = self.max_proposals\n"
+       "    if max_proposals > 0:\n"
+       "        limit = max_proposals\n"
+       "    c = self._context(r.detach(), 1)\n"
+       "    terms = self._context_terms(c)\n"
+       "    accepted: List[Tensor] = []\n"
+       "    have = 0\n"
+       "    proposed = 0\n"
+       "    kept = 0\n"
+       "    block = 0\n"
+       "    warned = False\n"
+       "    batch = min(n, self.max_batch)\n"
+       "    while have < n:\n"
+       "        z, block = self._normal(batch, seed, block, 0)\n"
+       "        draws = self._inverse(z, terms)\n"
+       "        good = draws[self._inside(draws)]\n"
+       "        proposed += batch\n"
+       "        kept += good.size(0)\n"
+       "        take = min(good.size(0), n - have)\n"
+       "        if take > 0:\n"
+       "            accepted.append(good.narrow(0, 0, take))\n"
+       "            have += take\n"
+       "        acceptance = float(kept) / float(proposed)\n"
+       "        if not warned and acceptance < self.warn_acceptance and proposed >= 1000:\n"
+       "            torch.warn(\"IvpostCertificate.sample: only {} of {} flow samples lie inside the prior "
+       "box (leakage); sampling may be slow\".format(kept, proposed))\n"
+       "            warned = True\n"
+       "        if have < n:\n"
+       "            if proposed >= limit:\n"
+       "                values: List[float] = c.flatten().tolist()\n"
+       "                assert False, \"sample: gave up for r = {}: {} of {} samples after {} flow draws "
+       "({} inside the prior box); the posterior has leaked out of the prior support\""
+       ".format(values, have, n, proposed, kept)\n"
+       "            remaining = float(n - have)\n"
+       "            batch = int(min(float(self.max_batch), max(1.5 * remaining / max(acceptance, 1e-12), 100.0)))\n"
+       "    if have == 0:\n"
+       "        return torch.empty([0, " << d << "], device=self.theta_mean.device)\n"
+       "    return torch.cat(accepted)\n\n";
+
+  // Fraction of flow draws inside the box (the leakage normaliser Z of
+  // Posterior::Acceptance), from num_samples draws of stream 1.
+  s << "def acceptance(self, r: Tensor, num_samples: int = " << kAcceptanceSamples
+    << ", seed: int = 0) -> float:\n"
+       "    assert num_samples > 0, \"acceptance: num_samples must be > 0, got {}\".format(num_samples)\n"
+       "    terms = self._context_terms(self._context(r.detach(), 1))\n"
+       "    inside = 0\n"
+       "    done = 0\n"
+       "    block = 0\n"
+       "    while done < num_samples:\n"
+       "        rows = min(self.max_batch, num_samples - done)\n"
+       "        z, block = self._normal(rows, seed, block, 1)\n"
+       "        inside += int(self._inside(self._inverse(z, terms)).sum())\n"
+       "        done += rows\n"
+       "    return float(inside) / float(num_samples)\n\n";
+  s << "def log_prob_normalized(self, theta: Tensor, r: Tensor, num_samples: int = " << kAcceptanceSamples
+    << ", seed: int = 0) -> Tensor:\n"
+       "    acc = self.acceptance(r, num_samples, seed)\n"
+       "    values: List[float] = r.detach().float().flatten().tolist()\n"
+       "    assert acc > 0.0, \"log_prob_normalized: no flow sample of {} lies inside the prior box for r = {}; "
+       "the normaliser is undefined\".format(num_samples, values)\n"
+       "    return self.log_prob(theta, r) - float(torch.log(torch.zeros([1]).double() + acc))\n\n";
+
+  // --- metadata getters -----------------------------------------------------
+  s << "def parameter_names(self) -> List[str]:\n"
+       "    return list(self.names)\n\n"
+       "def bounds(self) -> Tuple[Tensor, Tensor]:\n"
+       "    return self.box_low.clone(), self.box_high.clone()\n\n"
+       "def condition(self) -> Tensor:\n"
+       "    return self.r_star_tensor.clone()\n";
+  return s.str();
+}
+
+// One line from a torch exception (the raised message of a TorchScript error).
+std::string OneLine(const std::exception& e) {
+  const auto* c10_error = dynamic_cast<const c10::Error*>(&e);
+  std::istringstream in(c10_error ? c10_error->what_without_backtrace() : e.what());
+  std::string first, line;
+  while (std::getline(in, line)) {
+    if (first.empty() && line.find_first_not_of(" \t") != std::string::npos) first = line;
+  }
+  return first.empty() ? "unknown error" : first;
+}
+
+c10::List<double> DoubleList(const std::vector<double>& v) { return c10::List<double>(v); }
+
+c10::List<std::string> StringList(const std::vector<std::string>& v) { return c10::List<std::string>(v); }
+
+}  // namespace
+
+torch::jit::Module ExportCertificateModule(const Certificate& cert) {
+  if (!cert.flow) throw std::invalid_argument("ExportCertificateModule: the certificate has no flow");
+  const flows::MafImpl& flow = *cert.flow;
+  const flows::MafOptions& o = flow.options();
+  const Layout l{o.features(), o.context_features(), o.transforms(), o.blocks(), o.batch_norm()};
+  if (l.d != cert.space.dim()) {
+    throw std::invalid_argument("ExportCertificateModule: the flow has " + std::to_string(l.d) +
+                                " features but the certificate " + std::to_string(cert.space.dim()) +
+                                " parameters");
+  }
+  if (l.c != static_cast<int64_t>(cert.condition.size())) {
+    throw std::invalid_argument("ExportCertificateModule: the flow takes " + std::to_string(l.c) +
+                                " context values but r* has " + std::to_string(cert.condition.size()));
+  }
+  if (!cert.context_names.empty() && static_cast<int64_t>(cert.context_names.size()) != l.c) {
+    throw std::invalid_argument("ExportCertificateModule: " + std::to_string(cert.context_names.size()) +
+                                " context names for " + std::to_string(l.c) + " context values");
+  }
+  if (l.k < 1) throw std::invalid_argument("ExportCertificateModule: the flow has no transforms");
+  for (double v : cert.condition) {
+    if (!std::isfinite(v)) throw std::invalid_argument("ExportCertificateModule: r* has non-finite values");
+  }
+
+  torch::jit::Module m(kClassName);
+  m.register_buffer("theta_mean", FloatCopy(flow.theta_mean(), "theta_mean"));
+  m.register_buffer("theta_std", FloatCopy(flow.theta_std(), "theta_std"));
+  m.register_buffer("context_mean", FloatCopy(flow.context_mean(), "context_mean"));
+  m.register_buffer("context_std", FloatCopy(flow.context_std(), "context_std"));
+  const auto flow_buffers = flow.named_buffers(/*recurse=*/false);
+  for (int64_t k = 0; k < l.k; ++k) {
+    const std::string p = "made_" + std::to_string(k) + "_";
+    const MadeBuffers b = ExtractMade(*flow.made(k), l.blocks, l.batch_norm, k);
+    m.register_buffer(p + "input_weight", b.input_weight);
+    m.register_buffer(p + "input_bias", b.input_bias);
+    m.register_buffer(p + "context_weight", b.context_weight);
+    m.register_buffer(p + "context_bias", b.context_bias);
+    for (int64_t j = 0; j < l.blocks; ++j) {
+      const std::string h = p + "hidden_" + std::to_string(j) + "_";
+      m.register_buffer(h + "weight", b.hidden_weights[j]);
+      m.register_buffer(h + "bias", b.hidden_biases[j]);
+      if (l.batch_norm) {
+        m.register_buffer(p + "bn_" + std::to_string(j) + "_scale", b.bn_scales[j]);
+        m.register_buffer(p + "bn_" + std::to_string(j) + "_shift", b.bn_shifts[j]);
+      }
+    }
+    m.register_buffer(p + "output_weight", b.output_weight);
+    m.register_buffer(p + "output_bias", b.output_bias);
+    const std::string perm = "permutation_" + std::to_string(k);
+    const std::string inv = "inverse_permutation_" + std::to_string(k);
+    const at::Tensor pk = CheckedPermutation(flow.permutation(k), l.d, perm);
+    const at::Tensor ik = CheckedPermutation(Named(flow_buffers, inv, "the flow"), l.d, inv);
+    if (!at::equal(pk.index_select(0, ik), at::arange(l.d, at::kLong))) {
+      throw std::invalid_argument("ExportCertificateModule: " + inv + " does not invert " + perm);
+    }
+    m.register_buffer(perm, pk);
+    m.register_buffer(inv, ik);
+  }
+  m.register_buffer("box_low", cert.space.low_tensor().contiguous());
+  m.register_buffer("box_high", cert.space.high_tensor().contiguous());
+  m.register_buffer("r_star_tensor", cert.condition_tensor().contiguous());
+
+  // Metadata: plain attributes, readable as module.<name> in Python and
+  // module.attr("<name>") in C++.
+  const auto str = c10::StringType::get();
+  const auto integer = c10::IntType::get();
+  const auto real = c10::FloatType::get();
+  m.register_attribute("format_version", integer, kCertificateModuleFormatVersion);
+  m.register_attribute("names", c10::ListType::ofStrings(), StringList(cert.space.names()));
+  m.register_attribute("context_names", c10::ListType::ofStrings(), StringList(cert.context_names));
+  m.register_attribute("low", c10::ListType::ofFloats(), DoubleList(cert.space.low()));
+  m.register_attribute("high", c10::ListType::ofFloats(), DoubleList(cert.space.high()));
+  m.register_attribute("r_star", c10::ListType::ofFloats(), DoubleList(cert.condition));
+  m.register_attribute("features", integer, l.d);
+  m.register_attribute("context_features", integer, l.c);
+  m.register_attribute("hidden", integer, o.hidden());
+  m.register_attribute("transforms", integer, l.k);
+  m.register_attribute("blocks", integer, l.blocks);
+  m.register_attribute("batch_norm", c10::BoolType::get(), l.batch_norm);
+  m.register_attribute("max_batch", integer, std::max<int64_t>(1, cert.sampling.max_batch));
+  m.register_attribute("max_proposals", integer, std::max<int64_t>(1, cert.sampling.max_proposals));
+  m.register_attribute("warn_acceptance", real, cert.sampling.warn_acceptance);
+  const CertificateProvenance& p = cert.provenance;
+  m.register_attribute("provenance_name", str, p.name);
+  m.register_attribute("provenance_spec_hash", str, p.spec_hash);
+  m.register_attribute("provenance_seed", str, std::to_string(p.seed));  // uint64: exact as text
+  m.register_attribute("provenance_rounds", integer, p.rounds);
+  m.register_attribute("provenance_simulations", integer, p.simulations);
+  m.register_attribute("provenance_simulator", str, p.simulator);
+  m.register_attribute("provenance_created", str, p.created);
+  m.register_attribute("provenance_ivpost_version", str, p.ivpost_version);
+  // The normaliser ivpost itself uses at r* (log-prob --normalize), exactly.
+  // A Posterior puts the flow in eval mode; a flow in training is put back.
+  flows::Maf shared = cert.flow;
+  const bool was_training = shared->is_training();
+  const double acceptance = cert.MakePosterior().Acceptance(cert.condition_tensor(), kAcceptanceSamples);
+  shared->train(was_training);
+  m.register_attribute("r_star_acceptance", real, acceptance);
+
+  m.define(ModuleSource(l));
+  m.eval();
+  return m;
+}
+
+void ExportCertificate(const Certificate& certificate, const std::string& out_path) {
+  const torch::jit::Module m = ExportCertificateModule(certificate);
+  util::AtomicWrite(out_path, [&](const std::string& tmp) {
+    try {
+      m.save(tmp);
+    } catch (const std::exception& e) {
+      throw std::runtime_error(out_path + ": cannot write the certificate module: " + OneLine(e));
+    }
+  });
+}
+
+}  // namespace ivpost

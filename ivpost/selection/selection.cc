@@ -1,0 +1,251 @@
+#include "ivpost/selection/selection.h"
+
+#include "ivpost/util/random.h"
+
+#include <yaml-cpp/yaml.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <limits>
+#include <sstream>
+#include <stdexcept>
+
+namespace ivpost::selection {
+
+Criterion ParseCriterion(const std::string& name) {
+  if (name == "logprob" || name == "log_prob") return Criterion::kLogProb;
+  if (name == "success" || name == "expected_success") return Criterion::kExpectedSuccess;
+  throw std::invalid_argument("unknown criterion '" + name + "' (known: logprob, success)");
+}
+
+std::string CriterionName(Criterion c) { return c == Criterion::kLogProb ? "logprob" : "success"; }
+
+at::Tensor Belief::Sample(int64_t n, const std::vector<double>& low, const std::vector<double>& high,
+                          uint64_t seed) const {
+  const int64_t d = static_cast<int64_t>(names.size());
+  at::Tensor out = at::empty({n, d}, at::kFloat);
+  auto a = out.accessor<float, 2>();
+  for (int64_t k = 0; k < d; ++k) {
+    const uint64_t key = util::Mix64(seed ^ util::Mix64(static_cast<uint64_t>(k) + 1));
+    if (std[k] == 0) {
+      if (mean[k] < low[k] || mean[k] > high[k]) {
+        throw std::runtime_error("belief: " + names[k] + " is a point outside its box");
+      }
+      for (int64_t i = 0; i < n; ++i) a[i][k] = static_cast<float>(mean[k]);
+      continue;
+    }
+    uint64_t draw = 0;
+    for (int64_t i = 0; i < n; ++i) {
+      // Rejection to the box; 1e6 misses in a row means (nearly) no mass inside.
+      int64_t misses = 0;
+      while (true) {
+        const double v = mean[k] + std[k] * util::CounterNormal(key, draw++);
+        if (v >= low[k] && v <= high[k]) {
+          a[i][k] = static_cast<float>(v);
+          break;
+        }
+        if (++misses > 1000000) {
+          throw std::runtime_error("belief: " + names[k] + " ~ N(" + std::to_string(mean[k]) + ", " +
+                                   std::to_string(std[k]) + "^2) has almost no mass inside [" +
+                                   std::to_string(low[k]) + ", " + std::to_string(high[k]) + "]");
+        }
+      }
+    }
+  }
+  return out;
+}
+
+Belief LoadBelief(const std::string& path, int64_t* samples) {
+  YAML::Node root;
+  try {
+    root = YAML::LoadFile(path);
+  } catch (const YAML::BadFile&) {
+    throw std::runtime_error(path + ": cannot read belief file");
+  } catch (const YAML::Exception& e) {
+    throw std::runtime_error(path + ":" + std::to_string(e.mark.line + 1) + ": belief is not valid YAML: " + e.msg);
+  }
+  if (!root.IsMap() || !root["parameters"] || !root["parameters"].IsSequence()) {
+    throw std::runtime_error(path + ": expected a map with 'parameters: [{name, mean, std}, ...]'");
+  }
+  for (auto it = root.begin(); it != root.end(); ++it) {
+    const std::string key = it->first.as<std::string>();
+    if (key != "parameters" && key != "samples") {
+      throw std::runtime_error(path + ":" + std::to_string(it->first.Mark().line + 1) + ": unknown key '" + key +
+                               "' (known: parameters, samples)");
+    }
+  }
+  Belief b;
+  for (const auto& p : root["parameters"]) {
+    const int line = p.Mark().line + 1;
+    auto fail = [&](const std::string& what) {
+      throw std::runtime_error(path + ":" + std::to_string(line) + ": " + what);
+    };
+    if (!p.IsMap() || !p["name"] || !p["mean"] || !p["std"]) fail("expected {name, mean, std}");
+    double mean = 0, sd = 0;
+    std::string name;
+    try {
+      name = p["name"].as<std::string>();
+      mean = p["mean"].as<double>();
+      sd = p["std"].as<double>();
+    } catch (const YAML::Exception&) {
+      fail("expected a name and two numbers");
+    }
+    if (!std::isfinite(mean) || !std::isfinite(sd) || sd < 0) fail(name + ": need a finite mean and a std >= 0");
+    if (std::find(b.names.begin(), b.names.end(), name) != b.names.end()) fail("duplicate parameter '" + name + "'");
+    b.names.push_back(name);
+    b.mean.push_back(mean);
+    b.std.push_back(sd);
+  }
+  if (b.names.empty()) throw std::runtime_error(path + ": the belief names no parameters");
+  if (samples != nullptr) {
+    *samples = 1000;
+    if (root["samples"]) {
+      try {
+        *samples = root["samples"].as<int64_t>();
+      } catch (const YAML::Exception&) {
+        *samples = -1;
+      }
+      if (*samples < 1) throw std::runtime_error(path + ": samples must be an integer >= 1");
+    }
+  }
+  return b;
+}
+
+namespace {
+
+/// Columns of `samples` (named `names`) in the order of the certificate's parameters.
+at::Tensor ColumnsFor(const Certificate& cert, const at::Tensor& samples, const std::vector<std::string>& names,
+                      const std::string& who) {
+  std::vector<int64_t> cols;
+  for (const std::string& p : cert.space.names()) {
+    auto it = std::find(names.begin(), names.end(), p);
+    if (it == names.end()) {
+      throw std::invalid_argument(who + ": the belief does not cover parameter '" + p + "'");
+    }
+    cols.push_back(static_cast<int64_t>(it - names.begin()));
+  }
+  return samples.index_select(1, at::tensor(cols, at::kLong)).to(at::kFloat).contiguous();
+}
+
+double LogBoxVolume(const ParameterSpace& space) {
+  double v = 0;
+  for (int64_t k = 0; k < space.dim(); ++k) v += std::log(space.high()[k] - space.low()[k]);
+  return v;
+}
+
+}  // namespace
+
+at::Tensor SuccessProbability(const Candidate& candidate, const at::Tensor& belief_samples,
+                              const std::vector<std::string>& names) {
+  const Certificate& c = candidate.certificate;
+  if (c.calibration.prior_success_rate < 0) {
+    throw std::invalid_argument(candidate.name +
+                                ": the certificate has no prior success rate (written before calibration "
+                                "existed, or its reward is not scalar); rerun the experiment or use --criterion logprob");
+  }
+  const at::Tensor theta = ColumnsFor(c, belief_samples, names, candidate.name);
+  const Posterior post = c.MakePosterior();
+  // log P(success | theta) = log P(success) + log q(theta | r*) - log p(theta),
+  // log p(theta) = -log vol(box) inside the box.
+  const at::Tensor lq = post.LogProb(theta, c.condition_tensor(), /*normalize=*/true).to(at::kDouble);
+  const at::Tensor lp = lq + LogBoxVolume(c.space) + std::log(std::max(c.calibration.prior_success_rate, 1e-300));
+  return lp.exp().clamp_max(1.0);
+}
+
+Selection Select(const std::vector<Candidate>& candidates, const at::Tensor& belief_samples,
+                 const std::vector<std::string>& names, Criterion criterion) {
+  if (candidates.empty()) throw std::invalid_argument("select: no certificates");
+  if (belief_samples.dim() != 2 || belief_samples.size(0) < 1 ||
+      belief_samples.size(1) != static_cast<int64_t>(names.size())) {
+    throw std::invalid_argument("select: belief samples must be [M >= 1, " + std::to_string(names.size()) + "]");
+  }
+  Selection out;
+  out.criterion = criterion;
+  for (const Candidate& cand : candidates) {
+    const Certificate& c = cand.certificate;
+    PolicyScore s;
+    s.name = cand.name;
+    const Posterior post = c.MakePosterior();
+    s.acceptance = post.Acceptance(c.condition_tensor());
+    const at::Tensor theta = ColumnsFor(c, belief_samples, names, cand.name);
+    if (s.acceptance > 0) {
+      s.mean_log_prob = post.LogProb(theta, c.condition_tensor(), /*normalize=*/true).to(at::kDouble).mean().item<double>();
+    } else {
+      // No flow draw lands in the box: the normaliser is unknown; report the raw density.
+      s.mean_log_prob = post.LogProb(theta, c.condition_tensor(), false).to(at::kDouble).mean().item<double>();
+    }
+    s.prior_success = c.calibration.prior_success_rate;
+    if (c.calibration.prior_success_rate >= 0 && s.acceptance > 0) {
+      s.expected_success = SuccessProbability(cand, belief_samples, names).mean().item<double>();
+    } else if (criterion == Criterion::kExpectedSuccess) {
+      (void)SuccessProbability(cand, belief_samples, names);  // throws the explanation if uncalibrated
+      throw std::invalid_argument(cand.name + ": no flow draw at r* lies inside the prior box, so the density "
+                                              "cannot be normalised for the success criterion");
+    }
+    out.scores.push_back(s);
+  }
+  int64_t best = 0;
+  for (int64_t i = 1; i < static_cast<int64_t>(out.scores.size()); ++i) {
+    const PolicyScore& a = out.scores[i];
+    const PolicyScore& b = out.scores[best];
+    const bool better = criterion == Criterion::kLogProb ? a.mean_log_prob > b.mean_log_prob
+                                                         : a.expected_success > b.expected_success;
+    if (better) best = i;  // ties keep the first candidate
+  }
+  out.chosen = best;
+  return out;
+}
+
+std::string FormatSelectionTable(const Selection& s) {
+  std::ostringstream o;
+  char line[256];
+  std::snprintf(line, sizeof(line), "%-3s %-24s %16s %18s %14s %11s\n", "", "policy", "mean log q(.|r*)",
+                "P(success|belief)", "P(success)", "acceptance");
+  o << line;
+  for (size_t i = 0; i < s.scores.size(); ++i) {
+    const PolicyScore& p = s.scores[i];
+    char es[32], ps[32];
+    if (p.expected_success >= 0) std::snprintf(es, sizeof(es), "%.4f", p.expected_success);
+    else std::snprintf(es, sizeof(es), "n/a");
+    if (p.prior_success >= 0) std::snprintf(ps, sizeof(ps), "%.4f", p.prior_success);
+    else std::snprintf(ps, sizeof(ps), "n/a");
+    std::snprintf(line, sizeof(line), "%-3s %-24s %16.4f %18s %14s %11.4f\n",
+                  static_cast<int64_t>(i) == s.chosen ? "*" : "", p.name.c_str(), p.mean_log_prob, es, ps,
+                  p.acceptance);
+    o << line;
+  }
+  o << "chosen by " << CriterionName(s.criterion) << ": " << s.scores[s.chosen].name << "\n";
+  return o.str();
+}
+
+std::string FormatSelectionJson(const Selection& s) {
+  auto num = [](double v) {
+    if (!std::isfinite(v)) return std::string("null");
+    char b[32];
+    std::snprintf(b, sizeof(b), "%.17g", v);
+    return std::string(b);
+  };
+  auto str = [](const std::string& v) {
+    std::string out = "\"";
+    for (char ch : v) {
+      if (ch == '"' || ch == '\\') out += '\\';
+      out += ch;
+    }
+    return out + "\"";
+  };
+  std::ostringstream o;
+  o << "{\"criterion\": " << str(CriterionName(s.criterion)) << ", \"chosen\": " << str(s.scores[s.chosen].name)
+    << ", \"policies\": [";
+  for (size_t i = 0; i < s.scores.size(); ++i) {
+    const PolicyScore& p = s.scores[i];
+    o << (i ? ", " : "") << "{\"name\": " << str(p.name) << ", \"mean_log_prob\": " << num(p.mean_log_prob)
+      << ", \"expected_success\": " << (p.expected_success >= 0 ? num(p.expected_success) : "null")
+      << ", \"prior_success\": " << (p.prior_success >= 0 ? num(p.prior_success) : "null")
+      << ", \"acceptance\": " << num(p.acceptance) << "}";
+  }
+  o << "]}\n";
+  return o.str();
+}
+
+}  // namespace ivpost::selection

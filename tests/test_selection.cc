@@ -1,0 +1,171 @@
+// selection/: beliefs (parsing, truncation), the paper's log-prob criterion
+// and the calibrated expected-success criterion on certificates trained on
+// known distributions, the law-of-total-probability check of the calibration,
+// and the `ivpost select` command.
+#include "ivpost/inference/apt_trainer.h"
+#include "ivpost/inference/certificate.h"
+#include "ivpost/inference/random_streams.h"
+#include "ivpost/selection/selection.h"
+
+#include <gtest/gtest.h>
+#include <torch/optim/adam.h>
+
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <unistd.h>
+
+namespace ivpost::selection {
+namespace {
+
+namespace fs = std::filesystem;
+
+fs::path TempDir(const std::string& name) {
+  const fs::path d = fs::temp_directory_path() / ("ivpost_sel_" + name + "_" + std::to_string(::getpid()));
+  fs::remove_all(d);
+  fs::create_directories(d);
+  return d;
+}
+
+// A certificate whose q(theta | r*) is fitted by maximum likelihood to
+// N(mean, sd^2 I) samples inside the unit box: a stand-in for a policy that
+// succeeds around `mean`.
+Certificate TrainedCertificate(double mx, double my, double sd, double prior_success, uint64_t seed) {
+  Certificate c;
+  c.space = ParameterSpace({"x", "mass"}, {0.0, 0.0}, {1.0, 1.0});
+  c.flow_options = flows::MafOptions(2, 1).hidden(16).transforms(2).seed(seed);
+  c.flow = flows::Maf(c.flow_options);
+  InitializeFlowParameters(*c.flow, MakeGenerator(seed, 0, Stream::kInit));
+  at::Generator gen = MakeGenerator(seed, 0, Stream::kSampling);
+  at::Tensor theta = at::randn({3000, 2}, gen) * sd + at::tensor(std::vector<float>{float(mx), float(my)});
+  theta = theta.index({(theta >= 0).all(1).logical_and((theta <= 1).all(1))});
+  const at::Tensor ctx = at::ones({theta.size(0), 1});
+  c.flow->FitStandardization(theta, ctx);
+  torch::optim::Adam opt(c.flow->parameters(), torch::optim::AdamOptions(1e-2));
+  for (int step = 0; step < 300; ++step) {
+    opt.zero_grad();
+    const at::Tensor loss = -c.flow->LogProb(theta, ctx).mean();
+    loss.backward();
+    opt.step();
+  }
+  c.flow->eval();
+  c.condition = {1.0};
+  c.context_names = {"reward"};
+  c.provenance.name = "unit";
+  c.calibration.prior_success_rate = prior_success;
+  c.calibration.prior_simulations = 1000;
+  return c;
+}
+
+const std::vector<Candidate>& Candidates() {
+  static const std::vector<Candidate> c = {
+      {"left", TrainedCertificate(0.25, 0.5, 0.08, 0.2, 1)},
+      {"right", TrainedCertificate(0.75, 0.5, 0.08, 0.2, 2)},
+  };
+  return c;
+}
+
+TEST(Belief, SamplesStayInTheBoxAndFollowTheGaussian) {
+  Belief b{{"x", "mass"}, {0.5, 0.95}, {0.1, 0.2}};
+  const at::Tensor s = b.Sample(20000, {0, 0}, {1, 1}, 3);
+  EXPECT_TRUE((s >= 0).all().item<bool>());
+  EXPECT_TRUE((s <= 1).all().item<bool>());
+  EXPECT_NEAR(s.select(1, 0).mean().item<float>(), 0.5, 0.005);
+  EXPECT_NEAR(s.select(1, 0).std().item<float>(), 0.1, 0.005);
+  // Truncated at 1: the mean moves below 0.95.
+  EXPECT_LT(s.select(1, 1).mean().item<float>(), 0.9);
+  EXPECT_TRUE(at::equal(s, b.Sample(20000, {0, 0}, {1, 1}, 3)));
+  Belief far{{"x"}, {5.0}, {0.01}};
+  EXPECT_THROW(far.Sample(10, {0}, {1}, 1), std::runtime_error);
+}
+
+TEST(Belief, FileErrorsNameTheFileAndLine) {
+  const fs::path d = TempDir("belief");
+  auto write = [&](const std::string& text) {
+    std::ofstream(d / "b.yaml") << text;
+    return (d / "b.yaml").string();
+  };
+  int64_t n = 0;
+  const Belief ok = LoadBelief(write("parameters:\n  - {name: x, mean: 0.3, std: 0.1}\nsamples: 50\n"), &n);
+  EXPECT_EQ(ok.names, std::vector<std::string>{"x"});
+  EXPECT_EQ(n, 50);
+  try {
+    LoadBelief(write("parameters:\n  - {name: x, mean: 0.3, std: -1}\n"));
+    FAIL();
+  } catch (const std::runtime_error& e) {
+    EXPECT_EQ(std::string(e.what()), (d / "b.yaml").string() + ":2: x: need a finite mean and a std >= 0");
+  }
+  EXPECT_THROW(LoadBelief(write("parameters: []\n")), std::runtime_error);
+  EXPECT_THROW(LoadBelief(write("params: []\n")), std::runtime_error);
+  EXPECT_THROW(LoadBelief((d / "missing.yaml").string()), std::runtime_error);
+}
+
+TEST(Select, PicksThePolicyWhoseCertificateCoversTheBelief) {
+  const std::vector<std::string> names = {"x", "mass"};
+  for (Criterion c : {Criterion::kLogProb, Criterion::kExpectedSuccess}) {
+    const at::Tensor near_left = Belief{names, {0.25, 0.5}, {0.05, 0.1}}.Sample(500, {0, 0}, {1, 1}, 1);
+    const at::Tensor near_right = Belief{names, {0.8, 0.5}, {0.05, 0.1}}.Sample(500, {0, 0}, {1, 1}, 2);
+    const Selection a = Select(Candidates(), near_left, names, c);
+    const Selection b = Select(Candidates(), near_right, names, c);
+    EXPECT_EQ(a.chosen, 0) << CriterionName(c);
+    EXPECT_EQ(b.chosen, 1) << CriterionName(c);
+    EXPECT_GT(a.scores[0].expected_success, a.scores[1].expected_success);
+  }
+  // Columns are matched by name, not position.
+  const at::Tensor swapped = Belief{{"mass", "x"}, {0.5, 0.25}, {0.1, 0.05}}.Sample(500, {0, 0}, {1, 1}, 1);
+  EXPECT_EQ(Select(Candidates(), swapped, {"mass", "x"}, Criterion::kLogProb).chosen, 0);
+  EXPECT_THROW(Select(Candidates(), swapped.narrow(1, 0, 1), {"mass"}, Criterion::kLogProb), std::invalid_argument);
+}
+
+// Law of total probability: under the prior, E[P(success | theta)] = P(success).
+// This checks the whole chain: the leakage normaliser, the box volume and the
+// prior success rate (no clamping at these values: 0.2 q vol stays below 1).
+TEST(Select, CalibratedSuccessAveragesToThePriorRateUnderThePrior) {
+  const Candidate wide{"wide", TrainedCertificate(0.5, 0.5, 0.25, 0.2, 5)};
+  const at::Tensor uniform = at::rand({40000, 2}, MakeGenerator(9, 0, Stream::kSampling));
+  const at::Tensor p = SuccessProbability(wide, uniform, {"x", "mass"});
+  EXPECT_LE(p.max().item<double>(), 1.0);
+  EXPECT_NEAR(p.mean().item<double>(), 0.2, 0.01);
+}
+
+TEST(Select, SuccessCriterionNeedsCalibration) {
+  std::vector<Candidate> c = Candidates();
+  c[1].certificate.calibration.prior_success_rate = -1;
+  const at::Tensor s = Belief{{"x", "mass"}, {0.5, 0.5}, {0.1, 0.1}}.Sample(100, {0, 0}, {1, 1}, 1);
+  EXPECT_THROW(Select(c, s, {"x", "mass"}, Criterion::kExpectedSuccess), std::invalid_argument);
+  const Selection lp = Select(c, s, {"x", "mass"}, Criterion::kLogProb);
+  EXPECT_LT(lp.scores[1].expected_success, 0);  // reported as n/a
+  EXPECT_NE(FormatSelectionTable(lp).find("n/a"), std::string::npos);
+  EXPECT_NE(FormatSelectionJson(lp).find("\"expected_success\": null"), std::string::npos);
+}
+
+TEST(Select, CommandPrintsTheChoiceAsTableAndJson) {
+  const fs::path d = TempDir("cli");
+  SaveCertificate(Candidates()[0].certificate, (d / "left.pt").string());
+  SaveCertificate(Candidates()[1].certificate, (d / "right.pt").string());
+  std::ofstream(d / "belief.yaml") << "parameters:\n  - {name: x, mean: 0.8, std: 0.05}\n"
+                                      "  - {name: mass, mean: 0.5, std: 0.1}\nsamples: 300\n";
+  auto run = [&](const std::string& extra) {
+    const std::string cmd = std::string(IVPOST_BINARY) + " select " + (d / "left.pt").string() + " " +
+                            (d / "right.pt").string() + " --belief " + (d / "belief.yaml").string() + extra +
+                            " 2>/dev/null";
+    std::string out;
+    FILE* f = popen(cmd.c_str(), "r");
+    char buf[512];
+    while (f && fgets(buf, sizeof(buf), f)) out += buf;
+    const int rc = f ? pclose(f) : -1;
+    return std::make_pair(rc, out);
+  };
+  auto [rc, table] = run("");
+  EXPECT_EQ(rc, 0);
+  EXPECT_NE(table.find("chosen by logprob: right"), std::string::npos) << table;
+  auto [rc2, json] = run(" --json --criterion success");
+  EXPECT_EQ(rc2, 0);
+  EXPECT_NE(json.find("\"criterion\": \"success\", \"chosen\": \"right\""), std::string::npos) << json;
+  auto [rc3, bad] = run(" --criterion best");
+  EXPECT_EQ(WEXITSTATUS(rc3), 2);
+}
+
+}  // namespace
+}  // namespace ivpost::selection
