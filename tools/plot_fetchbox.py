@@ -17,8 +17,6 @@ are used and the figure says so. Rounds a run does not have are replaced by
 python3-matplotlib, python3-numpy and python3-yaml; no network.
 """
 import argparse
-import csv
-import glob
 import os
 import subprocess
 import sys
@@ -32,22 +30,9 @@ import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 
 
-def read_csv(path):
-    with open(path) as f:
-        rows = [r for r in csv.reader(f) if r and not r[0].startswith("#")]
-    header, body = rows[0], rows[1:]
-    data = np.array([[float(v) for v in r] for r in body]) if body else np.zeros((0, len(header)))
-    return header, data
-
-
-def run_rounds(run_dir):
-    found = []
-    for d in glob.glob(os.path.join(run_dir, "round_*")):
-        try:
-            found.append(int(os.path.basename(d).split("_")[1]))
-        except ValueError:
-            pass
-    return sorted(found)
+# The run-directory readers are plot_run.py's (same folder).
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from plot_run import read_csv, rounds as run_rounds  # noqa: E402
 
 
 def parameters(run_dir):

@@ -14,11 +14,11 @@
 
 #include <chrono>
 #include <cstdio>
-#include <map>
-#include <sstream>
 #include <fstream>
 #include <iostream>
+#include <map>
 #include <numeric>
+#include <sstream>
 #include <string>
 
 namespace ivpost::cli {
@@ -28,7 +28,7 @@ struct AptBenchConfig {
   int64_t rows = 3000;
   int64_t theta_dim = 4;
   int64_t epochs = 6;  // the first is dropped as warm-up
-  std::vector<int> threads{1, 2};
+  std::vector<int64_t> threads{1, 2};
   bool reference = false;  // also run tools/bench_apt_reference.py (nflows + sbi in PyTorch)
 };
 
@@ -131,7 +131,8 @@ int BenchApt(const AptBenchConfig& cfg) {
       std::printf("  the Python reference could not run here (needs /usr/bin/python3 with torch)\n");
     }
   }
-  for (int threads : cfg.threads) {
+  for (const int64_t thread_count : cfg.threads) {
+    const int threads = static_cast<int>(thread_count);
     at::set_num_threads(threads);
     TrainingOptions opt;
     opt.max_epochs = cfg.epochs;
@@ -176,16 +177,17 @@ int BenchApt(const AptBenchConfig& cfg) {
 
 }  // namespace
 
-std::vector<int> ParseIntList(const std::string& text) {
-  std::vector<int> out;
-  size_t pos = 0;
-  while (pos <= text.size()) {
-    const size_t comma = text.find(',', pos);
-    const std::string item = text.substr(pos, comma == std::string::npos ? std::string::npos : comma - pos);
-    out.push_back(std::stoi(item));
-    if (comma == std::string::npos) break;
-    pos = comma + 1;
+std::vector<int64_t> ParseIntList(const std::string& text) {
+  std::vector<int64_t> out;
+  std::stringstream ss(text);
+  std::string item;
+  while (std::getline(ss, item, ',')) {
+    size_t used = 0;
+    const long long v = std::stoll(item, &used);  // throws std::invalid_argument on junk
+    if (used != item.size()) throw std::invalid_argument("'" + item + "' is not an integer");
+    out.push_back(v);
   }
+  if (out.empty()) throw std::invalid_argument("'" + text + "' lists no integers");
   return out;
 }
 

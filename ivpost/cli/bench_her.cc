@@ -27,13 +27,6 @@ using Clock = std::chrono::steady_clock;
 
 double Since(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
 
-std::vector<int64_t> ParseList(const std::string& s) {
-  std::vector<int64_t> out;
-  std::stringstream ss(s);
-  std::string item;
-  while (std::getline(ss, item, ',')) out.push_back(std::stoll(item));
-  return out;
-}
 
 }  // namespace
 
@@ -45,8 +38,8 @@ int BenchHer(const Args& args) {
       if (i + 1 >= args.size()) throw std::invalid_argument(args[i] + " needs a value");
       return args[++i];
     };
-    if (args[i] == "--batch") batches = ParseList(value());
-    else if (args[i] == "--threads") threads = ParseList(value());
+    if (args[i] == "--batch") batches = ParseIntList(value());
+    else if (args[i] == "--threads") threads = ParseIntList(value());
     else if (args[i] == "--steps") steps = std::stoll(value());
     else throw std::invalid_argument("unknown option '" + args[i] + "' (bench her [--batch 256,2048] [--threads 1,2] [--steps N])");
   }

@@ -58,13 +58,6 @@ std::string Autogroup() {
   return on ? "on" : "off";
 }
 
-std::vector<int64_t> ParseList(const std::string& s) {
-  std::vector<int64_t> out;
-  std::stringstream ss(s);
-  std::string item;
-  while (std::getline(ss, item, ',')) out.push_back(std::stoll(item));
-  return out;
-}
 
 std::string LoadAverage() {
   std::ifstream in("/proc/loadavg");
@@ -156,7 +149,7 @@ int BenchRollout(const Args& args) {
       if (i + 1 >= args.size()) throw std::invalid_argument(args[i] + " needs a value");
       return args[++i];
     };
-    if (args[i] == "--workers") workers = ParseList(value());
+    if (args[i] == "--workers") workers = ParseIntList(value());
     else if (args[i] == "--envs") envs_per_worker = std::stoll(value());
     else if (args[i] == "--rollouts") rollouts = std::stoll(value());
     else if (args[i] == "--settle") settle = std::stoll(value());

@@ -10,6 +10,9 @@ namespace ivpost::cli {
 
 using Args = std::vector<std::string>;
 
+/// "1,2,4" -> {1, 2, 4} (the benchmarks' list options); std::invalid_argument on junk.
+std::vector<int64_t> ParseIntList(const std::string& text);
+
 int Run(const Args& args);
 int Validate(const Args& args);
 int Sample(const Args& args);

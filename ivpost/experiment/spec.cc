@@ -985,6 +985,26 @@ void ParseInference(const Doc& root, int64_t context_dim, SequentialOptions* inf
   }
 }
 
+/// name (required), seed, device, threads: the keys every spec kind shares.
+void ParseCommonKeys(const Doc& root, std::string* name_out, uint64_t* seed, std::string* device, int64_t* threads) {
+  static const std::regex kName("[A-Za-z0-9_.-]+");
+  const std::string name_expected = "a run name matching [A-Za-z0-9_.-]+";
+  const Doc& name = Require(root, "", "name", name_expected);
+  *name_out = GetString(name, "name", name_expected);
+  // "." and ".." match the pattern but would escape the run directory.
+  if (!std::regex_match(*name_out, kName) || *name_out == "." || *name_out == "..") {
+    Fail(name.origin, "name", "expected " + name_expected + " (not . or ..), got " + Describe(name));
+  }
+  if (const Doc* d = root.Find("seed")) *seed = GetUInt64(*d, "seed");
+  if (const Doc* d = root.Find("device")) {
+    static const std::regex kDevice("cpu|cuda(:[0-9]+)?");
+    const std::string expected = "a torch device: cpu, cuda or cuda:N";
+    *device = GetString(*d, "device", expected);
+    if (!std::regex_match(*device, kDevice)) Fail(d->origin, "device", "expected " + expected + ", got " + Describe(*d));
+  }
+  if (const Doc* d = root.Find("threads")) *threads = GetInt(*d, "threads", 1);
+}
+
 /// Validates the merged tree and fills the spec.
 ExperimentSpec Validate(const Doc& root, const std::string& path) {
   if (!root.IsMap() || root.items.empty()) {
@@ -993,22 +1013,7 @@ ExperimentSpec Validate(const Doc& root, const std::string& path) {
   CheckMap(root, "", {"name", "seed", "device", "threads", "parameters", "simulator", "inference", "output"});
   ExperimentSpec spec;
 
-  static const std::regex kName("[A-Za-z0-9_.-]+");
-  const std::string name_expected = "a run name matching [A-Za-z0-9_.-]+";
-  const Doc& name = Require(root, "", "name", name_expected);
-  spec.name = GetString(name, "name", name_expected);
-  // "." and ".." match the pattern but would escape the run directory.
-  if (!std::regex_match(spec.name, kName) || spec.name == "." || spec.name == "..") {
-    Fail(name.origin, "name", "expected " + name_expected + " (not . or ..), got " + Describe(name));
-  }
-  if (const Doc* d = root.Find("seed")) spec.seed = GetUInt64(*d, "seed");
-  if (const Doc* d = root.Find("device")) {
-    static const std::regex kDevice("cpu|cuda(:[0-9]+)?");
-    const std::string expected = "a torch device: cpu, cuda or cuda:N";
-    spec.device = GetString(*d, "device", expected);
-    if (!std::regex_match(spec.device, kDevice)) Fail(d->origin, "device", "expected " + expected + ", got " + Describe(*d));
-  }
-  if (const Doc* d = root.Find("threads")) spec.threads = GetInt(*d, "threads", 1);
+  ParseCommonKeys(root, &spec.name, &spec.seed, &spec.device, &spec.threads);
 
   ParseParameters(root, &spec.parameters);
   const int64_t parameter_dim = static_cast<int64_t>(spec.parameters.size());
@@ -1044,19 +1049,7 @@ rl::HerConfig ValidateHer(const Doc& root, const std::string& path) {
   }
   CheckMap(root, "", {"name", "seed", "device", "threads", "workers", "task", "model", "puck", "ddpg", "her", "output"});
   rl::HerConfig c;
-  static const std::regex kName("[A-Za-z0-9_.-]+");
-  const std::string name_expected = "a name matching [A-Za-z0-9_.-]+";
-  const Doc& name = Require(root, "", "name", name_expected);
-  c.name = GetString(name, "name", name_expected);
-  if (!std::regex_match(c.name, kName)) Fail(name.origin, "name", "expected " + name_expected + ", got " + Describe(name));
-  if (const Doc* d = root.Find("seed")) c.seed = GetUInt64(*d, "seed");
-  if (const Doc* d = root.Find("device")) {
-    static const std::regex kDevice("cpu|cuda(:[0-9]+)?");
-    const std::string expected = "a torch device: cpu, cuda or cuda:N";
-    c.device = GetString(*d, "device", expected);
-    if (!std::regex_match(c.device, kDevice)) Fail(d->origin, "device", "expected " + expected + ", got " + Describe(*d));
-  }
-  if (const Doc* d = root.Find("threads")) c.threads = GetInt(*d, "threads", 1);
+  ParseCommonKeys(root, &c.name, &c.seed, &c.device, &c.threads);
   if (const Doc* d = root.Find("workers")) c.workers = GetInt(*d, "workers", 1);
   const std::vector<std::string> tasks = {"reach", "push", "pickplace"};
   const Doc& task = Require(root, "", "task", "one of: " + JoinList(tasks));
@@ -1149,7 +1142,8 @@ rl::HerConfig ValidateHer(const Doc& root, const std::string& path) {
   return c;
 }
 
-ExperimentSpec Build(const std::string& text, const std::string& path, const std::vector<std::string>& overrides) {
+/// The merged tree of a spec text: `base:` files, then `--set` overrides.
+Doc MergedTree(const std::string& text, const std::string& path, const std::vector<std::string>& overrides) {
   LoadState state;
   state.chain_canonical.push_back(Canonical(path).string());
   state.chain_display.push_back(path);
@@ -1157,13 +1151,22 @@ ExperimentSpec Build(const std::string& text, const std::string& path, const std
   if (root.IsNull()) root.kind = Doc::Kind::kMap;  // an empty file plus --set keys
   for (const auto& o : overrides) ApplyOverride(o, &root);
   PruneNulls(&root);
+  return root;
+}
 
-  ExperimentSpec spec = Validate(root, path);
-  spec.source_path = path;
+/// The merged tree re-emitted as YAML (the resolved spec a run records).
+std::string ResolvedYaml(const Doc& root, const std::string& path) {
   YAML::Emitter out;
   Emit(out, root, false);
   if (!out.good()) throw SpecError(path + ": cannot re-emit the spec: " + out.GetLastError());
-  spec.resolved_yaml = std::string(out.c_str()) + "\n";
+  return std::string(out.c_str()) + "\n";
+}
+
+ExperimentSpec Build(const std::string& text, const std::string& path, const std::vector<std::string>& overrides) {
+  const Doc root = MergedTree(text, path, overrides);
+  ExperimentSpec spec = Validate(root, path);
+  spec.source_path = path;
+  spec.resolved_yaml = ResolvedYaml(root, path);
   return spec;
 }
 
@@ -1194,19 +1197,10 @@ std::string SpecHash(const ExperimentSpec& spec) {
 
 namespace {
 rl::HerConfig BuildHer(const std::string& text, const std::string& path, const std::vector<std::string>& overrides) {
-  LoadState state;
-  state.chain_canonical.push_back(Canonical(path).string());
-  state.chain_display.push_back(path);
-  Doc root = LoadWithBases(text, path, &state);
-  if (root.IsNull()) root.kind = Doc::Kind::kMap;
-  for (const auto& o : overrides) ApplyOverride(o, &root);
-  PruneNulls(&root);
+  const Doc root = MergedTree(text, path, overrides);
   rl::HerConfig c = ValidateHer(root, path);
   c.source_path = path;
-  YAML::Emitter out;
-  Emit(out, root, false);
-  if (!out.good()) throw SpecError(path + ": cannot re-emit the spec: " + out.GetLastError());
-  c.resolved_yaml = std::string(out.c_str()) + "\n";
+  c.resolved_yaml = ResolvedYaml(root, path);
   return c;
 }
 }  // namespace

@@ -1,6 +1,7 @@
 #include "ivpost/inference/certificate_export.h"
 
 #include "ivpost/util/atomic_file.h"
+#include "ivpost/util/shape_string.h"
 
 #include <c10/util/Exception.h>
 #include <torch/nn/modules/batchnorm.h>
@@ -26,13 +27,7 @@ constexpr uint64_t kPhiloxW0 = 0x9E3779B9ULL;
 constexpr uint64_t kPhiloxW1 = 0xBB67AE85ULL;
 constexpr int kPhiloxRounds = 10;
 
-std::string ShapeString(at::IntArrayRef sizes) {
-  std::ostringstream s;
-  s << "[";
-  for (size_t i = 0; i < sizes.size(); ++i) s << (i ? ", " : "") << sizes[i];
-  s << "]";
-  return s.str();
-}
+using util::ShapeString;
 
 // A TorchScript float literal that reads back to exactly `v` (a literal
 // without '.' or an exponent would be an int).

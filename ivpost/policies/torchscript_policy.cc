@@ -1,6 +1,7 @@
 #include "ivpost/policies/torchscript_policy.h"
 
 #include "ivpost/util/atomic_file.h"
+#include "ivpost/util/shape_string.h"
 
 #include <ATen/core/grad_mode.h>
 #include <c10/util/Exception.h>
@@ -21,13 +22,7 @@ namespace {
 constexpr const char* kClassName = "IvpostHerActor";
 constexpr int64_t kProbeBatch = 2;
 
-std::string ShapeString(at::IntArrayRef sizes) {
-  std::ostringstream s;
-  s << "[";
-  for (size_t i = 0; i < sizes.size(); ++i) s << (i ? ", " : "") << sizes[i];
-  s << "]";
-  return s.str();
-}
+using util::ShapeString;
 
 // Hidden layer i (0-based) is "fc<i+1>", the last layer "action_out": the
 // TianhongDai state_dict keys with '.' replaced by '_'.

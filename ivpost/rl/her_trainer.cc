@@ -162,6 +162,18 @@ void LoadState(const std::string& path, const HerConfig& c, DdpgAgent* agent, Co
   }
 }
 
+/// The exported policy's metadata after `n` of training.
+policies::PolicyMetadata Metadata(const HerConfig& c, const Counters& n) {
+  policies::PolicyMetadata meta;
+  meta.task = fetch::TaskName(c.task);
+  meta.training_env_steps = n.env_steps;
+  meta.training_epochs = n.epoch;
+  meta.seed = c.seed;
+  meta.train_wall_seconds = n.wall_s;
+  meta.source = "ivpost her train " + c.source_path;
+  return meta;
+}
+
 void WriteMetrics(const std::string& path, const std::vector<EpochRecord>& history) {
   io::WriteCsv(path, EpochRecordHeader(), HistoryTensor(history));
 }
@@ -316,13 +328,8 @@ TrainResult HerTrainer::Train(bool fresh) {
 
     // Persist in the order that keeps them consistent: state last, so a crash
     // between writes at worst repeats this epoch's files.
-    policies::PolicyMetadata meta;
-    meta.task = fetch::TaskName(c.task);
-    meta.training_env_steps = n.env_steps;
-    meta.training_epochs = n.epoch;
-    meta.seed = c.seed;
-    meta.train_wall_seconds = n.wall_s;
-    meta.source = "ivpost her train " + c.source_path + " (epoch " + std::to_string(n.epoch) + ", not yet measured)";
+    policies::PolicyMetadata meta = Metadata(c, n);
+    meta.source += " (epoch " + std::to_string(n.epoch) + ", not yet measured)";
     policies::SavePolicy(agent.ExportActor(), meta, latest_path);
     WriteMetrics(metrics_path, history);
     SaveState(state_path, c, agent, n, history);
@@ -349,13 +356,7 @@ TrainResult HerTrainer::Train(bool fresh) {
   }
 
   if (!c.policy_out.empty()) {
-    policies::PolicyMetadata meta;
-    meta.task = fetch::TaskName(c.task);
-    meta.training_env_steps = n.env_steps;
-    meta.training_epochs = n.epoch;
-    meta.seed = c.seed;
-    meta.train_wall_seconds = n.wall_s;
-    meta.source = "ivpost her train " + c.source_path;
+    policies::PolicyMetadata meta = Metadata(c, n);
     fs::create_directories(fs::path(c.policy_out).parent_path().empty() ? fs::path(".")
                                                                           : fs::path(c.policy_out).parent_path());
     policies::SavePolicy(agent.ExportActor(), meta, c.policy_out);
