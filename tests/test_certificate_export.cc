@@ -11,6 +11,8 @@
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/io/csv.h"
 
+#include "tests/test_support.h"
+
 #include <gtest/gtest.h>
 #include <torch/csrc/jit/serialization/import.h>
 
@@ -27,36 +29,13 @@ namespace ivpost {
 namespace {
 namespace fs = std::filesystem;
 
-constexpr const char* kPython = "/usr/bin/python3";
+using testing::kPython;
+using testing::PythonHasTorch;
+using testing::Shell;
+using Result = testing::ShellResult;
 constexpr float kInf = std::numeric_limits<float>::infinity();
 
-fs::path TempDir(const std::string& name) {
-  const fs::path d = fs::temp_directory_path() / ("ivpost_export_" + name + "_" + std::to_string(::getpid()));
-  fs::remove_all(d);
-  fs::create_directories(d);
-  return d;
-}
-
-struct Result {
-  int code;
-  std::string out;  // stdout and stderr together
-};
-
-Result Shell(const std::string& cmd) {
-  Result r{};
-  FILE* pipe = ::popen((cmd + " 2>&1").c_str(), "r");
-  if (!pipe) return {-1, "popen failed"};
-  std::array<char, 4096> buf{};
-  while (size_t n = std::fread(buf.data(), 1, buf.size(), pipe)) r.out.append(buf.data(), n);
-  const int status = ::pclose(pipe);
-  r.code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
-  return r;
-}
-
-bool PythonHasTorch() {
-  static const bool ok = fs::exists(kPython) && Shell(std::string(kPython) + " -c 'import torch'").code == 0;
-  return ok;
-}
+fs::path TempDir(const std::string& name) { return testing::TempDir("export", name); }
 
 // A certificate with random (torch default law) flow weights and z-scoring
 // fitted to draws over its box: D parameters with different ranges, C context

@@ -4,6 +4,8 @@
 // tools/her_to_torchscript.py run under /usr/bin/python3 when it has torch).
 #include "ivpost/policies/torchscript_policy.h"
 
+#include "tests/test_support.h"
+
 #include <gtest/gtest.h>
 #include <torch/csrc/jit/api/module.h>
 #include <torch/csrc/jit/serialization/import.h>
@@ -27,38 +29,14 @@ namespace ivpost::policies {
 namespace {
 namespace fs = std::filesystem;
 
-constexpr const char* kPython = "/usr/bin/python3";
+using testing::kPython;
+using testing::PythonHasTorch;
+using testing::Shell;
+using Result = testing::ShellResult;
 
-fs::path TempDir(const std::string& name) {
-  const fs::path d = fs::temp_directory_path() / ("ivpost_policy_" + name + "_" + std::to_string(::getpid()));
-  fs::remove_all(d);
-  fs::create_directories(d);
-  return d;
-}
+fs::path TempDir(const std::string& name) { return testing::TempDir("policy", name); }
 
 std::string Tool(const std::string& name) { return std::string(IVPOST_SOURCE_DIR) + "/tools/" + name; }
-
-struct Result {
-  int code;
-  std::string out;  // stdout and stderr together
-};
-
-Result Shell(const std::string& cmd) {
-  Result r{};
-  FILE* pipe = ::popen((cmd + " 2>&1").c_str(), "r");
-  if (!pipe) return {-1, "popen failed"};
-  std::array<char, 4096> buf{};
-  while (size_t n = std::fread(buf.data(), 1, buf.size(), pipe)) r.out.append(buf.data(), n);
-  const int status = ::pclose(pipe);
-  r.code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
-  return r;
-}
-
-bool PythonHasTorch() {
-  static const bool ok = fs::exists(kPython) &&
-                         Shell(std::string(kPython) + " -c 'import torch, numpy'").code == 0;
-  return ok;
-}
 
 // A random actor in TianhongDai's layout. Stds are spread over [0.01, 3] and
 // means over N(0, 2), so that typical inputs reach the ±clip_range clip.

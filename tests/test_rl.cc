@@ -11,6 +11,8 @@
 #include "ivpost/rl/replay_buffer.h"
 
 #include <ATen/Parallel.h>
+#include "tests/test_support.h"
+
 #include <gtest/gtest.h>
 #include <torch/serialize/input-archive.h>
 #include <torch/serialize/output-archive.h>
@@ -26,12 +28,7 @@ namespace {
 namespace fs = std::filesystem;
 namespace fetch = envs::fetch;
 
-fs::path TempDir(const std::string& name) {
-  const fs::path d = fs::temp_directory_path() / ("ivpost_rl_" + name + "_" + std::to_string(::getpid()));
-  fs::remove_all(d);
-  fs::create_directories(d);
-  return d;
-}
+fs::path TempDir(const std::string& name) { return testing::TempDir("rl", name); }
 
 TEST(Normalizer, CountStartsAtOneAndStdHasAFloor) {
   Normalizer n(2, 0.01, 5.0);

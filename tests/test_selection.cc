@@ -7,6 +7,8 @@
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/selection/selection.h"
 
+#include "tests/test_support.h"
+
 #include <gtest/gtest.h>
 #include <torch/optim/adam.h>
 
@@ -21,12 +23,7 @@ namespace {
 
 namespace fs = std::filesystem;
 
-fs::path TempDir(const std::string& name) {
-  const fs::path d = fs::temp_directory_path() / ("ivpost_sel_" + name + "_" + std::to_string(::getpid()));
-  fs::remove_all(d);
-  fs::create_directories(d);
-  return d;
-}
+fs::path TempDir(const std::string& name) { return testing::TempDir("sel", name); }
 
 // A certificate whose q(theta | r*) is fitted by maximum likelihood to
 // N(mean, sd^2 I) samples inside the unit box: a stand-in for a policy that

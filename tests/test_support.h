@@ -1,0 +1,51 @@
+// Helpers shared by the test binaries: per-process temporary folders, running
+// a shell command with its output, and whether Debian's Python has torch.
+#pragma once
+
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <array>
+#include <cstdio>
+#include <filesystem>
+#include <string>
+
+namespace ivpost::testing {
+
+/// Debian's Python (python3-torch, python3-numpy); the default python3 may lack torch.
+inline constexpr const char* kPython = "/usr/bin/python3";
+
+/// A fresh, empty /tmp/ivpost_<prefix>_<name>_<pid>.
+inline std::filesystem::path TempDir(const std::string& prefix, const std::string& name) {
+  namespace fs = std::filesystem;
+  const fs::path d = fs::temp_directory_path() / ("ivpost_" + prefix + "_" + name + "_" + std::to_string(::getpid()));
+  fs::remove_all(d);
+  fs::create_directories(d);
+  return d;
+}
+
+struct ShellResult {
+  int code;
+  std::string out;  ///< stdout and stderr together
+};
+
+/// Runs `cmd` with sh, returns its exit code (-1 if it did not exit) and output.
+inline ShellResult Shell(const std::string& cmd) {
+  ShellResult r{};
+  FILE* pipe = ::popen((cmd + " 2>&1").c_str(), "r");
+  if (!pipe) return {-1, "popen failed"};
+  std::array<char, 4096> buf{};
+  while (size_t n = std::fread(buf.data(), 1, buf.size(), pipe)) r.out.append(buf.data(), n);
+  const int status = ::pclose(pipe);
+  r.code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+  return r;
+}
+
+/// True when kPython exists and imports torch and numpy (cached).
+inline bool PythonHasTorch() {
+  static const bool ok = std::filesystem::exists(kPython) &&
+                         Shell(std::string(kPython) + " -c 'import torch, numpy'").code == 0;
+  return ok;
+}
+
+}  // namespace ivpost::testing
