@@ -6,4 +6,4 @@ name: fetchbox_push_small
 inference:
   rounds: 4
   simulations_per_round: 200
-  training: {batch_size: 50, max_epochs: 150}
+  training: {batch_size: 50, max_epochs: 150, combined_loss: true}

@@ -1,3 +1,3 @@
 spec_path: /work/main/experiments/fetchbox_push.yaml
-created: 2026-12-15T01:34:49Z
+created: 2026-12-15T02:03:11Z
 ivpost_version: 0.1.0

@@ -20,5 +20,7 @@ inference:
   simulations_per_round: 500
   condition:
     value: [1.0]
+  training:
+    combined_loss: true
 output:
   dir: runs
