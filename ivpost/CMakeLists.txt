@@ -47,6 +47,7 @@ set(IVPOST_ROLLOUT_SOURCES
 )
 set(IVPOST_SELECTION_SOURCES
   selection/selection.cc
+  selection/trials.cc
 )
 set(IVPOST_EXPERIMENT_SOURCES
   experiment/spec.cc

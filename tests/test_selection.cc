@@ -6,6 +6,7 @@
 #include "ivpost/inference/certificate.h"
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/selection/selection.h"
+#include "ivpost/selection/trials.h"
 
 #include "tests/test_support.h"
 
@@ -16,6 +17,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <map>
 #include <unistd.h>
 
 namespace ivpost::selection {
@@ -162,6 +164,45 @@ TEST(Select, CommandPrintsTheChoiceAsTableAndJson) {
   EXPECT_NE(json.find("\"criterion\": \"success\", \"chosen\": \"right\""), std::string::npos) << json;
   auto [rc3, bad] = run(" --criterion best");
   EXPECT_EQ(WEXITSTATUS(rc3), 2);
+}
+
+// A policy that succeeds exactly where x is on its side of 0.5: the
+// certificates of Candidates() describe these two policies.
+class SideSimulator : public Simulator {
+ public:
+  explicit SideSimulator(bool left) : left_(left) {}
+  at::Tensor simulate(const at::Tensor& theta, const BatchInfo&) override {
+    const at::Tensor x = theta.select(1, 0);
+    return (left_ ? x.lt(0.5) : x.gt(0.5)).to(at::kFloat).unsqueeze(1);
+  }
+  int64_t output_dim() const override { return 1; }
+  std::string name() const override { return "side"; }
+
+ private:
+  bool left_;
+};
+
+TEST(SelectionTrials, SelectorsBeatTheBaselinesAndTheOracleBoundsThem) {
+  SideSimulator left(true), right(false);
+  BeliefProtocol protocol;
+  protocol.samples = 200;
+  const TrialsResult r = RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, protocol, 7);
+  std::map<std::string, MethodResult> m;
+  for (const auto& x : r.methods) m[x.method] = x;
+  ASSERT_EQ(m.size(), 6u);  // logprob, success, random, always_left, always_right, oracle
+  EXPECT_NEAR(m["oracle"].mean, 1.0, 1e-9);  // one of the two always succeeds
+  EXPECT_NEAR(m["always_left"].mean + m["always_right"].mean, 1.0, 1e-9);
+  for (const char* selector : {"logprob", "success"}) {
+    EXPECT_GT(m[selector].mean, m["random"].mean + 2 * m["random"].se) << selector;
+    EXPECT_GT(m[selector].mean, std::max(m["always_left"].mean, m["always_right"].mean)) << selector;
+    EXPECT_LE(m[selector].mean, m["oracle"].mean) << selector;
+    EXPECT_GT(m[selector].mean, 0.8) << selector;
+  }
+  EXPECT_EQ(r.failed_rollouts, 0);
+  // Deterministic given the seed.
+  const TrialsResult again = RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, protocol, 7);
+  EXPECT_TRUE(at::equal(r.truths, again.truths));
+  EXPECT_EQ(r.chosen_logprob, again.chosen_logprob);
 }
 
 }  // namespace

@@ -21,6 +21,13 @@ Criterion ParseCriterion(const std::string& name) {
 
 std::string CriterionName(Criterion c) { return c == Criterion::kLogProb ? "logprob" : "success"; }
 
+const Posterior& Candidate::posterior() const {
+  if (!posterior_) {
+    posterior_ = std::make_shared<const Posterior>(certificate.flow, BoxUniform(certificate.space), certificate.sampling);
+  }
+  return *posterior_;
+}
+
 at::Tensor Belief::Sample(int64_t n, const std::vector<double>& low, const std::vector<double>& high,
                           uint64_t seed) const {
   const int64_t d = static_cast<int64_t>(names.size());
@@ -145,7 +152,7 @@ at::Tensor SuccessProbability(const Candidate& candidate, const at::Tensor& beli
                                 "existed, or its reward is not scalar); rerun the experiment or use --criterion logprob");
   }
   const at::Tensor theta = ColumnsFor(c, belief_samples, names, candidate.name);
-  const Posterior post = c.MakePosterior();
+  const Posterior& post = candidate.posterior();
   // log P(success | theta) = log P(success) + log q(theta | r*) - log p(theta),
   // log p(theta) = -log vol(box) inside the box.
   const at::Tensor lq = post.LogProb(theta, c.condition_tensor(), /*normalize=*/true).to(at::kDouble);
@@ -166,7 +173,7 @@ Selection Select(const std::vector<Candidate>& candidates, const at::Tensor& bel
     const Certificate& c = cand.certificate;
     PolicyScore s;
     s.name = cand.name;
-    const Posterior post = c.MakePosterior();
+    const Posterior& post = cand.posterior();
     s.acceptance = post.Acceptance(c.condition_tensor());
     const at::Tensor theta = ColumnsFor(c, belief_samples, names, cand.name);
     if (s.acceptance > 0) {

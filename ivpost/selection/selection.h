@@ -18,7 +18,9 @@
 #include <ATen/ATen.h>
 
 #include <cstdint>
+#include <memory>
 #include <string>
+#include <utility>
 #include <vector>
 
 namespace ivpost::selection {
@@ -30,8 +32,19 @@ std::string CriterionName(Criterion c);
 
 /// One policy's certificate.
 struct Candidate {
+  Candidate(std::string name_, Certificate certificate_)
+      : name(std::move(name_)), certificate(std::move(certificate_)) {}
+
   std::string name;       ///< shown in tables (file stem or provenance name)
-  Certificate certificate;
+  Certificate certificate;  ///< do not change its flow or box after the first posterior() call
+
+  /// The support-aware posterior, made once and shared by copies, so that its
+  /// cached leakage normaliser at r* is estimated once per candidate, not per
+  /// selection. The first call is not thread-safe.
+  const Posterior& posterior() const;
+
+ private:
+  mutable std::shared_ptr<const Posterior> posterior_;
 };
 
 /// A diagonal Gaussian belief in simulator units, truncated to a box.

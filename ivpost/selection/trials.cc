@@ -1,0 +1,138 @@
+#include "ivpost/selection/trials.h"
+
+#include "ivpost/util/random.h"
+
+#include <algorithm>
+#include <cmath>
+#include <stdexcept>
+
+namespace ivpost::selection {
+namespace {
+
+// Stream keys of the protocol's draws.
+constexpr uint64_t kCentreStream = 0xC3;
+constexpr uint64_t kTruthStream = 0x7A;
+constexpr uint64_t kBeliefStream = 0xB5;
+constexpr uint64_t kRandomStream = 0x9D;
+
+uint64_t Key(uint64_t seed, uint64_t stream, uint64_t trial) {
+  return util::Mix64(util::Mix64(util::Mix64(seed) ^ stream) ^ trial);
+}
+
+MethodResult Summarise(const std::string& name, const std::vector<double>& r) {
+  MethodResult m;
+  m.method = name;
+  const double n = static_cast<double>(r.size());
+  for (double v : r) m.mean += v;
+  m.mean /= n;
+  double ss = 0;
+  for (double v : r) ss += (v - m.mean) * (v - m.mean);
+  m.se = r.size() > 1 ? std::sqrt(ss / (n - 1) / n) : 0.0;
+  return m;
+}
+
+}  // namespace
+
+TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const std::vector<Simulator*>& simulators,
+                                const std::vector<std::string>& names, int64_t trials,
+                                const BeliefProtocol& protocol, uint64_t seed) {
+  if (candidates.empty() || candidates.size() != simulators.size()) {
+    throw std::invalid_argument("selection trials: need one simulator per certificate");
+  }
+  if (trials < 1) throw std::invalid_argument("selection trials: trials must be >= 1");
+  const int64_t d = static_cast<int64_t>(names.size());
+  // The shared box, by name.
+  std::vector<double> low(d), high(d);
+  for (size_t c = 0; c < candidates.size(); ++c) {
+    const ParameterSpace& s = candidates[c].certificate.space;
+    if (s.dim() != d) {
+      throw std::invalid_argument(candidates[c].name + ": the certificate has " + std::to_string(s.dim()) +
+                                  " parameters, the subset " + std::to_string(d));
+    }
+    for (int64_t k = 0; k < d; ++k) {
+      const auto it = std::find(s.names().begin(), s.names().end(), names[k]);
+      if (it == s.names().end()) throw std::invalid_argument(candidates[c].name + ": no parameter '" + names[k] + "'");
+      const int64_t j = it - s.names().begin();
+      if (c == 0) {
+        low[k] = s.low()[j];
+        high[k] = s.high()[j];
+      } else if (s.low()[j] != low[k] || s.high()[j] != high[k]) {
+        throw std::invalid_argument(candidates[c].name + ": parameter '" + names[k] +
+                                    "' has another prior range than " + candidates[0].name);
+      }
+    }
+  }
+  bool calibrated = true;
+  for (const Candidate& c : candidates) calibrated = calibrated && c.certificate.calibration.prior_success_rate >= 0;
+
+  TrialsResult out;
+  out.truths = at::empty({trials, d}, at::kFloat);
+  std::vector<Belief> beliefs;
+  beliefs.reserve(trials);
+  {
+    auto t = out.truths.accessor<float, 2>();
+    for (int64_t i = 0; i < trials; ++i) {
+      Belief unit{names, std::vector<double>(d), std::vector<double>(d, protocol.width)};
+      const uint64_t ck = Key(seed, kCentreStream, static_cast<uint64_t>(i));
+      for (int64_t k = 0; k < d; ++k) {
+        unit.mean[k] = std::clamp(protocol.centre_mean + protocol.centre_std * util::CounterNormal(ck, k), 0.0, 1.0);
+      }
+      const at::Tensor u = unit.Sample(1, std::vector<double>(d, 0.0), std::vector<double>(d, 1.0),
+                                       Key(seed, kTruthStream, static_cast<uint64_t>(i)));
+      Belief scaled = unit;
+      for (int64_t k = 0; k < d; ++k) {
+        const double range = high[k] - low[k];
+        t[i][k] = static_cast<float>(low[k] + range * u[0][k].item<float>());
+        scaled.mean[k] = low[k] + range * unit.mean[k];
+        scaled.std[k] = range * unit.std[k];
+      }
+      beliefs.push_back(scaled);
+    }
+  }
+
+  // Every policy on every true object, once.
+  const int64_t p = static_cast<int64_t>(candidates.size());
+  out.rewards = at::empty({trials, p}, at::kFloat);
+  for (int64_t c = 0; c < p; ++c) {
+    BatchInfo info;
+    info.seed = seed;
+    const at::Tensor x = simulators[c]->simulate(out.truths, info);
+    out.rewards.select(1, c).copy_(x.select(1, 0));
+  }
+  const at::Tensor nan = at::isnan(out.rewards);
+  out.failed_rollouts = nan.sum().item<int64_t>();
+  out.rewards.masked_fill_(nan, 0.0);
+  auto r = out.rewards.accessor<float, 2>();
+
+  std::vector<std::vector<double>> per_method(static_cast<size_t>(p + 3 + (calibrated ? 1 : 0)));
+  for (int64_t i = 0; i < trials; ++i) {
+    const at::Tensor samples = beliefs[i].Sample(protocol.samples, low, high, Key(seed, kBeliefStream, i));
+    const Selection lp = Select(candidates, samples, names, Criterion::kLogProb);
+    out.chosen_logprob.push_back(lp.chosen);
+    size_t m = 0;
+    per_method[m++].push_back(r[i][lp.chosen]);
+    if (calibrated) {
+      const Selection es = Select(candidates, samples, names, Criterion::kExpectedSuccess);
+      out.chosen_success.push_back(es.chosen);
+      per_method[m++].push_back(r[i][es.chosen]);
+    }
+    const int64_t coin = std::min<int64_t>(
+        static_cast<int64_t>(util::CounterUniform(Key(seed, kRandomStream, i), 0) * static_cast<double>(p)), p - 1);
+    per_method[m++].push_back(r[i][coin]);
+    double best = 0;
+    for (int64_t c = 0; c < p; ++c) {
+      per_method[m++].push_back(r[i][c]);
+      best = std::max(best, static_cast<double>(r[i][c]));
+    }
+    per_method[m++].push_back(best);
+  }
+  size_t m = 0;
+  out.methods.push_back(Summarise("logprob", per_method[m++]));
+  if (calibrated) out.methods.push_back(Summarise("success", per_method[m++]));
+  out.methods.push_back(Summarise("random", per_method[m++]));
+  for (int64_t c = 0; c < p; ++c) out.methods.push_back(Summarise("always_" + candidates[c].name, per_method[m++]));
+  out.methods.push_back(Summarise("oracle", per_method[m++]));
+  return out;
+}
+
+}  // namespace ivpost::selection

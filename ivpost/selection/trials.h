@@ -1,0 +1,53 @@
+// The paper's task-selection protocol over one parameter subset (issue 6):
+// per trial, a belief centre c is drawn in unit space from N(centre_mean,
+// centre_std^2) per dimension and clipped to [0, 1]; the true object u* is
+// drawn from the belief N(c, width^2) truncated to [0, 1]; the selectors see
+// only belief samples (the same law as u*), rescaled to the parameter ranges.
+// This is our reading of the paper's "N(mu = 0.5, Sigma = 0.7, diagonal) in
+// unit space, rescaled" (docs/selection.md); every number is configurable.
+//
+// Every policy is rolled out once on every true object, so each method's
+// reward in a trial is a lookup: the selectors (log-prob, expected success),
+// random, always policy i, and the oracle (the best policy on the true object,
+// the upper bound).
+#pragma once
+
+#include "ivpost/inference/simulator.h"
+#include "ivpost/selection/selection.h"
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+namespace ivpost::selection {
+
+struct BeliefProtocol {
+  double centre_mean = 0.5;   ///< unit space (the paper's mu)
+  double centre_std = 0.7;    ///< the paper's Sigma, per dimension
+  double width = 0.1;         ///< std of the belief around its centre, unit space
+  int64_t samples = 1000;     ///< belief draws per selection
+};
+
+struct MethodResult {
+  std::string method;   ///< logprob, success, random, always_<policy>, oracle
+  double mean = 0;      ///< mean reward over trials
+  double se = 0;        ///< standard error of that mean
+};
+
+struct TrialsResult {
+  std::vector<MethodResult> methods;
+  at::Tensor rewards;          ///< [trials, policies] float32: each policy on each true object
+  at::Tensor truths;           ///< [trials, D] the true objects, simulator units
+  std::vector<int64_t> chosen_logprob, chosen_success;
+  int64_t failed_rollouts = 0; ///< NaN rewards, counted as 0
+};
+
+/// Runs `trials` trials. `candidates[i]` and `simulators[i]` are the same
+/// policy; every certificate must have the parameters `names` with the same
+/// box (std::invalid_argument otherwise). The expected-success selector runs
+/// only when every certificate is calibrated (otherwise it is left out).
+TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const std::vector<Simulator*>& simulators,
+                                const std::vector<std::string>& names, int64_t trials,
+                                const BeliefProtocol& protocol, uint64_t seed);
+
+}  // namespace ivpost::selection
