@@ -3,6 +3,7 @@
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/util/atomic_file.h"
 
+#include <fmt/ranges.h>
 #include <spdlog/spdlog.h>
 #include <torch/serialize.h>
 
@@ -133,6 +134,19 @@ std::vector<RoundSummary> SequentialInference::Run(SequentialObserver* observer)
 
     condition_ = ChooseCondition(options_.condition, data_);
     s.condition = condition_;
+    if (options_.condition.kind == ConditionRule::Kind::kFixed) {
+      // A fixed r* that no simulation has reached makes q(theta | r*) an
+      // extrapolation of the flow, not a posterior: say so every round.
+      const at::Tensor valid = data_.ValidIndices(0);
+      const at::Tensor x = data_.x().index_select(0, valid);
+      const at::Tensor r = at::tensor(condition_, at::kDouble).to(at::kFloat);
+      const int64_t reached = valid.numel() == 0 ? 0 : x.ge(r).all(1).sum().item<int64_t>();
+      if (reached == 0) {
+        spdlog::warn("round {}: none of the {} simulations so far reached r* = {}; q(theta | r*) is an "
+                     "extrapolation of the flow, not a posterior (is the policy able to succeed at all?)",
+                     k + 1, data_.size(), fmt::format("[{}]", fmt::join(condition_, ", ")));
+      }
+    }
     next_round_ = k + 1;
     s.acceptance = posterior().Acceptance(at::tensor(condition_, at::kDouble).to(at::kFloat));
     s.round_seconds = SecondsSince(t_round);
