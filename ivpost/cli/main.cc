@@ -124,7 +124,7 @@ int Usage() {
                "  sample CERT [--context V[,V...]] [-n N] [--seed S] [--out F.csv]\n"
                "  log-prob CERT --theta F.csv [--context V[,V...]] [--normalize] [--out F.csv]\n"
                "  export-cert CERT OUT.pt                               self-contained TorchScript certificate\n"
-               "  simulate SPEC|TYPE --theta F.csv [--seed S] [--out F.csv] [--png F.png]\n"
+               "  simulate SPEC|TYPE --theta F.csv [--policy P.pt] [--seed S] [--out F.csv] [--png F.png]\n"
                "                       (TYPE may be a unique family prefix: kitchen2d = kitchen2d_pour;\n"
                "                        --png: kitchen2d's final state of row 0)\n"
                "  report RUN_DIR                                        plots and summary.md\n"
@@ -193,7 +193,7 @@ int LogProb(const Args& args) {
 }
 
 int Simulate(const Args& args) {
-  const Parsed p = Parse(args, {"--theta", "--seed", "--out", "--png"}, {});
+  const Parsed p = Parse(args, {"--theta", "--seed", "--out", "--png", "--policy"}, {});
   if (p.positional.size() != 1 || !p.has("--theta")) throw UsageError("simulate needs SPEC|TYPE and --theta F.csv");
   const std::string theta_path = p.get("--theta");
   const io::CsvTable table = io::ReadCsv(theta_path);
@@ -222,6 +222,14 @@ int Simulate(const Args& args) {
       if (family.size() == 1) sim_spec.type = family[0];
     }
     theta = table.values;
+    // With a bare type the CSV header names the parameters (fetchbox maps
+    // columns by name) and --policy gives the policy file.
+    sim_spec.parameter_names = table.header;
+  }
+  if (p.has("--policy")) {
+    const std::string policy = p.get("--policy");
+    if (!std::filesystem::is_regular_file(policy)) throw UsageError("--policy: file not found: " + policy);
+    sim_spec.policy = std::filesystem::absolute(policy).string();
   }
   if (p.has("--png")) {
     // The env-specific snapshot hook (envs::Kitchen2dSpec::snapshot_png), row 0.
