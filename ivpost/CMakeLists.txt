@@ -51,6 +51,7 @@ set(IVPOST_SELECTION_SOURCES
 )
 set(IVPOST_EXPERIMENT_SOURCES
   experiment/spec.cc
+  experiment/task_selection.cc
   experiment/run.cc
   experiment/report.cc
 )
@@ -90,7 +91,7 @@ target_compile_options(ivpost_core PUBLIC ${IVPOST_TORCH_CXX_FLAGS})
 target_compile_options(ivpost_core PRIVATE -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(ivpost_core PRIVATE pch.h)
 # tools/ scripts (plots) are found in the source tree unless IVPOST_TOOLS_DIR says otherwise.
-set_source_files_properties(experiment/report.cc envs/fetch/fetch_env.cc envs/fetchbox/fetchbox.cc PROPERTIES
+set_source_files_properties(experiment/report.cc experiment/task_selection.cc envs/fetch/fetch_env.cc envs/fetchbox/fetchbox.cc PROPERTIES
   COMPILE_DEFINITIONS "IVPOST_SOURCE_DIR=\"${PROJECT_SOURCE_DIR}\"")
 
 # The fast elementwise kernels are written so that GCC vectorises them; they are

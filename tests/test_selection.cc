@@ -2,6 +2,8 @@
 // and the calibrated expected-success criterion on certificates trained on
 // known distributions, the law-of-total-probability check of the calibration,
 // and the `ivpost select` command.
+#include "ivpost/experiment/spec.h"
+#include "ivpost/experiment/task_selection.h"
 #include "ivpost/inference/apt_trainer.h"
 #include "ivpost/inference/certificate.h"
 #include "ivpost/inference/random_streams.h"
@@ -207,3 +209,52 @@ TEST(SelectionTrials, SelectorsBeatTheBaselinesAndTheOracleBoundsThem) {
 
 }  // namespace
 }  // namespace ivpost::selection
+
+namespace ivpost::experiment {
+namespace {
+
+// The experiment command end to end at toy size: two push certificates (the
+// same policy, two seeds) over one subset, trials, CSV and table; a second
+// call reuses the certificates instead of running them again.
+TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
+  const std::filesystem::path d = testing::TempDir("sel", "experiment");
+  const std::string fetchbox = std::string(IVPOST_SOURCE_DIR) + "/experiments/fetchbox_push.yaml";
+  const std::string small = "[inference.rounds=1, inference.simulations_per_round=30, "
+                            "\"inference.training={max_epochs: 20, combined_loss: true}\"]";
+  std::ofstream(d / "ts.yaml") << "name: ts\nseed: 3\ntrials: 12\nbelief: {samples: 50}\npolicies:\n"
+                               << "  - {name: a, spec: " << fetchbox << ", set: " << small << "}\n"
+                               << "  - {name: b, spec: " << fetchbox << ", set: " << small << "}\n"
+                               << "subsets:\n  - {name: s0_h, parameters: [x, y, half_height]}\n"
+                               << "output: {dir: " << (d / "out").string() << "}\n";
+  const TaskSelectionSpec spec = LoadTaskSelectionSpec((d / "ts.yaml").string());
+  ASSERT_EQ(spec.policies.size(), 2u);
+  EXPECT_EQ(spec.policies[0].overrides.size(), 3u);
+  const TaskSelectionOutcome first = RunTaskSelection(spec);
+  EXPECT_NE(first.table.find("| oracle |"), std::string::npos) << first.table;
+  EXPECT_NE(first.table.find("s0_h (D = 3)"), std::string::npos);
+  const auto cert = d / "out" / "certificates" / "s0_h" / "a" / "certificate.pt";
+  ASSERT_TRUE(std::filesystem::exists(cert));
+  const auto stamp = std::filesystem::last_write_time(cert);
+  const TaskSelectionOutcome second = RunTaskSelection(spec);
+  EXPECT_EQ(std::filesystem::last_write_time(cert), stamp);  // reused, not rerun
+  EXPECT_EQ(first.table, second.table);                        // same seed, same numbers
+  std::ifstream csv(first.csv_path);
+  std::string header;
+  std::getline(csv, header);
+  EXPECT_EQ(header, "subset,dimension,method,mean_reward,standard_error,trials,failed_rollouts");
+}
+
+TEST(TaskSelectionExperiment, SpecErrorsNameTheKey) {
+  const std::filesystem::path d = testing::TempDir("sel", "spec");
+  std::ofstream(d / "bad.yaml") << "name: ts\npolicies:\n  - {name: a, spec: missing.yaml}\n  - {name: b, spec: missing.yaml}\n"
+                                   "subsets: [{name: s, parameters: [x]}]\n";
+  try {
+    LoadTaskSelectionSpec((d / "bad.yaml").string());
+    FAIL();
+  } catch (const SpecError& e) {
+    EXPECT_NE(std::string(e.what()).find("bad.yaml:3: policies[0].spec: file not found"), std::string::npos) << e.what();
+  }
+}
+
+}  // namespace
+}  // namespace ivpost::experiment

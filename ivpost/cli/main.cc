@@ -7,6 +7,7 @@
 #include "ivpost/experiment/report.h"
 #include "ivpost/experiment/run.h"
 #include "ivpost/experiment/spec.h"
+#include "ivpost/experiment/task_selection.h"
 #include "ivpost/inference/certificate.h"
 #include "ivpost/inference/certificate_export.h"
 #include "ivpost/inference/random_streams.h"
@@ -130,6 +131,7 @@ int Usage() {
                "  report RUN_DIR                                        plots and summary.md\n"
                "  select CERT... --belief BELIEF.yaml [--criterion logprob|success] [--samples N] [--seed S] [--json]\n"
                "                       choose the policy for an uncertain object\n"
+               "  select-experiment SPEC [--set key.path=value ...]    the paper's task-selection experiment\n"
                "  her train SPEC [--set key.path=value ...] [--fresh]  DDPG+HER on a Fetch task; resumes\n"
                "                       from the spec's training_dir unless --fresh\n"
                "  policy eval POLICY.pt --task reach|push|pickplace [--episodes N] [--seed S] [--workers W]\n"
@@ -290,6 +292,18 @@ int Select(const Args& args) {
   return 0;
 }
 
+int SelectExperiment(const Args& args) {
+  const Parsed p = Parse(args, {"--set"}, {});
+  if (p.positional.size() != 1) throw UsageError("select-experiment needs exactly one SPEC");
+  std::vector<std::string> overrides;
+  if (auto it = p.values.find("--set"); it != p.values.end()) overrides = it->second;
+  const experiment::TaskSelectionOutcome out =
+      experiment::RunTaskSelection(experiment::LoadTaskSelectionSpec(p.positional[0], overrides));
+  std::cout << out.table << "\n" << out.csv_path << "\n" << out.table_path << "\n";
+  if (!out.plot_path.empty()) std::cout << out.plot_path << "\n";
+  return 0;
+}
+
 int Her(const Args& args) {
   if (args.empty() || args[0] != "train") throw UsageError("expected 'her train SPEC'");
   const Parsed p = Parse(Args(args.begin() + 1, args.end()), {"--set"}, {"--fresh"});
@@ -376,7 +390,7 @@ int main(int argc, char** argv) {
   const std::map<std::string, int (*)(const Args&)> commands = {
       {"run", Run}, {"validate", Validate}, {"sample", Sample}, {"log-prob", LogProb},
       {"simulate", Simulate}, {"bench", Bench}, {"report", Report}, {"her", Her}, {"policy", PolicyCmd},
-      {"export-cert", ExportCert}, {"select", Select}};
+      {"export-cert", ExportCert}, {"select", Select}, {"select-experiment", SelectExperiment}};
   auto it = commands.find(command);
   if (it == commands.end()) {
     std::cerr << "ivpost: unknown command '" << command << "'\n";

@@ -1,0 +1,23 @@
+# The paper's task-selection experiment (docs/selection.md): for each parameter
+# subset, one certificate per policy (the FetchBox experiment with its
+# parameters replaced by the subset; run once into
+# <output.dir>/certificates/<subset>/<policy> and reused when present), then
+# `trials` beliefs: centre ~ N(centre_mean, centre_std^2) per dimension in unit
+# space, clipped to [0, 1]; the true object ~ N(centre, width^2) truncated to
+# the box; the selectors see only draws of that belief. Methods: logprob (the
+# paper), success (calibrated), random, always_<policy>, oracle.
+#   ivpost select-experiment experiments/task_selection.yaml
+name: task_selection
+seed: 1
+trials: 1000
+belief: {centre_mean: 0.5, centre_std: 0.7, width: 0.1, samples: 1000}
+policies:
+  - {name: push, spec: fetchbox_push.yaml}
+  - {name: pickplace, spec: fetchbox_pickplace.yaml}
+subsets:
+  - {name: s0, parameters: [x, y]}
+  - {name: s0_mass, parameters: [x, y, mass]}
+  - {name: s0_h, parameters: [x, y, half_height]}
+  - {name: s0_mass_h, parameters: [x, y, mass, half_height]}
+  - {name: all, parameters: [x, y, mass, radius, half_height, sliding_friction, torsional_friction, rolling_friction]}
+output: {dir: results/task_selection}

@@ -1,0 +1,141 @@
+#include "ivpost/experiment/task_selection.h"
+
+#include "ivpost/envs/fetchbox/fetchbox.h"
+#include "ivpost/envs/registry.h"
+#include "ivpost/experiment/run.h"
+#include "ivpost/inference/certificate.h"
+#include "ivpost/util/atomic_file.h"
+
+#include <spdlog/spdlog.h>
+
+#include <algorithm>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <map>
+#include <memory>
+#include <sstream>
+
+namespace ivpost::experiment {
+namespace {
+
+namespace fs = std::filesystem;
+
+std::string Num(double v) {
+  char b[32];
+  std::snprintf(b, sizeof(b), "%.17g", v);
+  return b;
+}
+
+/// `parameters=[...]` for the subset: ranges from the policy spec when it has
+/// the parameter, else the FetchBox paper ranges.
+std::string ParametersOverride(const ExperimentSpec& base, const std::vector<std::string>& names) {
+  std::string out = "parameters=[";
+  for (size_t i = 0; i < names.size(); ++i) {
+    double low = 0, high = 0;
+    auto it = std::find_if(base.parameters.begin(), base.parameters.end(),
+                           [&](const ParameterSpec& p) { return p.name == names[i]; });
+    if (it != base.parameters.end()) {
+      low = it->low;
+      high = it->high;
+    } else {
+      const auto r = envs::fetchbox::PaperRange(names[i]);
+      low = r[0];
+      high = r[1];
+    }
+    out += (i ? ", " : "") + std::string("{name: ") + names[i] + ", low: " + Num(low) + ", high: " + Num(high) + "}";
+  }
+  return out + "]";
+}
+
+}  // namespace
+
+TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
+  const fs::path out_dir = fs::path(t.output_dir);
+  fs::create_directories(out_dir);
+  std::vector<std::string> csv_lines = {"subset,dimension,method,mean_reward,standard_error,trials,failed_rollouts"};
+  std::vector<std::string> methods_order;
+  std::map<std::string, std::map<std::string, selection::MethodResult>> results;  // subset -> method
+
+  for (const auto& subset : t.subsets) {
+    std::vector<selection::Candidate> candidates;
+    std::vector<std::unique_ptr<Simulator>> sims;
+    for (const auto& policy : t.policies) {
+      const ExperimentSpec base = LoadSpec(policy.spec, policy.overrides);
+      std::vector<std::string> overrides = policy.overrides;
+      overrides.push_back(ParametersOverride(base, subset.parameters));
+      const ExperimentSpec spec = LoadSpec(policy.spec, overrides);
+      const fs::path run_dir = out_dir / "certificates" / subset.name / policy.name;
+      const fs::path cert_path = run_dir / "certificate.pt";
+      if (fs::exists(cert_path) && fs::exists(run_dir / "checkpoint" / "state.pt")) {
+        spdlog::info("task selection: {} / {}: reusing {}", subset.name, policy.name, cert_path.string());
+      } else {
+        spdlog::info("task selection: {} / {}: running {} over {} parameters", subset.name, policy.name,
+                     policy.spec, subset.parameters.size());
+        RunExperiment(spec, run_dir.string());
+      }
+      candidates.emplace_back(policy.name, LoadCertificate(cert_path.string()));
+      envs::SimulatorSpec sim = spec.simulator;
+      sim.parameter_names = subset.parameters;
+      sims.push_back(envs::MakeSimulator(sim, static_cast<int64_t>(subset.parameters.size()),
+                                         fs::path(policy.spec).parent_path().string()));
+    }
+    std::vector<Simulator*> raw;
+    for (auto& s : sims) raw.push_back(s.get());
+    const selection::TrialsResult r =
+        selection::RunSelectionTrials(candidates, raw, subset.parameters, t.trials, t.belief, t.seed);
+    for (const auto& m : r.methods) {
+      if (std::find(methods_order.begin(), methods_order.end(), m.method) == methods_order.end()) {
+        methods_order.push_back(m.method);
+      }
+      results[subset.name][m.method] = m;
+      csv_lines.push_back(subset.name + "," + std::to_string(subset.parameters.size()) + "," + m.method + "," +
+                          Num(m.mean) + "," + Num(m.se) + "," + std::to_string(t.trials) + "," +
+                          std::to_string(r.failed_rollouts));
+      spdlog::info("task selection: {}: {} {:.3f} +- {:.3f}", subset.name, m.method, m.mean, m.se);
+    }
+  }
+
+  TaskSelectionOutcome out;
+  out.csv_path = (out_dir / "results.csv").string();
+  std::string csv;
+  for (const auto& l : csv_lines) csv += l + "\n";
+  util::AtomicWriteText(out.csv_path, csv);
+
+  std::ostringstream md;
+  md << "| method |";
+  for (const auto& s : t.subsets) md << " " << s.name << " (D = " << s.parameters.size() << ") |";
+  md << "\n|---|";
+  for (size_t i = 0; i < t.subsets.size(); ++i) md << "---|";
+  md << "\n";
+  for (const auto& m : methods_order) {
+    md << "| " << m << " |";
+    for (const auto& s : t.subsets) {
+      const auto& r = results[s.name][m];
+      char cell[64];
+      std::snprintf(cell, sizeof(cell), " %.3f ± %.3f |", r.mean, r.se);
+      md << cell;
+    }
+    md << "\n";
+  }
+  md << "\nMean reward (1 = the puck ends inside the box) over " << t.trials
+     << " trials per subset, ± one standard error.\n";
+  out.table = md.str();
+  out.table_path = (out_dir / "results.md").string();
+  util::AtomicWriteText(out.table_path, out.table);
+
+  // The bar chart (Debian matplotlib); a missing Python is a warning.
+  const char* tools_env = std::getenv("IVPOST_TOOLS_DIR");
+  const std::string tools = tools_env != nullptr ? tools_env : std::string(IVPOST_SOURCE_DIR) + "/tools";
+  const std::string script = tools + "/plot_selection.py";
+  const std::string png = (out_dir / "selection.png").string();
+  if (fs::exists(script) && fs::exists("/usr/bin/python3") &&
+      std::system(("/usr/bin/python3 '" + script + "' '" + out.csv_path + "' '" + png + "' >/dev/null").c_str()) == 0) {
+    out.plot_path = png;
+  } else {
+    spdlog::warn("task selection: no bar chart ({} or /usr/bin/python3 with matplotlib missing)", script);
+  }
+  return out;
+}
+
+}  // namespace ivpost::experiment

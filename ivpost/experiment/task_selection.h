@@ -1,0 +1,50 @@
+// The paper's task-selection experiment (experiments/task_selection.yaml,
+// docs/selection.md): for each parameter subset, one certificate per policy
+// (a FetchBox-style experiment whose parameters are replaced by the subset,
+// run once and reused when its certificate exists), then the belief protocol
+// of selection/trials.h; a CSV, a markdown table and a grouped bar chart.
+#pragma once
+
+#include "ivpost/selection/trials.h"
+
+#include <string>
+#include <vector>
+
+namespace ivpost::experiment {
+
+struct SelectionPolicySpec {
+  std::string name;                    ///< e.g. push
+  std::string spec;                    ///< an experiment spec, resolved path
+  std::vector<std::string> overrides;  ///< --set style, applied to it (e.g. fewer rounds)
+};
+
+struct SelectionSubsetSpec {
+  std::string name;                     ///< e.g. s0_mass
+  std::vector<std::string> parameters;  ///< theta column names
+};
+
+struct TaskSelectionSpec {
+  std::string name;
+  uint64_t seed = 1;
+  int64_t trials = 1000;
+  selection::BeliefProtocol belief;
+  std::vector<SelectionPolicySpec> policies;
+  std::vector<SelectionSubsetSpec> subsets;
+  std::string output_dir = "results/task_selection";
+  std::string source_path;
+};
+
+/// Parsed like experiment specs; throws SpecError "<file>:<line>: <key>: <problem>".
+TaskSelectionSpec LoadTaskSelectionSpec(const std::string& path, const std::vector<std::string>& overrides = {});
+
+struct TaskSelectionOutcome {
+  std::string csv_path, table_path, plot_path;  ///< plot_path empty if the plot could not be drawn
+  std::string table;                            ///< the markdown table
+};
+
+/// Runs (or reuses) the certificates and the trials of every subset. The
+/// parameter ranges of a subset come from the policy spec's own parameter list
+/// when it names the parameter, otherwise from the FetchBox paper ranges.
+TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& spec);
+
+}  // namespace ivpost::experiment
