@@ -48,6 +48,7 @@ set(IVPOST_ROLLOUT_SOURCES
 set(IVPOST_SELECTION_SOURCES
   selection/selection.cc
   selection/trials.cc
+  selection/explain.cc
 )
 set(IVPOST_EXPERIMENT_SOURCES
   experiment/spec.cc
@@ -109,4 +110,5 @@ add_executable(ivpost
 )
 target_link_libraries(ivpost PRIVATE ivpost_core)
 target_precompile_headers(ivpost REUSE_FROM ivpost_core)
+target_compile_definitions(ivpost PRIVATE IVPOST_TOOLS_DEFAULT="${PROJECT_SOURCE_DIR}/tools")
 set_target_properties(ivpost PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)

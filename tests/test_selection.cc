@@ -7,6 +7,7 @@
 #include "ivpost/inference/apt_trainer.h"
 #include "ivpost/inference/certificate.h"
 #include "ivpost/inference/random_streams.h"
+#include "ivpost/selection/explain.h"
 #include "ivpost/selection/selection.h"
 #include "ivpost/selection/trials.h"
 
@@ -166,6 +167,28 @@ TEST(Select, CommandPrintsTheChoiceAsTableAndJson) {
   EXPECT_NE(json.find("\"criterion\": \"success\", \"chosen\": \"right\""), std::string::npos) << json;
   auto [rc3, bad] = run(" --criterion best");
   EXPECT_EQ(WEXITSTATUS(rc3), 2);
+}
+
+TEST(Explain, FindsWhereTheCertificateConcentrates) {
+  const Candidate& left = Candidates()[0];  // q concentrated at x = 0.25 (sd 0.08), flat-ish in mass around 0.5
+  const auto regions = ExplainCertificate(left.certificate, 4000, 10, 1);
+  ASSERT_EQ(regions.size(), 2u);
+  EXPECT_EQ(regions[0].name, "x");
+  EXPECT_EQ(regions[0].most, 2);  // [0.2, 0.3)
+  EXPECT_GE(regions[0].least, 6);  // far right
+  double mass = 0, mean_ratio = 0;
+  for (size_t b = 0; b < regions[0].ratio.size(); ++b) {
+    mass += regions[0].posterior_mass[b];
+    mean_ratio += regions[0].ratio[b] / regions[0].ratio.size();
+  }
+  EXPECT_NEAR(mass, 1.0, 1e-9);
+  EXPECT_NEAR(mean_ratio, 1.0, 1e-9);
+  // Calibrated: P(success | bin) = ratio * P(success), capped at 1.
+  ASSERT_EQ(regions[0].success.size(), 10u);
+  EXPECT_NEAR(regions[0].success[9], std::min(1.0, regions[0].ratio[9] * 0.2), 1e-12);
+  const std::string text = FormatRegions(regions, 0.2);
+  EXPECT_NE(text.find("most favourable [0.2, 0.3]"), std::string::npos) << text;
+  EXPECT_NE(RegionsCsv(regions).find("parameter,bin,low,high,posterior_mass,ratio,success\nx,0,"), std::string::npos);
 }
 
 // A policy that succeeds exactly where x is on its side of 0.5: the

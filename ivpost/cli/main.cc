@@ -15,13 +15,16 @@
 #include "ivpost/io/log.h"
 #include "ivpost/rl/evaluate.h"
 #include "ivpost/rl/her_trainer.h"
+#include "ivpost/selection/explain.h"
 #include "ivpost/selection/selection.h"
+#include "ivpost/util/atomic_file.h"
 
 #include <ATen/Parallel.h>
 #include <malloc.h>
 
 #include <algorithm>
 #include <cmath>
+#include <cstdlib>
 #include <filesystem>
 #include <iostream>
 #include <map>
@@ -131,6 +134,8 @@ int Usage() {
                "  report RUN_DIR                                        plots and summary.md\n"
                "  select CERT... --belief BELIEF.yaml [--criterion logprob|success] [--samples N] [--seed S] [--json]\n"
                "                       choose the policy for an uncertain object\n"
+               "  explain CERT [--bins 10] [--samples 5000] [--out F.csv] [--plot F.png]\n"
+               "                       most and least favourable regions of each parameter under r*\n"
                "  select-experiment SPEC [--set key.path=value ...]    the paper's task-selection experiment\n"
                "  her train SPEC [--set key.path=value ...] [--fresh]  DDPG+HER on a Fetch task; resumes\n"
                "                       from the spec's training_dir unless --fresh\n"
@@ -292,6 +297,29 @@ int Select(const Args& args) {
   return 0;
 }
 
+int Explain(const Args& args) {
+  const Parsed p = Parse(args, {"--bins", "--samples", "--seed", "--out", "--plot"}, {});
+  if (p.positional.size() != 1) throw UsageError("explain needs exactly one CERT");
+  const int64_t bins = ParseInt(p.get("--bins", "10"), "--bins");
+  const int64_t samples = ParseInt(p.get("--samples", "5000"), "--samples");
+  if (bins < 2 || samples < 1) throw UsageError("--bins must be >= 2 and --samples >= 1");
+  const Certificate cert = LoadCertificate(p.positional[0]);
+  const auto regions = selection::ExplainCertificate(cert, samples, bins,
+                                                     static_cast<uint64_t>(ParseInt(p.get("--seed", "0"), "--seed")));
+  std::cout << selection::FormatRegions(regions, cert.calibration.prior_success_rate);
+  const std::string csv = selection::RegionsCsv(regions);
+  std::string csv_path = p.get("--out");
+  if (p.has("--plot") && csv_path.empty()) csv_path = p.get("--plot") + ".csv";
+  if (!csv_path.empty()) util::AtomicWriteText(csv_path, csv);
+  if (p.has("--plot")) {
+    const std::string script = std::string(IVPOST_TOOLS_DEFAULT) + "/plot_regions.py";
+    const std::string cmd = "/usr/bin/python3 '" + script + "' '" + csv_path + "' '" + p.get("--plot") + "' >/dev/null";
+    if (std::system(cmd.c_str()) != 0) throw std::runtime_error("cannot draw " + p.get("--plot") + " (" + script + ")");
+    std::cerr << "wrote " << p.get("--plot") << "\n";
+  }
+  return 0;
+}
+
 int SelectExperiment(const Args& args) {
   const Parsed p = Parse(args, {"--set"}, {});
   if (p.positional.size() != 1) throw UsageError("select-experiment needs exactly one SPEC");
@@ -390,7 +418,7 @@ int main(int argc, char** argv) {
   const std::map<std::string, int (*)(const Args&)> commands = {
       {"run", Run}, {"validate", Validate}, {"sample", Sample}, {"log-prob", LogProb},
       {"simulate", Simulate}, {"bench", Bench}, {"report", Report}, {"her", Her}, {"policy", PolicyCmd},
-      {"export-cert", ExportCert}, {"select", Select}, {"select-experiment", SelectExperiment}};
+      {"export-cert", ExportCert}, {"select", Select}, {"select-experiment", SelectExperiment}, {"explain", Explain}};
   auto it = commands.find(command);
   if (it == commands.end()) {
     std::cerr << "ivpost: unknown command '" << command << "'\n";
