@@ -143,21 +143,32 @@ double LogBoxVolume(const ParameterSpace& space) {
 
 }  // namespace
 
-at::Tensor SuccessProbability(const Candidate& candidate, const at::Tensor& belief_samples,
-                              const std::vector<std::string>& names) {
-  const Certificate& c = candidate.certificate;
-  if (c.calibration.prior_success_rate < 0) {
+namespace {
+
+void CheckCalibrated(const Candidate& candidate) {
+  if (candidate.certificate.calibration.prior_success_rate < 0) {
     throw std::invalid_argument(candidate.name +
                                 ": the certificate has no prior success rate (written before calibration "
                                 "existed, or its reward is not scalar); rerun the experiment or use --criterion logprob");
   }
-  const at::Tensor theta = ColumnsFor(c, belief_samples, names, candidate.name);
-  const Posterior& post = candidate.posterior();
-  // log P(success | theta) = log P(success) + log q(theta | r*) - log p(theta),
-  // log p(theta) = -log vol(box) inside the box.
-  const at::Tensor lq = post.LogProb(theta, c.condition_tensor(), /*normalize=*/true).to(at::kDouble);
-  const at::Tensor lp = lq + LogBoxVolume(c.space) + std::log(std::max(c.calibration.prior_success_rate, 1e-300));
+}
+
+/// P(success | theta) from the leakage-normalised log q(theta | r*):
+/// log P(success) + log q(theta | r*) - log p(theta), log p = -log vol(box).
+at::Tensor SuccessFromLogProb(const Certificate& c, const at::Tensor& log_q_normalized) {
+  const at::Tensor lp = log_q_normalized.to(at::kDouble) + LogBoxVolume(c.space) +
+                        std::log(std::max(c.calibration.prior_success_rate, 1e-300));
   return lp.exp().clamp_max(1.0);
+}
+
+}  // namespace
+
+at::Tensor SuccessProbability(const Candidate& candidate, const at::Tensor& belief_samples,
+                              const std::vector<std::string>& names) {
+  CheckCalibrated(candidate);
+  const Certificate& c = candidate.certificate;
+  const at::Tensor theta = ColumnsFor(c, belief_samples, names, candidate.name);
+  return SuccessFromLogProb(c, candidate.posterior().LogProb(theta, c.condition_tensor(), /*normalize=*/true));
 }
 
 Selection Select(const std::vector<Candidate>& candidates, const at::Tensor& belief_samples,
@@ -176,17 +187,15 @@ Selection Select(const std::vector<Candidate>& candidates, const at::Tensor& bel
     const Posterior& post = cand.posterior();
     s.acceptance = post.Acceptance(c.condition_tensor());
     const at::Tensor theta = ColumnsFor(c, belief_samples, names, cand.name);
-    if (s.acceptance > 0) {
-      s.mean_log_prob = post.LogProb(theta, c.condition_tensor(), /*normalize=*/true).to(at::kDouble).mean().item<double>();
-    } else {
-      // No flow draw lands in the box: the normaliser is unknown; report the raw density.
-      s.mean_log_prob = post.LogProb(theta, c.condition_tensor(), false).to(at::kDouble).mean().item<double>();
-    }
+    // One density pass serves both criteria.
+    const at::Tensor lq = post.LogProb(theta, c.condition_tensor(), /*normalize=*/s.acceptance > 0);
+    // With no flow draw in the box the normaliser is unknown: the raw density is reported.
+    s.mean_log_prob = lq.to(at::kDouble).mean().item<double>();
     s.prior_success = c.calibration.prior_success_rate;
     if (c.calibration.prior_success_rate >= 0 && s.acceptance > 0) {
-      s.expected_success = SuccessProbability(cand, belief_samples, names).mean().item<double>();
+      s.expected_success = SuccessFromLogProb(c, lq).mean().item<double>();
     } else if (criterion == Criterion::kExpectedSuccess) {
-      (void)SuccessProbability(cand, belief_samples, names);  // throws the explanation if uncalibrated
+      CheckCalibrated(cand);  // throws the explanation if uncalibrated
       throw std::invalid_argument(cand.name + ": no flow draw at r* lies inside the prior box, so the density "
                                               "cannot be normalised for the success criterion");
     }
