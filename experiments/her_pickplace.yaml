@@ -15,6 +15,13 @@ her:
   test_rollouts: 100
   stop_success: 0.9
   stop_epochs: 3
+  # Epochs 1-25 explored from gym's resets alone and stalled at pushing:
+  # epoch 24's policy solved 154/162 table goals but 10/138 goals above the
+  # table (`ivpost policy eval ... --task pickplace` prints the split). From
+  # epoch 26 on, half of the exploration episodes start with the puck grasped,
+  # the HER paper's aid for this task (docs/her.md, "Grasped starts").
+  grasped_start: 0.5
+  grasped_start_from_epoch: 26
 output:
   training_dir: policies/training/pickplace
   policy: policies/fetch_pickplace.pt

@@ -63,6 +63,13 @@ TEST(Csv, Float32RoundTripsExactly) {
   EXPECT_NE(FormatCsv({"x"}, at::tensor({0.1f}).reshape({1, 1})).find("\n0.1\n"), std::string::npos);
 }
 
+TEST(Csv, WholeNumbersAreWrittenInPlainDigits) {
+  // Counts (env steps, episodes) must parse with int(): not "2e+06".
+  const at::Tensor v = at::tensor({2000000.0, -40000.0, 1e20, 0.5}, at::kDouble).reshape({1, 4});
+  EXPECT_EQ(FormatCsv({"a", "b", "c", "d"}, v), "a,b,c,d\n2000000,-40000,1e+20,0.5\n");
+  EXPECT_EQ(FormatCsv({"a"}, at::tensor({16777216.0f}).reshape({1, 1})), "a\n16777216\n");
+}
+
 TEST(Csv, Float64RoundTripsExactly) {
   const at::Tensor v = HardValues(at::kDouble);
   const CsvTable t = ParseCsv(FormatCsv({"a", "b", "c"}, v), "mem");

@@ -533,6 +533,37 @@ TEST(FetchEnv, ScriptedGraspLiftsThePuck) {
   EXPECT_FALSE(env.diverged());
 }
 
+// The pick-and-place exploration aid: the episode starts with the puck held
+// between the fingers at the gripper's start height, for pucks across the
+// FetchBox ranges, reproducibly; the other tasks refuse it.
+TEST(FetchEnv, ResetGraspedStartsWithThePuckHeld) {
+  for (const PuckParams& puck : {PuckParams{}, PuckParams{1.0, 0.02, 0.02, 1.0, 0.005, 0.0001},
+                                 PuckParams{5.0, 0.04, 0.03, 0.5, 0.005, 0.0001}}) {
+    FetchEnv env(Model(), Task::kPickAndPlace);
+    env.SetPuck(puck);
+    for (uint64_t episode = 0; episode < 4; ++episode) {
+      const Observation plain = env.Reset(9, episode);
+      const Observation o = env.ResetGrasped(9, episode);
+      SCOPED_TRACE("radius " + std::to_string(puck.radius) + " episode " + std::to_string(episode));
+      EXPECT_EQ(env.steps(), 0);
+      EXPECT_FALSE(env.diverged());
+      EXPECT_EQ(o.desired_goal, plain.desired_goal);              // the same episode's goal
+      EXPECT_GT(o.obs[5], env.height_offset() + 0.08);            // lifted off the table
+      for (int k = 6; k < 9; ++k) EXPECT_LT(std::abs(o.obs[k]), 0.015f) << "rel pos " << k;  // at the grip site
+      EXPECT_NEAR(o.obs[9] + o.obs[10], 2 * puck.radius, 0.01);  // fingers closed on it
+      // closed fingers and no motion: still held ten steps later
+      Observation held = o;
+      for (int i = 0; i < 10; ++i) held = env.Step({0, 0, 0, -1});
+      EXPECT_GT(held.obs[5], env.height_offset() + 0.07);
+      // bit-identical on a second call
+      const Observation again = env.ResetGrasped(9, episode);
+      EXPECT_EQ(again.obs, o.obs);
+    }
+  }
+  FetchEnv push(Model(), Task::kPush);
+  EXPECT_THROW(push.ResetGrasped(9, 0), std::logic_error);
+}
+
 TEST(FetchEnv, ScriptedPushSlidesThePuck) {
   FetchEnv env(Model(), Task::kPush);
   const auto g0 = env.initial_gripper_xpos();

@@ -266,6 +266,39 @@ TEST(EpisodeRunner, SameEpisodesWithOneOrTwoWorkers) {
   EXPECT_TRUE(std::equal(shifted.obs.begin(), shifted.obs.begin() + per, one.obs.begin() + 2 * per));
 }
 
+TEST(EpisodeRunner, GraspedStartsAreAKeyedFractionOfTheEpisodes) {
+  const BatchActFn still = [](const at::Tensor& obs, const at::Tensor&, int64_t) {
+    at::Tensor a = at::zeros({obs.size(0), 4});
+    a.select(1, 3).fill_(-1.f);
+    return a;
+  };
+  EpisodeRunner r1(Model(), fetch::Task::kPickAndPlace, 40, 1);
+  EpisodeRunner r2(Model(), fetch::Task::kPickAndPlace, 40, 2);
+  r1.set_grasped_start(0.5);
+  r2.set_grasped_start(0.5);
+  EpisodeBatch one, two;
+  r1.Run(40, 5, 0, still, &one);
+  r2.Run(40, 5, 0, still, &two);
+  EXPECT_EQ(one.obs, two.obs);
+  fetch::FetchEnv probe(Model(), fetch::Task::kPickAndPlace);
+  probe.Reset(5, 0);
+  int64_t lifted = 0;
+  for (int64_t i = 0; i < 40; ++i) {
+    const float z0 = one.obs[i * (fetch::kEpisodeSteps + 1) * fetch::kObsDim + 5];
+    lifted += z0 > probe.height_offset() + 0.05 ? 1 : 0;
+  }
+  EXPECT_GE(lifted, 10);  // Binomial(40, 0.5): P(<= 10 or >= 30) < 0.002
+  EXPECT_LE(lifted, 30);
+  r1.set_grasped_start(0.0);
+  r1.Run(40, 5, 0, still, &one);
+  for (int64_t i = 0; i < 40; ++i) {
+    EXPECT_LT(one.obs[i * (fetch::kEpisodeSteps + 1) * fetch::kObsDim + 5], probe.height_offset() + 0.01);
+  }
+  EXPECT_THROW(r1.set_grasped_start(1.5), std::invalid_argument);
+  EpisodeRunner push(Model(), fetch::Task::kPush, 2, 1);
+  EXPECT_THROW(push.set_grasped_start(0.5), std::invalid_argument);
+}
+
 TEST(HerSpec, ParsesAndRejectsBadKeys) {
   const std::string ok = "name: t\ntask: push\nher: {epochs: 3, batch_size: 64}\noutput: {training_dir: /tmp/x}\n";
   const HerConfig c = experiment::ParseHerSpec(ok, "s.yaml");
@@ -289,6 +322,9 @@ TEST(HerSpec, ParsesAndRejectsBadKeys) {
   EXPECT_NE(message("name: t\ntask: push\nddpg: {gamma: 1.5}\noutput: {training_dir: x}\n").find("ddpg.gamma: expected a number in (0, 1)"),
             std::string::npos);
   EXPECT_NE(message("name: t\ntask: push\n").find("output: required key is missing"), std::string::npos);
+  EXPECT_NE(message("name: t\ntask: push\nher: {grasped_start: 0.5}\noutput: {training_dir: x}\n")
+                .find("her.grasped_start: needs task pickplace"),
+            std::string::npos);
   const HerConfig o = experiment::ParseHerSpec(ok, "s.yaml", {"her.epochs=7"});
   EXPECT_EQ(o.her.epochs, 7);
 }

@@ -380,12 +380,20 @@ int PolicyCmd(const Args& args) {
     std::cout << "{\"policy\": \"" << p.positional[0] << "\", \"task\": \"" << envs::fetch::TaskName(task)
               << "\", \"episodes\": " << r.episodes << ", \"successes\": " << r.successes
               << ", \"success_rate\": " << r.success_rate << ", \"ci95\": [" << centre - half << ", " << centre + half
-              << "], \"diverged\": " << r.diverged << ", \"seed\": " << seed << ", \"seconds\": " << r.seconds
-              << "}\n";
+              << "], \"diverged\": " << r.diverged << ", \"lifted_goals\": " << r.lifted_episodes
+              << ", \"lifted_successes\": " << r.lifted_successes << ", \"seed\": " << seed
+              << ", \"seconds\": " << r.seconds << "}\n";
   } else {
     std::cout << p.positional[0] << " on " << envs::fetch::TaskName(task) << ": success " << r.success_rate << " ("
               << r.successes << "/" << r.episodes << ", 95% CI " << centre - half << ".." << centre + half
               << "), diverged " << r.diverged << ", " << r.seconds << " s\n";
+    // Goals above the table need a lift: a pick-and-place policy stuck at pushing
+    // succeeds on the table goals only (research §1.5: half the goals are in the air).
+    if (r.lifted_episodes > 0) {
+      std::cout << "  goals above the table (need a lift): " << r.lifted_successes << "/" << r.lifted_episodes
+                << "; on the table: " << r.successes - r.lifted_successes << "/" << r.episodes - r.lifted_episodes
+                << "\n";
+    }
   }
   return 0;
 }

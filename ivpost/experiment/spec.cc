@@ -1105,7 +1105,8 @@ rl::HerConfig ValidateHer(const Doc& root, const std::string& path) {
     rl::HerOptions& o = c.her;
     CheckMap(*d, "her", {"epochs", "cycles", "batches", "rollouts_per_cycle", "batch_size", "buffer_episodes",
                          "replay_k", "noise_eps", "random_eps", "test_rollouts", "normalizer_samples",
-                         "stop_success", "stop_epochs", "resume_refill_episodes"});
+                         "stop_success", "stop_epochs", "resume_refill_episodes", "grasped_start",
+                         "grasped_start_from_epoch"});
     auto integer = [&](const char* key, int64_t* out, int64_t min) {
       if (const Doc* v = d->Find(key)) *out = GetInt(*v, std::string("her.") + key, min);
     };
@@ -1128,6 +1129,12 @@ rl::HerConfig ValidateHer(const Doc& root, const std::string& path) {
     integer("stop_epochs", &o.stop_epochs, 1);
     if (const Doc* v = d->Find("resume_refill_episodes")) {
       o.resume_refill_episodes = GetInt(*v, "her.resume_refill_episodes", -1);
+    }
+    num("grasped_start", &o.grasped_start, "a fraction in [0, 1]", unit);
+    integer("grasped_start_from_epoch", &o.grasped_start_from_epoch, 1);
+    if (o.grasped_start > 0 && c.task != envs::fetch::Task::kPickAndPlace) {
+      Fail(d->Find("grasped_start")->origin, "her.grasped_start",
+           "needs task pickplace (only its gripper opens), task is " + envs::fetch::TaskName(c.task));
     }
     if (o.buffer_episodes < o.rollouts_per_cycle) {
       Fail(d->origin, "her.buffer_episodes", "must hold at least one cycle's rollouts (" +

@@ -81,8 +81,13 @@ void AppendNumber(std::string* out, T v) {
   }
   // Shortest text that reads back to exactly v in T (at most 9 significant
   // digits for float, 17 for double).
+  // Whole numbers below 1e15 (counts: env steps, episodes) in plain digits, as
+  // readers that parse a count with int() expect: shortest form writes 2000000
+  // as "2e+06". Still the shortest text in fixed notation, so it reads back exactly.
   char buf[64];
-  auto [ptr, ec] = std::to_chars(buf, buf + sizeof(buf), v);
+  const bool whole = v == std::trunc(v) && std::abs(v) < static_cast<T>(1e15);
+  auto [ptr, ec] = whole ? std::to_chars(buf, buf + sizeof(buf), v, std::chars_format::fixed)
+                         : std::to_chars(buf, buf + sizeof(buf), v);
   out->append(buf, ptr);
 }
 

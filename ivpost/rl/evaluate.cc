@@ -1,5 +1,7 @@
 #include "ivpost/rl/evaluate.h"
 
+#include "ivpost/util/random.h"
+
 #include <algorithm>
 #include <cmath>
 #include <cstring>
@@ -19,6 +21,17 @@ EpisodeRunner::EpisodeRunner(std::shared_ptr<const fetch::FetchModel> model, fet
     envs_.push_back(std::make_unique<fetch::FetchEnv>(model, task));
     envs_.back()->SetPuck(puck);
   }
+}
+
+void EpisodeRunner::set_grasped_start(double fraction) {
+  if (!(fraction >= 0.0 && fraction <= 1.0)) {
+    throw std::invalid_argument("EpisodeRunner: grasped-start fraction must be in [0, 1], got " +
+                                std::to_string(fraction));
+  }
+  if (fraction > 0.0 && envs_.front()->task() != fetch::Task::kPickAndPlace) {
+    throw std::invalid_argument("EpisodeRunner: grasped starts need the PickAndPlace task");
+  }
+  grasped_fraction_ = fraction;
 }
 
 void EpisodeRunner::Run(int64_t n, uint64_t seed, uint64_t first_episode, const BatchActFn& act,
@@ -48,7 +61,15 @@ void EpisodeRunner::Run(int64_t n, uint64_t seed, uint64_t first_episode, const 
     std::memcpy(obs_p + i * od, o.obs.data(), sizeof(float) * od);
     std::memcpy(goal_p + i * gd, o.desired_goal.data(), sizeof(float) * gd);
   };
-  for_each_env([&](int64_t i) { record(i, 0, envs_[i]->Reset(seed, first_episode + static_cast<uint64_t>(i))); });
+  // The grasp coin has its own key so that it is independent of the env's
+  // own draws for the same (seed, episode).
+  constexpr uint64_t kGraspCoinSalt = 0x6772617370ULL;  // "grasp"
+  const uint64_t coin_key = util::Mix64(seed ^ kGraspCoinSalt);
+  for_each_env([&](int64_t i) {
+    const uint64_t episode = first_episode + static_cast<uint64_t>(i);
+    const bool grasped = grasped_fraction_ > 0.0 && util::CounterUniform(coin_key, episode) < grasped_fraction_;
+    record(i, 0, grasped ? envs_[i]->ResetGrasped(seed, episode) : envs_[i]->Reset(seed, episode));
+  });
 
   for (int64_t t = 0; t < T; ++t) {
     at::Tensor actions = act(obs, goal, t).to(at::kFloat).contiguous();
@@ -78,14 +99,24 @@ void EpisodeRunner::Run(int64_t n, uint64_t seed, uint64_t first_episode, const 
   }
 }
 
-double EpisodeRunner::SuccessRate(int64_t episodes, uint64_t seed, uint64_t first_episode, const BatchActFn& act) {
+double EpisodeRunner::SuccessRate(int64_t episodes, uint64_t seed, uint64_t first_episode, const BatchActFn& act,
+                                  LiftedGoals* lifted) {
   if (episodes < 1) throw std::invalid_argument("EpisodeRunner::SuccessRate: episodes must be >= 1");
   EpisodeBatch batch;
   int64_t successes = 0, total_diverged = 0;
+  if (lifted) *lifted = {};
+  constexpr int64_t T = fetch::kEpisodeSteps, gd = fetch::kGoalDim;
   for (int64_t done = 0; done < episodes;) {
     const int64_t n = std::min(envs(), episodes - done);
     Run(n, seed, first_episode + static_cast<uint64_t>(done), act, &batch);
-    for (int64_t i = 0; i < n; ++i) successes += batch.success[i];
+    for (int64_t i = 0; i < n; ++i) {
+      successes += batch.success[i];
+      const float goal_z = batch.g[(i * T + T - 1) * gd + 2];
+      if (lifted && goal_z > envs_[i]->height_offset() + fetch::kDistanceThreshold) {
+        ++lifted->episodes;
+        lifted->successes += batch.success[i];
+      }
+    }
     total_diverged += diverged_;
     done += n;
   }
@@ -113,7 +144,10 @@ PolicyEvalResult EvaluatePolicyFile(const std::string& policy_path, envs::fetch:
   };
   PolicyEvalResult r;
   r.episodes = episodes;
-  r.success_rate = runner.SuccessRate(episodes, seed, 0, act);
+  EpisodeRunner::LiftedGoals lifted;
+  r.success_rate = runner.SuccessRate(episodes, seed, 0, act, &lifted);
+  r.lifted_episodes = lifted.episodes;
+  r.lifted_successes = lifted.successes;
   r.successes = static_cast<int64_t>(std::llround(r.success_rate * static_cast<double>(episodes)));
   r.diverged = runner.diverged();
   r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();

@@ -32,18 +32,34 @@ class EpisodeRunner {
 
   int64_t envs() const { return static_cast<int64_t>(envs_.size()); }
 
+  /// From the next Run on, episode (seed, e) starts grasped (FetchEnv::ResetGrasped)
+  /// when a counter coin keyed by (seed, e) falls below `fraction`; 0 turns it
+  /// off. Exploration only: evaluation episodes always start from Reset.
+  void set_grasped_start(double fraction);
+  double grasped_start() const { return grasped_fraction_; }
+
   /// Runs n <= envs() episodes of kEpisodeSteps steps; fills `out` (resized to n).
   void Run(int64_t n, uint64_t seed, uint64_t first_episode, const BatchActFn& act, EpisodeBatch* out);
 
+  /// Episodes whose goal lies more than the success threshold above the
+  /// puck's resting height: no push along the table can reach it, so their
+  /// success rate says whether a pick-and-place policy has learnt to lift.
+  struct LiftedGoals {
+    int64_t episodes = 0, successes = 0;
+  };
+
   /// Runs `episodes` episodes in chunks of envs() and returns the fraction that
-  /// succeed at the last step (gym's evaluation, research §2.7).
-  double SuccessRate(int64_t episodes, uint64_t seed, uint64_t first_episode, const BatchActFn& act);
+  /// succeed at the last step (gym's evaluation, research §2.7); `lifted`, when
+  /// given, receives the counts over the lifted goals.
+  double SuccessRate(int64_t episodes, uint64_t seed, uint64_t first_episode, const BatchActFn& act,
+                     LiftedGoals* lifted = nullptr);
 
   /// Episodes whose physics diverged in the last Run (their success counts as 0).
   int64_t diverged() const { return diverged_; }
 
  private:
   std::vector<std::unique_ptr<envs::fetch::FetchEnv>> envs_;
+  double grasped_fraction_ = 0.0;
   rollout::WorkerPool pool_;
   int64_t diverged_ = 0;
 };
@@ -59,6 +75,7 @@ namespace ivpost::rl {
 struct PolicyEvalResult {
   double success_rate = 0;
   int64_t episodes = 0, successes = 0, diverged = 0;
+  int64_t lifted_episodes = 0, lifted_successes = 0;  ///< EpisodeRunner::LiftedGoals
   double seconds = 0;
 };
 PolicyEvalResult EvaluatePolicyFile(const std::string& policy_path, envs::fetch::Task task, int64_t episodes,

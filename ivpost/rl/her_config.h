@@ -48,6 +48,13 @@ struct HerOptions {
   /// Episodes collected with the current policy before training resumes from a
   /// checkpoint (the replay buffer is not checkpointed). -1: one epoch's worth.
   int64_t resume_refill_episodes = -1;
+  /// PickAndPlace only: the fraction of exploration episodes that start with the
+  /// puck grasped and lifted (FetchEnv::ResetGrasped), from epoch
+  /// `grasped_start_from_epoch` on. The HER paper's aid (Andrychowicz et al.
+  /// 2017, §4: half of the training episodes start grasped); TD and baselines
+  /// use none (0). Evaluation episodes never start grasped.
+  double grasped_start = 0.0;
+  int64_t grasped_start_from_epoch = 1;
 };
 
 struct HerConfig {

@@ -221,6 +221,10 @@ TrainResult HerTrainer::Train(bool fresh) {
   }
   spdlog::info("her: {} rollouts/cycle, batch {}, {} cycles x {} updates per epoch, {} torch threads, {} env workers",
                h.rollouts_per_cycle, h.batch_size, h.cycles, h.batches, c.threads, c.workers);
+  if (h.grasped_start > 0) {
+    spdlog::info("her: {:.0f}% of exploration episodes start grasped from epoch {} on", 100 * h.grasped_start,
+                 h.grasped_start_from_epoch);
+  }
 
   const double max_a = c.ddpg.max_action;
   // Exploration (TD _select_actions): pi(s) + noise_eps * max * N(0, I), clipped;
@@ -253,7 +257,13 @@ TrainResult HerTrainer::Train(bool fresh) {
   EpisodeBatch batch;
   const int64_t norm_samples = h.normalizer_samples > 0 ? h.normalizer_samples : kT * h.rollouts_per_cycle;
 
+  // The grasped-start schedule is a function of the epoch, so a resumed run
+  // (and its refill) explores exactly as an uninterrupted one would.
+  auto set_grasped_for_epoch = [&](int64_t epoch) {
+    explore.set_grasped_start(epoch >= h.grasped_start_from_epoch ? h.grasped_start : 0.0);
+  };
   if (result.resumed && n.epoch < h.epochs) {
+    set_grasped_for_epoch(n.epoch + 1);
     const int64_t refill = h.resume_refill_episodes >= 0 ? h.resume_refill_episodes : h.cycles * h.rollouts_per_cycle;
     const uint64_t refill_seed = StreamKey(c.seed, kRefillStream, static_cast<uint64_t>(n.resumes));
     for (int64_t done = 0; done < refill; done += h.rollouts_per_cycle) {
@@ -279,6 +289,7 @@ TrainResult HerTrainer::Train(bool fresh) {
     double train_success = 0;
     UpdateStats sum;
     int64_t epoch_updates = 0;
+    set_grasped_for_epoch(rec.epoch);
     io::Progress progress("epoch " + std::to_string(rec.epoch) + "/" + std::to_string(h.epochs), h.cycles, "cycles");
     for (int64_t cycle = 0; cycle < h.cycles; ++cycle) {
       auto t0 = Clock::now();

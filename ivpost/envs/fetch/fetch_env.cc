@@ -418,6 +418,35 @@ Observation FetchEnv::Reset(uint64_t seed, uint64_t episode) {
   return ResetTo(object_xy, goal);
 }
 
+Observation FetchEnv::ResetGrasped(uint64_t seed, uint64_t episode) {
+  if (task_ != Task::kPickAndPlace) {
+    throw std::logic_error("FetchEnv::ResetGrasped: only PickAndPlace opens its gripper, task is " + TaskName(task_));
+  }
+  // The script of tests/test_fetch_env.cc ScriptedGraspLiftsThePuck, with
+  // shorter phases: a proportional move of gain 10 (0.5 of the error per step
+  // once inside 0.1 m) settles in ~10 steps; closing on the puck takes ~5.
+  constexpr float kGain = 10.0f;
+  constexpr int kAbove = 12, kDescend = 12, kClose = 6, kLift = 10;
+  constexpr double kAboveHeight = 0.08;  // clears the puck's top for every h <= 0.04
+  Observation o = Reset(seed, episode);
+  const double px = o.obs[3], py = o.obs[4], pz = o.obs[5];
+  auto move = [&](double x, double y, double z, float finger, int steps) {
+    for (int i = 0; i < steps && !diverged_; ++i) {
+      const double target[3] = {x, y, z};
+      std::array<float, kActionDim> a{};
+      for (int k = 0; k < 3; ++k) a[k] = kGain * static_cast<float>(target[k] - o.obs[k]);
+      a[3] = finger;
+      o = Step(a);
+    }
+  };
+  move(px, py, pz + kAboveHeight, 1.0f, kAbove);
+  move(px, py, pz, 1.0f, kDescend);
+  move(px, py, pz, -1.0f, kClose);
+  move(px, py, initial_gripper_xpos_[2], -1.0f, kLift);
+  steps_ = 0;
+  return o;
+}
+
 Observation FetchEnv::ResetTo(const std::array<double, 2>& object_xy, const std::array<double, 3>& goal) {
   const Ids& ids = impl_->ids;
   Impl::CopyState(m_, d_, impl_->snap);

@@ -103,6 +103,13 @@ class FetchEnv {
   /// object xy (>= 0.1 from the gripper) and the goal from counter-based random
   /// numbers keyed by (seed, episode), so an episode is reproducible on any thread.
   Observation Reset(uint64_t seed, uint64_t episode);
+  /// Reset, then a scripted grasp (PickAndPlace only): the gripper goes above
+  /// the puck, descends round it, closes and lifts it back to the gripper's
+  /// start height, and the episode starts from there (steps() = 0). The HER
+  /// paper's exploration aid for pick-and-place (Andrychowicz et al. 2017, §4:
+  /// half of the training episodes start with the box grasped); deterministic
+  /// like Reset. std::logic_error for the other tasks, whose gripper is blocked.
+  Observation ResetGrasped(uint64_t seed, uint64_t episode);
   /// Restores the snapshot and places the object and goal exactly (object_xy is
   /// ignored for Reach). For FetchBox, tests and scripted checks.
   Observation ResetTo(const std::array<double, 2>& object_xy, const std::array<double, 3>& goal);
