@@ -487,45 +487,10 @@ typedef int32_t v16si __attribute__((vector_size(64)));
 bool DetectAvx512() { return __builtin_cpu_supports("avx512f"); }
 const bool kUseAvx512 = DetectAvx512();
 
-IVPOST_AVX512_INLINE v16sf Exp16NonPositive(v16sf x) {  // as ExpNonPositive
-  const v16sf kRound = v16sf{} + 12582912.0f;
-  const v16sf t = x * 1.44269504088896341f + kRound;
-  const v16sf n = t - kRound;
-  v16sf r = x - n * 0.693359375f;
-  r = r - n * -2.12194440e-4f;
-  v16sf p = v16sf{} + (1.0f / 5040.0f);
-  p = p * r + (1.0f / 720.0f);
-  p = p * r + (1.0f / 120.0f);
-  p = p * r + (1.0f / 24.0f);
-  p = p * r + (1.0f / 6.0f);
-  p = p * r + 0.5f;
-  p = p * r + 1.0f;
-  p = p * r + 1.0f;
-  const v16si ni = __builtin_convertvector(n, v16si);
-  const v16si bits = (ni + 127) << 23;
-  return p * (v16sf)bits;
-}
-
-IVPOST_AVX512_INLINE v16sf Tanh16(v16sf x) {  // as Tanh8
-  const v16si xi = (v16si)x;
-  const v16si sign = xi & static_cast<int32_t>(0x80000000u);
-  const v16sf a = (v16sf)(xi & 0x7fffffff);
-  const v16sf a_clamped = a < 43.5f ? a : v16sf{} + 43.5f;
-  const v16sf e = Exp16NonPositive(-2.0f * a_clamped);
-  const v16sf big = (1.0f - e) / (1.0f + e);
-  const v16sf a2 = a * a;
-  v16sf small = v16sf{} + (-17.0f / 315.0f);
-  small = small * a2 + (2.0f / 15.0f);
-  small = small * a2 + (-1.0f / 3.0f);
-  small = small * a2 + 1.0f;
-  small = small * a;
-  const v16sf y = a < 0.1f ? small : big;
-  return (v16sf)((v16si)y | sign);
-}
-
 // tanh by Eigen's rational approximation (generic_fast_tanh_float): odd
 // degree-13 / even degree-6 polynomials on [-7.9053, 7.9053], x itself below
-// |x| = 4e-4. About half the work of Tanh16 (no exp); same accuracy bound in
+// |x| = 4e-4. About half the work of the exp-based
+// simd::Tanh8 at twice its width (no exp); same accuracy bound in
 // the tests (abs error < 3e-7, relative < 1e-6 near 0).
 IVPOST_AVX512_INLINE v16sf TanhRational16(v16sf a) {
   // Clamp with comparisons that are false for NaN: a NaN input stays NaN.
