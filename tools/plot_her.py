@@ -1,11 +1,13 @@
 #!/usr/bin/python3
 """Training curves of an `ivpost her train` run, with Debian's matplotlib.
 
-  plot_her.py TRAINING_DIR [OUT.png]
+  plot_her.py TRAINING_DIR [OUT.png] [--mark EPOCH:LABEL ...]
 
 Reads TRAINING_DIR/metrics.csv (one row per epoch, written by the trainer) and
 draws the evaluation and exploration success rates, the critic loss and mean
 Q against environment steps. OUT defaults to TRAINING_DIR/training_curves.png.
+--mark draws a vertical line where epoch EPOCH begins (e.g. 26:"grasped
+starts", where a spec switched her.grasped_start on).
 """
 import csv
 import os
@@ -18,6 +20,22 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 
 def main(argv):
+    marks = []
+    rest = []
+    i = 1
+    while i < len(argv):
+        if argv[i] == "--mark" and i + 1 < len(argv):
+            epoch, _, label = argv[i + 1].partition(":")
+            try:
+                marks.append((int(epoch), label))
+            except ValueError:
+                print(f"--mark {argv[i + 1]}: expected EPOCH:LABEL with an integer epoch", file=sys.stderr)
+                return 2
+            i += 2
+        else:
+            rest.append(argv[i])
+            i += 1
+    argv = [argv[0]] + rest
     if len(argv) not in (2, 3):
         print(__doc__.strip(), file=sys.stderr)
         return 2
@@ -48,6 +66,14 @@ def main(argv):
     ax.legend(loc="lower right", fontsize=8)
     ax.grid(alpha=0.3)
     ax.set_title(f"{name}: {int(col('epoch')[-1])} epochs, {hours:.2f} h")
+    epochs = col("epoch")
+    for epoch, label in marks:
+        # an epoch begins where the previous one ended
+        before = [s for e, s in zip(epochs, steps) if e == epoch - 1]
+        at = before[0] if before else 0.0
+        for a in axes:
+            a.axvline(at, color="grey", ls=":", lw=1)
+        ax.annotate(label, (at, 0.98), rotation=90, fontsize=8, color="grey", ha="right", va="top")
     axes[1].plot(steps, col("critic_loss"))
     axes[1].set_yscale("log")
     axes[1].set_xlabel("env steps (millions)")
