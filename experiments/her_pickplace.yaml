@@ -7,7 +7,10 @@ threads: 1
 workers: 2
 task: pickplace
 her:
-  epochs: 60
+  # The shipped policy: 36 epochs (2.88M env steps), stopped there for time at
+  # 0.84 over 1000 evaluation episodes (docs/her.md); TD's curve keeps rising
+  # to ~0.9 by epoch 33-35 of its own run, so more epochs should help.
+  epochs: 36
   cycles: 50
   batches: 40
   rollouts_per_cycle: 32

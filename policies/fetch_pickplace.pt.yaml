@@ -1,0 +1,12 @@
+task: pickplace
+obs_layout: grip_pos3,object_pos3,object_rel_pos3,gripper_state2,object_rot3,object_velp3,object_velr3,grip_velp3,gripper_vel2
+obs_dim: 25
+goal_dim: 3
+action_dim: 4
+training_env_steps: 2880000
+training_epochs: 36
+seed: 1
+measured_success: 0.848
+eval_episodes: 1000
+train_wall_seconds: 12585.150844327
+source: ivpost her train experiments/her_pickplace.yaml
