@@ -224,6 +224,21 @@ TEST(SelectionTrials, SelectorsBeatTheBaselinesAndTheOracleBoundsThem) {
     EXPECT_GT(m[selector].mean, 0.8) << selector;
   }
   EXPECT_EQ(r.failed_rollouts, 0);
+  // Paired comparisons: each selector against random and both fixed policies,
+  // the differences equal the differences of the means.
+  ASSERT_EQ(r.comparisons.size(), 6u);
+  for (const Comparison& c : r.comparisons) {
+    EXPECT_NEAR(c.difference, m[c.method].mean - m[c.baseline].mean, 1e-12) << c.method << " - " << c.baseline;
+    EXPECT_GT(c.z(), 2.0) << c.method << " - " << c.baseline;
+    EXPECT_GT(c.se, 0.0);
+  }
+  // Here the oracle scores 1 and the best fixed policy ~0.5: gap closed = (s - best) / (1 - best).
+  ASSERT_EQ(r.gap_closed.size(), 2u);
+  const double best = std::max(m["always_left"].mean, m["always_right"].mean);
+  for (const auto& [method, share] : r.gap_closed) {
+    EXPECT_NEAR(share, (m[method].mean - best) / (1.0 - best), 1e-12) << method;
+    EXPECT_GT(share, 0.5) << method;
+  }
   // Deterministic given the seed.
   const TrialsResult again = RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, protocol, 7);
   EXPECT_TRUE(at::equal(r.truths, again.truths));
@@ -265,6 +280,10 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
   std::string header;
   std::getline(csv, header);
   EXPECT_EQ(header, "subset,dimension,method,mean_reward,standard_error,trials,failed_rollouts");
+  std::ifstream comparisons(first.comparisons_path);
+  std::getline(comparisons, header);
+  EXPECT_EQ(header, "subset,dimension,method,baseline,difference,paired_standard_error,z,gap_closed");
+  EXPECT_NE(first.table.find("| selector | baseline |"), std::string::npos) << first.table;
 }
 
 TEST(TaskSelectionExperiment, SpecErrorsNameTheKey) {

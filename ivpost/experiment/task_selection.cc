@@ -56,6 +56,11 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   std::vector<std::string> csv_lines = {"subset,dimension,method,mean_reward,standard_error,trials,failed_rollouts"};
   std::vector<std::string> methods_order;
   std::map<std::string, std::map<std::string, selection::MethodResult>> results;  // subset -> method
+  std::vector<std::string> comparison_lines = {
+      "subset,dimension,method,baseline,difference,paired_standard_error,z,gap_closed"};
+  std::vector<std::pair<std::string, std::string>> comparison_order;  // (selector, baseline)
+  std::map<std::string, std::map<std::pair<std::string, std::string>, selection::Comparison>> comparisons;
+  std::map<std::string, std::map<std::string, double>> gap_closed;  // subset -> selector -> share
 
   for (const auto& subset : t.subsets) {
     std::vector<selection::Candidate> candidates;
@@ -94,6 +99,19 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
                           std::to_string(r.failed_rollouts));
       spdlog::info("task selection: {}: {} {:.3f} +- {:.3f}", subset.name, m.method, m.mean, m.se);
     }
+    for (const auto& [selector, share] : r.gap_closed) gap_closed[subset.name][selector] = share;
+    for (const auto& c : r.comparisons) {
+      const auto key = std::make_pair(c.method, c.baseline);
+      if (std::find(comparison_order.begin(), comparison_order.end(), key) == comparison_order.end()) {
+        comparison_order.push_back(key);
+      }
+      comparisons[subset.name][key] = c;
+      comparison_lines.push_back(subset.name + "," + std::to_string(subset.parameters.size()) + "," + c.method + "," +
+                                 c.baseline + "," + Num(c.difference) + "," + Num(c.se) + "," + Num(c.z()) + "," +
+                                 Num(gap_closed[subset.name][c.method]));
+      spdlog::info("task selection: {}: {} - {} = {:+.3f} +- {:.3f} (paired, z {:.1f})", subset.name, c.method,
+                   c.baseline, c.difference, c.se, c.z());
+    }
   }
 
   TaskSelectionOutcome out;
@@ -120,6 +138,43 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   }
   md << "\nMean reward (1 = the puck ends inside the box) over " << t.trials
      << " trials per subset, ± one standard error.\n";
+
+  // Selector - baseline on the same trials (paired SE), and the share of the
+  // gap between the best fixed policy and the oracle each selector closes.
+  md << "\n| selector | baseline |";
+  for (const auto& s : t.subsets) md << " " << s.name << " |";
+  md << "\n|---|---|";
+  for (size_t i = 0; i < t.subsets.size(); ++i) md << "---|";
+  md << "\n";
+  for (const auto& key : comparison_order) {
+    md << "| " << key.first << " | " << key.second << " |";
+    for (const auto& s : t.subsets) {
+      const selection::Comparison& c = comparisons[s.name][key];
+      char cell[80];
+      std::snprintf(cell, sizeof(cell), " %+.3f ± %.3f (z %.1f) |", c.difference, c.se, c.z());
+      md << cell;
+    }
+    md << "\n";
+  }
+  std::vector<std::string> selectors;
+  for (const auto& key : comparison_order) {
+    if (std::find(selectors.begin(), selectors.end(), key.first) == selectors.end()) selectors.push_back(key.first);
+  }
+  for (const auto& sel : selectors) {
+    md << "| " << sel << " | gap closed |";
+    for (const auto& s : t.subsets) {
+      char cell[32];
+      std::snprintf(cell, sizeof(cell), " %.2f |", gap_closed[s.name][sel]);
+      md << cell;
+    }
+    md << "\n";
+  }
+  md << "\nDifferences of mean reward on the same trials, ± the paired standard error; gap closed = "
+        "(selector - best always_*) / (oracle - best always_*).\n";
+  out.comparisons_path = (out_dir / "comparisons.csv").string();
+  std::string comparisons_csv;
+  for (const auto& l : comparison_lines) comparisons_csv += l + "\n";
+  util::AtomicWriteText(out.comparisons_path, comparisons_csv);
   out.table = md.str();
   out.table_path = (out_dir / "results.md").string();
   util::AtomicWriteText(out.table_path, out.table);

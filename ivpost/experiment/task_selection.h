@@ -39,6 +39,7 @@ TaskSelectionSpec LoadTaskSelectionSpec(const std::string& path, const std::vect
 
 struct TaskSelectionOutcome {
   std::string csv_path, table_path, plot_path;  ///< plot_path empty if the plot could not be drawn
+  std::string comparisons_path;                 ///< paired selector - baseline differences, gap closed
   std::string table;                            ///< the markdown table
 };
 

@@ -132,6 +132,25 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
   out.methods.push_back(Summarise("random", per_method[m++]));
   for (int64_t c = 0; c < p; ++c) out.methods.push_back(Summarise("always_" + candidates[c].name, per_method[m++]));
   out.methods.push_back(Summarise("oracle", per_method[m++]));
+
+  // Paired comparisons and the gap closed. per_method is in the order of
+  // out.methods: the selectors first, then random, always_*, oracle.
+  const size_t selectors = calibrated ? 2 : 1, random_index = selectors, oracle_index = per_method.size() - 1;
+  size_t best_fixed = random_index + 1;
+  for (size_t k = random_index + 1; k < oracle_index; ++k) {
+    if (out.methods[k].mean > out.methods[best_fixed].mean) best_fixed = k;
+  }
+  for (size_t s = 0; s < selectors; ++s) {
+    for (size_t b = random_index; b < oracle_index; ++b) {
+      std::vector<double> diff(per_method[s].size());
+      for (size_t i = 0; i < diff.size(); ++i) diff[i] = per_method[s][i] - per_method[b][i];
+      const MethodResult d = Summarise("", diff);
+      out.comparisons.push_back({out.methods[s].method, out.methods[b].method, d.mean, d.se});
+    }
+    const double gap = out.methods[oracle_index].mean - out.methods[best_fixed].mean;
+    out.gap_closed.emplace_back(out.methods[s].method,
+                                gap > 0 ? (out.methods[s].mean - out.methods[best_fixed].mean) / gap : std::nan(""));
+  }
   return out;
 }
 

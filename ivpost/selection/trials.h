@@ -15,8 +15,10 @@
 #include "ivpost/inference/simulator.h"
 #include "ivpost/selection/selection.h"
 
+#include <cmath>
 #include <cstdint>
 #include <string>
+#include <utility>
 #include <vector>
 
 namespace ivpost::selection {
@@ -34,8 +36,24 @@ struct MethodResult {
   double se = 0;        ///< standard error of that mean
 };
 
+/// A selector against a baseline on the same trials: the mean of the per-trial
+/// reward differences and its standard error. Pairing removes the trial-to-trial
+/// variance the methods share (the same true objects, the same rollouts), so
+/// this SE is the one to judge "beats the baseline" by.
+struct Comparison {
+  std::string method, baseline;
+  double difference = 0, se = 0;
+  double z() const { return se > 0 ? difference / se : (difference > 0 ? INFINITY : 0.0); }
+};
+
 struct TrialsResult {
   std::vector<MethodResult> methods;
+  /// Each selector (logprob, success) against random and every always_<policy>.
+  std::vector<Comparison> comparisons;
+  /// Per selector: the share of the gap between the best fixed policy and the
+  /// oracle that it closes, (selector - best always) / (oracle - best always);
+  /// NaN when the oracle does no better than the best fixed policy.
+  std::vector<std::pair<std::string, double>> gap_closed;
   at::Tensor rewards;          ///< [trials, policies] float32: each policy on each true object
   at::Tensor truths;           ///< [trials, D] the true objects, simulator units
   std::vector<int64_t> chosen_logprob, chosen_success;
