@@ -708,3 +708,26 @@ TEST(SpecHashTest, StableAndSensitive) {
 
 }  // namespace
 }  // namespace ivpost::experiment
+
+namespace ivpost::experiment {
+namespace {
+
+// `ivpost validate` checks all three kinds of spec: the shipped ones are told
+// apart by their top-level keys, and anything unclear goes to the experiment
+// loader, whose errors name the file and line.
+TEST(SpecKindTest, ShippedSpecsAreToldApart) {
+  const std::string dir = std::string(IVPOST_SOURCE_DIR) + "/experiments/";
+  EXPECT_EQ(DetectSpecKind(dir + "task_selection.yaml"), SpecKind::kTaskSelection);
+  EXPECT_EQ(DetectSpecKind(dir + "her_push.yaml"), SpecKind::kHerTraining);
+  EXPECT_EQ(DetectSpecKind(dir + "her_pickplace.yaml"), SpecKind::kHerTraining);
+  EXPECT_EQ(DetectSpecKind(dir + "fetchbox_push.yaml"), SpecKind::kExperiment);
+  EXPECT_EQ(DetectSpecKind(dir + "kitchen2d_pour.yaml"), SpecKind::kExperiment);
+  EXPECT_EQ(DetectSpecKind(dir + "no_such_spec.yaml"), SpecKind::kExperiment);
+  const std::filesystem::path bad = std::filesystem::temp_directory_path() / "ivpost_speckind_bad.yaml";
+  std::ofstream(bad) << "name: [unclosed\n";
+  EXPECT_EQ(DetectSpecKind(bad.string()), SpecKind::kExperiment);
+  std::filesystem::remove(bad);
+}
+
+}  // namespace
+}  // namespace ivpost::experiment

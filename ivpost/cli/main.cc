@@ -124,7 +124,7 @@ int Usage() {
   std::cerr << "usage: ivpost <command> ...\n"
                "  run SPEC [--set key.path=value ...] [--out RUN_DIR]   run an experiment\n"
                "  run --resume RUN_DIR                                  continue a stopped run\n"
-               "  validate SPEC [--set key.path=value ...]              check a spec, run nothing\n"
+               "  validate SPEC [--set key.path=value ...]              check a spec (experiment, her, selection), run nothing\n"
                "  sample CERT [--context V[,V...]] [-n N] [--seed S] [--out F.csv]\n"
                "  log-prob CERT --theta F.csv [--context V[,V...]] [--normalize] [--out F.csv]\n"
                "  export-cert CERT OUT.pt                               self-contained TorchScript certificate\n"
@@ -167,7 +167,24 @@ int Run(const Args& args) {
 int Validate(const Args& args) {
   const Parsed p = Parse(args, {"--set"}, {});
   if (p.positional.size() != 1) throw UsageError("validate needs exactly one SPEC");
-  const auto spec = experiment::LoadSpec(p.positional[0], p.values.count("--set") ? p.values.at("--set") : Args{});
+  const Args overrides = p.values.count("--set") ? p.values.at("--set") : Args{};
+  switch (experiment::DetectSpecKind(p.positional[0])) {
+    case experiment::SpecKind::kTaskSelection: {
+      const auto t = experiment::LoadTaskSelectionSpec(p.positional[0], overrides);
+      std::cout << p.positional[0] << ": ok (task selection " << t.name << ": " << t.policies.size() << " policies, "
+                << t.subsets.size() << " subsets, " << t.trials << " trials)\n";
+      return 0;
+    }
+    case experiment::SpecKind::kHerTraining: {
+      const auto h = experiment::LoadHerSpec(p.positional[0], overrides);
+      std::cout << p.positional[0] << ": ok (HER training " << h.name << ": task " << envs::fetch::TaskName(h.task)
+                << ", " << h.her.epochs << " epochs, training dir " << h.training_dir << ")\n";
+      return 0;
+    }
+    case experiment::SpecKind::kExperiment:
+      break;
+  }
+  const auto spec = experiment::LoadSpec(p.positional[0], overrides);
   std::cout << p.positional[0] << ": ok (" << spec.name << ": " << spec.parameters.size()
             << " parameters, simulator " << spec.simulator.type << ", " << spec.inference.rounds
             << " rounds x " << spec.inference.simulations_per_round << " simulations)\n";

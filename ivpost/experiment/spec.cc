@@ -1258,6 +1258,20 @@ ExperimentSpec ParseSpec(const std::string& yaml_text, const std::string& path,
   return Build(yaml_text, path, overrides);
 }
 
+SpecKind DetectSpecKind(const std::string& path) {
+  std::string text, reason;
+  if (!ReadText(path, &text, &reason)) return SpecKind::kExperiment;
+  try {
+    const YAML::Node root = YAML::Load(text);
+    if (!root.IsMap()) return SpecKind::kExperiment;
+    if (root["subsets"] || root["trials"]) return SpecKind::kTaskSelection;
+    if (root["her"] || root["task"]) return SpecKind::kHerTraining;
+  } catch (const YAML::Exception&) {
+    // the experiment loader reports the syntax error with its line
+  }
+  return SpecKind::kExperiment;
+}
+
 std::string SpecHash(const ExperimentSpec& spec) {
   // FNV-1a 64: tiny, stable across platforms and releases, good enough to tell specs apart.
   uint64_t h = 14695981039346656037ull;

@@ -48,6 +48,13 @@ class SpecError : public std::runtime_error {
 /// Throws SpecError naming the file, the line, the key path and what was expected.
 ExperimentSpec LoadSpec(const std::string& path, const std::vector<std::string>& overrides = {});
 
+/// What a spec file configures, told from its top-level keys: `subsets` or
+/// `trials` make a task-selection spec, `her` or `task` a HER training spec,
+/// anything else (an unreadable file too) an experiment spec, whose loader then
+/// reports what is wrong. For `ivpost validate`, which accepts all three.
+enum class SpecKind { kExperiment, kHerTraining, kTaskSelection };
+SpecKind DetectSpecKind(const std::string& path);
+
 /// Parses a spec from text (tests); `path` is used in messages and to resolve `base:`.
 ExperimentSpec ParseSpec(const std::string& yaml_text, const std::string& path,
                          const std::vector<std::string>& overrides = {});
