@@ -19,5 +19,9 @@ subsets:
   - {name: s0_mass, parameters: [x, y, mass]}
   - {name: s0_h, parameters: [x, y, half_height]}
   - {name: s0_mass_h, parameters: [x, y, mass, half_height]}
+  # Not in the paper's figure: the two parameters on which the policies'
+  # strengths cross (push wins on short pucks, pick-and-place on narrow ones;
+  # docs/fetchbox.md), so that selection has something to choose between.
+  - {name: s0_w_h, parameters: [x, y, radius, half_height]}
   - {name: all, parameters: [x, y, mass, radius, half_height, sliding_friction, torsional_friction, rolling_friction]}
 output: {dir: results/task_selection}
