@@ -92,7 +92,7 @@ target_compile_options(ivpost_core PUBLIC ${IVPOST_TORCH_CXX_FLAGS})
 target_compile_options(ivpost_core PRIVATE -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(ivpost_core PRIVATE pch.h)
 # tools/ scripts (plots) are found in the source tree unless IVPOST_TOOLS_DIR says otherwise.
-set_source_files_properties(experiment/report.cc experiment/task_selection.cc envs/fetch/fetch_env.cc envs/fetchbox/fetchbox.cc PROPERTIES
+set_source_files_properties(experiment/report.cc envs/fetch/fetch_env.cc envs/fetchbox/fetchbox.cc PROPERTIES
   COMPILE_DEFINITIONS "IVPOST_SOURCE_DIR=\"${PROJECT_SOURCE_DIR}\"")
 
 # The fast elementwise kernels are written so that GCC vectorises them; they are
@@ -110,5 +110,4 @@ add_executable(ivpost
 )
 target_link_libraries(ivpost PRIVATE ivpost_core)
 target_precompile_headers(ivpost REUSE_FROM ivpost_core)
-target_compile_definitions(ivpost PRIVATE IVPOST_TOOLS_DEFAULT="${PROJECT_SOURCE_DIR}/tools")
 set_target_properties(ivpost PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)

@@ -329,7 +329,7 @@ int Explain(const Args& args) {
   if (p.has("--plot") && csv_path.empty()) csv_path = p.get("--plot") + ".csv";
   if (!csv_path.empty()) util::AtomicWriteText(csv_path, csv);
   if (p.has("--plot")) {
-    const std::string script = std::string(IVPOST_TOOLS_DEFAULT) + "/plot_regions.py";
+    const std::string script = (std::filesystem::path(experiment::ToolsDir()) / "plot_regions.py").string();
     const std::string cmd = "/usr/bin/python3 '" + script + "' '" + csv_path + "' '" + p.get("--plot") + "' >/dev/null";
     if (std::system(cmd.c_str()) != 0) throw std::runtime_error("cannot draw " + p.get("--plot") + " (" + script + ")");
     std::cerr << "wrote " << p.get("--plot") << "\n";

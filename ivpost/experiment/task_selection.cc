@@ -2,6 +2,7 @@
 
 #include "ivpost/envs/fetchbox/fetchbox.h"
 #include "ivpost/envs/registry.h"
+#include "ivpost/experiment/report.h"
 #include "ivpost/experiment/run.h"
 #include "ivpost/inference/certificate.h"
 #include "ivpost/util/atomic_file.h"
@@ -180,9 +181,7 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   util::AtomicWriteText(out.table_path, out.table);
 
   // The bar chart (Debian matplotlib); a missing Python is a warning.
-  const char* tools_env = std::getenv("IVPOST_TOOLS_DIR");
-  const std::string tools = tools_env != nullptr ? tools_env : std::string(IVPOST_SOURCE_DIR) + "/tools";
-  const std::string script = tools + "/plot_selection.py";
+  const std::string script = (fs::path(ToolsDir()) / "plot_selection.py").string();
   const std::string png = (out_dir / "selection.png").string();
   if (fs::exists(script) && fs::exists("/usr/bin/python3") &&
       std::system(("/usr/bin/python3 '" + script + "' '" + out.csv_path + "' '" + png + "' >/dev/null").c_str()) == 0) {

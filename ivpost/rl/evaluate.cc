@@ -1,6 +1,7 @@
 #include "ivpost/rl/evaluate.h"
 
 #include "ivpost/util/random.h"
+#include "ivpost/util/shape_string.h"
 
 #include <algorithm>
 #include <cmath>
@@ -74,10 +75,8 @@ void EpisodeRunner::Run(int64_t n, uint64_t seed, uint64_t first_episode, const 
   for (int64_t t = 0; t < T; ++t) {
     at::Tensor actions = act(obs, goal, t).to(at::kFloat).contiguous();
     if (actions.dim() != 2 || actions.size(0) != n || actions.size(1) != ad) {
-      std::string shape;
-      for (int64_t d = 0; d < actions.dim(); ++d) shape += (d ? ", " : "") + std::to_string(actions.size(d));
-      throw std::runtime_error("policy returned actions of shape [" + shape + "], expected [" + std::to_string(n) +
-                               ", " + std::to_string(ad) + "]");
+      throw std::runtime_error("policy returned actions of shape " + util::ShapeString(actions.sizes()) +
+                               ", expected [" + std::to_string(n) + ", " + std::to_string(ad) + "]");
     }
     const float* a = actions.data_ptr<float>();
     for (int64_t i = 0; i < n; ++i) {

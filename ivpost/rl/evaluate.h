@@ -36,7 +36,6 @@ class EpisodeRunner {
   /// when a counter coin keyed by (seed, e) falls below `fraction`; 0 turns it
   /// off. Exploration only: evaluation episodes always start from Reset.
   void set_grasped_start(double fraction);
-  double grasped_start() const { return grasped_fraction_; }
 
   /// Runs n <= envs() episodes of kEpisodeSteps steps; fills `out` (resized to n).
   void Run(int64_t n, uint64_t seed, uint64_t first_episode, const BatchActFn& act, EpisodeBatch* out);

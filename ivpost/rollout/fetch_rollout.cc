@@ -1,5 +1,7 @@
 #include "ivpost/rollout/fetch_rollout.h"
 
+#include "ivpost/util/shape_string.h"
+
 #include <mujoco/mujoco.h>
 
 #include <algorithm>
@@ -146,10 +148,8 @@ void FetchRolloutPool::RunWave(size_t first, size_t count, const BatchPolicyFn& 
     for (int64_t b = 0; b < wave_chunks_; ++b) {
       at::Tensor a = policy(obs_chunks_[b], goal_chunks_[b]);
       if (a.dim() != 2 || a.size(0) != K || a.size(1) != fetch::kActionDim) {
-        std::string shape;
-        for (int64_t d = 0; d < a.dim(); ++d) shape += (d ? ", " : "") + std::to_string(a.size(d));
-        throw std::runtime_error("policy returned actions of shape [" + shape + "], expected [" + std::to_string(K) +
-                                 ", " + std::to_string(fetch::kActionDim) + "]");
+        throw std::runtime_error("policy returned actions of shape " + util::ShapeString(a.sizes()) +
+                                 ", expected [" + std::to_string(K) + ", " + std::to_string(fetch::kActionDim) + "]");
       }
       // The workers overwrite the obs buffers while they read the actions: never let them alias.
       if (a.is_alias_of(obs_chunks_[b]) || a.is_alias_of(goal_chunks_[b])) a = a.clone();
