@@ -245,6 +245,48 @@ TEST(SelectionTrials, SelectorsBeatTheBaselinesAndTheOracleBoundsThem) {
   EXPECT_EQ(r.chosen_logprob, again.chosen_logprob);
 }
 
+// belief_rollouts rolls each policy out on draws of the belief: with the
+// side policies its choice is the side the belief mostly covers, the same one
+// the calibrated certificates pick, and it sits between the best fixed policy
+// and the oracle.
+TEST(SelectionTrials, BeliefRolloutsIsTheBayesChoiceFromTheBelief) {
+  SideSimulator left(true), right(false);
+  BeliefProtocol protocol;
+  protocol.samples = 200;
+  protocol.rollouts = 32;
+  const TrialsResult r = RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, protocol, 7);
+  std::map<std::string, MethodResult> m;
+  std::vector<std::string> order;
+  for (const auto& x : r.methods) {
+    m[x.method] = x;
+    order.push_back(x.method);
+  }
+  ASSERT_EQ(order, (std::vector<std::string>{"logprob", "success", "random", "always_left", "always_right",
+                                             "belief_rollouts", "oracle"}));
+  const double best = std::max(m["always_left"].mean, m["always_right"].mean);
+  EXPECT_GT(m["belief_rollouts"].mean, best + 0.3);
+  EXPECT_LE(m["belief_rollouts"].mean, m["oracle"].mean);
+  ASSERT_EQ(r.chosen_rollouts.size(), 300u);
+  int agree = 0;
+  for (size_t i = 0; i < r.chosen_rollouts.size(); ++i) agree += r.chosen_rollouts[i] == r.chosen_success[i];
+  EXPECT_GT(agree, 270) << "belief_rollouts and the calibrated selector should mostly agree";
+  // Each selector is also compared with belief_rollouts, and the share of the
+  // attainable gap uses it as the ceiling.
+  ASSERT_EQ(r.comparisons.size(), 8u);
+  ASSERT_EQ(r.attainable_gap_closed.size(), 2u);
+  for (const auto& [method, share] : r.attainable_gap_closed) {
+    EXPECT_NEAR(share, (m[method].mean - best) / (m["belief_rollouts"].mean - best), 1e-12) << method;
+  }
+  // The truths and the selectors do not change when the reference runs.
+  BeliefProtocol off = protocol;
+  off.rollouts = 0;
+  const TrialsResult without = RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, off, 7);
+  EXPECT_TRUE(at::equal(r.truths, without.truths));
+  EXPECT_EQ(r.chosen_success, without.chosen_success);
+  EXPECT_TRUE(without.chosen_rollouts.empty());
+  EXPECT_TRUE(without.attainable_gap_closed.empty());
+}
+
 }  // namespace
 }  // namespace ivpost::selection
 
@@ -282,8 +324,64 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
   EXPECT_EQ(header, "subset,dimension,method,mean_reward,standard_error,trials,failed_rollouts");
   std::ifstream comparisons(first.comparisons_path);
   std::getline(comparisons, header);
-  EXPECT_EQ(header, "subset,dimension,method,baseline,difference,paired_standard_error,z,gap_closed");
+  EXPECT_EQ(header, "subset,dimension,method,baseline,difference,paired_standard_error,z,gap_closed,"
+                    "attainable_gap_closed");
   EXPECT_NE(first.table.find("| selector | baseline |"), std::string::npos) << first.table;
+  EXPECT_EQ(first.table.find("belief_rollouts"), std::string::npos) << "off unless belief.rollouts is set";
+
+  // Another output dir that points at the same certificates reuses them; with
+  // belief.rollouts the reference and the attainable share appear.
+  const TaskSelectionSpec sweep = LoadTaskSelectionSpec(
+      (d / "ts.yaml").string(), {"belief.width=0.05", "belief.rollouts=2", "output.dir=" + (d / "narrow").string(),
+                                 "output.certificates=" + (d / "out" / "certificates").string()});
+  const TaskSelectionOutcome narrow = RunTaskSelection(sweep);
+  EXPECT_EQ(std::filesystem::last_write_time(cert), stamp);
+  EXPECT_FALSE(std::filesystem::exists(d / "narrow" / "certificates"));
+  EXPECT_NE(narrow.table.find("| belief_rollouts |"), std::string::npos) << narrow.table;
+  EXPECT_NE(narrow.table.find("| success | attainable gap closed |"), std::string::npos) << narrow.table;
+}
+
+// tools/selection_width_sweep.py: one run per width on one set of
+// certificates (trained once, into the spec's own output dir), then the sweep
+// table and plot; a second call reuses every width.
+TEST(TaskSelectionExperiment, WidthSweepToolRunsEachWidthOnTheSameCertificates) {
+  if (!std::filesystem::exists(testing::kPython) ||
+      testing::Shell(std::string(testing::kPython) + " -c 'import yaml, matplotlib'").code != 0) {
+    GTEST_SKIP() << "needs /usr/bin/python3 with python3-yaml and python3-matplotlib";
+  }
+  const std::filesystem::path d = testing::TempDir("sel", "sweep");
+  const std::string fetchbox = std::string(IVPOST_SOURCE_DIR) + "/experiments/fetchbox_push.yaml";
+  const std::string small = "[inference.rounds=1, inference.simulations_per_round=30, "
+                            "\"inference.training={max_epochs: 20, combined_loss: true}\"]";
+  std::ofstream(d / "ts.yaml") << "name: ts\nseed: 3\ntrials: 10\nbelief: {samples: 40}\npolicies:\n"
+                               << "  - {name: a, spec: " << fetchbox << ", set: " << small << "}\n"
+                               << "  - {name: b, spec: " << fetchbox << ", set: [seed=5, "
+                               << small.substr(1) << "}\n"
+                               << "subsets:\n  - {name: s0, parameters: [x, y]}\n"
+                               << "output: {dir: " << (d / "main").string() << "}\n";
+  const std::string cmd = std::string(testing::kPython) + " " + IVPOST_SOURCE_DIR +
+                          "/tools/selection_width_sweep.py " + (d / "ts.yaml").string() +
+                          " --widths 0.05,0.2 --rollouts 2 --ivpost " + IVPOST_BINARY + " --out " +
+                          (d / "sweep").string();
+  const testing::ShellResult first = testing::Shell(cmd);
+  ASSERT_EQ(first.code, 0) << first.out;
+  EXPECT_TRUE(std::filesystem::exists(d / "main" / "certificates" / "s0" / "a" / "certificate.pt"));
+  EXPECT_FALSE(std::filesystem::exists(d / "sweep" / "width_0.05" / "certificates"));
+  for (const char* f : {"width_0.05/results.md", "width_0.2/results.md", "sweep.csv", "sweep.md", "sweep.png"}) {
+    EXPECT_TRUE(std::filesystem::exists(d / "sweep" / f)) << f;
+  }
+  std::ifstream md(d / "sweep" / "sweep.md");
+  const std::string table((std::istreambuf_iterator<char>(md)), std::istreambuf_iterator<char>());
+  EXPECT_NE(table.find("| success | 0.05 |"), std::string::npos) << table;
+  EXPECT_NE(table.find("| logprob | 0.2 |"), std::string::npos) << table;
+  const testing::ShellResult second = testing::Shell(cmd);
+  ASSERT_EQ(second.code, 0) << second.out;
+  EXPECT_EQ(second.out.find("select-experiment"), std::string::npos) << "every width should be reused";
+  const testing::ShellResult bad = testing::Shell(std::string(testing::kPython) + " " + IVPOST_SOURCE_DIR +
+                                                  "/tools/selection_width_sweep.py " + (d / "ts.yaml").string() +
+                                                  " --widths 0.1,-1 --out " + (d / "bad").string());
+  EXPECT_EQ(bad.code, 2);
+  EXPECT_NE(bad.out.find("--widths: expected numbers > 0"), std::string::npos) << bad.out;
 }
 
 TEST(TaskSelectionExperiment, SpecErrorsNameTheKey) {

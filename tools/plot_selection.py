@@ -43,7 +43,10 @@ def main(argv):
         xs = [i + (j - (len(methods) - 1) / 2) * width for i in range(len(subsets))]
         ys = [value.get((s, m), (0, 0))[0] for _, s in subsets]
         es = [value.get((s, m), (0, 0))[1] for _, s in subsets]
-        ax.bar(xs, ys, width, yerr=es, capsize=2, label=m)
+        # The references (they see the object, or roll out on the belief)
+        # are hatched, so the eye separates them from what is deployable.
+        hatch = "//" if m in ("oracle", "belief_rollouts") else None
+        ax.bar(xs, ys, width, yerr=es, capsize=2, label=m, hatch=hatch)
     ax.set_xticks(range(len(subsets)))
     ax.set_xticklabels([f"{s}\n(D = {d})" for d, s in subsets])
     ax.set_ylabel("mean reward")

@@ -1180,12 +1180,13 @@ TaskSelectionSpec ValidateTaskSelection(const Doc& root, const std::string& path
   ParseCommonKeys(root, &t.name, &t.seed, &device, &threads);
   if (const Doc* d = root.Find("trials")) t.trials = GetInt(*d, "trials", 1);
   if (const Doc* b = root.Find("belief")) {
-    CheckMap(*b, "belief", {"centre_mean", "centre_std", "width", "samples"});
+    CheckMap(*b, "belief", {"centre_mean", "centre_std", "width", "samples", "rollouts"});
     const auto positive = [](double v) { return v > 0; };
     if (const Doc* d = b->Find("centre_mean")) t.belief.centre_mean = GetNumber(*d, "belief.centre_mean", "a number in [0, 1]", [](double v) { return v >= 0 && v <= 1; });
     if (const Doc* d = b->Find("centre_std")) t.belief.centre_std = GetNumber(*d, "belief.centre_std", "a number > 0", positive);
     if (const Doc* d = b->Find("width")) t.belief.width = GetNumber(*d, "belief.width", "a number > 0", positive);
     if (const Doc* d = b->Find("samples")) t.belief.samples = GetInt(*d, "belief.samples", 1);
+    if (const Doc* d = b->Find("rollouts")) t.belief.rollouts = GetInt(*d, "belief.rollouts", 0);
   }
   const std::string spec_dir = fs::path(path).parent_path().string();
   const std::string pexp = "a sequence of {name, spec, set} maps, one per policy (at least 2)";
@@ -1230,8 +1231,11 @@ TaskSelectionSpec ValidateTaskSelection(const Doc& root, const std::string& path
     t.subsets.push_back(ss);
   }
   if (const Doc* o = root.Find("output")) {
-    CheckMap(*o, "output", {"dir"});
+    CheckMap(*o, "output", {"dir", "certificates"});
     if (const Doc* d = o->Find("dir")) t.output_dir = GetString(*d, "output.dir", "a directory path");
+    if (const Doc* d = o->Find("certificates")) {
+      t.certificates_dir = GetString(*d, "output.certificates", "a directory path");
+    }
   }
   t.source_path = path;
   return t;

@@ -53,15 +53,17 @@ std::string ParametersOverride(const ExperimentSpec& base, const std::vector<std
 
 TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   const fs::path out_dir = fs::path(t.output_dir);
+  const fs::path cert_root = t.certificates_dir.empty() ? out_dir / "certificates" : fs::path(t.certificates_dir);
   fs::create_directories(out_dir);
   std::vector<std::string> csv_lines = {"subset,dimension,method,mean_reward,standard_error,trials,failed_rollouts"};
   std::vector<std::string> methods_order;
   std::map<std::string, std::map<std::string, selection::MethodResult>> results;  // subset -> method
   std::vector<std::string> comparison_lines = {
-      "subset,dimension,method,baseline,difference,paired_standard_error,z,gap_closed"};
+      "subset,dimension,method,baseline,difference,paired_standard_error,z,gap_closed,attainable_gap_closed"};
   std::vector<std::pair<std::string, std::string>> comparison_order;  // (selector, baseline)
   std::map<std::string, std::map<std::pair<std::string, std::string>, selection::Comparison>> comparisons;
   std::map<std::string, std::map<std::string, double>> gap_closed;  // subset -> selector -> share
+  std::map<std::string, std::map<std::string, double>> attainable;  // the same, of the belief_rollouts gap
 
   for (const auto& subset : t.subsets) {
     std::vector<selection::Candidate> candidates;
@@ -71,7 +73,7 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
       std::vector<std::string> overrides = policy.overrides;
       overrides.push_back(ParametersOverride(base, subset.parameters));
       const ExperimentSpec spec = LoadSpec(policy.spec, overrides);
-      const fs::path run_dir = out_dir / "certificates" / subset.name / policy.name;
+      const fs::path run_dir = cert_root / subset.name / policy.name;
       const fs::path cert_path = run_dir / "certificate.pt";
       if (fs::exists(cert_path) && fs::exists(run_dir / "checkpoint" / "state.pt")) {
         spdlog::info("task selection: {} / {}: reusing {}", subset.name, policy.name, cert_path.string());
@@ -88,6 +90,9 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
     }
     std::vector<Simulator*> raw;
     for (auto& s : sims) raw.push_back(s.get());
+    spdlog::info("task selection: {}: {} trials, {} rollouts per policy (true objects{})", subset.name, t.trials,
+                 t.trials * (1 + t.belief.rollouts),
+                 t.belief.rollouts > 0 ? " and " + std::to_string(t.belief.rollouts) + " belief draws each" : "");
     const selection::TrialsResult r =
         selection::RunSelectionTrials(candidates, raw, subset.parameters, t.trials, t.belief, t.seed);
     for (const auto& m : r.methods) {
@@ -101,6 +106,7 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
       spdlog::info("task selection: {}: {} {:.3f} +- {:.3f}", subset.name, m.method, m.mean, m.se);
     }
     for (const auto& [selector, share] : r.gap_closed) gap_closed[subset.name][selector] = share;
+    for (const auto& [selector, share] : r.attainable_gap_closed) attainable[subset.name][selector] = share;
     for (const auto& c : r.comparisons) {
       const auto key = std::make_pair(c.method, c.baseline);
       if (std::find(comparison_order.begin(), comparison_order.end(), key) == comparison_order.end()) {
@@ -109,7 +115,8 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
       comparisons[subset.name][key] = c;
       comparison_lines.push_back(subset.name + "," + std::to_string(subset.parameters.size()) + "," + c.method + "," +
                                  c.baseline + "," + Num(c.difference) + "," + Num(c.se) + "," + Num(c.z()) + "," +
-                                 Num(gap_closed[subset.name][c.method]));
+                                 Num(gap_closed[subset.name][c.method]) + "," +
+                                 (attainable[subset.name].count(c.method) ? Num(attainable[subset.name][c.method]) : ""));
       spdlog::info("task selection: {}: {} - {} = {:+.3f} +- {:.3f} (paired, z {:.1f})", subset.name, c.method,
                    c.baseline, c.difference, c.se, c.z());
     }
@@ -170,8 +177,29 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
     }
     md << "\n";
   }
+  bool any_attainable = false;
+  for (const auto& sel : selectors) {
+    bool any = false;
+    for (const auto& s : t.subsets) any = any || attainable[s.name].count(sel) > 0;
+    if (!any) continue;
+    any_attainable = true;
+    md << "| " << sel << " | attainable gap closed |";
+    for (const auto& s : t.subsets) {
+      char cell[32];
+      std::snprintf(cell, sizeof(cell), " %.2f |", attainable[s.name].count(sel) ? attainable[s.name][sel] : std::nan(""));
+      md << cell;
+    }
+    md << "\n";
+  }
   md << "\nDifferences of mean reward on the same trials, ± the paired standard error; gap closed = "
-        "(selector - best always_*) / (oracle - best always_*).\n";
+        "(selector - best always_*) / (oracle - best always_*).";
+  if (any_attainable) {
+    md << " Attainable gap closed = (selector - best always_*) / (belief_rollouts - best always_*): belief_rollouts "
+          "rolls each policy out on "
+       << t.belief.rollouts
+       << " draws of the belief per trial and picks the better, the Bayes choice from the belief alone.";
+  }
+  md << "\n";
   out.comparisons_path = (out_dir / "comparisons.csv").string();
   std::string comparisons_csv;
   for (const auto& l : comparison_lines) comparisons_csv += l + "\n";

@@ -31,6 +31,10 @@ struct TaskSelectionSpec {
   std::vector<SelectionPolicySpec> policies;
   std::vector<SelectionSubsetSpec> subsets;
   std::string output_dir = "results/task_selection";
+  /// Where the certificates are run and reused: <dir>/<subset>/<policy>. Empty
+  /// means <output_dir>/certificates; a belief sweep points several output
+  /// dirs at one set of certificates.
+  std::string certificates_dir;
   std::string source_path;
 };
 

@@ -14,6 +14,7 @@ constexpr uint64_t kCentreStream = 0xC3;
 constexpr uint64_t kTruthStream = 0x7A;
 constexpr uint64_t kBeliefStream = 0xB5;
 constexpr uint64_t kRandomStream = 0x9D;
+constexpr uint64_t kRolloutStream = 0xE1;
 
 uint64_t Key(uint64_t seed, uint64_t stream, uint64_t trial) {
   return util::Mix64(util::Mix64(util::Mix64(seed) ^ stream) ^ trial);
@@ -104,7 +105,41 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
   out.rewards.masked_fill_(nan, 0.0);
   auto r = out.rewards.accessor<float, 2>();
 
-  std::vector<std::vector<double>> per_method(static_cast<size_t>(p + 3 + (calibrated ? 1 : 0)));
+  // The belief_rollouts reference: every policy on `rollouts` fresh draws of
+  // each trial's belief, in one batch per policy. Ties (common with 0/1
+  // rewards and few draws) go to the policy with the higher mean over all the
+  // reference's draws, the best fixed policy as the rollouts themselves see it.
+  const bool reference = protocol.rollouts > 0;
+  if (reference) {
+    const int64_t k = protocol.rollouts;
+    at::Tensor draws = at::empty({trials * k, d}, at::kFloat);
+    for (int64_t i = 0; i < trials; ++i) {
+      draws.narrow(0, i * k, k).copy_(beliefs[i].Sample(k, low, high, Key(seed, kRolloutStream, i)));
+    }
+    at::Tensor estimate = at::empty({trials, p}, at::kFloat);
+    for (int64_t c = 0; c < p; ++c) {
+      BatchInfo info;
+      info.seed = Key(seed, kRolloutStream, static_cast<uint64_t>(trials));
+      at::Tensor x = simulators[c]->simulate(draws, info).select(1, 0).contiguous();
+      const at::Tensor bad = at::isnan(x);
+      out.failed_rollouts += bad.sum().item<int64_t>();
+      x.masked_fill_(bad, 0.0);
+      estimate.select(1, c).copy_(x.view({trials, k}).mean(1));
+    }
+    const at::Tensor pooled = estimate.mean(0);
+    auto e = estimate.accessor<float, 2>();
+    auto pm = pooled.accessor<float, 1>();
+    for (int64_t i = 0; i < trials; ++i) {
+      int64_t best = 0;
+      for (int64_t c = 1; c < p; ++c) {
+        if (e[i][c] > e[i][best] || (e[i][c] == e[i][best] && pm[c] > pm[best])) best = c;
+      }
+      out.chosen_rollouts.push_back(best);
+    }
+  }
+
+  std::vector<std::vector<double>> per_method(
+      static_cast<size_t>(p + 3 + (calibrated ? 1 : 0) + (reference ? 1 : 0)));
   for (int64_t i = 0; i < trials; ++i) {
     const at::Tensor samples = beliefs[i].Sample(protocol.samples, low, high, Key(seed, kBeliefStream, i));
     const Selection lp = Select(candidates, samples, names, Criterion::kLogProb);
@@ -124,6 +159,7 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
       per_method[m++].push_back(r[i][c]);
       best = std::max(best, static_cast<double>(r[i][c]));
     }
+    if (reference) per_method[m++].push_back(r[i][out.chosen_rollouts[i]]);
     per_method[m++].push_back(best);
   }
   size_t m = 0;
@@ -131,15 +167,23 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
   if (calibrated) out.methods.push_back(Summarise("success", per_method[m++]));
   out.methods.push_back(Summarise("random", per_method[m++]));
   for (int64_t c = 0; c < p; ++c) out.methods.push_back(Summarise("always_" + candidates[c].name, per_method[m++]));
+  if (reference) out.methods.push_back(Summarise("belief_rollouts", per_method[m++]));
   out.methods.push_back(Summarise("oracle", per_method[m++]));
 
   // Paired comparisons and the gap closed. per_method is in the order of
-  // out.methods: the selectors first, then random, always_*, oracle.
-  const size_t selectors = calibrated ? 2 : 1, random_index = selectors, oracle_index = per_method.size() - 1;
-  size_t best_fixed = random_index + 1;
-  for (size_t k = random_index + 1; k < oracle_index; ++k) {
+  // out.methods: the selectors first, then random, always_*, belief_rollouts
+  // (when it ran), oracle.
+  const size_t selectors = calibrated ? 2 : 1, random_index = selectors;
+  const size_t first_fixed = random_index + 1, end_fixed = first_fixed + static_cast<size_t>(p);
+  const size_t oracle_index = per_method.size() - 1;
+  size_t best_fixed = first_fixed;
+  for (size_t k = first_fixed; k < end_fixed; ++k) {
     if (out.methods[k].mean > out.methods[best_fixed].mean) best_fixed = k;
   }
+  const auto share = [&](size_t s, size_t ceiling) {
+    const double gap = out.methods[ceiling].mean - out.methods[best_fixed].mean;
+    return gap > 0 ? (out.methods[s].mean - out.methods[best_fixed].mean) / gap : std::nan("");
+  };
   for (size_t s = 0; s < selectors; ++s) {
     for (size_t b = random_index; b < oracle_index; ++b) {
       std::vector<double> diff(per_method[s].size());
@@ -147,9 +191,8 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
       const MethodResult d = Summarise("", diff);
       out.comparisons.push_back({out.methods[s].method, out.methods[b].method, d.mean, d.se});
     }
-    const double gap = out.methods[oracle_index].mean - out.methods[best_fixed].mean;
-    out.gap_closed.emplace_back(out.methods[s].method,
-                                gap > 0 ? (out.methods[s].mean - out.methods[best_fixed].mean) / gap : std::nan(""));
+    out.gap_closed.emplace_back(out.methods[s].method, share(s, oracle_index));
+    if (reference) out.attainable_gap_closed.emplace_back(out.methods[s].method, share(s, end_fixed));
   }
   return out;
 }

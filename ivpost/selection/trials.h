@@ -10,6 +10,15 @@
 // reward in a trial is a lookup: the selectors (log-prob, expected success),
 // random, always policy i, and the oracle (the best policy on the true object,
 // the upper bound).
+//
+// The oracle sees the true object; the selectors see only the belief. The
+// optional belief_rollouts reference measures what is attainable from the
+// belief alone: it rolls every policy out on `rollouts` fresh draws of the
+// belief and picks the one with the higher mean reward. Because the true
+// object is drawn from that same belief, this is a Monte Carlo estimate of
+// the Bayes-optimal belief-level choice, the ceiling of any selector that,
+// like the certificates, does not see the object (it costs trials x rollouts
+// x policies simulations; the certificates cost none).
 #pragma once
 
 #include "ivpost/inference/simulator.h"
@@ -28,10 +37,11 @@ struct BeliefProtocol {
   double centre_std = 0.7;    ///< the paper's Sigma, per dimension
   double width = 0.1;         ///< std of the belief around its centre, unit space
   int64_t samples = 1000;     ///< belief draws per selection
+  int64_t rollouts = 0;       ///< belief_rollouts reference: draws rolled out per policy and trial (0 = off)
 };
 
 struct MethodResult {
-  std::string method;   ///< logprob, success, random, always_<policy>, oracle
+  std::string method;   ///< logprob, success, random, always_<policy>, belief_rollouts, oracle
   double mean = 0;      ///< mean reward over trials
   double se = 0;        ///< standard error of that mean
 };
@@ -48,15 +58,20 @@ struct Comparison {
 
 struct TrialsResult {
   std::vector<MethodResult> methods;
-  /// Each selector (logprob, success) against random and every always_<policy>.
+  /// Each selector (logprob, success) against random, every always_<policy>
+  /// and, when it ran, belief_rollouts.
   std::vector<Comparison> comparisons;
   /// Per selector: the share of the gap between the best fixed policy and the
   /// oracle that it closes, (selector - best always) / (oracle - best always);
   /// NaN when the oracle does no better than the best fixed policy.
   std::vector<std::pair<std::string, double>> gap_closed;
+  /// The same share of the attainable gap, (selector - best always) /
+  /// (belief_rollouts - best always); empty when belief_rollouts did not run,
+  /// NaN when it does no better than the best fixed policy.
+  std::vector<std::pair<std::string, double>> attainable_gap_closed;
   at::Tensor rewards;          ///< [trials, policies] float32: each policy on each true object
   at::Tensor truths;           ///< [trials, D] the true objects, simulator units
-  std::vector<int64_t> chosen_logprob, chosen_success;
+  std::vector<int64_t> chosen_logprob, chosen_success, chosen_rollouts;
   int64_t failed_rollouts = 0; ///< NaN rewards, counted as 0
 };
 
