@@ -293,22 +293,30 @@ TEST(SelectionTrials, BeliefRolloutsIsTheBayesChoiceFromTheBelief) {
 namespace ivpost::experiment {
 namespace {
 
+// <d>/ts.yaml: a task-selection spec at toy size, two push certificates (the
+// same policy, two seeds) of one round of 30 simulations over one subset.
+void WriteToySpec(const std::filesystem::path& d, int trials, int samples, const std::string& subset,
+                  const std::filesystem::path& out) {
+  const std::string fetchbox = std::string(IVPOST_SOURCE_DIR) + "/experiments/fetchbox_push.yaml";
+  const std::string small = "inference.rounds=1, inference.simulations_per_round=30, "
+                            "\"inference.training={max_epochs: 20, combined_loss: true}\"";
+  std::ofstream(d / "ts.yaml") << "name: ts\nseed: 3\ntrials: " << trials << "\nbelief: {samples: " << samples
+                               << "}\npolicies:\n"
+                               << "  - {name: a, spec: " << fetchbox << ", set: [" << small << "]}\n"
+                               << "  - {name: b, spec: " << fetchbox << ", set: [seed=5, " << small << "]}\n"
+                               << "subsets:\n  - " << subset << "\noutput: {dir: " << out.string() << "}\n";
+}
+
 // The experiment command end to end at toy size: two push certificates (the
 // same policy, two seeds) over one subset, trials, CSV and table; a second
 // call reuses the certificates instead of running them again.
 TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
   const std::filesystem::path d = testing::TempDir("sel", "experiment");
-  const std::string fetchbox = std::string(IVPOST_SOURCE_DIR) + "/experiments/fetchbox_push.yaml";
-  const std::string small = "[inference.rounds=1, inference.simulations_per_round=30, "
-                            "\"inference.training={max_epochs: 20, combined_loss: true}\"]";
-  std::ofstream(d / "ts.yaml") << "name: ts\nseed: 3\ntrials: 12\nbelief: {samples: 50}\npolicies:\n"
-                               << "  - {name: a, spec: " << fetchbox << ", set: " << small << "}\n"
-                               << "  - {name: b, spec: " << fetchbox << ", set: " << small << "}\n"
-                               << "subsets:\n  - {name: s0_h, parameters: [x, y, half_height]}\n"
-                               << "output: {dir: " << (d / "out").string() << "}\n";
+  WriteToySpec(d, 12, 50, "{name: s0_h, parameters: [x, y, half_height]}", d / "out");
   const TaskSelectionSpec spec = LoadTaskSelectionSpec((d / "ts.yaml").string());
   ASSERT_EQ(spec.policies.size(), 2u);
   EXPECT_EQ(spec.policies[0].overrides.size(), 3u);
+  EXPECT_EQ(spec.policies[1].overrides.size(), 4u);
   const TaskSelectionOutcome first = RunTaskSelection(spec);
   EXPECT_NE(first.table.find("| oracle |"), std::string::npos) << first.table;
   EXPECT_NE(first.table.find("s0_h (D = 3)"), std::string::npos);
@@ -350,15 +358,7 @@ TEST(TaskSelectionExperiment, WidthSweepToolRunsEachWidthOnTheSameCertificates) 
     GTEST_SKIP() << "needs /usr/bin/python3 with python3-yaml and python3-matplotlib";
   }
   const std::filesystem::path d = testing::TempDir("sel", "sweep");
-  const std::string fetchbox = std::string(IVPOST_SOURCE_DIR) + "/experiments/fetchbox_push.yaml";
-  const std::string small = "[inference.rounds=1, inference.simulations_per_round=30, "
-                            "\"inference.training={max_epochs: 20, combined_loss: true}\"]";
-  std::ofstream(d / "ts.yaml") << "name: ts\nseed: 3\ntrials: 10\nbelief: {samples: 40}\npolicies:\n"
-                               << "  - {name: a, spec: " << fetchbox << ", set: " << small << "}\n"
-                               << "  - {name: b, spec: " << fetchbox << ", set: [seed=5, "
-                               << small.substr(1) << "}\n"
-                               << "subsets:\n  - {name: s0, parameters: [x, y]}\n"
-                               << "output: {dir: " << (d / "main").string() << "}\n";
+  WriteToySpec(d, 10, 40, "{name: s0, parameters: [x, y]}", d / "main");
   const std::string cmd = std::string(testing::kPython) + " " + IVPOST_SOURCE_DIR +
                           "/tools/selection_width_sweep.py " + (d / "ts.yaml").string() +
                           " --widths 0.05,0.2 --rollouts 2 --ivpost " + IVPOST_BINARY + " --out " +
