@@ -5,12 +5,16 @@
 # `trials` beliefs: centre ~ N(centre_mean, centre_std^2) per dimension in unit
 # space, clipped to [0, 1]; the true object ~ N(centre, width^2) truncated to
 # the box; the selectors see only draws of that belief. Methods: logprob (the
-# paper), success (calibrated), random, always_<policy>, oracle.
+# paper), success (calibrated), random, always_<policy>, oracle, and the
+# reference belief_rollouts: per trial, each policy rolled out on `rollouts`
+# belief draws, the better one chosen (the Bayes choice from the belief alone,
+# the ceiling of any selector that does not see the object; 32k extra
+# rollouts per subset, ~10 min on 2 cores).
 #   ivpost select-experiment experiments/task_selection.yaml
 name: task_selection
 seed: 1
 trials: 1000
-belief: {centre_mean: 0.5, centre_std: 0.7, width: 0.1, samples: 1000}
+belief: {centre_mean: 0.5, centre_std: 0.7, width: 0.1, samples: 1000, rollouts: 16}
 policies:
   - {name: push, spec: fetchbox_push.yaml}
   - {name: pickplace, spec: fetchbox_pickplace.yaml}

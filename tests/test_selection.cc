@@ -277,6 +277,16 @@ TEST(SelectionTrials, BeliefRolloutsIsTheBayesChoiceFromTheBelief) {
   for (const auto& [method, share] : r.attainable_gap_closed) {
     EXPECT_NEAR(share, (m[method].mean - best) / (m["belief_rollouts"].mean - best), 1e-12) << method;
   }
+  // Its convergence check on half the draws, and the per-trial estimates:
+  // the true objects come from the same beliefs as the draws, so averaged over
+  // trials a policy's estimate is its mean reward on the true objects.
+  EXPECT_EQ(r.rollouts_half.method, "belief_rollouts_half");
+  EXPECT_NEAR(r.rollouts_half.mean, m["belief_rollouts"].mean, 0.05);
+  ASSERT_EQ(r.rollout_estimates.sizes(), (at::IntArrayRef{300, 2}));
+  EXPECT_NEAR(r.rollout_estimates.select(1, 0).mean().item<float>(), m["always_left"].mean, 0.05);
+  EXPECT_NEAR(r.rollout_estimates.select(1, 1).mean().item<float>(), m["always_right"].mean, 0.05);
+  ASSERT_EQ(r.predicted_success.sizes(), (at::IntArrayRef{300, 2}));
+  EXPECT_FALSE(at::isnan(r.predicted_success).any().item<bool>());
   // The truths and the selectors do not change when the reference runs.
   BeliefProtocol off = protocol;
   off.rollouts = 0;
@@ -285,6 +295,8 @@ TEST(SelectionTrials, BeliefRolloutsIsTheBayesChoiceFromTheBelief) {
   EXPECT_EQ(r.chosen_success, without.chosen_success);
   EXPECT_TRUE(without.chosen_rollouts.empty());
   EXPECT_TRUE(without.attainable_gap_closed.empty());
+  EXPECT_FALSE(without.rollout_estimates.defined());
+  EXPECT_TRUE(without.rollouts_half.method.empty());
 }
 
 }  // namespace
@@ -347,6 +359,16 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
   EXPECT_FALSE(std::filesystem::exists(d / "narrow" / "certificates"));
   EXPECT_NE(narrow.table.find("| belief_rollouts |"), std::string::npos) << narrow.table;
   EXPECT_NE(narrow.table.find("| success | attainable gap closed |"), std::string::npos) << narrow.table;
+  EXPECT_NE(narrow.table.find("| belief_rollouts_half |"), std::string::npos) << narrow.table;
+  EXPECT_NE(narrow.table.find("| a | mean abs(certificate - belief_rollouts) |"), std::string::npos) << narrow.table;
+  // The per-trial CSV: one row per trial, the columns named after the parameters and policies.
+  std::ifstream trials_csv(d / "narrow" / "trials_s0_h.csv");
+  std::getline(trials_csv, header);
+  EXPECT_EQ(header, "trial,x,y,half_height,reward_a,reward_b,predicted_success_a,predicted_success_b,"
+                    "rollout_estimate_a,rollout_estimate_b,chosen_logprob,chosen_success,chosen_rollouts");
+  int rows = 0;
+  for (std::string line; std::getline(trials_csv, line);) ++rows;
+  EXPECT_EQ(rows, 12);
 }
 
 // tools/selection_width_sweep.py: one run per width on one set of

@@ -34,7 +34,8 @@ def main(argv):
     subsets.sort()
     methods = []
     for r in rows:
-        if r["method"] not in methods:
+        # belief_rollouts_half is a convergence check of belief_rollouts, not a method.
+        if r["method"] not in methods and r["method"] != "belief_rollouts_half":
             methods.append(r["method"])
     value = {(r["subset"], r["method"]): (float(r["mean_reward"]), float(r["standard_error"])) for r in rows}
     width = 0.8 / len(methods)

@@ -10,6 +10,7 @@
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
@@ -49,6 +50,75 @@ std::string ParametersOverride(const ExperimentSpec& base, const std::vector<std
   return out + "]";
 }
 
+/// How well a certificate knows its policy over the trials' beliefs: its
+/// P(success | belief) against the realised reward on the true objects and,
+/// when belief_rollouts ran, against the rollouts' estimate of the same number.
+struct PolicyCalibration {
+  std::string policy;
+  double predicted = NAN;       ///< mean over trials of the certificate's P(success | belief)
+  double realised = NAN;        ///< mean reward on the true objects
+  double rollouts = NAN;        ///< mean of belief_rollouts' estimates
+  double mean_abs_error = NAN;  ///< mean over trials of |certificate - rollouts|
+};
+
+std::vector<PolicyCalibration> Calibrate(const std::vector<SelectionPolicySpec>& policies,
+                                         const selection::TrialsResult& r) {
+  std::vector<PolicyCalibration> out;
+  for (size_t c = 0; c < policies.size(); ++c) {
+    PolicyCalibration k;
+    k.policy = policies[c].name;
+    const at::Tensor pred = r.predicted_success.select(1, static_cast<int64_t>(c)).to(at::kDouble);
+    k.realised = r.rewards.select(1, static_cast<int64_t>(c)).to(at::kDouble).mean().item<double>();
+    if (!at::isnan(pred).any().item<bool>()) {
+      k.predicted = pred.mean().item<double>();
+      if (r.rollout_estimates.defined()) {
+        const at::Tensor est = r.rollout_estimates.select(1, static_cast<int64_t>(c)).to(at::kDouble);
+        k.rollouts = est.mean().item<double>();
+        k.mean_abs_error = (pred - est).abs().mean().item<double>();
+      }
+    }
+    out.push_back(k);
+  }
+  return out;
+}
+
+/// One row per trial: the true object, each policy's reward on it, each
+/// certificate's P(success | belief), belief_rollouts' estimates (when it
+/// ran), and each method's choice by policy name.
+void WriteTrialsCsv(const std::string& path, const std::vector<std::string>& names,
+                    const std::vector<SelectionPolicySpec>& policies, const selection::TrialsResult& r) {
+  const bool reference = r.rollout_estimates.defined();
+  std::string text = "trial";
+  for (const auto& n : names) text += "," + n;
+  for (const char* column : {"reward_", "predicted_success_", "rollout_estimate_"}) {
+    if (std::string(column) == "rollout_estimate_" && !reference) continue;
+    for (const auto& p : policies) text += "," + std::string(column) + p.name;
+  }
+  text += ",chosen_logprob,chosen_success";
+  if (reference) text += ",chosen_rollouts";
+  text += "\n";
+  const auto truth = r.truths.accessor<float, 2>();
+  const auto reward = r.rewards.accessor<float, 2>();
+  const auto predicted = r.predicted_success.accessor<float, 2>();
+  const auto name_of = [&](const std::vector<int64_t>& chosen, int64_t i) {
+    return static_cast<size_t>(i) < chosen.size() ? policies[chosen[i]].name : std::string();
+  };
+  for (int64_t i = 0; i < r.truths.size(0); ++i) {
+    text += std::to_string(i);
+    for (int64_t k = 0; k < r.truths.size(1); ++k) text += "," + Num(truth[i][k]);
+    for (size_t c = 0; c < policies.size(); ++c) text += "," + Num(reward[i][c]);
+    for (size_t c = 0; c < policies.size(); ++c) text += "," + Num(predicted[i][c]);
+    if (reference) {
+      const auto estimate = r.rollout_estimates.accessor<float, 2>();
+      for (size_t c = 0; c < policies.size(); ++c) text += "," + Num(estimate[i][c]);
+    }
+    text += "," + name_of(r.chosen_logprob, i) + "," + name_of(r.chosen_success, i);
+    if (reference) text += "," + name_of(r.chosen_rollouts, i);
+    text += "\n";
+  }
+  util::AtomicWriteText(path, text);
+}
+
 }  // namespace
 
 TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
@@ -64,6 +134,7 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   std::map<std::string, std::map<std::pair<std::string, std::string>, selection::Comparison>> comparisons;
   std::map<std::string, std::map<std::string, double>> gap_closed;  // subset -> selector -> share
   std::map<std::string, std::map<std::string, double>> attainable;  // the same, of the belief_rollouts gap
+  std::map<std::string, std::vector<PolicyCalibration>> calibration;  // subset -> per policy
 
   for (const auto& subset : t.subsets) {
     std::vector<selection::Candidate> candidates;
@@ -105,6 +176,20 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
                           std::to_string(r.failed_rollouts));
       spdlog::info("task selection: {}: {} {:.3f} +- {:.3f}", subset.name, m.method, m.mean, m.se);
     }
+    if (!r.rollouts_half.method.empty()) {
+      const selection::MethodResult& m = r.rollouts_half;
+      if (std::find(methods_order.begin(), methods_order.end(), m.method) == methods_order.end()) {
+        methods_order.push_back(m.method);
+      }
+      results[subset.name][m.method] = m;
+      csv_lines.push_back(subset.name + "," + std::to_string(subset.parameters.size()) + "," + m.method + "," +
+                          Num(m.mean) + "," + Num(m.se) + "," + std::to_string(t.trials) + "," +
+                          std::to_string(r.failed_rollouts));
+      spdlog::info("task selection: {}: {} {:.3f} +- {:.3f} (belief_rollouts on half its draws)", subset.name,
+                   m.method, m.mean, m.se);
+    }
+    WriteTrialsCsv((out_dir / ("trials_" + subset.name + ".csv")).string(), subset.parameters, t.policies, r);
+    calibration[subset.name] = Calibrate(t.policies, r);
     for (const auto& [selector, share] : r.gap_closed) gap_closed[subset.name][selector] = share;
     for (const auto& [selector, share] : r.attainable_gap_closed) attainable[subset.name][selector] = share;
     for (const auto& c : r.comparisons) {
@@ -200,6 +285,38 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
        << " draws of the belief per trial and picks the better, the Bayes choice from the belief alone.";
   }
   md << "\n";
+  // Calibration: each certificate's P(success | belief) against what the
+  // policy did.
+  md << "\n| policy | P(success) |";
+  for (const auto& s : t.subsets) md << " " << s.name << " |";
+  md << "\n|---|---|";
+  for (size_t i = 0; i < t.subsets.size(); ++i) md << "---|";
+  md << "\n";
+  bool any_rollouts = false;
+  for (size_t c = 0; c < t.policies.size(); ++c) {
+    const std::pair<const char*, double PolicyCalibration::*> rows[] = {
+        {"certificate, mean over trials", &PolicyCalibration::predicted},
+        {"realised on the true objects", &PolicyCalibration::realised},
+        {"belief_rollouts' estimate", &PolicyCalibration::rollouts},
+        {"mean abs(certificate - belief_rollouts)", &PolicyCalibration::mean_abs_error}};
+    for (const auto& [label, field] : rows) {
+      bool any = false;
+      for (const auto& s : t.subsets) any = any || !std::isnan(calibration[s.name][c].*field);
+      if (!any) continue;
+      if (field == &PolicyCalibration::rollouts) any_rollouts = true;
+      md << "| " << t.policies[c].name << " | " << label << " |";
+      for (const auto& s : t.subsets) {
+        char cell[32];
+        std::snprintf(cell, sizeof(cell), " %.3f |", calibration[s.name][c].*field);
+        md << cell;
+      }
+      md << "\n";
+    }
+  }
+  md << "\nEach certificate's estimate of P(success | belief) (the success criterion's score) against the "
+        "policy's reward on the true objects"
+     << (any_rollouts ? " and against belief_rollouts' unbiased estimate of the same number, trial by trial" : "")
+     << ". Per-trial values: `trials_<subset>.csv`.\n";
   out.comparisons_path = (out_dir / "comparisons.csv").string();
   std::string comparisons_csv;
   for (const auto& l : comparison_lines) comparisons_csv += l + "\n";

@@ -32,6 +32,23 @@ MethodResult Summarise(const std::string& name, const std::vector<double>& r) {
   return m;
 }
 
+// Per row of estimate [trials, policies]: the policy with the highest value;
+// ties go to the policy with the higher mean over all rows.
+std::vector<int64_t> ChooseByEstimate(const at::Tensor& estimate) {
+  const at::Tensor pooled = estimate.mean(0);
+  auto e = estimate.accessor<float, 2>();
+  auto pm = pooled.accessor<float, 1>();
+  std::vector<int64_t> chosen(static_cast<size_t>(estimate.size(0)));
+  for (int64_t i = 0; i < estimate.size(0); ++i) {
+    int64_t best = 0;
+    for (int64_t c = 1; c < estimate.size(1); ++c) {
+      if (e[i][c] > e[i][best] || (e[i][c] == e[i][best] && pm[c] > pm[best])) best = c;
+    }
+    chosen[i] = best;
+  }
+  return chosen;
+}
+
 }  // namespace
 
 TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const std::vector<Simulator*>& simulators,
@@ -116,7 +133,7 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
     for (int64_t i = 0; i < trials; ++i) {
       draws.narrow(0, i * k, k).copy_(beliefs[i].Sample(k, low, high, Key(seed, kRolloutStream, i)));
     }
-    at::Tensor estimate = at::empty({trials, p}, at::kFloat);
+    at::Tensor estimate = at::empty({trials, p}, at::kFloat), half = at::empty({trials, p}, at::kFloat);
     for (int64_t c = 0; c < p; ++c) {
       BatchInfo info;
       info.seed = Key(seed, kRolloutStream, static_cast<uint64_t>(trials));
@@ -125,21 +142,22 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
       out.failed_rollouts += bad.sum().item<int64_t>();
       x.masked_fill_(bad, 0.0);
       estimate.select(1, c).copy_(x.view({trials, k}).mean(1));
+      half.select(1, c).copy_(x.view({trials, k}).narrow(1, 0, std::max<int64_t>(k / 2, 1)).mean(1));
     }
-    const at::Tensor pooled = estimate.mean(0);
-    auto e = estimate.accessor<float, 2>();
-    auto pm = pooled.accessor<float, 1>();
-    for (int64_t i = 0; i < trials; ++i) {
-      int64_t best = 0;
-      for (int64_t c = 1; c < p; ++c) {
-        if (e[i][c] > e[i][best] || (e[i][c] == e[i][best] && pm[c] > pm[best])) best = c;
-      }
-      out.chosen_rollouts.push_back(best);
+    out.chosen_rollouts = ChooseByEstimate(estimate);
+    out.rollout_estimates = estimate;
+    if (k >= 2) {
+      const std::vector<int64_t> chosen_half = ChooseByEstimate(half);
+      std::vector<double> rewards(static_cast<size_t>(trials));
+      for (int64_t i = 0; i < trials; ++i) rewards[i] = r[i][chosen_half[i]];
+      out.rollouts_half = Summarise("belief_rollouts_half", rewards);
     }
   }
 
   std::vector<std::vector<double>> per_method(
       static_cast<size_t>(p + 3 + (calibrated ? 1 : 0) + (reference ? 1 : 0)));
+  out.predicted_success = at::full({trials, p}, std::nanf(""), at::kFloat);
+  auto predicted = out.predicted_success.accessor<float, 2>();
   for (int64_t i = 0; i < trials; ++i) {
     const at::Tensor samples = beliefs[i].Sample(protocol.samples, low, high, Key(seed, kBeliefStream, i));
     const Selection lp = Select(candidates, samples, names, Criterion::kLogProb);
@@ -149,6 +167,7 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
     if (calibrated) {
       const Selection es = Select(candidates, samples, names, Criterion::kExpectedSuccess);
       out.chosen_success.push_back(es.chosen);
+      for (int64_t c = 0; c < p; ++c) predicted[i][c] = static_cast<float>(es.scores[c].expected_success);
       per_method[m++].push_back(r[i][es.chosen]);
     }
     const int64_t coin = std::min<int64_t>(

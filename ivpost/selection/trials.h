@@ -72,6 +72,16 @@ struct TrialsResult {
   at::Tensor rewards;          ///< [trials, policies] float32: each policy on each true object
   at::Tensor truths;           ///< [trials, D] the true objects, simulator units
   std::vector<int64_t> chosen_logprob, chosen_success, chosen_rollouts;
+  /// [trials, policies] float32: each certificate's estimate of P(success |
+  /// belief) (the success criterion's score); NaN where it has no calibration.
+  at::Tensor predicted_success;
+  /// [trials, policies] float32: belief_rollouts' mean reward of each policy
+  /// on its draws, an unbiased estimate of the same quantity; undefined when off.
+  at::Tensor rollout_estimates;
+  /// belief_rollouts judged on the first half of its draws only: when it is
+  /// close to belief_rollouts, the reference has converged in the draw count.
+  /// `method` is empty when the reference is off or has fewer than 2 draws.
+  MethodResult rollouts_half;
   int64_t failed_rollouts = 0; ///< NaN rewards, counted as 0
 };
 
