@@ -12,7 +12,8 @@ For each width W it runs
 
 where CERTS is the spec's own <output.dir>/certificates, so no certificate is
 trained twice (a missing one is trained there, as the spec would). A width
-whose DIR/width_W/comparisons.csv exists is reused. Then it writes
+whose DIR/width_W/comparisons.csv exists is reused (so a run made
+elsewhere with the same spec can be copied in). Then it writes
 DIR/sweep.csv (width, subset, method, mean reward, SE), DIR/sweep.md (the gap
 closed per width and subset) and DIR/sweep.png (mean reward against width,
 one panel per subset). Needs Debian's python3-yaml and python3-matplotlib.
@@ -117,8 +118,8 @@ def main(argv):
             lines.append(f"| {sel} | {w:g} | " + " | ".join(cells) + " |")
     note = ("Gap closed = (selector - best always_*) / (oracle - best always_*) over the trials at each belief "
             "width (unit space)")
-    if args.rollouts > 0:
-        note += f"; in brackets the share of the attainable gap (belief_rollouts, {args.rollouts} draws)"
+    if any(not math.isnan(a) for _, a in gap.values()):
+        note += "; in brackets, for the runs that had belief_rollouts, the share of the attainable gap"
     lines += ["", note + "."]
     with open(os.path.join(args.out, "sweep.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
