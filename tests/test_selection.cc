@@ -272,7 +272,15 @@ TEST(SelectionTrials, BeliefRolloutsIsTheBayesChoiceFromTheBelief) {
   EXPECT_GT(agree, 270) << "belief_rollouts and the calibrated selector should mostly agree";
   // Each selector is also compared with belief_rollouts, and the share of the
   // attainable gap uses it as the ceiling.
-  ASSERT_EQ(r.comparisons.size(), 8u);
+  // belief_rollouts is compared with random and both fixed policies too, and
+  // has its own share of the oracle gap.
+  ASSERT_EQ(r.comparisons.size(), 11u);
+  EXPECT_EQ(r.comparisons.back().method, "belief_rollouts");
+  EXPECT_EQ(r.comparisons.back().baseline, "always_right");
+  EXPECT_NEAR(r.comparisons.back().difference, m["belief_rollouts"].mean - m["always_right"].mean, 1e-12);
+  ASSERT_EQ(r.gap_closed.size(), 3u);
+  EXPECT_EQ(r.gap_closed.back().first, "belief_rollouts");
+  EXPECT_NEAR(r.gap_closed.back().second, (m["belief_rollouts"].mean - best) / (m["oracle"].mean - best), 1e-12);
   ASSERT_EQ(r.attainable_gap_closed.size(), 2u);
   for (const auto& [method, share] : r.attainable_gap_closed) {
     EXPECT_NEAR(share, (m[method].mean - best) / (m["belief_rollouts"].mean - best), 1e-12) << method;

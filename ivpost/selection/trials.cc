@@ -213,6 +213,17 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
     out.gap_closed.emplace_back(out.methods[s].method, share(s, oracle_index));
     if (reference) out.attainable_gap_closed.emplace_back(out.methods[s].method, share(s, end_fixed));
   }
+  // The reference against the same baselines, and its own share of the oracle
+  // gap: how much of that gap any choice from the belief can close.
+  if (reference) {
+    for (size_t b = random_index; b < end_fixed; ++b) {
+      std::vector<double> diff(per_method[end_fixed].size());
+      for (size_t i = 0; i < diff.size(); ++i) diff[i] = per_method[end_fixed][i] - per_method[b][i];
+      const MethodResult d = Summarise("", diff);
+      out.comparisons.push_back({out.methods[end_fixed].method, out.methods[b].method, d.mean, d.se});
+    }
+    out.gap_closed.emplace_back(out.methods[end_fixed].method, share(end_fixed, oracle_index));
+  }
   return out;
 }
 

@@ -59,11 +59,13 @@ struct Comparison {
 struct TrialsResult {
   std::vector<MethodResult> methods;
   /// Each selector (logprob, success) against random, every always_<policy>
-  /// and, when it ran, belief_rollouts.
+  /// and, when it ran, belief_rollouts; then belief_rollouts against random
+  /// and every always_<policy>.
   std::vector<Comparison> comparisons;
-  /// Per selector: the share of the gap between the best fixed policy and the
-  /// oracle that it closes, (selector - best always) / (oracle - best always);
-  /// NaN when the oracle does no better than the best fixed policy.
+  /// Per selector, then belief_rollouts when it ran: the share of the gap
+  /// between the best fixed policy and the oracle that it closes, (selector -
+  /// best always) / (oracle - best always); NaN when the oracle does no better
+  /// than the best fixed policy.
   std::vector<std::pair<std::string, double>> gap_closed;
   /// The same share of the attainable gap, (selector - best always) /
   /// (belief_rollouts - best always); empty when belief_rollouts did not run,
