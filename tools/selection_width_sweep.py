@@ -138,6 +138,8 @@ def main(argv):
     fig, axes = plt.subplots(nrows, cols, figsize=(4.2 * cols, 3.2 * nrows), squeeze=False)
     for ax, (d, s) in zip(axes.flat, subsets):
         for m in methods:
+            if m == "belief_rollouts_half":  # a convergence check, not a method
+                continue
             pts = [(w,) + value[(w, s, m)] for w in widths if (w, s, m) in value]
             if not pts:
                 continue
