@@ -166,7 +166,7 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
                  t.belief.rollouts > 0 ? " and " + std::to_string(t.belief.rollouts) + " belief draws each" : "");
     const selection::TrialsResult r =
         selection::RunSelectionTrials(candidates, raw, subset.parameters, t.trials, t.belief, t.seed);
-    for (const auto& m : r.methods) {
+    const auto record = [&](const selection::MethodResult& m) {
       if (std::find(methods_order.begin(), methods_order.end(), m.method) == methods_order.end()) {
         methods_order.push_back(m.method);
       }
@@ -175,19 +175,10 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
                           Num(m.mean) + "," + Num(m.se) + "," + std::to_string(t.trials) + "," +
                           std::to_string(r.failed_rollouts));
       spdlog::info("task selection: {}: {} {:.3f} +- {:.3f}", subset.name, m.method, m.mean, m.se);
-    }
-    if (!r.rollouts_half.method.empty()) {
-      const selection::MethodResult& m = r.rollouts_half;
-      if (std::find(methods_order.begin(), methods_order.end(), m.method) == methods_order.end()) {
-        methods_order.push_back(m.method);
-      }
-      results[subset.name][m.method] = m;
-      csv_lines.push_back(subset.name + "," + std::to_string(subset.parameters.size()) + "," + m.method + "," +
-                          Num(m.mean) + "," + Num(m.se) + "," + std::to_string(t.trials) + "," +
-                          std::to_string(r.failed_rollouts));
-      spdlog::info("task selection: {}: {} {:.3f} +- {:.3f} (belief_rollouts on half its draws)", subset.name,
-                   m.method, m.mean, m.se);
-    }
+    };
+    for (const auto& m : r.methods) record(m);
+    // belief_rollouts on half its draws: a convergence check, listed last.
+    if (!r.rollouts_half.method.empty()) record(r.rollouts_half);
     WriteTrialsCsv((out_dir / ("trials_" + subset.name + ".csv")).string(), subset.parameters, t.policies, r);
     calibration[subset.name] = Calibrate(t.policies, r);
     for (const auto& [selector, share] : r.gap_closed) gap_closed[subset.name][selector] = share;

@@ -203,25 +203,24 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
     const double gap = out.methods[ceiling].mean - out.methods[best_fixed].mean;
     return gap > 0 ? (out.methods[s].mean - out.methods[best_fixed].mean) / gap : std::nan("");
   };
-  for (size_t s = 0; s < selectors; ++s) {
-    for (size_t b = random_index; b < oracle_index; ++b) {
+  // Method `s` against every baseline in [first, end), paired per trial.
+  const auto compare = [&](size_t s, size_t first, size_t end) {
+    for (size_t b = first; b < end; ++b) {
       std::vector<double> diff(per_method[s].size());
       for (size_t i = 0; i < diff.size(); ++i) diff[i] = per_method[s][i] - per_method[b][i];
       const MethodResult d = Summarise("", diff);
       out.comparisons.push_back({out.methods[s].method, out.methods[b].method, d.mean, d.se});
     }
+  };
+  for (size_t s = 0; s < selectors; ++s) {
+    compare(s, random_index, oracle_index);
     out.gap_closed.emplace_back(out.methods[s].method, share(s, oracle_index));
     if (reference) out.attainable_gap_closed.emplace_back(out.methods[s].method, share(s, end_fixed));
   }
   // The reference against the same baselines, and its own share of the oracle
   // gap: how much of that gap any choice from the belief can close.
   if (reference) {
-    for (size_t b = random_index; b < end_fixed; ++b) {
-      std::vector<double> diff(per_method[end_fixed].size());
-      for (size_t i = 0; i < diff.size(); ++i) diff[i] = per_method[end_fixed][i] - per_method[b][i];
-      const MethodResult d = Summarise("", diff);
-      out.comparisons.push_back({out.methods[end_fixed].method, out.methods[b].method, d.mean, d.se});
-    }
+    compare(end_fixed, random_index, end_fixed);
     out.gap_closed.emplace_back(out.methods[end_fixed].method, share(end_fixed, oracle_index));
   }
   return out;
