@@ -105,8 +105,7 @@ def main(argv):
             if key not in gap:
                 gap[key] = (float(r["gap_closed"]),
                             float(r["attainable_gap_closed"]) if r.get("attainable_gap_closed") else math.nan)
-    selectors = sorted({k[2] for k in gap}, key=lambda s: ["logprob", "success"].index(s)
-                       if s in ("logprob", "success") else 9)
+    selectors = list(dict.fromkeys(k[2] for k in gap))  # in the order comparisons.csv lists them
     lines = ["| selector | width | " + " | ".join(s for _, s in subsets) + " |",
              "|---|---|" + "---|" * len(subsets)]
     for sel in selectors:

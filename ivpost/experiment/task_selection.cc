@@ -50,6 +50,22 @@ std::string ParametersOverride(const ExperimentSpec& base, const std::vector<std
   return out + "]";
 }
 
+/// A markdown table's header: the left columns, then one per subset (with
+/// its dimension when asked), and the separator row.
+void TableHeader(std::ostringstream& md, const std::vector<std::string>& left,
+                 const std::vector<SelectionSubsetSpec>& subsets, bool with_dimension) {
+  md << "|";
+  for (const auto& l : left) md << " " << l << " |";
+  for (const auto& s : subsets) {
+    md << " " << s.name;
+    if (with_dimension) md << " (D = " << s.parameters.size() << ")";
+    md << " |";
+  }
+  md << "\n|";
+  for (size_t i = 0; i < left.size() + subsets.size(); ++i) md << "---|";
+  md << "\n";
+}
+
 /// How well a certificate knows its policy over the trials' beliefs: its
 /// P(success | belief) against the realised reward on the true objects and,
 /// when belief_rollouts ran, against the rollouts' estimate of the same number.
@@ -90,9 +106,10 @@ void WriteTrialsCsv(const std::string& path, const std::vector<std::string>& nam
   const bool reference = r.rollout_estimates.defined();
   std::string text = "trial";
   for (const auto& n : names) text += "," + n;
-  for (const char* column : {"reward_", "predicted_success_", "rollout_estimate_"}) {
-    if (std::string(column) == "rollout_estimate_" && !reference) continue;
-    for (const auto& p : policies) text += "," + std::string(column) + p.name;
+  for (const auto& p : policies) text += ",reward_" + p.name;
+  for (const auto& p : policies) text += ",predicted_success_" + p.name;
+  if (reference) {
+    for (const auto& p : policies) text += ",rollout_estimate_" + p.name;
   }
   text += ",chosen_logprob,chosen_success";
   if (reference) text += ",chosen_rollouts";
@@ -100,6 +117,8 @@ void WriteTrialsCsv(const std::string& path, const std::vector<std::string>& nam
   const auto truth = r.truths.accessor<float, 2>();
   const auto reward = r.rewards.accessor<float, 2>();
   const auto predicted = r.predicted_success.accessor<float, 2>();
+  const at::Tensor estimates = reference ? r.rollout_estimates.contiguous() : at::Tensor();
+  const float* estimate = reference ? estimates.data_ptr<float>() : nullptr;  // [trials, policies]
   const auto name_of = [&](const std::vector<int64_t>& chosen, int64_t i) {
     return static_cast<size_t>(i) < chosen.size() ? policies[chosen[i]].name : std::string();
   };
@@ -109,8 +128,7 @@ void WriteTrialsCsv(const std::string& path, const std::vector<std::string>& nam
     for (size_t c = 0; c < policies.size(); ++c) text += "," + Num(reward[i][c]);
     for (size_t c = 0; c < policies.size(); ++c) text += "," + Num(predicted[i][c]);
     if (reference) {
-      const auto estimate = r.rollout_estimates.accessor<float, 2>();
-      for (size_t c = 0; c < policies.size(); ++c) text += "," + Num(estimate[i][c]);
+      for (size_t c = 0; c < policies.size(); ++c) text += "," + Num(estimate[i * policies.size() + c]);
     }
     text += "," + name_of(r.chosen_logprob, i) + "," + name_of(r.chosen_success, i);
     if (reference) text += "," + name_of(r.chosen_rollouts, i);
@@ -205,11 +223,7 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   util::AtomicWriteText(out.csv_path, csv);
 
   std::ostringstream md;
-  md << "| method |";
-  for (const auto& s : t.subsets) md << " " << s.name << " (D = " << s.parameters.size() << ") |";
-  md << "\n|---|";
-  for (size_t i = 0; i < t.subsets.size(); ++i) md << "---|";
-  md << "\n";
+  TableHeader(md, {"method"}, t.subsets, /*with_dimension=*/true);
   for (const auto& m : methods_order) {
     md << "| " << m << " |";
     for (const auto& s : t.subsets) {
@@ -225,11 +239,8 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
 
   // Selector - baseline on the same trials (paired SE), and the share of the
   // gap between the best fixed policy and the oracle each selector closes.
-  md << "\n| selector | baseline |";
-  for (const auto& s : t.subsets) md << " " << s.name << " |";
-  md << "\n|---|---|";
-  for (size_t i = 0; i < t.subsets.size(); ++i) md << "---|";
   md << "\n";
+  TableHeader(md, {"selector", "baseline"}, t.subsets, /*with_dimension=*/false);
   for (const auto& key : comparison_order) {
     md << "| " << key.first << " | " << key.second << " |";
     for (const auto& s : t.subsets) {
@@ -278,11 +289,8 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   md << "\n";
   // Calibration: each certificate's P(success | belief) against what the
   // policy did.
-  md << "\n| policy | P(success) |";
-  for (const auto& s : t.subsets) md << " " << s.name << " |";
-  md << "\n|---|---|";
-  for (size_t i = 0; i < t.subsets.size(); ++i) md << "---|";
   md << "\n";
+  TableHeader(md, {"policy", "P(success)"}, t.subsets, /*with_dimension=*/false);
   bool any_rollouts = false;
   for (size_t c = 0; c < t.policies.size(); ++c) {
     const std::pair<const char*, double PolicyCalibration::*> rows[] = {

@@ -201,16 +201,20 @@ Selection Select(const std::vector<Candidate>& candidates, const at::Tensor& bel
     }
     out.scores.push_back(s);
   }
+  out.chosen = Choose(out.scores, criterion);
+  return out;
+}
+
+int64_t Choose(const std::vector<PolicyScore>& scores, Criterion criterion) {
   int64_t best = 0;
-  for (int64_t i = 1; i < static_cast<int64_t>(out.scores.size()); ++i) {
-    const PolicyScore& a = out.scores[i];
-    const PolicyScore& b = out.scores[best];
+  for (int64_t i = 1; i < static_cast<int64_t>(scores.size()); ++i) {
+    const PolicyScore& a = scores[i];
+    const PolicyScore& b = scores[best];
     const bool better = criterion == Criterion::kLogProb ? a.mean_log_prob > b.mean_log_prob
                                                          : a.expected_success > b.expected_success;
     if (better) best = i;  // ties keep the first candidate
   }
-  out.chosen = best;
-  return out;
+  return best;
 }
 
 std::string FormatSelectionTable(const Selection& s) {

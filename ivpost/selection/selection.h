@@ -85,6 +85,11 @@ struct Selection {
 Selection Select(const std::vector<Candidate>& candidates, const at::Tensor& belief_samples,
                  const std::vector<std::string>& names, Criterion criterion);
 
+/// The candidate Select picks from `scores` by `criterion` (ties keep the
+/// first): Select scores both criteria in one density pass, so a caller that
+/// needs both choices selects once and asks this for the other.
+int64_t Choose(const std::vector<PolicyScore>& scores, Criterion criterion);
+
 /// P_i(success | theta) [M] of one candidate for samples [M, D] with columns `names`.
 at::Tensor SuccessProbability(const Candidate& candidate, const at::Tensor& belief_samples,
                               const std::vector<std::string>& names);

@@ -142,7 +142,7 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
       out.failed_rollouts += bad.sum().item<int64_t>();
       x.masked_fill_(bad, 0.0);
       estimate.select(1, c).copy_(x.view({trials, k}).mean(1));
-      half.select(1, c).copy_(x.view({trials, k}).narrow(1, 0, std::max<int64_t>(k / 2, 1)).mean(1));
+      if (k >= 2) half.select(1, c).copy_(x.view({trials, k}).narrow(1, 0, k / 2).mean(1));
     }
     out.chosen_rollouts = ChooseByEstimate(estimate);
     out.rollout_estimates = estimate;
@@ -165,10 +165,15 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
     size_t m = 0;
     per_method[m++].push_back(r[i][lp.chosen]);
     if (calibrated) {
-      const Selection es = Select(candidates, samples, names, Criterion::kExpectedSuccess);
-      out.chosen_success.push_back(es.chosen);
-      for (int64_t c = 0; c < p; ++c) predicted[i][c] = static_cast<float>(es.scores[c].expected_success);
-      per_method[m++].push_back(r[i][es.chosen]);
+      // lp already holds both criteria's scores. A score < 0 means the success
+      // criterion is undefined here; Select with it throws the explanation.
+      for (const PolicyScore& score : lp.scores) {
+        if (score.expected_success < 0) Select(candidates, samples, names, Criterion::kExpectedSuccess);
+      }
+      const int64_t chosen = Choose(lp.scores, Criterion::kExpectedSuccess);
+      out.chosen_success.push_back(chosen);
+      for (int64_t c = 0; c < p; ++c) predicted[i][c] = static_cast<float>(lp.scores[c].expected_success);
+      per_method[m++].push_back(r[i][chosen]);
     }
     const int64_t coin = std::min<int64_t>(
         static_cast<int64_t>(util::CounterUniform(Key(seed, kRandomStream, i), 0) * static_cast<double>(p)), p - 1);
