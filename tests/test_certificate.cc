@@ -13,6 +13,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <sstream>
 
 namespace ivpost {
@@ -49,10 +50,11 @@ fs::path TempDir(const std::string& name) {
   return d;
 }
 
-Certificate MakeCertificate() {
+Certificate MakeCertificate(bool box_support = false) {
   Certificate c;
   c.space = ParameterSpace({"mass", "width"}, {1.0, 0.02}, {20.0, 0.045});
   c.flow_options = flows::MafOptions(2, 1).hidden(16).transforms(3).seed(4);
+  if (box_support) c.flow_options.support_low(c.space.low()).support_high(c.space.high());
   c.flow = flows::Maf(c.flow_options);
   InitializeFlowParameters(*c.flow, MakeGenerator(4, 0, Stream::kInit));
   c.flow->FitStandardization(at::rand({50, 2}) * at::tensor(std::vector<float>{19.0f, 0.025f}) +
@@ -80,6 +82,45 @@ TEST(Certificate, RoundTripKeepsEverythingAndLogProbIsBitIdentical) {
   const at::Tensor theta = at::rand({100, 2}) * 20;
   const at::Tensor r = at::ones({1});
   EXPECT_TRUE(at::equal(c.MakePosterior().LogProb(theta, r), back.MakePosterior().LogProb(theta, r)));
+  fs::remove_all(dir);
+}
+
+int64_t FormatVersion(const fs::path& path) {
+  torch::serialize::InputArchive archive;
+  archive.load_from(path.string());
+  c10::IValue version;
+  archive.read("format_version", version);
+  return version.toInt();
+}
+
+// Box support survives the file (metadata flow.support: box, bounds from the
+// parameters); such a file is format 2, an unbounded one stays format 1 so
+// that older readers keep reading it.
+TEST(Certificate, BoxSupportRoundTripsAsFormatTwoAndUnboundedStaysFormatOne) {
+  const fs::path dir = TempDir("cert_box");
+  const Certificate c = MakeCertificate(/*box_support=*/true);
+  SaveCertificate(c, (dir / "box.pt").string());
+  SaveCertificate(MakeCertificate(), (dir / "free.pt").string());
+  EXPECT_EQ(FormatVersion(dir / "box.pt"), 2);
+  EXPECT_EQ(FormatVersion(dir / "free.pt"), 1);
+  const Certificate back = LoadCertificate((dir / "box.pt").string());
+  ASSERT_TRUE(back.flow_options.bounded());
+  EXPECT_EQ(back.flow_options.support_low(), c.space.low());
+  EXPECT_EQ(back.flow_options.support_high(), c.space.high());
+  EXPECT_FALSE(LoadCertificate((dir / "free.pt").string()).flow_options.bounded());
+  at::Tensor theta = c.space.low_tensor() + at::rand({100, 2}) * (c.space.high_tensor() - c.space.low_tensor());
+  theta[0][0] = 25.0f;  // outside
+  const at::Tensor r = at::ones({1});
+  const at::Tensor lp = back.MakePosterior().LogProb(theta, r);
+  EXPECT_TRUE(at::equal(c.MakePosterior().LogProb(theta, r), lp));
+  EXPECT_EQ(lp[0].item<float>(), -std::numeric_limits<float>::infinity());
+  EXPECT_EQ(back.MakePosterior().Acceptance(r, 2000), 1.0);
+  // A flow whose box is not the parameters' box is refused, not written.
+  Certificate wrong = MakeCertificate(true);
+  wrong.flow_options.support_high({20.0, 0.05});
+  wrong.flow = flows::Maf(wrong.flow_options);
+  EXPECT_THROW(SaveCertificate(wrong, (dir / "wrong.pt").string()), std::invalid_argument);
+  EXPECT_FALSE(fs::exists(dir / "wrong.pt"));
   fs::remove_all(dir);
 }
 

@@ -40,7 +40,7 @@ fs::path TempDir(const std::string& name) { return testing::TempDir("export", na
 // A certificate with random (torch default law) flow weights and z-scoring
 // fitted to draws over its box: D parameters with different ranges, C context
 // columns, r* drawn near the context statistics.
-Certificate MakeCertificate(int64_t d, int64_t c, uint64_t seed, bool batch_norm = false) {
+Certificate MakeCertificate(int64_t d, int64_t c, uint64_t seed, bool batch_norm = false, bool box_support = false) {
   std::vector<std::string> names;
   std::vector<double> low, high;
   for (int64_t i = 0; i < d; ++i) {
@@ -51,6 +51,7 @@ Certificate MakeCertificate(int64_t d, int64_t c, uint64_t seed, bool batch_norm
   Certificate cert;
   cert.space = ParameterSpace(names, low, high);
   cert.flow_options = flows::MafOptions(d, c).hidden(16).transforms(3).blocks(2).batch_norm(batch_norm).seed(seed);
+  if (box_support) cert.flow_options.support_low(low).support_high(high);
   cert.flow = flows::Maf(cert.flow_options);
   InitializeFlowParameters(*cert.flow, MakeGenerator(seed, 0, Stream::kInit));
   at::Generator gen = at::detail::createCPUGenerator(seed + 100);
@@ -169,10 +170,13 @@ constexpr double kLogProbTolerance = 1e-4;
 TEST(CertificateExport, LogProbMatchesNativeInsideOutsideAndOnTheBox) {
   const fs::path dir = TempDir("logprob");
   double worst_abs = 0, worst_rel = 0;
+  for (bool box : {false, true}) {
   for (int64_t d : {1, 2, 4}) {
     for (int64_t c : {1, 2}) {
-      SCOPED_TRACE("D = " + std::to_string(d) + ", C = " + std::to_string(c));
-      const Certificate cert = MakeCertificate(d, c, static_cast<uint64_t>(10 * d + c));
+      SCOPED_TRACE("D = " + std::to_string(d) + ", C = " + std::to_string(c) + (box ? ", box support" : ""));
+      const Certificate cert = MakeCertificate(d, c, static_cast<uint64_t>(10 * d + c), false, box);
+      torch::jit::Module m0 = SaveAndLoad(cert, dir / "m.pt");
+      EXPECT_EQ(m0.attr("support").toStringRef(), box ? "box" : "unbounded");
       torch::jit::Module m = SaveAndLoad(cert, dir / "m.pt");
       const Posterior native = cert.MakePosterior();
       at::Generator gen = at::detail::createCPUGenerator(static_cast<uint64_t>(d * 7 + c));
@@ -202,9 +206,20 @@ TEST(CertificateExport, LogProbMatchesNativeInsideOutsideAndOnTheBox) {
         EXPECT_EQ(lp[base + 3].item<float>(), -kInf);
       }
       EXPECT_EQ(lp[n - 1].item<float>(), -kInf);  // NaN row
+      if (box) {
+        // Draws of a flow with box support never leave the box: acceptance 1.
+        EXPECT_EQ(m.get_method("acceptance")({r_star, 2000, 1}).toDouble(), 1.0);
+        const at::Tensor drawn = Sample(m, 500, r_star, 3);
+        EXPECT_TRUE(cert.space.Contains(drawn).all().item<bool>());
+        const Diff back = Compare(LogProb(m, drawn, r_star), native.LogProb(drawn, r_star));
+        EXPECT_TRUE(back.infinities_match);
+        EXPECT_LE(back.rel, kLogProbTolerance);
+      }
     }
   }
-  std::printf("log_prob vs Posterior::LogProb: max abs diff %.3g, max rel diff %.3g\n", worst_abs, worst_rel);
+  }
+  std::printf("log_prob vs Posterior::LogProb (unbounded and box support): max abs diff %.3g, max rel diff %.3g\n",
+              worst_abs, worst_rel);
   fs::remove_all(dir);
 }
 
@@ -626,6 +641,23 @@ TEST(CertificateExportPython, CheckCertificateMatchesCpp) {
   const Result bad_r = Shell(tool + " --seed 1 --context 1,2,3");
   EXPECT_NE(bad_r.code, 0);
   EXPECT_NE(bad_r.out.find("r: expected [2], [1, 2] or [8, 2]"), std::string::npos) << bad_r.out;
+
+  // A flow with box support: the same agreement, and Python's draws are C++'s.
+  const Certificate boxed = MakeCertificate(4, 2, 13, false, /*box_support=*/true);
+  const fs::path boxed_path = dir / "boxed.pt";
+  torch::jit::Module mb = SaveAndLoad(boxed, boxed_path);
+  io::WriteCsv((dir / "boxed_cpp.csv").string(), {"log_prob"}, LogProb(mb, theta, r).unsqueeze(1));
+  const std::string boxed_tool = std::string(kPython) + " " + IVPOST_SOURCE_DIR + "/tools/check_certificate.py " +
+                                 boxed_path.string();
+  io::WriteCsv((dir / "theta_in_order.csv").string(), boxed.space.names(), theta);
+  const Result boxed_py = Shell(boxed_tool + " --theta " + (dir / "theta_in_order.csv").string() + " --context " +
+                                r_text + " --expect " + (dir / "boxed_cpp.csv").string());
+  EXPECT_EQ(boxed_py.code, 0) << boxed_py.out;
+  const Result boxed_sampled = Shell(boxed_tool + " --sample 200 --sample-seed 2 --out " + (dir / "bs.csv").string());
+  ASSERT_EQ(boxed_sampled.code, 0) << boxed_sampled.out;
+  const at::Tensor boxed_samples = io::ReadCsv((dir / "bs.csv").string()).values;
+  EXPECT_LE((boxed_samples - Sample(mb, 200, boxed.condition_tensor(), 2).to(at::kDouble)).abs().max().item<double>(),
+            1e-6);
   fs::remove_all(dir);
 }
 

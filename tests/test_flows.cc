@@ -6,11 +6,13 @@
 #include <ATen/CPUGeneratorImpl.h>
 #include <gtest/gtest.h>
 #include <torch/autograd.h>
+#include <torch/optim/adam.h>
 #include <torch/serialize.h>
 
 #include <ATen/Parallel.h>
 
 #include <cmath>
+#include <limits>
 #include <sstream>
 #include <tuple>
 
@@ -186,6 +188,121 @@ TEST(Maf, SaveLoadRoundTripIsBitIdentical) {
   const at::Tensor theta = at::randn({30, 3});
   const at::Tensor ctx = at::randn({30, 2});
   EXPECT_TRUE(at::equal(flow->LogProb(theta, ctx), loaded->LogProb(theta, ctx)));
+}
+
+// Box support (MafOptions::support_low/high): the flow lives on the box.
+Maf MakeBoxFlow(uint64_t seed, int64_t hidden = 50, int64_t transforms = 5) {
+  torch::manual_seed(seed);
+  return Maf(MafOptions(2, 1).hidden(hidden).transforms(transforms).seed(seed).support_low({1.245, 0.0}).support_high(
+      {1.445, 20.0}));
+}
+
+at::Tensor UniformOnTheBox(int64_t n, uint64_t seed) {
+  at::Generator gen = at::detail::createCPUGenerator(seed);
+  return at::tensor(std::vector<float>{1.245f, 0.0f}) + at::rand({n, 2}, gen) * at::tensor(std::vector<float>{0.2f, 20.0f});
+}
+
+TEST(Maf, BoxSupportIsABijectionOntoTheBoxWithItsJacobian) {
+  Maf flow = MakeBoxFlow(4);
+  const at::Tensor ctx = at::randn({200, 1});
+  const at::Tensor theta = UniformOnTheBox(200, 1);
+  flow->FitStandardization(theta, ctx);
+  ASSERT_TRUE(flow->support_low().defined());
+  // Inverse(Forward) is the identity, and log|det| is the autograd Jacobian's.
+  auto [z, logdet] = flow->Forward(theta, ctx);
+  EXPECT_LT(((flow->Inverse(z, ctx) - theta) / at::tensor(std::vector<float>{0.2f, 20.0f})).abs().max().item<double>(),
+            1e-4);
+  const at::Tensor row = theta.narrow(0, 7, 1).clone().set_requires_grad(true);
+  auto [zr, ldr] = flow->Forward(row, ctx.narrow(0, 7, 1));
+  at::Tensor jac = at::zeros({2, 2}, at::kDouble);
+  for (int64_t i = 0; i < 2; ++i) jac[i] = torch::autograd::grad({zr[0][i]}, {row}, {}, true)[0][0].to(at::kDouble);
+  EXPECT_NEAR(ldr.item<double>(), std::log(std::abs(at::det(jac).item<double>())), 1e-3);
+  // The density integrates to 1 over the box. On a grid in logit space
+  // (theta = low + width sigmoid(y)), where q(theta) |d theta / d y| is smooth;
+  // Monte Carlo over the box is not a test, as q / p is heavy-tailed at the
+  // faces. z-scored on the middle of the box, so that the untrained flow's
+  // mass lies well inside the grid (|y| < 12, where float32 theta resolves y).
+  Maf narrow = MakeBoxFlow(4);
+  narrow->FitStandardization(at::tensor(std::vector<float>{1.295f, 5.0f}) +
+                                 0.5f * (UniformOnTheBox(200, 1) - at::tensor(std::vector<float>{1.245f, 0.0f})),
+                             ctx);
+  const double step = 0.04;
+  const at::Tensor axis = at::arange(-12.0, 12.0, step, at::kDouble);
+  auto mesh = at::meshgrid({axis, axis}, "ij");
+  const at::Tensor y = at::stack({mesh[0].flatten(), mesh[1].flatten()}, 1);
+  const at::Tensor width = at::tensor(std::vector<double>{0.2, 20.0});
+  const at::Tensor s = at::sigmoid(y);
+  const at::Tensor on_box = (at::tensor(std::vector<double>{1.245, 0.0}) + width * s).to(at::kFloat);
+  const at::Tensor log_jacobian = at::log(width * s * (1 - s)).sum(1);
+  at::Tensor lp_grid;
+  {
+    torch::NoGradGuard no_grad;
+    lp_grid = narrow->LogProb(on_box, at::full({1}, 0.3)).to(at::kDouble);
+  }
+  const double mass = (lp_grid + log_jacobian).exp().sum().item<double>() * step * step;
+  EXPECT_NEAR(mass, 1.0, 0.01);
+  // Samples lie in the box; outside, NaN included, log q = -inf; on a face it is finite.
+  const at::Tensor drawn = flow->Sample(5000, at::ones({1}), at::detail::createCPUGenerator(3));
+  EXPECT_TRUE((drawn.select(1, 0) >= 1.245f).logical_and(drawn.select(1, 0) <= 1.445f).all().item<bool>());
+  EXPECT_TRUE((drawn.select(1, 1) >= 0.0f).logical_and(drawn.select(1, 1) <= 20.0f).all().item<bool>());
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  const at::Tensor edge = at::tensor(std::vector<float>{1.245f, 5.0f, 1.445f, 20.0f, 1.2449f, 5.0f, 1.3f, 20.01f, nan, 1.0f})
+                              .view({5, 2});
+  const at::Tensor lp = flow->LogProb(edge, at::ones({1}));
+  EXPECT_TRUE(std::isfinite(lp[0].item<float>()));
+  EXPECT_TRUE(std::isfinite(lp[1].item<float>()));
+  for (int64_t i = 2; i < 5; ++i) EXPECT_EQ(lp[i].item<float>(), -std::numeric_limits<float>::infinity()) << i;
+  // The pairs path adds the same Jacobian.
+  const at::Tensor ti = at::randint(0, 200, {300}, at::kLong), ci = at::randint(0, 200, {300}, at::kLong);
+  EXPECT_TRUE(at::allclose(flow->LogProbPairs(theta, ctx, ti, ci),
+                           flow->LogProb(theta.index_select(0, ti), ctx.index_select(0, ci)), 1e-5, 1e-5));
+  // Bad bounds are refused.
+  EXPECT_THROW(Maf(MafOptions(2, 1).support_low({0.0}).support_high({1.0})), std::invalid_argument);
+  EXPECT_THROW(Maf(MafOptions(2, 1).support_low({0.0, 1.0}).support_high({1.0, 1.0})), std::invalid_argument);
+}
+
+// Why box support exists: fitted to draws that are uniform on the box, an
+// unbounded flow has to let its density fall off smoothly across each face,
+// so just inside a face it is too low; with box support the density near a
+// face is that of the interior. This bias is what made the FetchBox
+// certificates' P(success | belief) low for beliefs near a face
+// (docs/selection.md, "Calibration").
+TEST(Maf, BoxSupportKeepsTheDensityUpToTheFacesWhereAnUnboundedFlowFallsShort) {
+  const at::Tensor data = UniformOnTheBox(4000, 5);
+  const at::Tensor ctx = at::zeros({4000, 1});
+  auto fit = [&](Maf flow) {
+    flow->FitStandardization(data, ctx);
+    torch::optim::Adam opt(flow->parameters(), torch::optim::AdamOptions(5e-3));
+    for (int step = 0; step < 400; ++step) {
+      opt.zero_grad();
+      const at::Tensor loss = -flow->LogProb(data, ctx).mean();
+      loss.backward();
+      opt.step();
+    }
+    flow->eval();
+    return flow;
+  };
+  torch::manual_seed(6);
+  Maf free = fit(Maf(MafOptions(2, 1).hidden(20).transforms(3).seed(6)));
+  Maf box = fit(MakeBoxFlow(6, 20, 3));
+  // q / p on two strips: within 2% of a face in x (the other coordinate
+  // anywhere), and the middle of the box.
+  const at::Tensor u = UniformOnTheBox(20000, 7);
+  at::Tensor near = u.clone();
+  near.select(1, 0).copy_(1.245f + 0.004f * at::rand({20000}, at::detail::createCPUGenerator(8)));
+  at::Tensor middle = u.clone();
+  middle.select(1, 0).copy_(1.325f + 0.04f * at::rand({20000}, at::detail::createCPUGenerator(9)));
+  auto ratio = [&](Maf& flow, const at::Tensor& at) {
+    torch::NoGradGuard no_grad;
+    return (flow->LogProb(at, at::zeros({1})).exp() * 4.0).mean().item<double>();
+  };
+  const double free_near = ratio(free, near), free_mid = ratio(free, middle);
+  const double box_near = ratio(box, near), box_mid = ratio(box, middle);
+  std::printf("q/p within 2%% of a face / in the middle: unbounded %.3f / %.3f, box support %.3f / %.3f\n", free_near,
+              free_mid, box_near, box_mid);
+  EXPECT_NEAR(box_near, 1.0, 0.15);
+  EXPECT_NEAR(box_mid, 1.0, 0.15);
+  EXPECT_LT(free_near, 0.8);
 }
 
 TEST(Maf, ShapeErrorsNameExpectedAndActualShapes) {

@@ -377,6 +377,25 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
   int rows = 0;
   for (std::string line; std::getline(trials_csv, line);) ++rows;
   EXPECT_EQ(rows, 12);
+
+  // Certificates of another model are refused, not reused: here the policies
+  // now ask for box support, and the ones on disk are unbounded.
+  const std::string fetchbox = std::string(IVPOST_SOURCE_DIR) + "/experiments/fetchbox_push.yaml";
+  const TaskSelectionSpec boxed = LoadTaskSelectionSpec(
+      (d / "ts.yaml").string(),
+      {"policies=[{name: a, spec: " + fetchbox + ", set: [inference.rounds=1, inference.flow.support=box]}, {name: b, "
+       "spec: " + fetchbox + ", set: [seed=5, inference.rounds=1, inference.flow.support=box]}]",
+       "output.dir=" + (d / "boxed").string(), "output.certificates=" + (d / "out" / "certificates").string()});
+  try {
+    RunTaskSelection(boxed);
+    ADD_FAILURE() << "reused certificates of another model";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("s0_h/a/certificate.pt: not the certificate this experiment asks for s0_h / a: "
+                                          "its flow is unbounded, the spec's on the box"),
+              std::string::npos)
+        << e.what();
+  }
+  EXPECT_EQ(std::filesystem::last_write_time(cert), stamp);
 }
 
 // tools/selection_width_sweep.py: one run per width on one set of

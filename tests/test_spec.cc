@@ -36,7 +36,7 @@ inference:
   rounds: 4
   simulations_per_round: 50
   condition: {rule: fixed, value: [1.0, 2.0, 3.0]}
-  flow: {transforms: 3, hidden: 20, blocks: 1, batch_norm: true}
+  flow: {transforms: 3, hidden: 20, blocks: 1, batch_norm: true, support: box}
   training:
     batch_size: 32
     learning_rate: 1.0e-3
@@ -104,6 +104,8 @@ void ExpectSameSpec(const ExperimentSpec& a, const ExperimentSpec& b) {
   EXPECT_EQ(a.flow.transforms(), b.flow.transforms());
   EXPECT_EQ(a.flow.blocks(), b.flow.blocks());
   EXPECT_EQ(a.flow.batch_norm(), b.flow.batch_norm());
+  EXPECT_EQ(a.flow.support_low(), b.flow.support_low());
+  EXPECT_EQ(a.flow.support_high(), b.flow.support_high());
   EXPECT_EQ(a.flow.seed(), b.flow.seed());
   const SequentialOptions& x = a.inference;
   const SequentialOptions& y = b.inference;
@@ -186,6 +188,9 @@ TEST(Spec, FullSpecParsesEveryKey) {
   EXPECT_EQ(s.flow.hidden(), 20);
   EXPECT_EQ(s.flow.blocks(), 1);
   EXPECT_TRUE(s.flow.batch_norm());
+  // support: box takes the parameters' ranges.
+  EXPECT_EQ(s.flow.support_low(), (std::vector<double>{1.05, 1.0}));
+  EXPECT_EQ(s.flow.support_high(), (std::vector<double>{1.45, 20.0}));
   const TrainingOptions& t = s.inference.training;
   EXPECT_EQ(t.batch_size, 32);
   EXPECT_EQ(t.learning_rate, 1.0e-3);
@@ -237,6 +242,7 @@ TEST(Spec, OmittedKeysTakeTheStructDefaults) {
   EXPECT_EQ(s.flow.hidden(), f.hidden());
   EXPECT_EQ(s.flow.blocks(), f.blocks());
   EXPECT_EQ(s.flow.batch_norm(), f.batch_norm());
+  EXPECT_FALSE(s.flow.bounded());  // sbi's MAF: unbounded
   EXPECT_EQ(s.flow.features(), 1);
   EXPECT_EQ(s.flow.context_features(), 1);  // identity: C = D
 }
@@ -341,6 +347,8 @@ TEST(Spec, Kitchen2dExperimentFilesValidate) {
 // ---------------------------------------------------------------------------
 
 TEST(SpecErrors, WholeMessages) {
+  EXPECT_EQ(ErrorOf(Replace(kFull, "support: box", "support: boxed")),
+            "x.yaml:19: inference.flow.support: unknown support 'boxed' (expected one of: unbounded, box)");
   EXPECT_EQ(ErrorOf(Replace(kFull, "batch_size: 32", "batch_size: abc")),
             "x.yaml:21: inference.training.batch_size: expected an integer >= 2, got 'abc'");
   EXPECT_EQ(ErrorOf(Replace(kFull, "low: 1\n    high: 20", "low: 3\n    high: 2")),

@@ -912,7 +912,8 @@ void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim, Con
   }
 }
 
-void ParseInference(const Doc& root, int64_t context_dim, SequentialOptions* inf, flows::MafOptions* flow) {
+void ParseInference(const Doc& root, int64_t context_dim, const std::vector<ParameterSpec>& parameters,
+                    SequentialOptions* inf, flows::MafOptions* flow) {
   const Doc* i = root.Find("inference");
   if (i == nullptr) return;
   const std::string p = "inference";
@@ -925,11 +926,26 @@ void ParseInference(const Doc& root, int64_t context_dim, SequentialOptions* inf
 
   if (const Doc* f = i->Find("flow")) {
     const std::string fp = p + ".flow";
-    CheckMap(*f, fp, {"transforms", "hidden", "blocks", "batch_norm"});
+    CheckMap(*f, fp, {"transforms", "hidden", "blocks", "batch_norm", "support"});
     if (const Doc* d = f->Find("transforms")) flow->transforms(GetInt(*d, fp + ".transforms", 1));
     if (const Doc* d = f->Find("hidden")) flow->hidden(GetInt(*d, fp + ".hidden", 1));
     if (const Doc* d = f->Find("blocks")) flow->blocks(GetInt(*d, fp + ".blocks", 0));
     if (const Doc* d = f->Find("batch_norm")) flow->batch_norm(GetBool(*d, fp + ".batch_norm"));
+    if (const Doc* d = f->Find("support")) {
+      const std::vector<std::string> supports = {"unbounded", "box"};
+      const std::string expected = "one of: " + JoinList(supports);
+      const std::string support = GetString(*d, fp + ".support", expected);
+      if (support == "box") {
+        std::vector<double> low, high;
+        for (const auto& q : parameters) {
+          low.push_back(q.low);
+          high.push_back(q.high);
+        }
+        flow->support_low(low).support_high(high);
+      } else if (support != "unbounded") {
+        Fail(d->origin, fp + ".support", "unknown support " + Quote(support) + " (expected " + expected + ")");
+      }
+    }
   }
 
   if (const Doc* t = i->Find("training")) {
@@ -1032,7 +1048,7 @@ ExperimentSpec Validate(const Doc& root, const std::string& path) {
     Fail(type.origin, "simulator", "the simulator reports " + std::to_string(context_dim) + " outputs; expected >= 1");
   }
 
-  ParseInference(root, context_dim, &spec.inference, &spec.flow);
+  ParseInference(root, context_dim, spec.parameters, &spec.inference, &spec.flow);
   spec.flow.features(parameter_dim).context_features(context_dim).seed(spec.seed);
   spec.inference.seed = spec.seed;
 

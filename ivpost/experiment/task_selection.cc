@@ -137,6 +137,44 @@ void WriteTrialsCsv(const std::string& path, const std::vector<std::string>& nam
   util::AtomicWriteText(path, text);
 }
 
+// What differs between a certificate on disk and the run `spec` would train
+// ("" when nothing does). Compared: what shapes the model (parameters and
+// ranges, flow options, seed, rounds, simulator, r* when fixed), not how it
+// is computed (workers and threads give the same numbers) nor the spec hash,
+// which covers both.
+std::string CertificateMismatch(const Certificate& c, const ExperimentSpec& spec) {
+  std::vector<std::string> diffs;
+  std::vector<std::string> names;
+  std::vector<double> low, high;
+  for (const auto& p : spec.parameters) {
+    names.push_back(p.name);
+    low.push_back(p.low);
+    high.push_back(p.high);
+  }
+  if (c.space.names() != names || c.space.low() != low || c.space.high() != high) {
+    diffs.push_back("its parameters or their ranges differ");
+  }
+  const flows::MafOptions& a = c.flow_options;
+  const flows::MafOptions& b = spec.flow;
+  if (a.hidden() != b.hidden() || a.transforms() != b.transforms() || a.blocks() != b.blocks() ||
+      a.batch_norm() != b.batch_norm()) {
+    diffs.push_back("its flow's shape differs");
+  }
+  if (a.bounded() != b.bounded()) {
+    diffs.push_back(std::string("its flow is ") + (a.bounded() ? "on the box" : "unbounded") + ", the spec's " +
+                    (b.bounded() ? "on the box (inference.flow.support: box)" : "unbounded"));
+  }
+  if (c.provenance.seed != spec.seed) diffs.push_back("its seed differs");
+  if (c.provenance.rounds != spec.inference.rounds) diffs.push_back("its number of rounds differs");
+  if (c.provenance.simulator != spec.simulator.type) diffs.push_back("its simulator differs");
+  if (spec.inference.condition.kind == ConditionRule::Kind::kFixed && c.condition != spec.inference.condition.value) {
+    diffs.push_back("its r* differs");
+  }
+  std::string out;
+  for (const auto& d : diffs) out += (out.empty() ? "" : ", ") + d;
+  return out;
+}
+
 }  // namespace
 
 TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
@@ -171,7 +209,16 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
                      policy.spec, subset.parameters.size());
         RunExperiment(spec, run_dir.string());
       }
-      candidates.emplace_back(policy.name, LoadCertificate(cert_path.string()));
+      Certificate cert = LoadCertificate(cert_path.string());
+      // A certificate is reused only for the model it was trained as: one left
+      // by other settings (say, an unbounded flow when the policy's set now
+      // asks for box support) would silently answer for the wrong model.
+      if (const std::string why = CertificateMismatch(cert, spec); !why.empty()) {
+        throw std::runtime_error(cert_path.string() + ": not the certificate this experiment asks for " + subset.name +
+                                 " / " + policy.name + ": " + why + "; delete " + run_dir.string() +
+                                 " to train it again, or point output.certificates elsewhere");
+      }
+      candidates.emplace_back(policy.name, std::move(cert));
       envs::SimulatorSpec sim = spec.simulator;
       sim.parameter_names = subset.parameters;
       sims.push_back(envs::MakeSimulator(sim, static_cast<int64_t>(subset.parameters.size()),

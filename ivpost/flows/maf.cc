@@ -6,6 +6,7 @@
 #include <torch/autograd.h>
 
 #include <cmath>
+#include <limits>
 #include <optional>
 #include <sstream>
 #include <stdexcept>
@@ -71,6 +72,25 @@ void MafImpl::reset() {
     inverse_permutations_.push_back(
         register_buffer("inverse_permutation_" + std::to_string(k), at::argsort(perm)));
   }
+  if (options_.bounded() || !options_.support_high().empty()) {
+    const auto& lo = options_.support_low();
+    const auto& hi = options_.support_high();
+    if (static_cast<int64_t>(lo.size()) != d || static_cast<int64_t>(hi.size()) != d) {
+      throw std::invalid_argument("MAF: box support needs " + std::to_string(d) + " low and high values, got " +
+                                  std::to_string(lo.size()) + " and " + std::to_string(hi.size()));
+    }
+    for (int64_t i = 0; i < d; ++i) {
+      if (!(std::isfinite(lo[i]) && std::isfinite(hi[i]) && lo[i] < hi[i])) {
+        throw std::invalid_argument("MAF: box support dimension " + std::to_string(i) + " is [" +
+                                    std::to_string(lo[i]) + ", " + std::to_string(hi[i]) +
+                                    "]; expected finite low < high");
+      }
+    }
+    support_low_ = register_buffer("support_low", at::tensor(lo, at::kDouble).to(at::kFloat));
+    support_high_ = register_buffer("support_high", at::tensor(hi, at::kDouble).to(at::kFloat));
+  } else {
+    support_low_ = support_high_ = at::Tensor();
+  }
   theta_mean_ = register_buffer("theta_mean", at::zeros({d}));
   theta_std_ = register_buffer("theta_std", at::ones({d}));
   context_mean_ = register_buffer("context_mean", at::zeros({options_.context_features()}));
@@ -86,7 +106,8 @@ void MafImpl::FitStandardization(const at::Tensor& theta, const at::Tensor& cont
   CheckShape2d(context, theta.size(0), options_.context_features(), "MAF standardization context");
   if (theta.size(0) < 1) throw std::invalid_argument("MAF standardization: no rows");
   torch::NoGradGuard no_grad;
-  auto [tm, ts] = MeanStd(theta, kThetaMinStd);
+  // With box support the statistics are those of theta', which the MADEs see.
+  auto [tm, ts] = MeanStd(ToUnbounded(CheckTheta(theta, "MAF standardization theta")).first, kThetaMinStd);
   auto [cm, cs] = MeanStd(context, kContextMinStd);
   theta_mean_.copy_(tm);
   theta_std_.copy_(ts);
@@ -103,6 +124,23 @@ at::Tensor MafImpl::CheckContext(const at::Tensor& context, const char* what) co
   const at::Tensor c = (context.defined() && context.dim() == 1) ? context.unsqueeze(0) : context;
   CheckShape2d(c, -1, options_.context_features(), what);
   return c.to(theta_mean_.device(), at::kFloat);
+}
+
+std::pair<at::Tensor, at::Tensor> MafImpl::ToUnbounded(const at::Tensor& theta) const {
+  if (!options_.bounded()) return {theta, at::Tensor()};
+  // In double: log u and log(1 - u) near a face lose nothing to rounding.
+  const at::Tensor lo = support_low_.to(at::kDouble), width = support_high_.to(at::kDouble) - lo;
+  const at::Tensor u = (theta.to(at::kDouble) - lo) / width;
+  const at::Tensor inside = ((u >= 0) & (u <= 1)).all(1);  // NaN rows are outside
+  // Rows outside get u = 1/2 so that no NaN or infinity enters the MADEs;
+  // their log-determinant is -inf, and so is their log q.
+  const at::Tensor uc = at::where(inside.unsqueeze(1), u, at::full_like(u, 0.5))
+                            .clamp(kSupportEpsilon, 1.0 - kSupportEpsilon);
+  const at::Tensor log_u = at::log(uc), log_1mu = at::log1p(-uc);
+  const at::Tensor logdet = (-at::log(width) - log_u - log_1mu).sum(1);
+  return {(log_u - log_1mu).to(at::kFloat),
+          at::where(inside, logdet, at::full_like(logdet, -std::numeric_limits<double>::infinity()))
+              .to(at::kFloat)};
 }
 
 at::Tensor MafImpl::StandardizeContext(const at::Tensor& context) const {
@@ -153,9 +191,11 @@ std::pair<at::Tensor, at::Tensor> MafImpl::Forward(const at::Tensor& theta,
   if (c.size(0) != 1 && c.size(0) != th.size(0)) {
     CheckShape2d(c, th.size(0), options_.context_features(), "MAF forward context");
   }
-  const at::Tensor y = (th - theta_mean_) / theta_std_;
+  const auto [unbounded, support_logdet] = ToUnbounded(th);
+  const at::Tensor y = (unbounded - theta_mean_) / theta_std_;
   auto [z, logdet] = ForwardStandardized(y, ContextTerms(StandardizeContext(c)), at::Tensor());
-  return {z, logdet - at::log(theta_std_).sum()};
+  logdet = logdet - at::log(theta_std_).sum();
+  return {z, support_logdet.defined() ? logdet + support_logdet : logdet};
 }
 
 at::Tensor MafImpl::LogProb(const at::Tensor& theta, const at::Tensor& context) const {
@@ -177,10 +217,12 @@ at::Tensor MafImpl::LogProbPairs(const at::Tensor& theta, const at::Tensor& cont
   }
   const at::Tensor ti = theta_index.to(th.device(), at::kLong);
   const at::Tensor ci = context_index.to(th.device(), at::kLong);
-  const at::Tensor y = ((th - theta_mean_) / theta_std_).index_select(0, ti);
+  const auto [unbounded, support_logdet] = ToUnbounded(th);
+  const at::Tensor y = ((unbounded - theta_mean_) / theta_std_).index_select(0, ti);
   auto [z, logdet] = ForwardStandardized(y, ContextTerms(StandardizeContext(c)), ci);
   const int64_t d = options_.features();
-  return -0.5 * z.pow(2).sum(1) - d * kHalfLog2Pi + logdet - at::log(theta_std_).sum();
+  at::Tensor lp = -0.5 * z.pow(2).sum(1) - d * kHalfLog2Pi + logdet - at::log(theta_std_).sum();
+  return support_logdet.defined() ? lp + support_logdet.index_select(0, ti) : lp;
 }
 
 at::Tensor MafImpl::Inverse(const at::Tensor& z, const at::Tensor& context) const {
@@ -208,7 +250,10 @@ at::Tensor MafImpl::Inverse(const at::Tensor& z, const at::Tensor& context) cons
     }
     y = x;
   }
-  return y * theta_std_ + theta_mean_;
+  y = y * theta_std_ + theta_mean_;
+  if (!options_.bounded()) return y;
+  const at::Tensor lo = support_low_.to(at::kDouble);
+  return (lo + (support_high_.to(at::kDouble) - lo) * at::sigmoid(y.to(at::kDouble))).to(at::kFloat);
 }
 
 at::Tensor MafImpl::Sample(int64_t n, const at::Tensor& context, at::Generator generator) const {

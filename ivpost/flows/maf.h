@@ -7,6 +7,11 @@
 // Affine step (data -> noise): z_i = s_i theta_i + t_i, s_i = softplus(a_i) + 1e-3.
 // log q(theta | c) = log N(z; 0, I) + sum_layers sum_i log s_i - sum_i log sigma_i.
 // The context is z-scored ((c - mu_c) / sigma_c) before it reaches any MADE.
+// With box support (MafOptions::support_low/high) a fixed elementwise logit
+// comes first: u = (theta - low) / (high - low), theta' = log u - log(1 - u),
+// and log q gains sum_i -log(high_i - low_i) - log u_i - log(1 - u_i); the
+// z-scoring, the MADEs and the statistics then act on theta'. Outside the box
+// log q = -inf; samples always lie inside.
 #pragma once
 
 #include "ivpost/flows/made.h"
@@ -26,6 +31,12 @@ constexpr double kThetaMinStd = 1e-14;
 constexpr double kContextMinStd = 1e-7;
 /// nflows MaskedAffineAutoregressiveTransform: scale = softplus(a) + 1e-3.
 constexpr double kScaleEpsilon = 1e-3;
+/// Box support: u is kept this far from 0 and 1, so that a float32 theta on a
+/// face (u exactly 0 or 1: a prior draw, or a sample whose logistic rounds to
+/// 1) gets a finite theta' (|theta'| <= 20.7) rather than an infinity. The
+/// smallest u > 0 a float32 theta reaches on FetchBox's ranges is ~6e-9 (mass
+/// one float step above 1 kg in [1, 20]), so no interior point is clamped.
+constexpr double kSupportEpsilon = 1e-9;
 
 class MafImpl : public torch::nn::Cloneable<MafImpl> {
  public:
@@ -55,7 +66,8 @@ class MafImpl : public torch::nn::Cloneable<MafImpl> {
   /// n draws from q(. | context), context [C] or [1, C]; no gradient.
   at::Tensor Sample(int64_t n, const at::Tensor& context, at::Generator generator) const;
 
-  /// Data -> noise: {z [N, D], log|det dz/dtheta| [N]}, context [N, C] or [1, C].
+  /// Data -> noise: {z [N, D], log|det dz/dtheta| [N]}, context [N, C] or [1, C]
+  /// (with box support the logit's Jacobian is included; -inf outside the box).
   std::pair<at::Tensor, at::Tensor> Forward(const at::Tensor& theta,
                                             const at::Tensor& context) const;
 
@@ -67,6 +79,9 @@ class MafImpl : public torch::nn::Cloneable<MafImpl> {
   const at::Tensor& theta_std() const { return theta_std_; }
   const at::Tensor& context_mean() const { return context_mean_; }
   const at::Tensor& context_std() const { return context_std_; }
+  /// Box support: low and high [D] (float32); undefined for an unbounded flow.
+  const at::Tensor& support_low() const { return support_low_; }
+  const at::Tensor& support_high() const { return support_high_; }
   /// The fixed permutation after transform k (column j of the output is column perm[j] of the input).
   const at::Tensor& permutation(int64_t k) const { return permutations_[k]; }
   const Made& made(int64_t k) const { return mades_[k]; }
@@ -74,6 +89,9 @@ class MafImpl : public torch::nn::Cloneable<MafImpl> {
  private:
   at::Tensor CheckTheta(const at::Tensor& theta, const char* what) const;
   at::Tensor CheckContext(const at::Tensor& context, const char* what) const;
+  // theta -> {theta', log|d theta' / d theta| [N]} through the box logit;
+  // unbounded: {theta, undefined}.
+  std::pair<at::Tensor, at::Tensor> ToUnbounded(const at::Tensor& theta) const;
   // Forward over already-standardised theta rows. context_terms[k] [Nc, H];
   // context_index [N] picks each row's context (undefined: Nc == N row by row,
   // or Nc == 1 for all rows). Takes the fused CPU pass (fused_flow.h) when it
@@ -92,6 +110,7 @@ class MafImpl : public torch::nn::Cloneable<MafImpl> {
   std::vector<at::Tensor> permutations_;
   std::vector<at::Tensor> inverse_permutations_;
   at::Tensor theta_mean_, theta_std_, context_mean_, context_std_;
+  at::Tensor support_low_, support_high_;  // box support only
 };
 TORCH_MODULE(Maf);
 

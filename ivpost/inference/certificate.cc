@@ -34,6 +34,8 @@ std::string MetadataYaml(const Certificate& c) {
   out << YAML::Key << "blocks" << YAML::Value << f.blocks();
   out << YAML::Key << "batch_norm" << YAML::Value << f.batch_norm();
   out << YAML::Key << "seed" << YAML::Value << f.seed();
+  // Box support is always the parameters' box (CheckSupport), so a word says it.
+  out << YAML::Key << "support" << YAML::Value << (f.bounded() ? "box" : "unbounded");
   out << YAML::EndMap;
   const auto& s = c.sampling;
   out << YAML::Key << "sampling" << YAML::Value << YAML::BeginMap;
@@ -73,6 +75,19 @@ T Get(const YAML::Node& node, const char* key, const std::string& path) {
   }
 }
 
+// A flow with box support must live on exactly the certificate's parameter
+// box: the metadata records only "box", and the loader rebuilds the bounds
+// from the parameters.
+void CheckSupport(const Certificate& c) {
+  const flows::MafOptions& f = c.flow->options();
+  if (f.bounded() != c.flow_options.bounded()) {
+    throw std::invalid_argument("SaveCertificate: flow_options and the flow disagree on box support");
+  }
+  if (f.bounded() && (f.support_low() != c.space.low() || f.support_high() != c.space.high())) {
+    throw std::invalid_argument("SaveCertificate: the flow's box support is not the certificate's parameter box");
+  }
+}
+
 }  // namespace
 
 Posterior Certificate::MakePosterior() const { return Posterior(flow, BoxUniform(space), sampling); }
@@ -83,9 +98,11 @@ at::Tensor Certificate::condition_tensor() const {
 
 void SaveCertificate(const Certificate& certificate, const std::string& path) {
   if (!certificate.flow) throw std::invalid_argument("SaveCertificate: the certificate has no flow");
+  CheckSupport(certificate);
   torch::serialize::OutputArchive archive;
   archive.write("format", c10::IValue(std::string(kFormatTag)));
-  archive.write("format_version", c10::IValue(kCertificateFormatVersion));
+  const int64_t version = certificate.flow->options().bounded() ? kCertificateFormatVersion : 1;
+  archive.write("format_version", c10::IValue(version));
   archive.write("metadata", c10::IValue(MetadataYaml(certificate)));
   torch::serialize::OutputArchive flow_archive;
   certificate.flow->save(flow_archive);
@@ -143,6 +160,14 @@ Certificate LoadCertificate(const std::string& path) {
                        .blocks(Get<int64_t>(f, "blocks", path))
                        .batch_norm(Get<bool>(f, "batch_norm", path))
                        .seed(Get<uint64_t>(f, "seed", path));
+  // Absent in version 1 files: those flows are all unbounded.
+  const std::string support = f["support"] ? Get<std::string>(f, "support", path) : "unbounded";
+  if (support == "box") {
+    c.flow_options.support_low(c.space.low()).support_high(c.space.high());
+  } else if (support != "unbounded") {
+    throw std::runtime_error(path + ": certificate metadata flow.support is '" + support +
+                             "'; expected box or unbounded");
+  }
   if (c.flow_options.features() != c.space.dim() ||
       c.flow_options.context_features() != static_cast<int64_t>(c.condition.size())) {
     throw std::runtime_error(path + ": certificate flow dimensions do not match its parameters / r*");

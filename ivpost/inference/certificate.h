@@ -16,7 +16,11 @@
 namespace ivpost {
 
 /// Bumped whenever the on-disk layout changes; loaders refuse newer files.
-constexpr int64_t kCertificateFormatVersion = 1;
+/// 2: the flow may have box support (metadata flow.support: box). A
+/// certificate with an unbounded flow is still written as version 1, so that
+/// older readers keep reading it; one with box support is version 2, which
+/// they refuse rather than misread as an unbounded flow.
+constexpr int64_t kCertificateFormatVersion = 2;
 
 struct CertificateProvenance {
   std::string name;              ///< experiment name

@@ -150,6 +150,7 @@ at::Tensor CheckedPermutation(const at::Tensor& p, int64_t d, const std::string&
 struct Layout {
   int64_t d, c, k, blocks;
   bool batch_norm;
+  bool box_support;  // the flow's first map is the box logit (flows/maf.h)
 };
 
 void EmitMade(std::ostringstream& s, const Layout& l, int64_t k) {
@@ -196,6 +197,22 @@ std::string ModuleSource(const Layout& l) {
        "    return ((theta >= self.box_low) & (theta <= self.box_high)).all(1)\n\n";
 
   // --- the flow -------------------------------------------------------------
+  // Box support (MafImpl::ToUnbounded): theta -> theta' = logit(u), in double,
+  // with its log-determinant; rows outside the box get u = 1/2 here and -inf
+  // from log_prob's _inside.
+  if (l.box_support) {
+    s << "def _to_unbounded(self, th: Tensor) -> Tuple[Tensor, Tensor]:\n"
+         "    lo = self.box_low.double()\n"
+         "    width = self.box_high.double() - lo\n"
+         "    u = (th.double() - lo) / width\n"
+         "    inside = ((u >= 0.0) & (u <= 1.0)).all(1)\n"
+         "    u = torch.where(inside.unsqueeze(1), u, torch.full_like(u, 0.5)).clamp("
+      << FloatLiteral(flows::kSupportEpsilon) << ", " << FloatLiteral(1.0 - flows::kSupportEpsilon) << ")\n"
+         "    log_u = torch.log(u)\n"
+         "    log_1mu = torch.log1p(-u)\n"
+         "    logdet = (-torch.log(width) - log_u - log_1mu).sum(1)\n"
+         "    return (log_u - log_1mu).float(), logdet.float()\n\n";
+  }
   s << "def _context_terms(self, c: Tensor) -> List[Tensor]:\n"
        "    x = (c - self.context_mean) / self.context_std\n"
        "    return [";
@@ -230,16 +247,23 @@ std::string ModuleSource(const Layout& l) {
          "        x = (target - t) / (torch.softplus(a) + " << FloatLiteral(flows::kScaleEpsilon) << ")\n"
          "    y = x\n";
   }
-  s << "    return y * self.theta_std + self.theta_mean\n\n";
+  s << "    y = y * self.theta_std + self.theta_mean\n";
+  if (l.box_support) {
+    s << "    lo = self.box_low.double()\n"
+         "    y = (lo + (self.box_high.double() - lo) * torch.sigmoid(y.double())).float()\n";
+  }
+  s << "    return y\n\n";
 
   // --- densities ------------------------------------------------------------
   constexpr double kHalfLog2Pi = 0.91893853320467274178;
   s << "def log_prob(self, theta: Tensor, r: Tensor) -> Tensor:\n"
        "    th = self._theta(theta)\n"
        "    c = self._context(r, th.size(0))\n"
-       "    z, logdet = self._forward((th - self.theta_mean) / self.theta_std, self._context_terms(c))\n"
+    << (l.box_support ? "    y, support_logdet = self._to_unbounded(th)\n" : "    y = th\n")
+    << "    z, logdet = self._forward((y - self.theta_mean) / self.theta_std, self._context_terms(c))\n"
        "    logdet = logdet - torch.log(self.theta_std).sum()\n"
-       "    lp = -0.5 * z.pow(2).sum(1) - " << FloatLiteral(static_cast<double>(l.d) * kHalfLog2Pi)
+    << (l.box_support ? "    logdet = logdet + support_logdet\n" : "")
+    << "    lp = -0.5 * z.pow(2).sum(1) - " << FloatLiteral(static_cast<double>(l.d) * kHalfLog2Pi)
     << " + logdet\n"
        "    return torch.where(self._inside(th), lp, torch.full_like(lp, -float(\"inf\")))\n\n";
   s << "def forward(self, theta: Tensor, r: Tensor) -> Tensor:\n"
@@ -384,7 +408,7 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
   if (!cert.flow) throw std::invalid_argument("ExportCertificateModule: the certificate has no flow");
   const flows::MafImpl& flow = *cert.flow;
   const flows::MafOptions& o = flow.options();
-  const Layout l{o.features(), o.context_features(), o.transforms(), o.blocks(), o.batch_norm()};
+  const Layout l{o.features(), o.context_features(), o.transforms(), o.blocks(), o.batch_norm(), o.bounded()};
   if (l.d != cert.space.dim()) {
     throw std::invalid_argument("ExportCertificateModule: the flow has " + std::to_string(l.d) +
                                 " features but the certificate " + std::to_string(cert.space.dim()) +
@@ -399,6 +423,10 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
                                 " context names for " + std::to_string(l.c) + " context values");
   }
   if (l.k < 1) throw std::invalid_argument("ExportCertificateModule: the flow has no transforms");
+  if (l.box_support && (o.support_low() != cert.space.low() || o.support_high() != cert.space.high())) {
+    // The module's logit uses box_low / box_high, the certificate's parameter box.
+    throw std::invalid_argument("ExportCertificateModule: the flow's box support is not the certificate's parameter box");
+  }
   for (double v : cert.condition) {
     if (!std::isfinite(v)) throw std::invalid_argument("ExportCertificateModule: r* has non-finite values");
   }
@@ -458,6 +486,7 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
   m.register_attribute("transforms", integer, l.k);
   m.register_attribute("blocks", integer, l.blocks);
   m.register_attribute("batch_norm", c10::BoolType::get(), l.batch_norm);
+  m.register_attribute("support", str, std::string(l.box_support ? "box" : "unbounded"));
   m.register_attribute("max_batch", integer, std::max<int64_t>(1, cert.sampling.max_batch));
   m.register_attribute("max_proposals", integer, std::max<int64_t>(1, cert.sampling.max_proposals));
   m.register_attribute("warn_acceptance", real, cert.sampling.warn_acceptance);
