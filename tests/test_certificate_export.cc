@@ -653,6 +653,7 @@ TEST(CertificateExportPython, CheckCertificateMatchesCpp) {
   const Result boxed_py = Shell(boxed_tool + " --theta " + (dir / "theta_in_order.csv").string() + " --context " +
                                 r_text + " --expect " + (dir / "boxed_cpp.csv").string());
   EXPECT_EQ(boxed_py.code, 0) << boxed_py.out;
+  EXPECT_NE(boxed_py.out.find(", support box, provenance"), std::string::npos) << boxed_py.out;
   const Result boxed_sampled = Shell(boxed_tool + " --sample 200 --sample-seed 2 --out " + (dir / "bs.csv").string());
   ASSERT_EQ(boxed_sampled.code, 0) << boxed_sampled.out;
   const at::Tensor boxed_samples = io::ReadCsv((dir / "bs.csv").string()).values;

@@ -396,6 +396,26 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
         << e.what();
   }
   EXPECT_EQ(std::filesystem::last_write_time(cert), stamp);
+
+  // tools/certificate_calibration.py checks P(success | theta) on the run's own simulations.
+  if (testing::Shell(std::string(testing::kPython) + " -c 'import yaml'").code == 0) {
+    const std::string tool = std::string(testing::kPython) + " " + IVPOST_SOURCE_DIR +
+                             "/tools/certificate_calibration.py --ivpost " + IVPOST_BINARY + " ";
+    const auto run_a = d / "out" / "certificates" / "s0_h" / "a";
+    const testing::ShellResult ok = testing::Shell(tool + run_a.string() + " --out " + (d / "cal.csv").string());
+    ASSERT_EQ(ok.code, 0) << ok.out;
+    EXPECT_NE(ok.out.find("| " + run_a.string() + " | 3 | "), std::string::npos) << ok.out;
+    std::ifstream cal(d / "cal.csv");
+    std::getline(cal, header);
+    EXPECT_EQ(header, "run,dimension,prior_success_rate,prior_mean_claim,prior_mean_claim_capped,prior_share_above_1,"
+                      "band,mean_claim,success_rate,simulations");
+    int lines = 0;
+    for (std::string line; std::getline(cal, line);) ++lines;
+    EXPECT_EQ(lines, 5);  // all, then 0, 1, 2, 3+ coordinates at a face
+    const testing::ShellResult bad = testing::Shell(tool + (d / "out").string());
+    EXPECT_NE(bad.code, 0);
+    EXPECT_NE(bad.out.find((d / "out" / "spec.yaml").string() + ": missing"), std::string::npos) << bad.out;
+  }
 }
 
 // tools/selection_width_sweep.py: one run per width on one set of

@@ -109,9 +109,11 @@ def main(argv=None):
             sys.exit("--context: expected comma-separated numbers, got %r" % args.context)
     else:
         r = module.condition()
-    print("%s: %s format %d, parameters %s, r = %s, provenance %r" % (
+    # Modules exported before box support existed have no "support": unbounded.
+    support = getattr(module, "support", "unbounded")
+    print("%s: %s format %d, parameters %s, r = %s, support %s, provenance %r" % (
         args.module, module.original_name, module.format_version, ",".join(names),
-        ",".join(fmt(v) for v in r.tolist()), module.provenance_name), file=sys.stderr)
+        ",".join(fmt(v) for v in r.tolist()), support, module.provenance_name), file=sys.stderr)
 
     def fail(what, e):
         sys.exit("%s: %s failed: %s" % (args.module, what, str(e).strip().splitlines()[-1]))
