@@ -60,17 +60,6 @@ std::string Join(const std::vector<double>& v) {
   return s;
 }
 
-ParameterSpace SpaceOf(const ExperimentSpec& spec) {
-  std::vector<std::string> names;
-  std::vector<double> low, high;
-  for (const auto& p : spec.parameters) {
-    names.push_back(p.name);
-    low.push_back(p.low);
-    high.push_back(p.high);
-  }
-  return ParameterSpace(names, low, high);
-}
-
 std::string SpecDir(const ExperimentSpec& spec) {
   return fs::absolute(fs::path(spec.source_path)).parent_path().string();
 }
@@ -338,6 +327,17 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
 }
 
 }  // namespace
+
+ParameterSpace SpaceOf(const ExperimentSpec& spec) {
+  std::vector<std::string> names;
+  std::vector<double> low, high;
+  for (const auto& p : spec.parameters) {
+    names.push_back(p.name);
+    low.push_back(p.low);
+    high.push_back(p.high);
+  }
+  return ParameterSpace(names, low, high);
+}
 
 std::vector<std::string> ContextNames(int64_t c) {
   if (c == 1) return {"reward"};

@@ -25,6 +25,9 @@ RunOutcome RunExperiment(const ExperimentSpec& spec, const std::string& run_dir 
 /// Continues a run from RUN_DIR/checkpoint/state.pt with RUN_DIR/spec.yaml.
 RunOutcome ResumeExperiment(const std::string& run_dir);
 
+/// The spec's parameters as a ParameterSpace (names and ranges, in order).
+ParameterSpace SpaceOf(const ExperimentSpec& spec);
+
 /// Names of the x columns in files: "reward" for C = 1, x0..x(C-1) otherwise.
 std::vector<std::string> ContextNames(int64_t c);
 

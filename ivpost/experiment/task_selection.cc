@@ -144,14 +144,8 @@ void WriteTrialsCsv(const std::string& path, const std::vector<std::string>& nam
 // which covers both.
 std::string CertificateMismatch(const Certificate& c, const ExperimentSpec& spec) {
   std::vector<std::string> diffs;
-  std::vector<std::string> names;
-  std::vector<double> low, high;
-  for (const auto& p : spec.parameters) {
-    names.push_back(p.name);
-    low.push_back(p.low);
-    high.push_back(p.high);
-  }
-  if (c.space.names() != names || c.space.low() != low || c.space.high() != high) {
+  const ParameterSpace space = SpaceOf(spec);
+  if (c.space.names() != space.names() || c.space.low() != space.low() || c.space.high() != space.high()) {
     diffs.push_back("its parameters or their ranges differ");
   }
   const flows::MafOptions& a = c.flow_options;
