@@ -160,6 +160,31 @@ int BenchApt(const AptBenchConfig& cfg) {
     const double nll_s = MeanEpochSeconds(nll), atomic_s = MeanEpochSeconds(atomic);
     std::printf("  threads %d: NLL epoch %.4f s | atomic epoch %.4f s | sample %.0f /s\n", threads,
                 nll_s, atomic_s, n_samples / ss);
+
+    // The same with box support (inference.flow.support: box): what the logit
+    // in front of the flow costs, as ratios measured in this run.
+    torch::manual_seed(1);
+    flows::Maf boxed(flows::MafOptions(cfg.theta_dim, 1)
+                         .seed(1)
+                         .support_low(prior.space().low())
+                         .support_high(prior.space().high()));
+    AptTrainer boxed_trainer(boxed, prior, opt);
+    TrainResult boxed_nll, boxed_atomic;
+    {
+      flows::FusedThreadsScope scope(threads);
+      boxed_nll = boxed_trainer.Train(round0, 0, 1);
+      boxed_atomic = boxed_trainer.Train(round1, 1, 1);
+    }
+    boxed->eval();
+    boxed->Sample(1000, ctx, MakeGenerator(1, 0, Stream::kSampling));
+    const auto t1 = std::chrono::steady_clock::now();
+    boxed->Sample(n_samples, ctx, MakeGenerator(1, 1, Stream::kSampling));
+    const double boxed_ss = std::chrono::duration<double>(std::chrono::steady_clock::now() - t1).count();
+    const double boxed_nll_s = MeanEpochSeconds(boxed_nll), boxed_atomic_s = MeanEpochSeconds(boxed_atomic);
+    std::printf("    box support: NLL epoch %.4f s (%.2fx) | atomic epoch %.4f s (%.2fx) | sample %.0f /s (%.2fx "
+                "the time)\n",
+                boxed_nll_s, boxed_nll_s / nll_s, boxed_atomic_s, boxed_atomic_s / atomic_s, n_samples / boxed_ss,
+                boxed_ss / ss);
     const auto ref = reference.find(threads);
     if (ref != reference.end()) {
       std::printf("    Python nflows+sbi reference, measured here, %d thread(s): NLL %.4f s, atomic "
