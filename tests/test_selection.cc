@@ -416,6 +416,24 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
     EXPECT_NE(bad.code, 0);
     EXPECT_NE(bad.out.find((d / "out" / "spec.yaml").string() + ": missing"), std::string::npos) << bad.out;
   }
+
+  // tools/selection_reference_join.py: the first run (no reference) against a
+  // run of the same trials with the reference; refused against other trials.
+  if (std::filesystem::exists(testing::kPython)) {
+    const TaskSelectionSpec with_ref = LoadTaskSelectionSpec(
+        (d / "ts.yaml").string(), {"belief.rollouts=2", "output.dir=" + (d / "ref").string(),
+                                   "output.certificates=" + (d / "out" / "certificates").string()});
+    RunTaskSelection(with_ref);
+    const std::string join = std::string(testing::kPython) + " " + IVPOST_SOURCE_DIR +
+                             "/tools/selection_reference_join.py " + (d / "out").string() + " --reference ";
+    const testing::ShellResult joined = testing::Shell(join + (d / "ref").string());
+    ASSERT_EQ(joined.code, 0) << joined.out;
+    EXPECT_NE(joined.out.find("| belief_rollouts (from the reference) | "), std::string::npos) << joined.out;
+    EXPECT_NE(joined.out.find("| success - belief_rollouts | "), std::string::npos) << joined.out;
+    const testing::ShellResult other = testing::Shell(join + (d / "narrow").string());
+    EXPECT_NE(other.code, 0);
+    EXPECT_NE(other.out.find("not the same trials"), std::string::npos) << other.out;
+  }
 }
 
 // tools/selection_width_sweep.py: one run per width on one set of
