@@ -15,9 +15,14 @@ name: task_selection
 seed: 1
 trials: 1000
 belief: {centre_mean: 0.5, centre_std: 0.7, width: 0.1, samples: 1000, rollouts: 16}
+# The certificates' flows live on the prior box (inference.flow.support: box):
+# the belief centres pile up on the box's faces, where an unbounded flow's
+# density, and so P(success | belief), comes out too low (docs/selection.md,
+# "Calibration"; results/task_selection/unbounded/ is this experiment with
+# unbounded flows).
 policies:
-  - {name: push, spec: fetchbox_push.yaml}
-  - {name: pickplace, spec: fetchbox_pickplace.yaml}
+  - {name: push, spec: fetchbox_push.yaml, set: [inference.flow.support=box]}
+  - {name: pickplace, spec: fetchbox_pickplace.yaml, set: [inference.flow.support=box]}
 subsets:
   - {name: s0, parameters: [x, y]}
   - {name: s0_mass, parameters: [x, y, mass]}

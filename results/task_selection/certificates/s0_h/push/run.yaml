@@ -1,0 +1,3 @@
+spec_path: /work/main/experiments/fetchbox_push.yaml
+created: 2026-12-15T09:10:52Z
+ivpost_version: 0.1.0
