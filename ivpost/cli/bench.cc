@@ -12,6 +12,7 @@
 
 #include <unistd.h>
 
+#include <array>
 #include <chrono>
 #include <cstdio>
 #include <fstream>
@@ -137,50 +138,35 @@ int BenchApt(const AptBenchConfig& cfg) {
     TrainingOptions opt;
     opt.max_epochs = cfg.epochs;
     opt.patience = cfg.epochs + 1;
-    torch::manual_seed(1);
-    flows::Maf flow(flows::MafOptions(cfg.theta_dim, 1).seed(1));
-    AptTrainer trainer(flow, prior, opt);
-    TrainResult nll, atomic;
-    {
-      // Threads only inside the fused flow pass; every other op single-threaded
-      // (see flows::FusedThreadsScope; AptTrainer::Train should hold one too).
-      flows::FusedThreadsScope scope(threads);
-      nll = trainer.Train(round0, 0, 1);
-      atomic = trainer.Train(round1, 1, 1);
-    }
-
-    flow->eval();
+    // One flow's NLL epoch, atomic epoch and sampling time on this data.
     const at::Tensor ctx = at::full({1}, 2.0f);
-    flow->Sample(1000, ctx, MakeGenerator(1, 0, Stream::kSampling));
-    const auto t0 = std::chrono::steady_clock::now();
     const int64_t n_samples = 100000;
-    flow->Sample(n_samples, ctx, MakeGenerator(1, 1, Stream::kSampling));
-    const double ss = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-
-    const double nll_s = MeanEpochSeconds(nll), atomic_s = MeanEpochSeconds(atomic);
+    auto measure = [&](const flows::MafOptions& options) {
+      torch::manual_seed(1);
+      flows::Maf flow(options);
+      AptTrainer trainer(flow, prior, opt);
+      TrainResult nll, atomic;
+      {
+        // Threads only inside the fused flow pass; every other op single-threaded
+        // (see flows::FusedThreadsScope; AptTrainer::Train should hold one too).
+        flows::FusedThreadsScope scope(threads);
+        nll = trainer.Train(round0, 0, 1);
+        atomic = trainer.Train(round1, 1, 1);
+      }
+      flow->eval();
+      flow->Sample(1000, ctx, MakeGenerator(1, 0, Stream::kSampling));
+      const auto t0 = std::chrono::steady_clock::now();
+      flow->Sample(n_samples, ctx, MakeGenerator(1, 1, Stream::kSampling));
+      const double sample_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      return std::array<double, 3>{MeanEpochSeconds(nll), MeanEpochSeconds(atomic), sample_s};
+    };
+    const auto [nll_s, atomic_s, ss] = measure(flows::MafOptions(cfg.theta_dim, 1).seed(1));
     std::printf("  threads %d: NLL epoch %.4f s | atomic epoch %.4f s | sample %.0f /s\n", threads,
                 nll_s, atomic_s, n_samples / ss);
-
     // The same with box support (inference.flow.support: box): what the logit
     // in front of the flow costs, as ratios measured in this run.
-    torch::manual_seed(1);
-    flows::Maf boxed(flows::MafOptions(cfg.theta_dim, 1)
-                         .seed(1)
-                         .support_low(prior.space().low())
-                         .support_high(prior.space().high()));
-    AptTrainer boxed_trainer(boxed, prior, opt);
-    TrainResult boxed_nll, boxed_atomic;
-    {
-      flows::FusedThreadsScope scope(threads);
-      boxed_nll = boxed_trainer.Train(round0, 0, 1);
-      boxed_atomic = boxed_trainer.Train(round1, 1, 1);
-    }
-    boxed->eval();
-    boxed->Sample(1000, ctx, MakeGenerator(1, 0, Stream::kSampling));
-    const auto t1 = std::chrono::steady_clock::now();
-    boxed->Sample(n_samples, ctx, MakeGenerator(1, 1, Stream::kSampling));
-    const double boxed_ss = std::chrono::duration<double>(std::chrono::steady_clock::now() - t1).count();
-    const double boxed_nll_s = MeanEpochSeconds(boxed_nll), boxed_atomic_s = MeanEpochSeconds(boxed_atomic);
+    const auto [boxed_nll_s, boxed_atomic_s, boxed_ss] = measure(
+        flows::MafOptions(cfg.theta_dim, 1).seed(1).support_low(prior.space().low()).support_high(prior.space().high()));
     std::printf("    box support: NLL epoch %.4f s (%.2fx) | atomic epoch %.4f s (%.2fx) | sample %.0f /s (%.2fx "
                 "the time)\n",
                 boxed_nll_s, boxed_nll_s / nll_s, boxed_atomic_s, boxed_atomic_s / atomic_s, n_samples / boxed_ss,
