@@ -42,7 +42,6 @@ set(IVPOST_RL_SOURCES
   rl/evaluate.cc
 )
 set(IVPOST_ROLLOUT_SOURCES
-  rollout/worker_pool.cc
   rollout/fetch_rollout.cc
 )
 set(IVPOST_SELECTION_SOURCES
@@ -62,6 +61,7 @@ set(IVPOST_IO_SOURCES
   io/progress.cc
   io/tfevents.cc
   util/atomic_file.cc
+  util/worker_pool.cc
 )
 
 # Box2D code is compiled apart: box2d::box2d's usage requirements (B2_SHARED,

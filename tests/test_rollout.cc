@@ -1,8 +1,8 @@
-// rollout::WorkerPool: every item exactly once, worker ids in range, results
+// util::WorkerPool: every item exactly once, worker ids in range, results
 // independent of the worker count when randomness comes from (seed, row),
 // exceptions (lowest failing item), nested calls, many tiny batches, and
 // concurrent callers.
-#include "ivpost/rollout/worker_pool.h"
+#include "ivpost/util/worker_pool.h"
 
 #include "ivpost/util/random.h"
 
@@ -16,7 +16,7 @@
 #include <thread>
 #include <vector>
 
-namespace ivpost::rollout {
+namespace ivpost::util {
 namespace {
 
 // A fake rollout: a short random walk whose every step is drawn from
@@ -153,4 +153,4 @@ TEST(WorkerPool, ConstructAndDestroyRepeatedly) {
 }
 
 }  // namespace
-}  // namespace ivpost::rollout
+}  // namespace ivpost::util

@@ -7,7 +7,7 @@
 #include "ivpost/cli/commands.h"
 
 #include "ivpost/envs/kitchen2d/pour.h"
-#include "ivpost/rollout/worker_pool.h"
+#include "ivpost/util/worker_pool.h"
 #include "ivpost/util/random.h"
 
 #include <time.h>
@@ -52,7 +52,7 @@ struct Timed {
 /// Runs every (action, path) pair on the pool; out[2 i] fast, out[2 i + 1] literal.
 std::vector<Timed> RunBoth(const std::vector<k2d::PourAction>& actions, int64_t workers) {
   std::vector<Timed> out(actions.size() * 2);
-  rollout::WorkerPool pool(workers);
+  util::WorkerPool pool(workers);
   const k2d::CupContext cups;
   pool.ParallelFor(static_cast<int64_t>(out.size()), [&](int64_t item, int64_t) {
     k2d::PourOptions opt;

@@ -16,7 +16,7 @@
 #include "ivpost/envs/fetchbox/fetchbox.h"
 #include "ivpost/policies/torchscript_policy.h"
 #include "ivpost/rollout/fetch_rollout.h"
-#include "ivpost/rollout/worker_pool.h"
+#include "ivpost/util/worker_pool.h"
 #include "ivpost/util/random.h"
 
 #include <ATen/Parallel.h>
@@ -115,7 +115,7 @@ double RawPhysics(const std::shared_ptr<const fetch::FetchModel>& model, fetch::
                   int64_t envs_per_worker, int64_t steps_per_env) {
   std::vector<std::unique_ptr<fetch::FetchEnv>> envs;
   for (int64_t i = 0; i < workers * envs_per_worker; ++i) envs.push_back(std::make_unique<fetch::FetchEnv>(model, task));
-  rollout::WorkerPool pool(workers);
+  util::WorkerPool pool(workers);
   const auto start = Clock::now();
   pool.ParallelFor(workers, [&](int64_t w, int64_t) {
     for (int64_t e = w * envs_per_worker; e < (w + 1) * envs_per_worker; ++e) {

@@ -10,7 +10,7 @@
 
 #include "ivpost/envs/fetch/fetch_env.h"
 #include "ivpost/rl/replay_buffer.h"
-#include "ivpost/rollout/worker_pool.h"
+#include "ivpost/util/worker_pool.h"
 
 #include <ATen/ATen.h>
 
@@ -59,7 +59,7 @@ class EpisodeRunner {
  private:
   std::vector<std::unique_ptr<envs::fetch::FetchEnv>> envs_;
   double grasped_fraction_ = 0.0;
-  rollout::WorkerPool pool_;
+  util::WorkerPool pool_;
   int64_t diverged_ = 0;
 };
 

@@ -134,9 +134,9 @@ void FetchRolloutPool::RunWave(size_t first, size_t count, const BatchPolicyFn& 
     env_slot_[e] = (*jobs_)[first + j].row % K;
   }
 
-  const WorkerPool::ItemFn setup = [this](int64_t i, int64_t) { SetupSlice(i); };
-  const WorkerPool::ItemFn step = [this](int64_t i, int64_t) { StepSlice(i); };
-  const WorkerPool::ItemFn settle = [this](int64_t i, int64_t) { SettleSlice(i); };
+  const util::WorkerPool::ItemFn setup = [this](int64_t i, int64_t) { SetupSlice(i); };
+  const util::WorkerPool::ItemFn step = [this](int64_t i, int64_t) { StepSlice(i); };
+  const util::WorkerPool::ItemFn settle = [this](int64_t i, int64_t) { SettleSlice(i); };
 
   auto t0 = Clock::now();
   pool_.ParallelFor(slices_, setup);

@@ -33,7 +33,7 @@
 #pragma once
 
 #include "ivpost/envs/fetch/fetch_env.h"
-#include "ivpost/rollout/worker_pool.h"
+#include "ivpost/util/worker_pool.h"
 
 #include <ATen/ATen.h>
 
@@ -142,7 +142,7 @@ class FetchRolloutPool {
   GoalFn goal_;
   int object_site_ = -1;
   std::vector<std::unique_ptr<envs::fetch::FetchEnv>> envs_;
-  WorkerPool pool_;
+  util::WorkerPool pool_;
 
   // The current wave (valid during Run).
   const std::vector<FetchRolloutJob>* jobs_ = nullptr;

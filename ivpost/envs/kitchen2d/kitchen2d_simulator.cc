@@ -34,7 +34,7 @@ Kitchen2dPourSimulator::Kitchen2dPourSimulator(const Kitchen2dSpec& spec, int64_
   if (const std::string why = kitchen2d::CheckContext(cups_); !why.empty()) {
     throw std::invalid_argument("kitchen2d_pour: " + why);
   }
-  pool_ = std::make_unique<rollout::WorkerPool>(workers);
+  pool_ = std::make_unique<util::WorkerPool>(workers);
 }
 
 at::Tensor Kitchen2dPourSimulator::simulate(const at::Tensor& theta, const BatchInfo& batch) {

@@ -1,14 +1,14 @@
 // The Kitchen2D pouring env behind the batched Simulator contract:
 // theta [B, 4] = (grasp_ratio, rel_x, rel_y, dangle) -> x [B, 1] = reward.
 // Each row is one pour in its own b2World on a fixed worker pool
-// (rollout::WorkerPool); a pour has no randomness, so rewards depend on theta
+// (util::WorkerPool); a pour has no randomness, so rewards depend on theta
 // only, never on the worker count or the batch split.
 #pragma once
 
 #include "ivpost/envs/env_options.h"
 #include "ivpost/envs/kitchen2d/pour.h"
 #include "ivpost/inference/simulator.h"
-#include "ivpost/rollout/worker_pool.h"
+#include "ivpost/util/worker_pool.h"
 
 #include <memory>
 #include <vector>
@@ -37,7 +37,7 @@ class Kitchen2dPourSimulator : public Simulator {
  private:
   Kitchen2dSpec spec_;
   kitchen2d::CupContext cups_;
-  std::unique_ptr<rollout::WorkerPool> pool_;
+  std::unique_ptr<util::WorkerPool> pool_;
   std::vector<kitchen2d::PourResult> last_;
 };
 

@@ -1,9 +1,9 @@
-#include "ivpost/rollout/worker_pool.h"
+#include "ivpost/util/worker_pool.h"
 
 #include <stdexcept>
 #include <string>
 
-namespace ivpost::rollout {
+namespace ivpost::util {
 namespace {
 // The pool whose worker runs on this thread (nullptr elsewhere): detects a
 // nested ParallelFor, which would otherwise wait for itself forever.
@@ -85,4 +85,4 @@ void WorkerPool::WorkerLoop(int64_t worker_id) {
   }
 }
 
-}  // namespace ivpost::rollout
+}  // namespace ivpost::util

@@ -17,7 +17,7 @@
 #include <thread>
 #include <vector>
 
-namespace ivpost::rollout {
+namespace ivpost::util {
 
 class WorkerPool {
  public:
@@ -62,4 +62,4 @@ class WorkerPool {
   std::vector<std::thread> threads_;
 };
 
-}  // namespace ivpost::rollout
+}  // namespace ivpost::util
