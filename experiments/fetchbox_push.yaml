@@ -32,7 +32,7 @@ inference:
   simulations_per_round: 500
   condition: {value: [1.0]}
   # APT's combined loss (sbi: it "helps prevent density leaking with bounded
-  # priors", research/sbi_apt_maf.md §1.1): measured on this spec, the share of
+  # priors", sbi inference/trainers/npe/npe_c.py): measured on this spec, the share of
   # q(theta | r*) inside the prior stayed ~0.3 in every round, against 4e-4..5e-3
   # from round 3 on with the atomic loss alone (docs/fetchbox.md).
   training: {combined_loss: true}

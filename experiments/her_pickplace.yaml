@@ -1,6 +1,6 @@
 # DDPG + HER on our Fetch-like PickAndPlace (docs/her.md). One process standing
-# in for N = 16 MPI workers (TD's PickAndPlace setting; research/fetch_her.md
-# §2.6: ~0.76 success at epoch 20, ~0.9 at 33-35, ~2.7M env steps to 90%).
+# in for N = 16 MPI workers (TD's PickAndPlace setting; TD README.md and
+# figures/results.png: ~0.76 success at epoch 20, ~0.9 at 33-35, ~2.7M env steps to 90%).
 name: her_pickplace
 seed: 1
 threads: 1

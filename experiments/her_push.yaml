@@ -1,6 +1,6 @@
 # DDPG + HER on our Fetch-like Push (docs/her.md). One process standing in for
 # N = 8 MPI workers: 2N rollouts per cycle and batch 256N, n_cycles 50 and
-# n_batches 40 kept (research/fetch_her.md §3: TD issue #19 shows plain 1-worker
+# n_batches 40 kept (docs/her.md: TD issue #19 shows plain 1-worker
 # settings fail; TD's 8-worker Push reaches ~90% after ~0.65M env steps).
 # Resumes from output.training_dir (kept in the repository) when interrupted.
 name: her_push

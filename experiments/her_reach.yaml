@@ -1,5 +1,5 @@
 # DDPG + HER on our Fetch-like Reach (docs/her.md). The sanity check: TD trains
-# Reach with 1 worker and n_cycles 10 (research/fetch_her.md §2.3); it reaches
+# Reach with 1 worker and n_cycles 10 (TD README.md); it reaches
 # ~100% in a few epochs. `ivpost her train experiments/her_reach.yaml`
 name: her_reach
 seed: 1

@@ -107,7 +107,8 @@ TEST(FetchModel, MissingNamesAreReported) {
 
 TEST(FetchModel, GymStructure) {
   const mjModel* m = Model()->model();
-  // research §1.7: every ranged joint limited; weld eq_data has 11 slots in 2.2.2.
+  // MuJoCo 2.2.2 doc/changelog.rst: every ranged joint limited; weld eq_data has 11
+  // slots in 2.2.2 (include/mujoco/mjmodel.h).
   for (int j = 0; j < m->njnt; ++j) {
     if (m->jnt_type[j] == mjJNT_SLIDE) {
       EXPECT_TRUE(m->jnt_limited[j]);
@@ -130,7 +131,8 @@ TEST(FetchModel, GymStructure) {
 }
 
 TEST(FetchEnv, SetupMatchesGymInitialState) {
-  // research §1.6 probe values (gym: PickAndPlace (1.3420, 0.7491, 0.5347), Push (1.348, 0.7489, 0.4136)).
+  // gym's values on MuJoCo 2.2.2 (docs/fetch.md "Tasks"): PickAndPlace
+  // (1.3420, 0.7491, 0.5347), Push (1.348, 0.7489, 0.4136).
   FetchEnv pick(Model(), Task::kPickAndPlace), push(Model(), Task::kPush), reach(Model(), Task::kReach);
   const auto p = pick.initial_gripper_xpos(), q = push.initial_gripper_xpos(), r = reach.initial_gripper_xpos();
   EXPECT_NEAR(p[0], 1.342, 1e-3);
@@ -167,7 +169,7 @@ TEST(FetchEnv, ObservationLayout) {
   EXPECT_EQ(o.obs[10], static_cast<float>(d->qpos[lq]));
   EXPECT_GT(o.obs[9], 0.0f);  // TestAction opened the fingers at some point
 
-  // Velocities: jacobian · qvel on the current qvel, times dt (research §1.4).
+  // Velocities: jacobian · qvel on the current qvel, times dt (gym fetch_env.py::_get_obs).
   std::vector<mjtNum> jp(3 * m->nv), jr(3 * m->nv);
   auto site_vel = [&](const char* site, double lin[3], double ang[3]) {
     mj_jacSite(m, d, jp.data(), jr.data(), Id(m, mjOBJ_SITE, site));

@@ -240,7 +240,8 @@ TEST(FetchBoxModel, GeometryAndGoalsAsDocumented) {
     EXPECT_EQ(m->geom_bodyid[w], 0) << wall;
   }
   // Every goal and start lies in the +-0.15 square around the initial grip xy
-  // that the HER policies were trained on (docs/her.md, research §1.5-1.6).
+  // that the HER policies were trained on (docs/her.md; gym fetch_env.py::_reset_sim,
+  // _sample_goal).
   for (Task task : {Task::kPush, Task::kPickAndPlace}) {
     FetchEnv env(BoxModel(), task);
     const auto g0 = env.initial_gripper_xpos();

@@ -27,7 +27,7 @@ namespace {
 namespace k2d = kitchen2d;
 constexpr double kPi = 3.14159265358979323846;
 
-// Kitchen2D's recorded success with the stored context (research §3).
+// Kitchen2D's recorded success with the stored context (Kitchen2D data/pour_gp_lse_0.pk).
 const k2d::PourAction kRecordedSuccess{0.306, 3.70, 9.01, 1.596};
 // Far left of the target and tilted almost upside down: all liquid on the table.
 const k2d::PourAction kBadPour{0.5, -9.0, 9.0, 3.0};
@@ -117,7 +117,7 @@ TEST(Kitchen2dLiquid, FiveHundredParticlesSpawnInsideTheSourceCup) {
   const double r = 0.05, d = 0.5, w = cups.source_width, h = cups.source_height;
   for (const auto& [x, y] : spawn) {
     // Above the bottom, right of the left wall; at most one radius into the right
-    // wall (research §2: Box2D pushes those out), below the rim.
+    // wall (docs/kitchen2d.md: Box2D pushes those out), below the rim.
     EXPECT_GE(x, d + r - 1e-12);
     EXPECT_LE(x, w - d + r + 1e-12);
     EXPECT_GE(y, d + r - 1e-12);

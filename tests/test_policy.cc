@@ -59,7 +59,7 @@ ActorWeights MakeActor(uint64_t seed, int64_t obs_dim = 25, int64_t goal_dim = 3
   return a;
 }
 
-// research/fetch_her.md §2.1-2.2, written out with plain ATen ops:
+// TD's rl_modules/models.py and mpi_utils/normalizer.py, written out with plain ATen ops:
 // z = clip((clip(v, ±clip_obs) - mean) / std, ±clip_range); MLP with ReLU; max_action·tanh.
 at::Tensor Manual(const ActorWeights& a, const at::Tensor& obs, const at::Tensor& goal) {
   const auto norm = [&](const at::Tensor& v, const at::Tensor& mean, const at::Tensor& std) {

@@ -1,5 +1,6 @@
 // The TensorBoard writer against the documented test vectors and the golden
-// first record (research/tfevents.md §1), and a reader that checks every CRC.
+// first record (TensorBoard tensorboard/data/server/masked_crc.rs and tf_record.rs),
+// and a reader that checks every CRC.
 #include "ivpost/io/progress.h"
 #include "ivpost/io/tfevents.h"
 

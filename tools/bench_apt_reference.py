@@ -3,7 +3,8 @@
 training step, re-implemented op for op with plain PyTorch (Debian's
 python3-torch; nflows and sbi are not installed here).
 
-Faithful to (research/sbi_apt_maf.md §1.1, §1.4, §2):
+Faithful to sbi (inference/trainers/npe/npe_c.py, neural_nets/net_builders/flow.py)
+and nflows (transforms/made.py, transforms/autoregressive.py):
   * nflows MaskedLinear: F.linear(x, weight * mask, bias); MADE degrees and
     masks (hidden deg_out >= deg_in, output deg_out > deg_in, output degrees
     tile(1..D, 2) read through view(-1, D, 2));

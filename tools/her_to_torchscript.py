@@ -4,7 +4,7 @@
 TianhongDai's trainer saves saved_models/<env>/model.pt as
     torch.save([o_mean, o_std, g_mean, g_std, actor.state_dict()])
 with numpy float32 statistics and state_dict keys fc1.weight, fc1.bias, fc2.*,
-fc3.*, action_out.* (research/fetch_her.md §2.7). LibTorch cannot read that
+fc3.*, action_out.* (TD rl_modules/ddpg_agent.py, torch.save of model.pt). LibTorch cannot read that
 pickle, so this script writes the format that ivpost::policies::SavePolicy
 writes (docs/policies.md): one TorchScript module holding the normalisers and
 the actor, forward(obs [B, obs_dim], goal [B, goal_dim]) -> actions [B, 4],

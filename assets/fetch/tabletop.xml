@@ -1,10 +1,10 @@
 <!--
   IV-Posterior Fetch-like tabletop (docs/fetch.md). Written for this project;
-  conventions follow gym's Fetch envs as summarised in
-  shared/research/fetch_her.md §1 (cited as "research §x.y" below).
+  conventions follow gym's Fetch envs (openai/gym gym/envs/robotics; "gym X" below
+  is a file there; docs/fetch.md "Sources").
 
   Frames: the gripper body uses gym's convention, local +x = approach axis.
-  The "down" orientation is quat (1,0,1,0)/sqrt(2) (research §1.3), which maps
+  The "down" orientation is quat (1,0,1,0)/sqrt(2) (gym utils.py), which maps
   local x -> world -z and local y -> world y (fingers open along world y).
 
   Collision groups (contype / conaffinity bits), so that only useful pairs are
@@ -13,15 +13,15 @@
     puck:    contype 2, conaffinity 1|4|8  -> puck-table, puck-finger, puck-palm
     fingers: contype 4, conaffinity 0      -> (finger-table: explicit <pair>s below)
     palm:    contype 8, conaffinity 0      -> only the puck (it cannot reach the table)
-  finger-finger and finger-palm never collide (research §1.1 excludes
-  finger-finger as well).
+  finger-finger and finger-palm never collide (gym assets/fetch/shared.xml
+  excludes finger-finger as well).
 -->
 <mujoco model="ivpost_fetch_tabletop">
-  <!-- research §1.7: 2.2.2 needs limited="true" on every ranged joint.
+  <!-- MuJoCo 2.2.2 doc/changelog.rst: needs limited="true" on every ranged joint.
        inertiafromgeom "auto": bodies with an <inertial> keep it ("true" would
        silently replace the gripper/finger masses by geom volumes). -->
   <compiler angle="radian" coordinate="local" inertiafromgeom="auto"/>
-  <!-- research §1.1: timestep 0.002, warmstart; default Euler/Newton -->
+  <!-- gym assets/fetch/push.xml: timestep 0.002, warmstart; default Euler/Newton -->
   <!-- multiccd (present in 2.2.2, mjENBL_MULTICCD): several contact points for
        the convex finger/palm-puck pairs instead of MPR's single point; without
        it a grasped puck creeps ~5-10x faster. Puck-table is plane-cylinder, which
@@ -34,12 +34,12 @@
   <size nconmax="60" njmax="300"/>
 
   <worldbody>
-    <!-- floor: research §1.1 plane pos/size. Visual only: nothing can reach it,
+    <!-- floor: gym push.xml plane pos/size. Visual only: nothing can reach it,
          because the table top below is an (infinite) collision plane. -->
     <geom name="floor0" type="plane" pos="0.8 0.75 0" size="0.85 0.7 1"
           contype="0" conaffinity="0" rgba="0.6 0.6 0.6 1"/>
 
-    <!-- table: research §1.1 body pos (1.3, 0.75, 0.2), box half-size
+    <!-- table: gym push.xml body pos (1.3, 0.75, 0.2), box half-size
          (0.25, 0.35, 0.2), so the top is at z = 0.4. The box is visual; the
          collision surface is the plane table0:top at z = 0.4 (docs/fetch.md,
          "Why a plane"): in MuJoCo 2.2.2 a cylinder on a box goes through the
@@ -47,8 +47,8 @@
          yaws; the plane-cylinder routine gives a flat 3-point support. The
          plane is a world geom (a plane inside a static body got its contacts
          generated twice in 2.2.2).
-         Its friction is negligible so that MuJoCo's element-wise max (research
-         §1.1) makes puck-table contacts use the puck's own frictions. -->
+         Its friction is negligible so that MuJoCo's element-wise max (MuJoCo
+         2.2.2 doc/modeling.rst) makes puck-table contacts use the puck's own frictions. -->
     <geom name="table0:top" type="plane" pos="1.3 0.75 0.4" size="0.25 0.35 0.01"
           friction="0.0001 0.00001 0.00001" contype="1" conaffinity="0" rgba="0.8 0.7 0.5 1"/>
     <body name="table0" pos="1.3 0.75 0.2">
@@ -59,13 +59,13 @@
     <!-- render-only goal marker -->
     <site name="target0" pos="1.3 0.75 0.5" size="0.02" rgba="1 0 0 0.5" type="sphere"/>
 
-    <!-- mocap target: visual only (research §1.1) -->
+    <!-- mocap target: visual only (gym robot.xml) -->
     <body name="robot0:mocap" mocap="true" pos="1.342 0.749 0.555" quat="0.70710678 0 0.70710678 0">
       <geom type="box" size="0.005 0.005 0.005" contype="0" conaffinity="0" rgba="0 0.5 0 0.3"/>
     </body>
 
     <!-- gripper: a free body welded to the mocap (equality below). Origin = the
-         weld point; grip site 0.02 along +x like gym's robot0:grip (research §1.1). -->
+         weld point; grip site 0.02 along +x like gym's robot0:grip (gym robot.xml). -->
     <body name="robot0:gripper_link" pos="1.342 0.749 0.555" quat="0.70710678 0 0.70710678 0">
       <freejoint name="robot0:gripper_joint"/>
       <inertial pos="0 0 0" mass="1.5" diaginertia="0.005 0.005 0.005"/>
@@ -76,7 +76,7 @@
 
       <!-- fingers: slide joints range 0..0.05, mass 4, armature 100, damping 1000,
            finger box 0.007 x 0.0135 cross-section, friction 1 0.05 0.01, condim 4
-           (research §1.1). Our finger is shorter along the approach axis
+           (gym robot.xml, shared.xml). Our finger is shorter along the approach axis
            (half-length 0.032 instead of 0.0385) so that the tip is 0.012 below
            the grip site: at Push's initial grip height (z ~ 0.4136) the tips
            clear the table top by ~1.6 mm (docs/fetch.md, "Push").
@@ -105,7 +105,7 @@
     </body>
 
     <!-- puck: free cylinder, defaults = PuckParams (2 kg, r = h = 0.025, MuJoCo's
-         default frictions; research §1.1 object0: damping 0.01, condim 3). -->
+         default frictions; gym push.xml object0: damping 0.01, condim 3). -->
     <body name="object0" pos="1.25 0.53 0.425">
       <joint name="object0:joint" type="free" damping="0.01"/>
       <geom name="object0" type="cylinder" size="0.025 0.025" mass="2" condim="3"
@@ -129,13 +129,13 @@
           friction="0.1 0.1 0.005 0.0001 0.0001" solref="0.004 1" solimp="0.99 0.99 0.001"/>
   </contact>
 
-  <!-- research §1.1 shared.xml: weld mocap -> gripper, solimp 0.9 0.95 0.001, solref 0.02 1 -->
+  <!-- gym shared.xml: weld mocap -> gripper, solimp 0.9 0.95 0.001, solref 0.02 1 -->
   <equality>
     <weld name="robot0:mocap_weld" body1="robot0:mocap" body2="robot0:gripper_link"
           solimp="0.9 0.95 0.001" solref="0.02 1"/>
   </equality>
 
-  <!-- research §1.1 pick_and_place.xml: position actuators kp 30000, ctrlrange 0..0.2 -->
+  <!-- gym pick_and_place.xml: position actuators kp 30000, ctrlrange 0..0.2 -->
   <actuator>
     <position name="robot0:r_gripper_finger_act" joint="robot0:r_gripper_finger_joint"
               kp="30000" ctrllimited="true" ctrlrange="0 0.2"/>

@@ -7,7 +7,7 @@
   explained in docs/fetchbox.md.
 
   Layout (world frame, metres; table top z = 0.4; the initial grip xy is
-  (1.342 .. 1.348, 0.749), research/fetch_her.md §1.6):
+  (1.342 .. 1.348, 0.749), docs/fetch.md "Tasks"):
     inner floor of the box  x 1.255 .. 1.435, y 0.79 .. 0.91 (centre 1.345, 0.85)
     walls                   0.01 thick, 0.08 high (top at z = 0.48)
     front wall (y 0.78 .. 0.79) has the hole: x 1.285 .. 1.405 (0.12 wide),
@@ -24,7 +24,7 @@
   Collisions: the walls use the table's bits (contype 1, conaffinity 0), so
   they touch the puck only; the gripper passes through them (docs/fetchbox.md,
   "Why the gripper ignores the box"). Their friction is negligible like the
-  table's, so by MuJoCo's element-wise max (research §1.1) every puck-box
+  table's, so by MuJoCo's element-wise max (MuJoCo 2.2.2 doc/modeling.rst) every puck-box
   contact uses the puck's own frictions.
   The walls are world geoms (static), like table0:top.
 -->

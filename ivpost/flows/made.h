@@ -1,5 +1,6 @@
 // Conditional MADE (Germain et al. 2015) in nflows' feed-forward form, as sbi's
-// build_maf configures it (research/sbi_apt_maf.md §2.2):
+// build_maf configures it (nflows transforms/made.py; sbi
+// neural_nets/net_builders/flow.py::build_maf):
 //   h0 = tanh((W0 . M0) theta + b0 + tanh(Wc c + bc))      context enters once
 //   hk = tanh((Wk . Mk) h(k-1) + bk),  k = 1..blocks
 //   [a, t] = (Wf . Mf) h + bf                               a: unconstrained scale, t: shift

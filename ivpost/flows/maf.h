@@ -1,5 +1,5 @@
 // Conditional Masked Autoregressive Flow, nflows/sbi flavour
-// (research/sbi_apt_maf.md §2):
+// (sbi neural_nets/net_builders/flow.py::build_maf, nflows transforms/autoregressive.py):
 //   [z-score theta] -> transforms x [conditional MADE affine, fixed random permutation]
 //   -> standard normal base (ignores the context).
 // Direction contract as in nflows: Forward maps data -> noise and returns

@@ -7,7 +7,8 @@
 
 namespace ivpost::flows {
 
-/// Conditional MAF options; defaults are sbi's build_maf (research/sbi_apt_maf.md §2.1).
+/// Conditional MAF options; defaults are sbi's build_maf
+/// (sbi neural_nets/net_builders/flow.py, MAFConfig).
 struct MafOptions {
   MafOptions(int64_t features, int64_t context_features)
       : features_(features), context_features_(context_features) {}

@@ -1,5 +1,5 @@
 // Automatic Posterior Transformation (Greenberg et al. 2019), atomic SNPE-C,
-// with sbi's training loop (research/sbi_apt_maf.md §1.1-§1.4).
+// with sbi's training loop (sbi inference/trainers/npe/npe_c.py and npe_base.py).
 //
 // Round 0 (data from the prior): maximum likelihood, loss = -mean log q(theta | x).
 // Later rounds: data came from proposals p~_k, and

@@ -1,5 +1,6 @@
 // Plain option structs for the inference module. Defaults follow sbi's NPE_C
-// (research/sbi_apt_maf.md §1.4, §1.6); the spec parser (experiment/spec.h)
+// (sbi inference/trainers/npe/npe_c.py NPE_C.train, inference/posteriors/
+// direct_posterior.py); the spec parser (experiment/spec.h)
 // fills them from YAML and validates them once.
 #pragma once
 

@@ -1,4 +1,5 @@
-// q(theta | x) restricted to the prior's support (research/sbi_apt_maf.md §1.6).
+// q(theta | x) restricted to the prior's support (sbi
+// inference/posteriors/direct_posterior.py, samplers/rejection/rejection.py).
 // Multi-round APT can leak mass outside the prior box (sbi issues #287, #1334);
 // samples are therefore drawn by rejection against the support, and log_prob is
 // -inf outside it, optionally minus log of the accepted fraction (the leakage

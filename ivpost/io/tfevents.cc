@@ -15,7 +15,7 @@
 namespace ivpost::io {
 namespace {
 
-// ---- CRC32C, table-driven (research/tfevents.md §1) ----
+// ---- CRC32C, table-driven (TensorBoard compat/tensorflow_stub/pywrap_tensorflow.py) ----
 std::array<uint32_t, 256> MakeTable() {
   std::array<uint32_t, 256> t{};
   for (uint32_t i = 0; i < 256; ++i) {
@@ -282,7 +282,8 @@ void EventWriter::Write(int64_t step, const std::string& summary_value) {
 void EventWriter::AddScalar(const std::string& tag, int64_t step, double value) {
   std::string v;
   PutBytes(v, 1, tag);
-  // The oneof member is written even when 0 (research/tfevents.md §3 pitfall).
+  // The oneof member is written even when 0: without it TensorBoard's reader
+  // sees a null tensor (tensorboard/data/server/run.rs, null_tensor_proto).
   PutFloat(v, 2, static_cast<float>(value));
   Write(step, v);
 }

@@ -1,6 +1,7 @@
 // TensorBoard event files written without TensorFlow or protobuf: TFRecord
 // framing (length, masked CRC32C, data, masked CRC32C) around hand-encoded
-// Event messages. Byte layout and field numbers: research/tfevents.md §1-§3.
+// Event messages. Byte layout: TensorBoard tensorboard/summary/writer/record_writer.py;
+// field numbers: tensorboard/compat/proto/{event,summary}.proto.
 #pragma once
 
 #include <cstdint>

@@ -5,7 +5,7 @@
 // so that torch::jit::load in C++ and torch.jit.load in Python run the same
 // policy. Built from C++ with torch::jit::Module::define (no Python needed);
 // tools/her_to_torchscript.py builds the same format from a TianhongDai HER
-// checkpoint (research/fetch_her.md §2.7).
+// checkpoint (TD rl_modules/ddpg_agent.py saves model.pt; docs/policies.md).
 #pragma once
 
 #include <ATen/ATen.h>
@@ -27,7 +27,7 @@ namespace ivpost::policies {
 inline constexpr int64_t kPolicyFormatVersion = 1;
 
 /// Everything that defines a HER actor, in TianhongDai's layout
-/// (research/fetch_her.md §2.1-2.2): weights[i] is [out, in] like torch Linear.
+/// (TD rl_modules/models.py, mpi_utils/normalizer.py): weights[i] is [out, in] like torch Linear.
 struct ActorWeights {
   at::Tensor o_mean, o_std;   ///< [obs_dim] float32
   at::Tensor g_mean, g_std;   ///< [goal_dim]

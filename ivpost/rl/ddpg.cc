@@ -86,7 +86,8 @@ UpdateStats DdpgAgent::Update(const Transitions& t) {
     at::NoGradGuard no_grad;
     const at::Tensor a_next = max_a * at::tanh(actor_target_->forward(x_next));
     const at::Tensor q_next = critic_target_->forward(at::cat({x_next, a_next / max_a}, 1));
-    // research §2.4: clip_return is unused; targets are clamped to [-1/(1-gamma), 0].
+    // TD ddpg_agent.py::_update_network: clip_return is unused; targets are clamped
+    // to [-1/(1-gamma), 0].
     y = (r + options_.gamma * q_next).clamp_(-1.0 / (1.0 - options_.gamma), 0.0);
   }
 

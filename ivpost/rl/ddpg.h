@@ -1,5 +1,6 @@
-// DDPG with HER's conventions (TD rl_modules/ddpg_agent.py; research/fetch_her.md
-// §2.4): critic target y = clamp(r + gamma Q'(s', pi'(s')), -1/(1-gamma), 0), no
+// DDPG with HER's conventions (TianhongDai/hindsight-experience-replay
+// rl_modules/ddpg_agent.py): critic target
+// y = clamp(r + gamma Q'(s', pi'(s')), -1/(1-gamma), 0), no
 // terminal mask; actor loss -Q(s, pi(s)) + action_l2 * (pi(s)/max)^2; the actor
 // step then the critic step from the same batch; polyak target updates.
 #pragma once

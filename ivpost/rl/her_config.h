@@ -1,6 +1,6 @@
 // DDPG + HER training configuration (`ivpost her train SPEC`). Defaults are
-// TianhongDai's arguments.py / baselines' DEFAULT_PARAMS (research/fetch_her.md
-// §2.3); the spec parser (experiment/her_spec.cc) fills and validates it, so
+// TianhongDai's arguments.py / baselines' her/experiment/config.py DEFAULT_PARAMS
+// (docs/her.md); the spec parser (experiment/her_spec.cc) fills and validates it, so
 // rl/ does not depend on experiment/.
 #pragma once
 
@@ -30,7 +30,7 @@ struct HerOptions {
   int64_t cycles = 50;               ///< per epoch
   int64_t batches = 40;              ///< gradient steps per cycle
   /// Episodes collected per cycle. TD: 2 per MPI worker; one process with 2N
-  /// rollouts and batch 256N reproduces an N-worker run (research §3).
+  /// rollouts and batch 256N reproduces an N-worker run (docs/her.md, TD issue #19).
   int64_t rollouts_per_cycle = 2;
   int64_t batch_size = 256;
   int64_t buffer_episodes = 20000;   ///< 1e6 transitions / 50 steps

@@ -1,4 +1,4 @@
-// The HER training loop (TD ddpg_agent.py::learn; research/fetch_her.md §2.4):
+// The HER training loop (TD rl_modules/ddpg_agent.py::learn; docs/her.md):
 // per epoch, `cycles` x [collect `rollouts_per_cycle` exploration episodes in
 // lockstep, store them, update the normalisers from HER-relabelled samples of
 // them, `batches` DDPG updates, one soft target update], then an evaluation.

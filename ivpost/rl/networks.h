@@ -1,4 +1,4 @@
-// The HER actor and critic (TD rl_modules/models.py; research/fetch_her.md §2.1):
+// The HER actor and critic (TianhongDai/hindsight-experience-replay rl_modules/models.py):
 // `layers` hidden ReLU layers of `hidden` units. Actor: (o, g) -> max_action *
 // tanh(.); critic: (o, g, a / max_action) -> Q. Layer names follow TD's
 // state_dict (fc1.., action_out / q_out) so weights map one to one.

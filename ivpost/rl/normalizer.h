@@ -1,5 +1,5 @@
 // Running mean/std normaliser of HER (TD mpi_utils/normalizer.py, baselines
-// her/normalizer.py; research/fetch_her.md §2.2): sums, sums of squares and a
+// her/normalizer.py): sums, sums of squares and a
 // count that starts at 1; std = sqrt(max(eps^2, E[x^2] - E[x]^2)) with eps 0.01;
 // normalize(v) = clip((v - mean) / std, -clip_range, clip_range).
 // Sums are kept in float64 (the reference uses float32) so that statistics over

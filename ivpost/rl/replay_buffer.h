@@ -1,5 +1,5 @@
 // Episode replay buffer with the HER "future" sampler (TD her_modules/her.py,
-// rl_modules/replay_buffer.py; research/fetch_her.md §2.5). Whole episodes are
+// rl_modules/replay_buffer.py; baselines her/her_sampler.py). Whole episodes are
 // stored: obs and achieved goals have T+1 entries, goals and actions T. When
 // full, new episodes overwrite random slots (TD's _get_storage_idx), not FIFO.
 // Every random draw is counter-based, keyed by (seed, call index), so sampling

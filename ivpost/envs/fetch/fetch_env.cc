@@ -1,6 +1,6 @@
 // Fetch-like tabletop tasks on assets/fetch/tabletop.xml (docs/fetch.md).
-// "research §x.y" below = shared/research/fetch_her.md, the source of every
-// gym constant used here.
+// "gym X" below = openai/gym gym/envs/robotics/X and "MuJoCo 2.2.2 X" = that
+// tag of google-deepmind/mujoco; docs/fetch.md "Sources" lists the snapshots.
 #include "ivpost/envs/fetch/fetch_env.h"
 
 #include <mujoco/mujoco.h>
@@ -23,27 +23,28 @@
 namespace ivpost::envs::fetch {
 namespace {
 
-// ---- constants (research §1.2, §1.3, §1.5, §1.6) ----
-constexpr double kTableTopZ = 0.4;       // table0 pos z 0.2 + half-size 0.2 (research §1.1)
-constexpr double kMocapStep = 0.05;      // pos_ctrl = a[0:3] * 0.05 (research §1.3)
-constexpr double kObjRange = 0.15;       // obj_range (research §1.2)
+// ---- constants (gym fetch/push.py, fetch/pick_and_place.py, fetch_env.py) ----
+constexpr double kTableTopZ = 0.4;       // table0 pos z 0.2 + half-size 0.2 (gym push.xml)
+constexpr double kMocapStep = 0.05;      // pos_ctrl = a[0:3] * 0.05 (gym fetch_env.py::_set_action)
+constexpr double kObjRange = 0.15;       // obj_range (gym fetch/push.py)
 constexpr double kTargetRange = 0.15;    // target_range
-constexpr double kMinObjectDist = 0.1;   // object xy >= 0.1 from the gripper xy (research §1.6)
-constexpr double kAirProb = 0.5;         // PickAndPlace: goal in the air with p = 0.5 (research §1.5)
+constexpr double kMinObjectDist = 0.1;   // object xy >= 0.1 from the gripper xy (gym _reset_sim)
+constexpr double kAirProb = 0.5;         // PickAndPlace: goal in the air, p = 0.5 (_sample_goal)
 constexpr double kAirHeight = 0.45;      // goal.z += U(0, 0.45)
-constexpr int kSetupSteps = 10;          // _env_setup: 10 env steps of 20 substeps (research §1.6)
+constexpr int kSetupSteps = 10;          // gym _env_setup: 10 env steps of 20 substeps
 // gym's fixed gripper quaternion (1,0,1,0), normalised the way mj_kinematics
-// would (research §1.3): local +x (approach axis) -> world -z.
+// would (gym fetch_env.py::_set_action, utils.py::mocap_set_action): local +x
+// (approach axis) -> world -z.
 constexpr double kInvSqrt2 = 0.70710678118654752440;
 constexpr double kDownQuat[4] = {kInvSqrt2, 0.0, kInvSqrt2, 0.0};
 // Where _env_setup drives the gripper body (= the weld point; the grip site is
 // 0.02 further along the approach axis, i.e. 0.02 lower). The grip z values
-// after settling are then the probe values of research §1.6 to within 0.5 mm:
+// after settling are then gym's values (docs/fetch.md "Tasks") to within 0.5 mm:
 // PickAndPlace/Reach (1.342, 0.749, 0.5347), Push (1.348, 0.749, 0.4136).
 constexpr double kGripSiteOffset = 0.02;
 constexpr double kStartGripLifted[3] = {1.342, 0.749, 0.5347};  // gripper_extra_height 0.2
 constexpr double kStartGripPush[3] = {1.348, 0.749, 0.4136};    // gripper_extra_height 0
-// initial_qpos object0:joint xy (research §1.2). gym writes z = 0.4 (the centre
+// initial_qpos object0:joint xy (gym fetch/push.py). gym writes z = 0.4 (the centre
 // at the table top) and lets the block pop up; we place it at rest, 0.4 + h.
 constexpr double kPuckStartXY[2] = {1.25, 0.53};
 // Reach has no object (gym reach.py); our puck is parked on the table plane
@@ -139,7 +140,7 @@ Ids ResolveIds(const mjModel* m, const std::string& path) {
   return ids;
 }
 
-// gym rotations.py mat2euler on a row-major 3x3 (research §1.4).
+// gym rotations.py mat2euler on a row-major 3x3.
 void Mat2Euler(const mjtNum* R, double out[3]) {
   constexpr double kEps4 = 4.0 * 2.220446049250313e-16;  // np.finfo(float).eps * 4
   const double cy = std::sqrt(R[8] * R[8] + R[5] * R[5]);
@@ -161,7 +162,7 @@ bool AllFinite(const mjtNum* v, int n) {
   return true;
 }
 
-// |ag - g| in double (research §1.5: reward -(d > 0.05), success d < 0.05).
+// |ag - g| in double (gym fetch_env.py: reward -(d > 0.05), success d < 0.05).
 double GoalDistance(const float* ag, const float* g) {
   double s = 0.0;
   for (int i = 0; i < kGoalDim; ++i) {
@@ -236,7 +237,8 @@ FetchModel::~FetchModel() {
 
 // ---------------------------------------------------------------------------
 // The snapshot is a second mjData holding gym's initial_state; Restore copies
-// the fields the next mj_step reads (research §1.6 pitfall, §4 "State copy"),
+// the fields the next mj_step reads (MuJoCo 2.2.2 doc/programming.rst, "State and
+// control"; Gymnasium-Robotics issues #207, #251),
 // which is exact and avoids mj_copyData's arena copy.
 struct FetchEnv::Impl {
   Ids ids;
@@ -278,7 +280,8 @@ FetchEnv::FetchEnv(std::shared_ptr<const FetchModel> model, Task task)
   const Ids& ids = impl_->ids;
 
   // reset_mocap_welds: weld relpose = identity in 2.2.2's 11-slot layout
-  // [anchor 3 | relpos 3 | relquat 4 (w first) | torquescale] (research §1.7).
+  // [anchor 3 | relpos 3 | relquat 4 (w first) | torquescale] (MuJoCo 2.2.2
+  // include/mujoco/mjmodel.h, eq_data; docs/fetch.md "Setup, reset, parameters").
   mjtNum* eq = m_->eq_data + mjNEQDATA * ids.weld;
   for (int i = 0; i < 6; ++i) eq[i] = 0.0;
   eq[6] = 1.0;
@@ -306,7 +309,7 @@ FetchEnv::~FetchEnv() {
   if (m_ != nullptr) mj_deleteModel(m_);
 }
 
-// gym _env_setup (research §1.6), run on the snapshot mjData.
+// gym fetch_env.py::_env_setup, run on the snapshot mjData.
 void FetchEnv::RunSetup() {
   const Ids& ids = impl_->ids;
   mjData* s = impl_->snap;
@@ -355,7 +358,7 @@ void FetchEnv::SetPuck(const PuckParams& p) {
   const int g = ids.object_geom, b = ids.object_body;
 
   // Geometry: cylinder size = (radius, half-height); the bounding sphere is not
-  // re-derived by mj_setConst (research §4 "Runtime model edits").
+  // re-derived by mj_setConst (MuJoCo 2.2.2 src/engine/engine_setconst.c).
   m_->geom_size[3 * g] = p.radius;
   m_->geom_size[3 * g + 1] = p.half_height;
   m_->geom_rbound[g] = std::sqrt(p.radius * p.radius + p.half_height * p.half_height);
@@ -384,7 +387,7 @@ Observation FetchEnv::Reset(uint64_t seed, uint64_t episode) {
   const uint64_t key = EpisodeKey(seed, episode);
   std::array<double, 2> object_xy{0.0, 0.0};
   if (task_ != Task::kReach) {
-    // gym _reset_sim: resample until >= 0.1 from the gripper xy (research §1.6).
+    // gym fetch_env.py::_reset_sim: resample until >= 0.1 from the gripper xy.
     const double gx = initial_gripper_xpos_[0], gy = initial_gripper_xpos_[1];
     double dx = 0.0, dy = 0.0;
     bool accepted = false;
@@ -404,7 +407,7 @@ Observation FetchEnv::Reset(uint64_t seed, uint64_t episode) {
     }
     object_xy = {gx + dx, gy + dy};
   }
-  // gym _sample_goal (research §1.5).
+  // gym fetch_env.py::_sample_goal.
   std::array<double, 3> goal;
   for (int i = 0; i < 3; ++i) {
     goal[i] = initial_gripper_xpos_[i] + Uniform(key, kGoalSlot + i, -kTargetRange, kTargetRange);
@@ -465,7 +468,7 @@ Observation FetchEnv::ResetTo(const std::array<double, 2>& object_xy, const std:
 void FetchEnv::Simulate(const double* pos_delta, double finger_cmd, bool reset_mocap) {
   const Ids& ids = impl_->ids;
   const bool blocked = task_ != Task::kPickAndPlace;
-  // ctrl_set_action (research §1.3): ctrl = qpos_finger + a3, clamped to the
+  // gym utils.py::ctrl_set_action: ctrl = qpos_finger + a3, clamped to the
   // ctrlrange; a blocked gripper (Push, Reach) is commanded closed.
   for (int f = 0; f < 2; ++f) {
     const int a = ids.finger_act[f];
@@ -498,7 +501,7 @@ void FetchEnv::Simulate(const double* pos_delta, double finger_cmd, bool reset_m
   }
   // Every task ends with mj_forward, so positions and velocities in the
   // observation belong to the same, final state (gym's PickAndPlace would show
-  // the kinematics of the start of the last substep, research §1.3).
+  // the kinematics of the start of the last substep, docs/fetch.md "Observation").
   mj_forward(m_, d_);
   if (!AllFinite(d_->qpos, m_->nq) || !AllFinite(d_->qvel, m_->nv) || impl_->Diverged(d_)) diverged_ = true;
 }
@@ -532,7 +535,7 @@ Observation FetchEnv::Settle(int steps) {
 Observation FetchEnv::SettleUntilRest(int max_steps, int rest_steps, double rest_speed) {
   // The same physics as Settle (mocap put on the gripper once, then held;
   // fingers commanded open), with a stop test after every step.
-  constexpr double kFingerOpen = 0.045;  // of the finger joints' range 0 .. 0.05 (research §1.1)
+  constexpr double kFingerOpen = 0.045;  // of the finger joints' range 0 .. 0.05 (gym robot.xml)
   const Ids& ids = impl_->ids;
   const double zero[3] = {0.0, 0.0, 0.0};
   int calm = 0;
@@ -551,7 +554,7 @@ Observation FetchEnv::SettleUntilRest(int max_steps, int rest_steps, double rest
 }
 
 // ---------------------------------------------------------------------------
-// gym _get_obs (research §1.4). Velocities come from mj_objectVelocity (world
+// gym fetch_env.py::_get_obs. Velocities come from mj_objectVelocity (world
 // orientation, at the site), which reads cvel; every Step/Reset ends with
 // mj_forward, so cvel is that of the current qvel and this equals jac_site·qvel
 // (tests check it against mj_jacSite).

@@ -1,13 +1,13 @@
 // Fetch-like tabletop tasks (Reach, Push, PickAndPlace) on our own MJCF
 // (assets/fetch/tabletop.xml): a table, a cylindrical puck and a parallel
 // gripper welded to a mocap body. Conventions follow gym's Fetch envs so that
-// policies and tooling carry over (research/fetch_her.md §1): timestep 0.002,
+// policies and tooling carry over (gym gym/envs/robotics, docs/fetch.md): timestep 0.002,
 // 20 substeps per action, action [-1,1]^4 (0.05 m of mocap displacement per
 // step, finger command), the 25-d observation with dt-scaled velocities, 3-d
 // goals, sparse reward -(|ag - g| > 0.05), 50-step episodes.
 //
 // Threading: one FetchModel is loaded once on the main thread (mj_loadXML is
-// guarded by a global lock, research/fetch_her.md §4); every FetchEnv owns a
+// guarded by a global lock, MuJoCo 2.2.2 src/xml/xml_api.cc); every FetchEnv owns a
 // private mjModel copy (puck parameters differ per env) and its mjData, so envs
 // can be stepped on different threads at once.
 #pragma once
@@ -71,7 +71,7 @@ class FetchModel {
 /// assets/fetch/tabletop.xml of the source tree, or $IVPOST_ASSETS_DIR/fetch/tabletop.xml.
 std::string DefaultTabletopPath();
 
-/// One episode's observation in gym's layout (research/fetch_her.md §1.4):
+/// One episode's observation in gym's layout (gym fetch_env.py::_get_obs):
 /// [grip_pos 3 | object_pos 3 | object_rel_pos 3 | gripper_state 2 | object_rot 3 |
 ///  object_velp 3 | object_velr 3 | grip_velp 3 | gripper_vel 2]. For Reach the
 /// object entries are zeros (gym's reach: no object) but the layout stays 25-d.
@@ -136,11 +136,11 @@ class FetchEnv {
   int steps() const { return steps_; }
   bool diverged() const { return diverged_; }
 
-  /// -(|ag - g| > 0.05) (sparse, research/fetch_her.md §1.5); vectorised by callers.
+  /// -(|ag - g| > 0.05) (sparse, gym fetch_env.py::compute_reward); vectorised by callers.
   static float ComputeReward(const float* achieved_goal, const float* desired_goal);
   static bool IsSuccess(const float* achieved_goal, const float* desired_goal);
 
-  /// gym's initial_gripper_xpos and height_offset after setup (probe values in the research file).
+  /// gym's initial_gripper_xpos and height_offset after setup (gym's values: docs/fetch.md).
   std::array<double, 3> initial_gripper_xpos() const { return initial_gripper_xpos_; }
   double height_offset() const { return height_offset_; }
   /// The current episode's goal (what desired_goal holds, in double).

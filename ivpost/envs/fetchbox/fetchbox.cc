@@ -1,4 +1,4 @@
-// FetchBox scene helpers (docs/fetchbox.md). "research §x" = shared/research/fetch_her.md.
+// FetchBox scene helpers (docs/fetchbox.md).
 #include "ivpost/envs/fetchbox/fetchbox.h"
 
 #include <mujoco/mujoco.h>
@@ -18,7 +18,7 @@ namespace {
 // Column order of ParameterNames(); ThetaMapper indexes by it.
 enum Field { kX, kY, kMass, kRadius, kHalfHeight, kSliding, kTorsional, kRolling, kFieldCount };
 
-// Table top extent: table0 pos (1.3, 0.75), half-size (0.25, 0.35) (research §1.1).
+// Table top extent: table0 pos (1.3, 0.75), half-size (0.25, 0.35) (gym assets/fetch/push.xml).
 constexpr double kTableX[2] = {1.05, 1.55};
 constexpr double kTableY[2] = {0.40, 1.10};
 

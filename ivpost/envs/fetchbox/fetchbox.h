@@ -32,7 +32,7 @@ const std::vector<std::string>& ParameterNames();
 
 /// Why a prior range [low, high] for `name` cannot be used ("" when it can):
 /// unknown names (with the list), puck values <= 0 (SetPuck refuses them),
-/// x / y off the table top (x 1.05 .. 1.55, y 0.40 .. 1.10; research §1.1).
+/// x / y off the table top (x 1.05 .. 1.55, y 0.40 .. 1.10; gym assets/fetch/push.xml).
 std::string CheckParameter(const std::string& name, double low, double high);
 
 /// The paper's prior ranges (its parameter table: mass 1..20, w 0.02..0.045,

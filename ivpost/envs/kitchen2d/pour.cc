@@ -1,6 +1,6 @@
-// Kitchen2D-Pouring on Box2D 2.4.1. Behaviour ported from the facts in
-// /work/shared/research/kitchen2d.md ("research §N"); no Kitchen2D code is
-// copied. docs/kitchen2d.md has the geometry and the speed shortcuts.
+// Kitchen2D-Pouring on Box2D 2.4.1. Behaviour ported from zi-w/Kitchen2D
+// (file names below are in its kitchen2d/ folder; docs/kitchen2d.md "Sources");
+// no Kitchen2D code is copied. docs/kitchen2d.md has the geometry and the speed shortcuts.
 #include "ivpost/envs/kitchen2d/pour.h"
 
 #include <box2d/box2d.h>
@@ -16,7 +16,7 @@
 namespace ivpost::envs::kitchen2d {
 namespace {
 
-// ---- Constants (research §2 unless noted) -----------------------------------
+// ---- Constants (kitchen_constants.py, kitchen_stuff.py unless noted) ---------
 
 constexpr double kDt = 1.0 / 100.0;         // TIME_STEP, seconds
 constexpr int32 kVelocityIterations = 10;   // VEL_ITERS
@@ -42,9 +42,9 @@ constexpr double kParticleRadius = 0.05;    // m
 constexpr float kParticleDensity = 0.01f;
 constexpr float kParticleFriction = 0.0f;
 
-constexpr double kPourMaxTime = 30.0;       // s, includes the rotation (research §1)
+constexpr double kPourMaxTime = 30.0;       // s, includes the rotation (gripper.py pour)
 constexpr double kPourSpeed = 0.1;          // rad/s (m/s) of the pour rotation and holds
-constexpr double kCheckSpeed = 1.0;         // of the collision-check sweep (research §3)
+constexpr double kCheckSpeed = 1.0;         // of the collision-check sweep (pour.py check_legal)
 constexpr double kReturnSpeed = 0.5;        // of the return rotation, after scoring
 constexpr double kStopSpeed = 0.01;         // m/s, |v_y| threshold of the stop test
 constexpr double kStopMinY = 0.1;           // m, particles below are ignored by the stop test
@@ -81,7 +81,7 @@ void AddStaticFixture(b2Body* body, const b2PolygonShape& shape, bool sensor) {
   body->CreateFixture(&fd);
 }
 
-/// The kitchen of pour.py settings[0] (research §2 "Derived world geometry"):
+/// The kitchen of pour.py settings[0] (geometry from kitchen_stuff.py Kitchen2D):
 /// the countertop body at (50, -5) (tables and sink) and the faucet at (49, -5).
 /// The faucet's liquid sensor is left out: nothing reaches it during a pour.
 /// `sensor` builds them as collision-check obstacles.
@@ -107,7 +107,7 @@ struct Cup {
   b2Body* body = nullptr;
   double w = 0, h = 0, d = kWall;
 
-  /// Kitchen2D's incup rectangle test (research §3): [0, w] x [0, h] in the
+  /// Kitchen2D's incup rectangle test (gripper.py incup): [0, w] x [0, h] in the
   /// cup frame whose origin is the bottom-left outer corner; walls included.
   bool Contains(const b2Vec2& p) const {
     const b2Vec2 o = body->GetPosition();
@@ -119,7 +119,7 @@ struct Cup {
   }
 };
 
-/// make_cup (research §2): one body, origin at the bottom centre, three boxes
+/// make_cup (kitchen_stuff.py): one body, origin at the bottom centre, three boxes
 /// (bottom overlapping the walls by d/2), friction 1, density 0.5. A static
 /// sensor copy is the collision-check obstacle.
 Cup MakeCup(b2World* world, V2 pos, double angle, double w, double h, bool obstacle) {
@@ -145,7 +145,7 @@ Cup MakeCup(b2World* world, V2 pos, double angle, double w, double h, bool obsta
   return cup;
 }
 
-// ---- The gripper (research §1 "Low-level controller", §2 "Gripper") ------------
+// ---- The gripper (gripper.py create_gripper, apply_lowlevel_control) ------------
 
 struct Gripper {
   b2Body* left = nullptr;
@@ -296,7 +296,7 @@ bool TouchesObstacle(const Gripper& g) {
   return false;
 }
 
-/// The start pose of the pour (research §1): the gripper centre at (rel_x,
+/// The start pose of the pour (gripper.py set_grasped): the gripper centre at (rel_x,
 /// rel_y), fingers touching the source cup's outer walls, cup bottom at
 /// rel_y - (ratio (ch2 - EPS) + GRIPPER_HEIGHT/2 + EPS/2).
 struct StartPose {
@@ -308,7 +308,7 @@ StartPose MakeStartPose(const PourAction& act, const CupContext& cups) {
   return {{act.rel_x - half, act.rel_y}, {act.rel_x + half, act.rel_y}, {act.rel_x, act.rel_y - drop}};
 }
 
-/// check_legal (research §3): a copy world where the kitchen and the target
+/// check_legal (pour.py): a copy world where the kitchen and the target
 /// cup are static sensors, a fresh closed gripper and a dynamic copy of the
 /// source cup at the start pose, swept to the tilt at 1 rad/s; infeasible on
 /// the first touching contact. Returns true when feasible.
@@ -396,7 +396,7 @@ std::string CheckContext(const CupContext& c, int64_t particles) {
   if (c.target_height <= kWall || c.source_height <= kWall) return "cup heights must exceed the bottom (0.5 m)";
   if (c.source_width > kOpenWidth) return "the source cup must fit the open gripper (width <= 5 m)";
   if (particles < 1) return "particles must be >= 1";
-  // gen_liquid_in_cup's fit check, widths in both factors as in Kitchen2D (research §2).
+  // gen_liquid_in_cup's fit check, widths in both factors as in Kitchen2D (kitchen_stuff.py).
   const double grid_x = (c.source_width - 2 * kWall) / kParticleRadius / 2;
   const double grid_y = (c.source_width - kWall) / kParticleRadius / 2;
   if (!(grid_x * grid_y > double(particles))) {
@@ -448,7 +448,7 @@ PourResult SimulatePour(const PourAction& act, const CupContext& cups, const Pou
   const Cup source = MakeCup(&world, {-15, 0}, 0, cups.source_width, cups.source_height, false);
 
   // set_grasped + set_position: pure teleports to the start pose, motor closing,
-  // velocities zero; no step happens before the pour (research §1 step 4).
+  // velocities zero; no step happens before the pour (pour.py Pour.__call__).
   g.joint->SetMotorSpeed(static_cast<float>(-kMotorSpeed));
   g.held = &source;
   const StartPose s = MakeStartPose(act, cups);
@@ -470,7 +470,7 @@ PourResult SimulatePour(const PourAction& act, const CupContext& cups, const Pou
     return res;
   }
 
-  // 3. gen_liquid_in_cup (research §2), from the bottom-left outer corner.
+  // 3. gen_liquid_in_cup (kitchen_stuff.py), from the bottom-left outer corner.
   {
     b2CircleShape circle;
     circle.m_radius = static_cast<float>(kParticleRadius);
@@ -503,7 +503,7 @@ PourResult SimulatePour(const PourAction& act, const CupContext& cups, const Pou
       if (p == nullptr) continue;  // retired: on the table (y < 0.1), outside both cups
       const b2Vec2 pos = p->GetPosition();
       if (source.Contains(pos)) g.mass += p->GetMass();
-      // |x| (not x - target.x) because the target sits at x = 0 (research §1).
+      // |x| (not x - target.x) because the target sits at x = 0 (gripper.py incup).
       if (std::fabs(p->GetLinearVelocity().y) > kStopSpeed && std::fabs(pos.x) < p_range && pos.y >= kStopMinY) {
         stopped = false;
       }
@@ -516,7 +516,7 @@ PourResult SimulatePour(const PourAction& act, const CupContext& cups, const Pou
     initially_in[i] = source.Contains(particles[i]->GetPosition()) ? 1 : 0;
     res.n_particles += initially_in[i];
   }
-  // (close(timeout=0.1) and check_grasp are no-ops here, research §1 steps 7-8;
+  // (close(timeout=0.1) and check_grasp are no-ops here, docs/kitchen2d.md;
   // find_path returns at once because the pose error is 0 < ACC_THRES.)
   static_assert(kAccThres > 0, "find_path is a no-op only because the start pose is exact");
 

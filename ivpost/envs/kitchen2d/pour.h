@@ -3,8 +3,8 @@
 // and the options. It builds its own b2World (no shared or global state, no
 // threads), so any number of pours may run at once on different threads.
 //
-// Every physical constant and the order of events follow
-// /work/shared/research/kitchen2d.md (cited below as "research §N"); the
+// Every physical constant and the order of events follow zi-w/Kitchen2D
+// (files of its kitchen2d/ folder cited below; docs/kitchen2d.md "Sources"); the
 // geometry and each speed shortcut are described in docs/kitchen2d.md.
 // This header does not include Box2D or torch.
 #pragma once
@@ -16,7 +16,7 @@
 
 namespace ivpost::envs::kitchen2d {
 
-/// The cups: a fixed context (research §1: cw1, ch1 = target, cw2, ch2 =
+/// The cups: a fixed context (pour.py Pour.__init__: cw1, ch1 = target, cw2, ch2 =
 /// source, the grasped one). Metres; wall thickness 0.5 for both. The defaults
 /// are the context of Kitchen2D's stored gp_lse run (`data/pour_gp_lse_0.pk`).
 struct CupContext {
@@ -26,7 +26,7 @@ struct CupContext {
   double source_height = 4.511;  ///< ch2, 3..5
 };
 
-/// One pour's action, theta = s0 (research §1). dangle is unsigned: the code
+/// One pour's action, theta = s0 (pour.py Pour.__init__ param_idx). dangle is unsigned: the code
 /// applies sign(rel_x), so rel_x = 0 means no tilt.
 struct PourAction {
   double grasp_ratio = 0.5;  ///< 0..1: grip height along the source cup
@@ -40,7 +40,7 @@ struct PourOptions {
   /// return rotation, as Kitchen2D does. false = the fast path (docs/kitchen2d.md,
   /// "Speed"): same x, less work.
   bool literal = false;
-  int64_t particles = 500;  ///< N, research §2 "Pour uses N = 500"
+  int64_t particles = 500;  ///< N, pour.py: gen_liquid_in_cup(cup2, 500)
   bool keep_scene = false;  ///< fill PourResult::scene with the final state (for snapshots)
 };
 
@@ -68,21 +68,22 @@ struct PourResult {
   std::vector<SceneShape> scene;  ///< final state when PourOptions::keep_scene
 };
 
-/// exp(2 (10 x - 9.5)) - 1 (research §3): 0 at x = 0.95, e - 1 at x = 1, just above -1 at x = 0.
+/// exp(2 (10 x - 9.5)) - 1 (pour.py Pour.__call__): 0 at x = 0.95, e - 1 at x = 1,
+/// just above -1 at x = 0.
 double PourReward(double fraction);
 
 /// Checks the context against what Kitchen2D accepts; returns "" when usable,
-/// else a one-line reason (e.g. the liquid fit check of research §2).
+/// else a one-line reason (e.g. kitchen_stuff.py gen_liquid_in_cup's fit check).
 std::string CheckContext(const CupContext& cups, int64_t particles = 500);
 
 /// The signed tilt the pour rotates to: dangle * sign(rel_x) (rad; 0 when rel_x = 0).
 double SignedTilt(const PourAction& action);
 
-/// gen_liquid_in_cup's spawn lattice (research §2): particle centres relative
+/// gen_liquid_in_cup's spawn lattice (kitchen_stuff.py): particle centres relative
 /// to the source cup's bottom-left outer corner, upright cup (metres).
 std::vector<std::pair<double, double>> LiquidSpawn(const CupContext& cups, int64_t particles = 500);
 
-/// Only the feasibility sweep of SimulatePour (research §3, check_legal):
+/// Only the feasibility sweep of SimulatePour (pour.py check_legal):
 /// false when the start pose or the rotation to the tilt touches the table,
 /// the faucet or the target cup. ~0.2-2 ms. `check_steps` (optional) gets the
 /// sweep's step count.
