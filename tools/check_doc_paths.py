@@ -50,7 +50,8 @@ COMMAND_PREFIXES = ("build/", "tools/", "./build/", "./tools/")
 OUTPUT_FLAGS = ("--out", "-o", "--out-dir")
 # Paths that the docs cite although they do not exist, on purpose: what a command writes.
 OUTPUTS = {
-    "policies/push_td.pt",  # docs/policies.md: the converted checkpoint her_to_torchscript.py writes
+    # docs/policies.md: the converted checkpoint that her_to_torchscript.py writes
+    "policies/push_td.pt",
 }
 
 
@@ -95,8 +96,10 @@ class Checker:
             self.top = set(os.listdir(self.root))
         self.top -= {".git"}
         ivpost = os.path.join(self.root, "ivpost")
-        self.ivpost_sub = {d for d in os.listdir(ivpost)
-                           if os.path.isdir(os.path.join(ivpost, d))} if os.path.isdir(ivpost) else set()
+        self.ivpost_sub = set()
+        if os.path.isdir(ivpost):
+            self.ivpost_sub = {d for d in os.listdir(ivpost)
+                               if os.path.isdir(os.path.join(ivpost, d))}
         self.checked = 0
         self.missing = []
 
@@ -119,7 +122,8 @@ class Checker:
                 p.startswith(rel + ".") and "/" not in p[len(rel):] for p in self.tracked)
         if os.path.exists(os.path.join(self.root, rel)):
             return True
-        return "." not in os.path.basename(rel) and bool(glob.glob(os.path.join(self.root, rel) + ".*"))
+        stem = os.path.join(self.root, rel)
+        return "." not in os.path.basename(rel) and bool(glob.glob(stem + ".*"))
 
     def check(self, md, lineno, path, base):
         """path as cited; base: the folder (relative to the root) it is resolved against."""
@@ -213,15 +217,17 @@ class Checker:
         out = []
         if os.path.exists(os.path.join(self.root, "README.md")):
             out.append("README.md")
-        out += sorted(os.path.relpath(p, self.root) for p in glob.glob(os.path.join(self.root, "docs", "*.md")))
-        out += sorted(os.path.relpath(p, self.root)
-                      for p in glob.glob(os.path.join(self.root, "results", "**", "*.md"), recursive=True))
+        docs = glob.glob(os.path.join(self.root, "docs", "*.md"))
+        out += sorted(os.path.relpath(p, self.root) for p in docs)
+        runs = glob.glob(os.path.join(self.root, "results", "**", "*.md"), recursive=True)
+        out += sorted(os.path.relpath(p, self.root) for p in runs)
         return [p.replace(os.sep, "/") for p in out]
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--root", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+    here = os.path.dirname(os.path.abspath(__file__))
+    ap.add_argument("--root", default=os.path.join(here, ".."))
     ap.add_argument("-v", "--verbose", action="store_true", help="list the Markdown files read")
     args = ap.parse_args()
     c = Checker(args.root)

@@ -99,7 +99,8 @@ def main():
             if inc.startswith(prefix + "/"):
                 target = inc[len(prefix) + 1:]
             else:
-                target = os.path.normpath(os.path.join(os.path.dirname(rel), inc)).replace(os.sep, "/")
+                target = os.path.normpath(os.path.join(os.path.dirname(rel), inc))
+                target = target.replace(os.sep, "/")
             if not os.path.exists(os.path.join(src, target)):
                 unresolved += 1  # a third-party or generated header
                 continue

@@ -267,7 +267,8 @@ def main():
     ap.add_argument("run_a")
     ap.add_argument("run_b")
     ap.add_argument("--max-report", type=int, default=5, help="differences shown per file")
-    ap.add_argument("--skip", action="append", default=[], help="also leave out files matching GLOB")
+    ap.add_argument("--skip", action="append", default=[],
+                    help="also leave out files matching GLOB")
     args = ap.parse_args()
     for d in (args.run_a, args.run_b):
         if not os.path.isdir(d):
@@ -297,7 +298,8 @@ def main():
             print(f"DIFFERS {rel}")
             for d in diffs:
                 print(f"    {d}")
-    only = [f"only in A: {r}" for r in sorted(fa - fb)] + [f"only in B: {r}" for r in sorted(fb - fa)]
+    only = [f"only in A: {r}" for r in sorted(fa - fb)]
+    only += [f"only in B: {r}" for r in sorted(fb - fa)]
     for o in only:
         print(o)
     print(f"{len(fa & fb)} files compared ({tensors} tensors), {len(differ)} differ, "
