@@ -62,6 +62,7 @@ set(IVPOST_IO_SOURCES
   io/tfevents.cc
   util/atomic_file.cc
   util/worker_pool.cc
+  util/subprocess.cc
 )
 
 # Box2D code is compiled apart: box2d::box2d's usage requirements (B2_SHARED,
