@@ -19,6 +19,7 @@ set(IVPOST_INFERENCE_SOURCES
 set(IVPOST_ENVS_SOURCES
   envs/registry.cc
   envs/analytic/linear_gaussian.cc
+  envs/command/command_protocol.cc
   envs/command/command_simulator.cc
   envs/kitchen2d/kitchen2d_simulator.cc
   envs/kitchen2d/snapshot.cc

@@ -1,7 +1,8 @@
 // The `command` simulator: an external program, written in any language, that
 // answers batches over stdin/stdout (protocol in docs/command_simulator.md).
-// The process plumbing (fork/exec, pipes, poll, the stderr reader thread) stays
-// in the .cc behind a pimpl so that this header pulls in nothing but ATen.
+// The process plumbing (util/subprocess, poll, the stderr reader thread) stays
+// in the .cc behind a pimpl so that this header pulls in nothing but ATen; the
+// protocol's text is in command_protocol.h.
 #pragma once
 
 #include "ivpost/envs/env_options.h"
