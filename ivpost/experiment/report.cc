@@ -4,6 +4,7 @@
 #include "ivpost/experiment/spec.h"
 #include "ivpost/io/csv.h"
 #include "ivpost/util/atomic_file.h"
+#include "ivpost/util/subprocess.h"
 
 #include <spdlog/spdlog.h>
 #include <yaml-cpp/yaml.h>
@@ -27,13 +28,6 @@ std::string Fmt(double v) {
   std::ostringstream os;
   os << std::setprecision(4) << v;
   return os.str();
-}
-
-// Quote an argument for /bin/sh.
-std::string Quote(const std::string& s) {
-  std::string out = "'";
-  for (char c : s) out += (c == '\'') ? std::string("'\\''") : std::string(1, c);
-  return out + "'";
 }
 
 }  // namespace
@@ -145,15 +139,17 @@ ReportResult WriteReport(const std::string& run_dir) {
   } else {
     const fs::path listing = fs::path(run_dir) / "plots" / "index.txt";
     fs::remove(listing);
-    const std::string cmd = python + " " + Quote(script.string()) + " " + Quote(run_dir) + " 2>&1";
+    // stderr interleaved with stdout: the warning quotes the script's whole say.
+    util::RunOptions options;
+    options.stderr_mode = util::Stream::kStdout;
     std::string output;
-    if (FILE* pipe = ::popen(cmd.c_str(), "r")) {
-      char buf[512];
-      while (std::fgets(buf, sizeof buf, pipe)) output += buf;
-      const int status = ::pclose(pipe);
-      if (status != 0) {
-        result.warning = "tools/plot_run.py failed, plots skipped: " + output;
-      }
+    try {
+      const util::ProcessResult run =
+          util::RunProcess({python, script.string(), run_dir}, options);
+      output = run.stdout_text;
+      if (!run.ok()) result.warning = "tools/plot_run.py failed, plots skipped: " + output;
+    } catch (const util::SpawnError& e) {
+      output = e.what();  // reported below as "no plots drawn: ..."
     }
     std::ifstream list(listing);
     for (std::string line; std::getline(list, line);) {

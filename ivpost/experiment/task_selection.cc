@@ -6,6 +6,7 @@
 #include "ivpost/experiment/run.h"
 #include "ivpost/inference/certificate.h"
 #include "ivpost/util/atomic_file.h"
+#include "ivpost/util/subprocess.h"
 
 #include <spdlog/spdlog.h>
 
@@ -368,8 +369,17 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   // The bar chart (Debian matplotlib); a missing Python is a warning.
   const std::string script = (fs::path(ToolsDir()) / "plot_selection.py").string();
   const std::string png = (out_dir / "selection.png").string();
-  if (fs::exists(script) && fs::exists("/usr/bin/python3") &&
-      std::system(("/usr/bin/python3 '" + script + "' '" + out.csv_path + "' '" + png + "' >/dev/null").c_str()) == 0) {
+  auto plot = [&] {
+    util::RunOptions options;  // the script's stdout is dropped, its stderr shown
+    options.stdout_mode = util::Stream::kNull;
+    options.stderr_mode = util::Stream::kInherit;
+    try {
+      return util::RunProcess({"/usr/bin/python3", script, out.csv_path, png}, options).ok();
+    } catch (const util::SpawnError&) {
+      return false;
+    }
+  };
+  if (fs::exists(script) && fs::exists("/usr/bin/python3") && plot()) {
     out.plot_path = png;
   } else {
     spdlog::warn("task selection: no bar chart ({} or /usr/bin/python3 with matplotlib missing)", script);
