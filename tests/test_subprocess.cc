@@ -191,6 +191,9 @@ TEST(RunProcess, MissingProgramIsAClearError) {
         << e.what();
   }
   EXPECT_THROW(RunProcess({}), std::invalid_argument);
+  RunOptions merged_stdout;
+  merged_stdout.stdout_mode = Stream::kStdout;  // only stderr can follow stdout
+  EXPECT_THROW(RunProcess({"true"}, merged_stdout), std::invalid_argument);
   ExpectNoChildren();
 }
 

@@ -148,6 +148,9 @@ Subprocess Subprocess::Start(const std::vector<std::string>& argv, const SpawnOp
   if (argv.empty() || argv[0].empty()) {
     throw std::invalid_argument("util::Subprocess::Start: argv is empty");
   }
+  if (options.stdin_mode == Stream::kStdout || options.stdout_mode == Stream::kStdout) {
+    throw std::invalid_argument("util::Subprocess::Start: Stream::kStdout is for stderr only");
+  }
   const std::string program = FindProgram(argv[0]);
   if (program.empty()) {
     throw SpawnError(SpawnError::Stage::kNotFound, ENOENT,

@@ -95,7 +95,8 @@ class Subprocess {
   /// new process group whose id is the child's pid. Returns once execve has
   /// succeeded in the child. Throws std::invalid_argument for an empty argv,
   /// SpawnError when the program cannot be started (nothing is left running
-  /// and no descriptor leaks). Safe in a multi-threaded process: the child
+  /// and no descriptor leaks), std::invalid_argument for Stream::kStdout on
+  /// stdin or stdout. Safe in a multi-threaded process: the child
   /// only makes async-signal-safe calls before execve.
   static Subprocess Start(const std::vector<std::string>& argv, const SpawnOptions& options = {});
 
