@@ -62,6 +62,7 @@ set(IVPOST_IO_SOURCES
   io/progress.cc
   io/tfevents.cc
   util/atomic_file.cc
+  util/paths.cc
   util/worker_pool.cc
   util/subprocess.cc
 )
@@ -93,8 +94,9 @@ target_link_libraries(ivpost_core PRIVATE $<TARGET_LINKER_FILE:box2d::box2d> ZLI
 target_compile_options(ivpost_core PUBLIC ${IVPOST_TORCH_CXX_FLAGS})
 target_compile_options(ivpost_core PRIVATE -Wall -Wextra -Wno-unused-parameter)
 target_precompile_headers(ivpost_core PRIVATE pch.h)
-# tools/ scripts (plots) are found in the source tree unless IVPOST_TOOLS_DIR says otherwise.
-set_source_files_properties(experiment/report.cc envs/fetch/fetch_env.cc envs/fetchbox/fetchbox.cc PROPERTIES
+# assets/ and tools/ are found in the source tree unless IVPOST_ASSETS_DIR or
+# IVPOST_TOOLS_DIR says otherwise (util/paths.cc).
+set_source_files_properties(util/paths.cc experiment/report.cc PROPERTIES
   COMPILE_DEFINITIONS "IVPOST_SOURCE_DIR=\"${PROJECT_SOURCE_DIR}\"")
 
 # The fast elementwise kernels are written so that GCC vectorises them; they are

@@ -1,5 +1,7 @@
 #include "ivpost/flows/maf.h"
 
+#include "ivpost/util/shape_string.h"
+
 #include <ATen/CPUGeneratorImpl.h>
 #include <c10/util/irange.h>
 #include <spdlog/spdlog.h>
@@ -14,12 +16,6 @@
 
 namespace ivpost::flows {
 namespace {
-
-std::string ShapeString(const at::Tensor& t) {
-  std::ostringstream os;
-  os << t.sizes();
-  return os.str();
-}
 
 constexpr double kHalfLog2Pi = 0.91893853320467274178;  // 0.5 log(2 pi)
 
@@ -40,7 +36,8 @@ void CheckShape2d(const at::Tensor& t, int64_t rows, int64_t cols, const char* w
   if (!ok) {
     std::ostringstream os;
     os << what << ": expected shape [" << (rows < 0 ? std::string("N") : std::to_string(rows))
-       << ", " << cols << "], got " << (t.defined() ? ShapeString(t) : std::string("undefined"));
+       << ", " << cols << "], got "
+       << (t.defined() ? util::ShapeString(t.sizes()) : std::string("undefined"));
     throw std::invalid_argument(os.str());
   }
 }
@@ -212,8 +209,8 @@ at::Tensor MafImpl::LogProbPairs(const at::Tensor& theta, const at::Tensor& cont
   if (theta_index.dim() != 1 || context_index.dim() != 1 ||
       theta_index.size(0) != context_index.size(0)) {
     throw std::invalid_argument("MAF log_prob_pairs: expected two 1-D index tensors of equal "
-                                "length, got " + ShapeString(theta_index) + " and " +
-                                ShapeString(context_index));
+                                "length, got " + util::ShapeString(theta_index.sizes()) + " and " +
+                                util::ShapeString(context_index.sizes()));
   }
   const at::Tensor ti = theta_index.to(th.device(), at::kLong);
   const at::Tensor ci = context_index.to(th.device(), at::kLong);

@@ -2,6 +2,7 @@
 
 #include "ivpost/flows/fused_adam.h"
 #include "ivpost/inference/random_streams.h"
+#include "ivpost/util/timer.h"
 
 #include <ATen/CPUGeneratorImpl.h>
 #include <spdlog/spdlog.h>
@@ -10,7 +11,6 @@
 #include <torch/optim/adam.h>
 
 #include <algorithm>
-#include <chrono>
 #include <cmath>
 #include <limits>
 #include <mutex>
@@ -19,11 +19,8 @@
 namespace ivpost {
 namespace {
 
-using Clock = std::chrono::steady_clock;
-
-double SecondsSince(Clock::time_point t0) {
-  return std::chrono::duration<double>(Clock::now() - t0).count();
-}
+using util::Clock;
+using util::SecondsSince;
 
 void CheckFinite(const at::Tensor& t, const char* what) {
   // sbi asserts the same (assert_all_finite) on both log-prob terms: a

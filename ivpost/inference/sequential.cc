@@ -2,23 +2,20 @@
 
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/util/atomic_file.h"
+#include "ivpost/util/timer.h"
 
 #include <fmt/ranges.h>
 #include <spdlog/spdlog.h>
 #include <torch/serialize.h>
 
-#include <chrono>
 #include <cmath>
 #include <stdexcept>
 
 namespace ivpost {
 namespace {
 
-using Clock = std::chrono::steady_clock;
-
-double SecondsSince(Clock::time_point t0) {
-  return std::chrono::duration<double>(Clock::now() - t0).count();
-}
+using util::Clock;
+using util::SecondsSince;
 
 flows::Maf MakeInitializedFlow(const flows::MafOptions& options, uint64_t seed) {
   flows::Maf flow(options);

@@ -28,6 +28,11 @@ void SetupLogging(const std::string& log_file, bool verbose) {
   spdlog::set_default_logger(logger);
 }
 
+std::shared_ptr<spdlog::logger> Logger() {
+  auto logger = spdlog::get("ivpost");
+  return logger ? logger : spdlog::default_logger();
+}
+
 bool StderrIsTerminal() { return ::isatty(STDERR_FILENO) == 1; }
 
 }  // namespace ivpost::io

@@ -14,11 +14,8 @@
 #include <mutex>
 #include <stdexcept>
 
+#include "ivpost/util/paths.h"
 #include "ivpost/util/random.h"
-
-#ifndef IVPOST_SOURCE_DIR
-#define IVPOST_SOURCE_DIR "."
-#endif
 
 namespace ivpost::envs::fetch {
 namespace {
@@ -198,12 +195,7 @@ std::string TaskName(Task task) {
   return "?";
 }
 
-std::string DefaultTabletopPath() {
-  if (const char* dir = std::getenv("IVPOST_ASSETS_DIR"); dir != nullptr && *dir != '\0') {
-    return std::string(dir) + "/fetch/tabletop.xml";
-  }
-  return std::string(IVPOST_SOURCE_DIR) + "/assets/fetch/tabletop.xml";
-}
+std::string DefaultTabletopPath() { return util::AssetsDir() + "/fetch/tabletop.xml"; }
 
 namespace {
 // MuJoCo's default warning handler prints to stdout (which carries command

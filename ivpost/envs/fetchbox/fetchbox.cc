@@ -1,16 +1,13 @@
 // FetchBox scene helpers (docs/fetchbox.md).
 #include "ivpost/envs/fetchbox/fetchbox.h"
 
+#include "ivpost/util/paths.h"
+
 #include <mujoco/mujoco.h>
 
 #include <cmath>
 #include <cstdio>
-#include <cstdlib>
 #include <stdexcept>
-
-#ifndef IVPOST_SOURCE_DIR
-#define IVPOST_SOURCE_DIR "."
-#endif
 
 namespace ivpost::envs::fetchbox {
 namespace {
@@ -44,12 +41,7 @@ std::string Num(double v) {
 
 }  // namespace
 
-std::string DefaultFetchBoxPath() {
-  if (const char* dir = std::getenv("IVPOST_ASSETS_DIR"); dir != nullptr && *dir != '\0') {
-    return std::string(dir) + "/fetchbox/fetchbox.xml";
-  }
-  return std::string(IVPOST_SOURCE_DIR) + "/assets/fetchbox/fetchbox.xml";
-}
+std::string DefaultFetchBoxPath() { return util::AssetsDir() + "/fetchbox/fetchbox.xml"; }
 
 const std::vector<std::string>& ParameterNames() {
   static const std::vector<std::string> names = {"x",           "y",
