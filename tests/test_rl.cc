@@ -6,6 +6,7 @@
 #include "ivpost/policies/torchscript_policy.h"
 #include "ivpost/rl/ddpg.h"
 #include "ivpost/rl/evaluate.h"
+#include "ivpost/rl/her_metrics.h"
 #include "ivpost/rl/her_trainer.h"
 #include "ivpost/rl/normalizer.h"
 #include "ivpost/rl/replay_buffer.h"
@@ -327,6 +328,41 @@ TEST(HerSpec, ParsesAndRejectsBadKeys) {
             std::string::npos);
   const HerConfig o = experiment::ParseHerSpec(ok, "s.yaml", {"her.epochs=7"});
   EXPECT_EQ(o.her.epochs, 7);
+}
+
+// metrics.csv's header is read by tools/plot_her.py and by anyone comparing runs:
+// pinned here so that a change to kEpochColumns is a deliberate one.
+TEST(HerMetrics, HeaderTagsAndRoundTripArePinned) {
+  std::string header;
+  for (const std::string& name : EpochRecordHeader()) header += (header.empty() ? "" : ",") + name;
+  EXPECT_EQ(header,
+            "epoch,env_steps,episodes,updates,success_rate,train_success,actor_loss,critic_loss,"
+            "q_mean,collect_s,update_s,eval_s,wall_s");
+  std::vector<std::string> tags;
+  for (const EpochColumn& c : kEpochColumns) {
+    if (c.tag != nullptr) tags.emplace_back(c.tag);
+  }
+  EXPECT_EQ(tags, (std::vector<std::string>{"her/env_steps", "her/success_rate",
+                                            "her/exploration_success", "her/actor_loss",
+                                            "her/critic_loss", "her/q_mean",
+                                            "time/collect_seconds", "time/update_seconds",
+                                            "time/eval_seconds"}));
+  // Every field is read and written by exactly its own column.
+  EpochRecord r;
+  r.epoch = 3, r.env_steps = 15000, r.episodes = 300, r.updates = 1200;
+  r.success_rate = 0.25, r.train_success = 0.125, r.actor_loss = -1.5, r.critic_loss = 0.0625;
+  r.q_mean = -2.75, r.collect_s = 10.5, r.update_s = 20.25, r.eval_s = 1.75, r.wall_s = 99.5;
+  const std::vector<double> expected = {3,    15000, 300,   1200, 0.25, 0.125, -1.5,
+                                        0.0625, -2.75, 10.5, 20.25, 1.75,  99.5};
+  ASSERT_EQ(kEpochColumns.size(), expected.size());
+  EpochRecord back;
+  for (size_t k = 0; k < kEpochColumns.size(); ++k) {
+    EXPECT_EQ(kEpochColumns[k].get(r), expected[k]) << kEpochColumns[k].name;
+    kEpochColumns[k].set(back, kEpochColumns[k].get(r));
+  }
+  for (size_t k = 0; k < kEpochColumns.size(); ++k) {
+    EXPECT_EQ(kEpochColumns[k].get(back), expected[k]) << kEpochColumns[k].name;
+  }
 }
 
 // The acceptance check of the learner: TD's Reach setting (1 worker, 10 cycles)

@@ -10,6 +10,7 @@
 #include "ivpost/rl/replay_buffer.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/random.h"
+#include "ivpost/util/timer.h"
 
 #include <ATen/Parallel.h>
 #include <spdlog/spdlog.h>
@@ -17,7 +18,6 @@
 #include <torch/serialize/output-archive.h>
 
 #include <algorithm>
-#include <chrono>
 #include <cmath>
 #include <filesystem>
 #include <stdexcept>
@@ -27,7 +27,7 @@ namespace {
 
 namespace fs = std::filesystem;
 namespace fetch = envs::fetch;
-using Clock = std::chrono::steady_clock;
+using util::Clock;
 
 constexpr int64_t kStateVersion = 1;
 constexpr int64_t kT = fetch::kEpisodeSteps;
@@ -50,42 +50,26 @@ uint64_t StreamKey(uint64_t seed, uint64_t purpose, uint64_t index = 0) {
   return util::Mix64(util::Mix64(util::Mix64(seed) ^ purpose) ^ index);
 }
 
-double Seconds(Clock::time_point since) { return std::chrono::duration<double>(Clock::now() - since).count(); }
-
+// The history as a [epochs, columns] double tensor: state.pt's copy and metrics.csv's rows.
 at::Tensor HistoryTensor(const std::vector<EpochRecord>& h) {
-  at::Tensor t = at::zeros({static_cast<int64_t>(h.size()), 13}, at::kDouble);
+  const int64_t cols = static_cast<int64_t>(kEpochColumns.size());
+  at::Tensor t = at::zeros({static_cast<int64_t>(h.size()), cols}, at::kDouble);
   auto a = t.accessor<double, 2>();
   for (size_t i = 0; i < h.size(); ++i) {
-    const EpochRecord& r = h[i];
-    const double row[13] = {static_cast<double>(r.epoch), static_cast<double>(r.env_steps),
-                            static_cast<double>(r.episodes), static_cast<double>(r.updates),
-                            r.success_rate, r.train_success, r.actor_loss, r.critic_loss, r.q_mean,
-                            r.collect_s, r.update_s, r.eval_s, r.wall_s};
-    for (int k = 0; k < 13; ++k) a[i][k] = row[k];
+    for (int64_t k = 0; k < cols; ++k) a[i][k] = kEpochColumns[k].get(h[i]);
   }
   return t;
 }
 
 std::vector<EpochRecord> HistoryFromTensor(const at::Tensor& t) {
   std::vector<EpochRecord> h;
-  if (!t.defined() || t.dim() != 2 || t.size(1) != 13) return h;
+  const int64_t cols = static_cast<int64_t>(kEpochColumns.size());
+  if (!t.defined() || t.dim() != 2 || t.size(1) != cols) return h;
   at::Tensor d = t.to(at::kDouble).contiguous();
   auto a = d.accessor<double, 2>();
   for (int64_t i = 0; i < d.size(0); ++i) {
     EpochRecord r;
-    r.epoch = static_cast<int64_t>(a[i][0]);
-    r.env_steps = static_cast<int64_t>(a[i][1]);
-    r.episodes = static_cast<int64_t>(a[i][2]);
-    r.updates = static_cast<int64_t>(a[i][3]);
-    r.success_rate = a[i][4];
-    r.train_success = a[i][5];
-    r.actor_loss = a[i][6];
-    r.critic_loss = a[i][7];
-    r.q_mean = a[i][8];
-    r.collect_s = a[i][9];
-    r.update_s = a[i][10];
-    r.eval_s = a[i][11];
-    r.wall_s = a[i][12];
+    for (int64_t k = 0; k < cols; ++k) kEpochColumns[k].set(r, a[i][k]);
     h.push_back(r);
   }
   return h;
@@ -179,11 +163,6 @@ void WriteMetrics(const std::string& path, const std::vector<EpochRecord>& histo
 }
 
 }  // namespace
-
-std::vector<std::string> EpochRecordHeader() {
-  return {"epoch",       "env_steps",   "episodes", "updates",   "success_rate", "train_success", "actor_loss",
-          "critic_loss", "q_mean",      "collect_s", "update_s", "eval_s",       "wall_s"};
-}
 
 HerTrainer::HerTrainer(HerConfig config) : config_(std::move(config)) {
   if (config_.training_dir.empty()) throw std::invalid_argument("HerTrainer: training_dir is empty");
@@ -302,7 +281,7 @@ TrainResult HerTrainer::Train(bool fresh) {
                                                        buffer.future_p(), fetch::kDistanceThreshold));
       n.episodes += h.rollouts_per_cycle;
       n.env_steps += h.rollouts_per_cycle * kT;
-      rec.collect_s += Seconds(t0);
+      rec.collect_s += util::SecondsSince(t0);
 
       t0 = Clock::now();
       for (int64_t b = 0; b < h.batches; ++b) {
@@ -315,7 +294,7 @@ TrainResult HerTrainer::Train(bool fresh) {
         ++epoch_updates;
       }
       agent.SoftUpdateTargets();  // once per cycle (TD)
-      rec.update_s += Seconds(t0);
+      rec.update_s += util::SecondsSince(t0);
       progress.Update(cycle + 1, fmt::format("critic {:.4f}", sum.critic_loss / std::max<int64_t>(1, epoch_updates)));
     }
     progress.Finish();
@@ -323,7 +302,7 @@ TrainResult HerTrainer::Train(bool fresh) {
     auto t0 = Clock::now();
     rec.success_rate = evaluator.SuccessRate(h.test_rollouts, StreamKey(c.seed, kEvalStream),
                                              static_cast<uint64_t>(n.epoch) * h.test_rollouts, greedy);
-    rec.eval_s = Seconds(t0);
+    rec.eval_s = util::SecondsSince(t0);
     n.epoch = rec.epoch;
     rec.env_steps = n.env_steps;
     rec.episodes = n.episodes;
@@ -333,7 +312,7 @@ TrainResult HerTrainer::Train(bool fresh) {
     rec.actor_loss = sum.actor_loss * inv;
     rec.critic_loss = sum.critic_loss * inv;
     rec.q_mean = sum.q_mean * inv;
-    n.wall_s = wall_before + Seconds(session_start);
+    n.wall_s = wall_before + util::SecondsSince(session_start);
     rec.wall_s = n.wall_s;
     history.push_back(rec);
 
@@ -345,15 +324,9 @@ TrainResult HerTrainer::Train(bool fresh) {
     WriteMetrics(metrics_path, history);
     SaveState(state_path, c, agent, n, history);
 
-    events.AddScalar("her/success_rate", rec.epoch, rec.success_rate);
-    events.AddScalar("her/exploration_success", rec.epoch, rec.train_success);
-    events.AddScalar("her/actor_loss", rec.epoch, rec.actor_loss);
-    events.AddScalar("her/critic_loss", rec.epoch, rec.critic_loss);
-    events.AddScalar("her/q_mean", rec.epoch, rec.q_mean);
-    events.AddScalar("her/env_steps", rec.epoch, static_cast<double>(rec.env_steps));
-    events.AddScalar("time/collect_seconds", rec.epoch, rec.collect_s);
-    events.AddScalar("time/update_seconds", rec.epoch, rec.update_s);
-    events.AddScalar("time/eval_seconds", rec.epoch, rec.eval_s);
+    for (const EpochColumn& col : kEpochColumns) {
+      if (col.tag != nullptr) events.AddScalar(col.tag, rec.epoch, col.get(rec));
+    }
     events.Flush();
     spdlog::info("epoch {}/{}: success {:.3f} (exploration {:.3f}) | actor {:.4f} critic {:.5f} Q {:.3f} | {} steps | "
                  "collect {:.1f}s update {:.1f}s eval {:.1f}s",

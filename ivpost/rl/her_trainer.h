@@ -12,27 +12,13 @@
 #pragma once
 
 #include "ivpost/rl/her_config.h"
+#include "ivpost/rl/her_metrics.h"
 
 #include <cstdint>
 #include <string>
 #include <vector>
 
 namespace ivpost::rl {
-
-/// One row of metrics.csv.
-struct EpochRecord {
-  int64_t epoch = 0;             ///< 1-based
-  int64_t env_steps = 0;         ///< exploration steps so far (not counting evaluation)
-  int64_t episodes = 0;
-  int64_t updates = 0;
-  double success_rate = 0;       ///< deterministic evaluation after the epoch
-  double train_success = 0;      ///< the epoch's exploration episodes
-  double actor_loss = 0, critic_loss = 0, q_mean = 0;  ///< means over the epoch's updates
-  double collect_s = 0, update_s = 0, eval_s = 0, wall_s = 0;  ///< wall_s: total so far
-};
-
-/// Column names of metrics.csv, in EpochRecord order.
-std::vector<std::string> EpochRecordHeader();
 
 struct TrainResult {
   std::vector<EpochRecord> history;

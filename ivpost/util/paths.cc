@@ -11,7 +11,9 @@
 namespace ivpost::util {
 
 std::string AssetsDir() {
-  if (const char* dir = std::getenv("IVPOST_ASSETS_DIR"); dir != nullptr && *dir != '\0') return dir;
+  if (const char* dir = std::getenv("IVPOST_ASSETS_DIR"); dir != nullptr && *dir != '\0') {
+    return dir;
+  }
   return std::string(IVPOST_SOURCE_DIR) + "/assets";
 }
 
