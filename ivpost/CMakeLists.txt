@@ -20,11 +20,15 @@ set(IVPOST_ENVS_SOURCES
   envs/registry.cc
   envs/analytic/linear_gaussian.cc
   envs/command/command_protocol.cc
+  envs/analytic/linear_gaussian_options.cc
+  envs/command/command_options.cc
   envs/command/command_simulator.cc
+  envs/kitchen2d/kitchen2d_options.cc
   envs/kitchen2d/kitchen2d_simulator.cc
   envs/kitchen2d/snapshot.cc
   envs/fetch/fetch_env.cc
   envs/fetchbox/fetchbox.cc
+  envs/fetchbox/fetchbox_options.cc
   envs/fetchbox/fetchbox_simulator.cc
 )
 # The only sources that include Box2D (see ivpost_box2d below).
@@ -51,7 +55,12 @@ set(IVPOST_SELECTION_SOURCES
   selection/explain.cc
 )
 set(IVPOST_EXPERIMENT_SOURCES
+  experiment/spec_tree.cc
+  experiment/spec_values.cc
+  experiment/spec_section.cc
   experiment/spec.cc
+  experiment/her_spec.cc
+  experiment/task_selection_spec.cc
   experiment/task_selection.cc
   experiment/run.cc
   experiment/report.cc

@@ -623,14 +623,14 @@ TEST(FetchBoxSpec, KeysNamesAndChecks) {
           "    puck: {mass: 3, half_height: 0.021}\n",
       f.path());
   EXPECT_EQ(spec.simulator.parameter_names, (std::vector<std::string>{"x", "mass"}));
-  EXPECT_EQ(spec.simulator.fetchbox.task, "pickplace");
-  EXPECT_EQ(spec.simulator.fetchbox.start, (std::vector<double>{1.3, 0.65}));
-  EXPECT_EQ(spec.simulator.fetchbox.settle_steps, 25);
-  EXPECT_EQ(spec.simulator.fetchbox.envs_per_worker, 8);
-  EXPECT_DOUBLE_EQ(spec.simulator.fetchbox.pickplace_goal_height, 0.2);
-  EXPECT_DOUBLE_EQ(spec.simulator.fetchbox.puck.mass, 3.0);
-  EXPECT_DOUBLE_EQ(spec.simulator.fetchbox.puck.half_height, 0.021);
-  EXPECT_DOUBLE_EQ(spec.simulator.fetchbox.puck.radius, 0.025);  // default
+  EXPECT_EQ(spec.simulator.options<FetchBoxSpec>().task, "pickplace");
+  EXPECT_EQ(spec.simulator.options<FetchBoxSpec>().start, (std::vector<double>{1.3, 0.65}));
+  EXPECT_EQ(spec.simulator.options<FetchBoxSpec>().settle_steps, 25);
+  EXPECT_EQ(spec.simulator.options<FetchBoxSpec>().envs_per_worker, 8);
+  EXPECT_DOUBLE_EQ(spec.simulator.options<FetchBoxSpec>().pickplace_goal_height, 0.2);
+  EXPECT_DOUBLE_EQ(spec.simulator.options<FetchBoxSpec>().puck.mass, 3.0);
+  EXPECT_DOUBLE_EQ(spec.simulator.options<FetchBoxSpec>().puck.half_height, 0.021);
+  EXPECT_DOUBLE_EQ(spec.simulator.options<FetchBoxSpec>().puck.radius, 0.025);  // default
   EXPECT_EQ(spec.flow.context_features(), 1);
   EXPECT_EQ(SimulatorOutputDim(spec.simulator, 2), 1);
   // Other simulator types get the names too.

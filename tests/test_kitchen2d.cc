@@ -200,8 +200,8 @@ TEST(Kitchen2dSimulator, RegisteredAndWritesASnapshot) {
   EXPECT_EQ(SimulatorOutputDim(spec, 4), 1);
   const std::string png = (std::filesystem::temp_directory_path() / "ivpost_test_kitchen2d.png").string();
   std::filesystem::remove(png);
-  spec.kitchen2d.snapshot_png = png;
-  spec.kitchen2d.snapshot_row = 11;  // global row 11 = local row 1 of a batch starting at row 10
+  spec.mutable_options<Kitchen2dSpec>().snapshot_png = png;
+  spec.mutable_options<Kitchen2dSpec>().snapshot_row = 11;  // global row 11 = local row 1 of a batch starting at row 10
   auto sim = MakeSimulator(spec, 4, ".");
   EXPECT_EQ(sim->name(), "kitchen2d_pour");
   sim->simulate(Theta({kOverlapsTarget, kSweepHitsTarget}), BatchInfo{1, 0, 10});

@@ -1,6 +1,9 @@
 // Spec parser: values, defaults, every error class with its file:line and key
 // path, base: merging with per-file attribution, --set overrides, and the
 // resolved document round trip.
+#include "ivpost/envs/analytic/linear_gaussian_options.h"
+#include "ivpost/envs/command/command_options.h"
+#include "ivpost/envs/kitchen2d/kitchen2d_options.h"
 #include "ivpost/experiment/spec.h"
 
 #include <gtest/gtest.h>
@@ -92,12 +95,12 @@ void ExpectSameSpec(const ExperimentSpec& a, const ExperimentSpec& b) {
   EXPECT_EQ(a.simulator.type, b.simulator.type);
   EXPECT_EQ(a.simulator.workers, b.simulator.workers);
   EXPECT_EQ(a.simulator.policy, b.simulator.policy);
-  EXPECT_EQ(a.simulator.command.argv, b.simulator.command.argv);
-  EXPECT_EQ(a.simulator.command.timeout_s, b.simulator.command.timeout_s);
-  EXPECT_EQ(a.simulator.command.outputs, b.simulator.command.outputs);
-  EXPECT_EQ(a.simulator.linear_gaussian.matrix, b.simulator.linear_gaussian.matrix);
-  EXPECT_EQ(a.simulator.linear_gaussian.offset, b.simulator.linear_gaussian.offset);
-  EXPECT_EQ(a.simulator.linear_gaussian.noise_std, b.simulator.linear_gaussian.noise_std);
+  EXPECT_EQ(a.simulator.options<envs::CommandSimulatorSpec>().argv, b.simulator.options<envs::CommandSimulatorSpec>().argv);
+  EXPECT_EQ(a.simulator.options<envs::CommandSimulatorSpec>().timeout_s, b.simulator.options<envs::CommandSimulatorSpec>().timeout_s);
+  EXPECT_EQ(a.simulator.options<envs::CommandSimulatorSpec>().outputs, b.simulator.options<envs::CommandSimulatorSpec>().outputs);
+  EXPECT_EQ(a.simulator.options<envs::LinearGaussianSpec>().matrix, b.simulator.options<envs::LinearGaussianSpec>().matrix);
+  EXPECT_EQ(a.simulator.options<envs::LinearGaussianSpec>().offset, b.simulator.options<envs::LinearGaussianSpec>().offset);
+  EXPECT_EQ(a.simulator.options<envs::LinearGaussianSpec>().noise_std, b.simulator.options<envs::LinearGaussianSpec>().noise_std);
   EXPECT_EQ(a.flow.features(), b.flow.features());
   EXPECT_EQ(a.flow.context_features(), b.flow.context_features());
   EXPECT_EQ(a.flow.hidden(), b.flow.hidden());
@@ -173,12 +176,12 @@ TEST(Spec, FullSpecParsesEveryKey) {
   EXPECT_EQ(s.simulator.workers, 2);
   EXPECT_EQ(s.simulator.policy, "");
   const std::vector<std::vector<double>> matrix = {{1, 0}, {0, 2}, {1, 1}};
-  EXPECT_EQ(s.simulator.linear_gaussian.matrix, matrix);
-  EXPECT_EQ(s.simulator.linear_gaussian.offset, (std::vector<double>{0, 0.5, -1}));
-  EXPECT_EQ(s.simulator.linear_gaussian.noise_std, 0.2);
-  EXPECT_EQ(s.simulator.command.argv, (std::vector<std::string>{"python3", "sim.py"}));
-  EXPECT_EQ(s.simulator.command.timeout_s, 30.0);
-  EXPECT_EQ(s.simulator.command.outputs, 2);
+  EXPECT_EQ(s.simulator.options<envs::LinearGaussianSpec>().matrix, matrix);
+  EXPECT_EQ(s.simulator.options<envs::LinearGaussianSpec>().offset, (std::vector<double>{0, 0.5, -1}));
+  EXPECT_EQ(s.simulator.options<envs::LinearGaussianSpec>().noise_std, 0.2);
+  EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().argv, (std::vector<std::string>{"python3", "sim.py"}));
+  EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().timeout_s, 30.0);
+  EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().outputs, 2);
 
   EXPECT_EQ(s.inference.rounds, 4);
   EXPECT_EQ(s.inference.simulations_per_round, 50);
@@ -224,9 +227,9 @@ TEST(Spec, OmittedKeysTakeTheStructDefaults) {
   EXPECT_EQ(s.device, "cpu");
   EXPECT_EQ(s.threads, 1);
   EXPECT_EQ(s.simulator.workers, 1);
-  EXPECT_TRUE(s.simulator.linear_gaussian.matrix.empty());
-  EXPECT_EQ(s.simulator.linear_gaussian.noise_std, d.simulator.linear_gaussian.noise_std);
-  EXPECT_EQ(s.simulator.command.timeout_s, d.simulator.command.timeout_s);
+  EXPECT_TRUE(s.simulator.options<envs::LinearGaussianSpec>().matrix.empty());
+  EXPECT_EQ(s.simulator.options<envs::LinearGaussianSpec>().noise_std, d.simulator.options<envs::LinearGaussianSpec>().noise_std);
+  EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().timeout_s, d.simulator.options<envs::CommandSimulatorSpec>().timeout_s);
   EXPECT_EQ(s.output.dir, "runs");
   const SequentialOptions o;
   EXPECT_EQ(s.inference.rounds, o.rounds);
@@ -267,7 +270,7 @@ TEST(Spec, CommandSimulatorOutputsSetTheContextDimension) {
   const std::string text = Replace(kMin, "type: linear_gaussian",
                                    "type: command\n  command: {argv: [python3, sim.py], outputs: 4}");
   const ExperimentSpec s = ParseSpec(text, "x.yaml");
-  EXPECT_EQ(s.simulator.command.outputs, 4);
+  EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().outputs, 4);
   EXPECT_EQ(s.flow.context_features(), 4);
 }
 
@@ -285,7 +288,7 @@ simulator:
 
 TEST(Spec, Kitchen2dSectionParsesEveryKeyAndDefaults) {
   const ExperimentSpec s = ParseSpec(kKitchen2d, "k.yaml");
-  const envs::Kitchen2dSpec& k = s.simulator.kitchen2d;
+  const envs::Kitchen2dSpec& k = s.simulator.options<envs::Kitchen2dSpec>();
   EXPECT_EQ(s.simulator.type, "kitchen2d_pour");
   EXPECT_EQ(k.target_width, 4.5);
   EXPECT_EQ(k.target_height, 4.2);
@@ -297,7 +300,7 @@ TEST(Spec, Kitchen2dSectionParsesEveryKeyAndDefaults) {
   EXPECT_EQ(s.flow.context_features(), 1);  // x = [reward]
   // Without the section: Kitchen2D's stored context, the fast path, no snapshot.
   const std::string text = std::string(kKitchen2d).substr(0, std::string(kKitchen2d).find("  kitchen2d:"));
-  const envs::Kitchen2dSpec d = ParseSpec(text, "k.yaml").simulator.kitchen2d;
+  const envs::Kitchen2dSpec d = ParseSpec(text, "k.yaml").simulator.options<envs::Kitchen2dSpec>();
   EXPECT_EQ(d.target_width, 4.174);
   EXPECT_EQ(d.target_height, 4.060);
   EXPECT_EQ(d.source_width, 3.614);
@@ -339,7 +342,7 @@ TEST(Spec, Kitchen2dExperimentFilesValidate) {
   const ExperimentSpec small = LoadSpec(dir + "kitchen2d_pour_small.yaml");
   EXPECT_EQ(small.inference.rounds, 3);
   EXPECT_EQ(small.inference.simulations_per_round, 60);
-  EXPECT_EQ(small.simulator.kitchen2d.source_width, 3.614);
+  EXPECT_EQ(small.simulator.options<envs::Kitchen2dSpec>().source_width, 3.614);
 }
 
 // ---------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 // would want to reach lives here).
 #include "ivpost/cli/commands.h"
 
+#include "ivpost/envs/kitchen2d/kitchen2d_options.h"
 #include "ivpost/envs/registry.h"
 #include "ivpost/experiment/her_spec.h"
 #include "ivpost/experiment/report.h"
@@ -258,8 +259,8 @@ int Simulate(const Args& args) {
   if (p.has("--png")) {
     // The env-specific snapshot hook (envs::Kitchen2dSpec::snapshot_png), row 0.
     if (sim_spec.type != "kitchen2d_pour") throw UsageError("--png is only for kitchen2d_pour");
-    sim_spec.kitchen2d.snapshot_png = p.get("--png");
-    sim_spec.kitchen2d.snapshot_row = 0;
+    sim_spec.mutable_options<envs::Kitchen2dSpec>().snapshot_png = p.get("--png");
+    sim_spec.mutable_options<envs::Kitchen2dSpec>().snapshot_row = 0;
   }
   if (p.has("--seed")) seed = static_cast<uint64_t>(ParseInt(p.get("--seed"), "--seed"));
   auto sim = envs::MakeSimulator(sim_spec, theta.size(1), spec_dir);

@@ -1,82 +1,75 @@
 #include "ivpost/envs/registry.h"
 
-#include "ivpost/envs/analytic/linear_gaussian.h"
-#include "ivpost/envs/command/command_simulator.h"
-#include "ivpost/envs/fetchbox/fetchbox_simulator.h"
-#include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
+#include "ivpost/envs/analytic/linear_gaussian_options.h"
+#include "ivpost/envs/command/command_options.h"
+#include "ivpost/envs/fetchbox/fetchbox_options.h"
+#include "ivpost/envs/kitchen2d/kitchen2d_options.h"
 
-#include <functional>
+#include <algorithm>
 #include <stdexcept>
 
 namespace ivpost::envs {
 namespace {
 
-struct Entry {
-  const char* type;
-  std::function<int64_t(const SimulatorSpec&, int64_t)> output_dim;
-  std::function<std::unique_ptr<Simulator>(const SimulatorSpec&, int64_t, const std::string&)> make;
-};
-
-// The registry: one entry per simulator type (style habit 1).
-const std::vector<Entry>& Registry() {
-  static const std::vector<Entry> entries = {
-      {"command",
-       [](const SimulatorSpec& s, int64_t) { return s.command.outputs; },
-       [](const SimulatorSpec& s, int64_t, const std::string& dir) -> std::unique_ptr<Simulator> {
-         return std::make_unique<CommandSimulator>(s.command, dir);
-       }},
-      {"linear_gaussian",
-       [](const SimulatorSpec& s, int64_t d) {
-         return s.linear_gaussian.matrix.empty() ? d
-                                                 : static_cast<int64_t>(s.linear_gaussian.matrix.size());
-       },
-       [](const SimulatorSpec& s, int64_t d, const std::string&) -> std::unique_ptr<Simulator> {
-         return std::make_unique<LinearGaussianSimulator>(s.linear_gaussian, d);
-       }},
-      {"kitchen2d_pour",  // Kitchen2D pouring, docs/kitchen2d.md: x = [reward]
-       [](const SimulatorSpec&, int64_t) -> int64_t { return 1; },
-       [](const SimulatorSpec& s, int64_t d, const std::string&) -> std::unique_ptr<Simulator> {
-         return std::make_unique<Kitchen2dPourSimulator>(s.kitchen2d, s.workers, d);
-       }},
-      {"fetchbox",  // FetchBox push / pick-and-place, docs/fetchbox.md: x = [reward in {0, 1}]
-       [](const SimulatorSpec&, int64_t) -> int64_t { return 1; },
-       [](const SimulatorSpec& s, int64_t d, const std::string&) -> std::unique_ptr<Simulator> {
-         if (static_cast<int64_t>(s.parameter_names.size()) != d) {
-           // FetchBox maps theta columns by name; the spec parser fills the names.
-           throw std::invalid_argument("fetchbox: theta has " + std::to_string(d) + " columns but " +
-                                       std::to_string(s.parameter_names.size()) +
-                                       " parameter names are known; run it from a spec (its parameters name the columns)");
-         }
-         return std::make_unique<FetchBoxSimulator>(s.fetchbox, s.workers, s.parameter_names, s.policy);
-       }},
+// The registry: one line per built-in env (style habit 1), then whatever
+// RegisterEnvType added.
+std::vector<EnvType>& Registry() {
+  static std::vector<EnvType> entries = {
+      CommandEnvType(),
+      LinearGaussianEnvType(),
+      Kitchen2dPourEnvType(),
+      FetchBoxEnvType(),
   };
   return entries;
 }
 
-const Entry& Find(const std::string& type) {
+}  // namespace
+
+const std::vector<EnvType>& EnvTypes() { return Registry(); }
+
+void RegisterEnvType(EnvType env) {
+  const auto bad = [&](const std::string& why) {
+    throw std::invalid_argument("RegisterEnvType('" + env.type + "'): " + why);
+  };
+  if (env.type.empty() || env.section_key.empty()) bad("the type and the section key must be names");
+  if (!env.read || !env.output_dim || !env.make) bad("read, output_dim and make are required");
+  for (const char* reserved : {"type", "workers", "policy"}) {
+    if (env.section_key == reserved) bad("section key '" + env.section_key + "' is a simulator key");
+  }
+  for (const auto& e : Registry()) {
+    if (e.type == env.type) bad("the type is registered already");
+    if (e.section_key == env.section_key) bad("section key '" + env.section_key + "' is taken by " + e.type);
+  }
+  for (size_t i = 0; i < env.keys.size(); ++i) {
+    for (size_t j = 0; j < i; ++j) {
+      if (env.keys[i].name == env.keys[j].name) bad("key '" + env.keys[i].name + "' is documented twice");
+    }
+  }
+  Registry().push_back(std::move(env));
+}
+
+const EnvType& FindEnvType(const std::string& type) {
   for (const auto& e : Registry()) {
     if (type == e.type) return e;
   }
   std::string known;
-  for (const auto& e : Registry()) known += (known.empty() ? "" : ", ") + std::string(e.type);
+  for (const auto& e : Registry()) known += (known.empty() ? "" : ", ") + e.type;
   throw std::invalid_argument("unknown simulator type '" + type + "' (known: " + known + ")");
 }
 
-}  // namespace
-
 std::vector<std::string> SimulatorTypes() {
   std::vector<std::string> out;
-  for (const auto& e : Registry()) out.emplace_back(e.type);
+  for (const auto& e : Registry()) out.push_back(e.type);
   return out;
 }
 
 int64_t SimulatorOutputDim(const SimulatorSpec& spec, int64_t parameter_dim) {
-  return Find(spec.type).output_dim(spec, parameter_dim);
+  return FindEnvType(spec.type).output_dim(spec, parameter_dim);
 }
 
 std::unique_ptr<Simulator> MakeSimulator(const SimulatorSpec& spec, int64_t parameter_dim,
                                          const std::string& spec_dir) {
-  return Find(spec.type).make(spec, parameter_dim, spec_dir);
+  return FindEnvType(spec.type).make(spec, parameter_dim, spec_dir);
 }
 
 }  // namespace ivpost::envs

@@ -1,8 +1,10 @@
 // The explicit env registry (style habit 1): every simulator type the spec's
-// `simulator.type` may name, in one list in registry.cc.
+// `simulator.type` may name, in one list in registry.cc. Each entry (an
+// EnvType, env_type.h) brings its spec section's keys, reader and checks.
 #pragma once
 
 #include "ivpost/envs/env_options.h"
+#include "ivpost/envs/env_type.h"
 #include "ivpost/inference/simulator.h"
 
 #include <memory>

@@ -4,7 +4,7 @@
 // used to test inference against an oracle.
 #pragma once
 
-#include "ivpost/envs/env_options.h"
+#include "ivpost/envs/analytic/linear_gaussian_options.h"
 #include "ivpost/inference/simulator.h"
 
 namespace ivpost::envs {

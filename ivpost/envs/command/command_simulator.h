@@ -5,7 +5,7 @@
 // protocol's text is in command_protocol.h.
 #pragma once
 
-#include "ivpost/envs/env_options.h"
+#include "ivpost/envs/command/command_options.h"
 #include "ivpost/inference/simulator.h"
 
 #include <ATen/ATen.h>

@@ -16,17 +16,6 @@ std::shared_ptr<spdlog::logger> Logger() {
   return logger ? logger : spdlog::default_logger();
 }
 
-fetch::PuckParams PuckOf(const FetchBoxPuckSpec& s) {
-  fetch::PuckParams p;
-  p.mass = s.mass;
-  p.radius = s.radius;
-  p.half_height = s.half_height;
-  p.sliding_friction = s.sliding_friction;
-  p.torsional_friction = s.torsional_friction;
-  p.rolling_friction = s.rolling_friction;
-  return p;
-}
-
 // The spec's task, else the policy's; they must agree when both are given.
 fetch::Task ResolveTask(const std::string& spec_task, const std::string& policy_task, const std::string& policy_path) {
   std::string name = spec_task.empty() ? policy_task : spec_task;
@@ -79,7 +68,7 @@ FetchBoxSimulator::FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers,
 void FetchBoxSimulator::Init(const FetchBoxSpec& spec, int64_t workers, const std::vector<std::string>& names) {
   if (spec.start.size() != 2) throw std::invalid_argument("fetchbox: start must be [x, y]");
   if (!(spec.pickplace_goal_height > 0.0)) throw std::invalid_argument("fetchbox: pickplace_goal_height must be > 0");
-  mapper_ = std::make_unique<fetchbox::ThetaMapper>(names, PuckOf(spec.puck),
+  mapper_ = std::make_unique<fetchbox::ThetaMapper>(names, spec.puck,
                                                     std::array<double, 2>{spec.start[0], spec.start[1]});
   const std::string path = spec.model.empty() ? fetchbox::DefaultFetchBoxPath() : spec.model;
   try {

@@ -8,7 +8,7 @@
 // (theta row, global row) only, never on workers or batch splits.
 #pragma once
 
-#include "ivpost/envs/env_options.h"
+#include "ivpost/envs/fetchbox/fetchbox_options.h"
 #include "ivpost/envs/fetchbox/fetchbox.h"
 #include "ivpost/inference/simulator.h"
 #include "ivpost/rollout/fetch_rollout.h"
