@@ -2,10 +2,6 @@
 // alone (its option struct, keys, defaults, a check and a factory) is accepted
 // by the spec parser and runs; and docs/specs.md's per-env key tables match
 // every registered schema row by row.
-#include "ivpost/envs/env_type.h"
-#include "ivpost/envs/registry.h"
-#include "ivpost/experiment/spec.h"
-
 #include <ATen/ATen.h>
 #include <gtest/gtest.h>
 
@@ -13,6 +9,10 @@
 #include <sstream>
 #include <string>
 #include <vector>
+
+#include "ivpost/envs/env_type.h"
+#include "ivpost/envs/registry.h"
+#include "ivpost/experiment/spec.h"
 
 namespace ivpost {
 namespace {
@@ -57,12 +57,14 @@ void RegisterToyOnce() {
         },
         [](const envs::SimulatorSpec&, const ToyOptions&, const envs::SpecSection&,
            const envs::EnvContext& ctx) {
-          if (ctx.parameters.size() > 3) ctx.simulator.Fail("type", "toy_quadratic takes at most 3 parameters");
+          if (ctx.parameters.size() > 3)
+            ctx.simulator.Fail("type", "toy_quadratic takes at most 3 parameters");
         },
         [](const envs::SimulatorSpec& s, int64_t) -> int64_t {
           return s.options<ToyOptions>().two_outputs ? 2 : 1;
         },
-        [](const envs::SimulatorSpec& s, int64_t, const std::string&) -> std::unique_ptr<Simulator> {
+        [](const envs::SimulatorSpec& s, int64_t,
+           const std::string&) -> std::unique_ptr<Simulator> {
           return std::make_unique<ToySimulator>(s.options<ToyOptions>());
         }));
     return true;
@@ -98,12 +100,12 @@ TEST(EnvRegistry, ToyEnvFromATestIsParsedAndRuns) {
   EXPECT_EQ(d.flow.context_features(), 1);
 
   // Values, the output dimension from the options, and the factory.
-  const experiment::ExperimentSpec s = experiment::ParseSpec(
-      std::string(kHead) +
-          "simulator:\n"
-          "  type: toy_quadratic\n"
-          "  toy: {scale: 0.5, two_outputs: true, label: mytoy}\n",
-      "toy.yaml");
+  const experiment::ExperimentSpec s =
+      experiment::ParseSpec(std::string(kHead) +
+                                "simulator:\n"
+                                "  type: toy_quadratic\n"
+                                "  toy: {scale: 0.5, two_outputs: true, label: mytoy}\n",
+                            "toy.yaml");
   EXPECT_EQ(s.simulator.options<ToyOptions>().scale, 0.5);
   EXPECT_EQ(s.flow.context_features(), 2);
   auto sim = envs::MakeSimulator(s.simulator, 2, ".");
@@ -124,9 +126,11 @@ TEST(EnvRegistry, ToyEnvFromATestIsParsedAndRuns) {
                     "simulator: {type: toy_quadratic}\n"),
             "toy.yaml:7: simulator.type: toy_quadratic takes at most 3 parameters");
   // The simulator map now accepts the toy section; other types still validate it.
-  EXPECT_EQ(ErrorOf(std::string(kHead) + "simulator:\n  type: linear_gaussian\n  toy: {label: 3}\n"),
-            "(parsed)");
-  EXPECT_EQ(ErrorOf(std::string(kHead) + "simulator:\n  type: linear_gaussian\n  toy: {two_outputs: 1}\n"),
+  EXPECT_EQ(
+      ErrorOf(std::string(kHead) + "simulator:\n  type: linear_gaussian\n  toy: {label: 3}\n"),
+      "(parsed)");
+  EXPECT_EQ(ErrorOf(std::string(kHead) +
+                    "simulator:\n  type: linear_gaussian\n  toy: {two_outputs: 1}\n"),
             "toy.yaml:7: simulator.toy.two_outputs: expected true or false, got '1'");
 }
 
@@ -198,7 +202,8 @@ TEST(EnvRegistry, DocsTablesMatchEverySchema) {
         << env.type << "`)\" with one row per EnvType key";
     for (size_t i = 0; i < rows.size(); ++i) {
       const envs::KeyDoc& k = env.keys[i];
-      const std::vector<std::string> want = {"`" + k.name + "`", k.type, k.default_text, k.description};
+      const std::vector<std::string> want = {"`" + k.name + "`", k.type, k.default_text,
+                                             k.description};
       EXPECT_EQ(rows[i], want) << "row " << i << " of simulator." << env.section_key;
     }
     ++checked;

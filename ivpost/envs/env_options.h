@@ -13,9 +13,9 @@
 namespace ivpost::envs {
 
 struct SimulatorSpec {
-  std::string type;                ///< a name in the env registry: "command", "linear_gaussian", ...
+  std::string type;  ///< a name in the env registry: "command", "linear_gaussian", ...
   int64_t workers = 1;
-  std::string policy;              ///< TorchScript policy file, for envs that take one
+  std::string policy;  ///< TorchScript policy file, for envs that take one
   /// The theta column names, in order (filled by the spec parser from
   /// `parameters[i].name`), for simulators that map columns by name (fetchbox).
   std::vector<std::string> parameter_names;

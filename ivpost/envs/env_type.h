@@ -7,9 +7,6 @@
 // (or one RegisterEnvType call before specs are parsed).
 #pragma once
 
-#include "ivpost/envs/env_options.h"
-#include "ivpost/inference/simulator.h"
-
 #include <any>
 #include <cstdint>
 #include <functional>
@@ -18,6 +15,9 @@
 #include <string>
 #include <vector>
 
+#include "ivpost/envs/env_options.h"
+#include "ivpost/inference/simulator.h"
+
 namespace ivpost::envs {
 
 /// One documented key of an env's spec section: a row of that env's table in
@@ -25,10 +25,10 @@ namespace ivpost::envs {
 /// section accepts exactly the keys named here; `puck.mass` declares the key
 /// `puck` and, inside it, `mass`.
 struct KeyDoc {
-  std::string name;         ///< relative to the section: "timeout_s", "puck.mass"
-  std::string type;         ///< "number", "integer", "bool", "string", "sequence of numbers", ...
-  std::string default_text; ///< as the docs show it: "`60`", "none", "`[]` (identity, C = D)"
-  std::string description;  ///< the "valid" column: range, units, meaning
+  std::string name;          ///< relative to the section: "timeout_s", "puck.mass"
+  std::string type;          ///< "number", "integer", "bool", "string", "sequence of numbers", ...
+  std::string default_text;  ///< as the docs show it: "`60`", "none", "`[]` (identity, C = D)"
+  std::string description;   ///< the "valid" column: range, units, meaning
 };
 
 /// Reads one map of a spec. Getters return `fallback` when the key is absent
@@ -99,17 +99,17 @@ struct ParameterRange {
 
 /// What an env's read and check may look at besides its own section.
 struct EnvContext {
-  const SpecSection& root;       ///< the whole spec (for "parameters[i].name" errors)
-  const SpecSection& simulator;  ///< the `simulator:` map (type, workers, policy)
+  const SpecSection& root;                 ///< the whole spec (for "parameters[i].name" errors)
+  const SpecSection& simulator;            ///< the `simulator:` map (type, workers, policy)
   std::vector<ParameterRange> parameters;  ///< in theta column order; D = size()
 };
 
 /// An env registry entry. The functions take the options type-erased; use
 /// MakeEnvType to write them with the env's own option struct.
 struct EnvType {
-  std::string type;         ///< what `simulator.type` names: "command", "fetchbox", ...
-  std::string section_key;  ///< its section below `simulator:`: "command", "kitchen2d", ...
-  std::vector<KeyDoc> keys; ///< the section's documented (and accepted) keys, in order
+  std::string type;          ///< what `simulator.type` names: "command", "fetchbox", ...
+  std::string section_key;   ///< its section below `simulator:`: "command", "kitchen2d", ...
+  std::vector<KeyDoc> keys;  ///< the section's documented (and accepted) keys, in order
   /// Reads the section into the options (defaults when the section is absent).
   std::function<std::any(const SpecSection& section, const EnvContext& ctx)> read;
   /// Cross-checks run only when `simulator.type` is this type (may be empty).

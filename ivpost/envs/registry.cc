@@ -1,12 +1,12 @@
 #include "ivpost/envs/registry.h"
 
+#include <algorithm>
+#include <stdexcept>
+
 #include "ivpost/envs/analytic/linear_gaussian_options.h"
 #include "ivpost/envs/command/command_options.h"
 #include "ivpost/envs/fetchbox/fetchbox_options.h"
 #include "ivpost/envs/kitchen2d/kitchen2d_options.h"
-
-#include <algorithm>
-#include <stdexcept>
 
 namespace ivpost::envs {
 namespace {
@@ -31,18 +31,22 @@ void RegisterEnvType(EnvType env) {
   const auto bad = [&](const std::string& why) {
     throw std::invalid_argument("RegisterEnvType('" + env.type + "'): " + why);
   };
-  if (env.type.empty() || env.section_key.empty()) bad("the type and the section key must be names");
+  if (env.type.empty() || env.section_key.empty())
+    bad("the type and the section key must be names");
   if (!env.read || !env.output_dim || !env.make) bad("read, output_dim and make are required");
   for (const char* reserved : {"type", "workers", "policy"}) {
-    if (env.section_key == reserved) bad("section key '" + env.section_key + "' is a simulator key");
+    if (env.section_key == reserved)
+      bad("section key '" + env.section_key + "' is a simulator key");
   }
   for (const auto& e : Registry()) {
     if (e.type == env.type) bad("the type is registered already");
-    if (e.section_key == env.section_key) bad("section key '" + env.section_key + "' is taken by " + e.type);
+    if (e.section_key == env.section_key)
+      bad("section key '" + env.section_key + "' is taken by " + e.type);
   }
   for (size_t i = 0; i < env.keys.size(); ++i) {
     for (size_t j = 0; j < i; ++j) {
-      if (env.keys[i].name == env.keys[j].name) bad("key '" + env.keys[i].name + "' is documented twice");
+      if (env.keys[i].name == env.keys[j].name)
+        bad("key '" + env.keys[i].name + "' is documented twice");
     }
   }
   Registry().push_back(std::move(env));

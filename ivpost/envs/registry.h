@@ -3,13 +3,13 @@
 // EnvType, env_type.h) brings its spec section's keys, reader and checks.
 #pragma once
 
-#include "ivpost/envs/env_options.h"
-#include "ivpost/envs/env_type.h"
-#include "ivpost/inference/simulator.h"
-
 #include <memory>
 #include <string>
 #include <vector>
+
+#include "ivpost/envs/env_options.h"
+#include "ivpost/envs/env_type.h"
+#include "ivpost/inference/simulator.h"
 
 namespace ivpost::envs {
 

@@ -5,11 +5,6 @@
 // knows no env.
 #include "ivpost/experiment/spec.h"
 
-#include "ivpost/envs/registry.h"
-#include "ivpost/experiment/spec_section.h"
-#include "ivpost/experiment/spec_tree.h"
-#include "ivpost/experiment/spec_values.h"
-
 #include <yaml-cpp/yaml.h>
 
 #include <algorithm>
@@ -17,6 +12,11 @@
 #include <filesystem>
 #include <regex>
 #include <stdexcept>
+
+#include "ivpost/envs/registry.h"
+#include "ivpost/experiment/spec_section.h"
+#include "ivpost/experiment/spec_tree.h"
+#include "ivpost/experiment/spec_values.h"
 
 namespace ivpost::experiment {
 namespace {
@@ -27,8 +27,9 @@ namespace fs = std::filesystem;
 void ParseParameters(const Doc& root, std::vector<ParameterSpec>* out) {
   const std::string expected = "a non-empty sequence of {name, low, high} maps";
   const Doc& seq = Require(root, "", "parameters", expected);
-  if (!seq.IsSeq() || seq.items.empty()) Fail(seq.origin, "parameters", "expected " + expected + ", got " +
-                                                (seq.IsSeq() ? "an empty sequence" : Describe(seq)));
+  if (!seq.IsSeq() || seq.items.empty())
+    Fail(seq.origin, "parameters",
+         "expected " + expected + ", got " + (seq.IsSeq() ? "an empty sequence" : Describe(seq)));
   static const std::regex kIdentifier("[A-Za-z_][A-Za-z0-9_]*");
   for (size_t i = 0; i < seq.items.size(); ++i) {
     const Doc& item = seq.items[i];
@@ -58,12 +59,11 @@ void ParseParameters(const Doc& root, std::vector<ParameterSpec>* out) {
   }
 }
 
-
 /// `simulator:`: the keys every env shares (type, workers, policy), then one
 /// section per registered env type, each read (and, for the chosen type,
 /// cross-checked) by its EnvType in registry order.
-void ParseSimulator(const Doc& root, const std::vector<ParameterSpec>& parameters, const std::string& spec_dir,
-                    envs::SimulatorSpec* sim) {
+void ParseSimulator(const Doc& root, const std::vector<ParameterSpec>& parameters,
+                    const std::string& spec_dir, envs::SimulatorSpec* sim) {
   const std::string p = "simulator";
   const Doc& s = Require(root, "", p, "a map with at least 'type'");
   const std::vector<envs::EnvType>& env_types = envs::EnvTypes();
@@ -86,7 +86,9 @@ void ParseSimulator(const Doc& root, const std::vector<ParameterSpec>& parameter
     sim->policy = GetString(*d, p + ".policy", "the path of a TorchScript policy file");
     bool found = false;
     std::string resolved = ResolveExisting(sim->policy, spec_dir, &found);
-    if (!found) Fail(d->origin, p + ".policy", "file not found: " + Quote(sim->policy) + " (looked for " + resolved + ")");
+    if (!found)
+      Fail(d->origin, p + ".policy",
+           "file not found: " + Quote(sim->policy) + " (looked for " + resolved + ")");
     sim->policy = resolved;
   }
 
@@ -97,8 +99,8 @@ void ParseSimulator(const Doc& root, const std::vector<ParameterSpec>& parameter
   for (const envs::EnvType& env : env_types) {
     std::vector<std::string> names;
     for (const auto& k : env.keys) names.push_back(k.name);
-    const DocSection section(s.Find(env.section_key), Join(p, env.section_key), s.key_origin, std::move(names),
-                             spec_dir, true);
+    const DocSection section(s.Find(env.section_key), Join(p, env.section_key), s.key_origin,
+                             std::move(names), spec_dir, true);
     sim->set_options(env.read(section, ctx));
     if (sim->type == env.type && env.check) env.check(*sim, section, ctx);
   }
@@ -115,7 +117,8 @@ void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim, Con
     name = GetString(*rule_doc, p + ".rule", "one of: " + JoinList(rules));
     if (std::find(rules.begin(), rules.end(), name) == rules.end()) {
       Fail(rule_doc->origin, p + ".rule",
-           "unknown rule " + Quote(name) + Suggestion(name, rules) + " (known rules: " + JoinList(rules) + ")");
+           "unknown rule " + Quote(name) + Suggestion(name, rules) +
+               " (known rules: " + JoinList(rules) + ")");
     }
   } else if (value != nullptr && quantile != nullptr) {
     Fail(c.origin, p, "give either value (a fixed context) or quantile, not both");
@@ -124,7 +127,8 @@ void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim, Con
     name = value != nullptr ? "fixed" : quantile != nullptr ? "quantile" : "max_reward";
   }
   if (quantile != nullptr && name != "quantile") {
-    Fail(quantile->key_origin, p + ".quantile", "only used with rule: quantile (the rule is " + name + ")");
+    Fail(quantile->key_origin, p + ".quantile",
+         "only used with rule: quantile (the rule is " + name + ")");
   }
   if (value != nullptr && name != "fixed") {
     Fail(value->key_origin, p + ".value", "only used with rule: fixed (the rule is " + name + ")");
@@ -139,18 +143,22 @@ void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim, Con
     }
   } else {
     rule->kind = ConditionRule::Kind::kFixed;
-    const std::string expected = std::to_string(context_dim) + " number" + (context_dim == 1 ? "" : "s") +
-                                 " (one per simulator output)";
-    if (value == nullptr) Fail(c.key_origin, p + ".value", "required key is missing for rule: fixed; expected " + expected);
+    const std::string expected = std::to_string(context_dim) + " number" +
+                                 (context_dim == 1 ? "" : "s") + " (one per simulator output)";
+    if (value == nullptr)
+      Fail(c.key_origin, p + ".value",
+           "required key is missing for rule: fixed; expected " + expected);
     rule->value = GetNumbers(*value, p + ".value", "a sequence of " + expected);
     if (static_cast<int64_t>(rule->value.size()) != context_dim) {
-      Fail(value->origin, p + ".value", "expected " + expected + ", got " + std::to_string(rule->value.size()));
+      Fail(value->origin, p + ".value",
+           "expected " + expected + ", got " + std::to_string(rule->value.size()));
     }
   }
 }
 
-void ParseInference(const Doc& root, int64_t context_dim, const std::vector<ParameterSpec>& parameters,
-                    SequentialOptions* inf, flows::MafOptions* flow) {
+void ParseInference(const Doc& root, int64_t context_dim,
+                    const std::vector<ParameterSpec>& parameters, SequentialOptions* inf,
+                    flows::MafOptions* flow) {
   const Doc* i = root.Find("inference");
   if (i == nullptr) return;
   const std::string p = "inference";
@@ -159,7 +167,8 @@ void ParseInference(const Doc& root, int64_t context_dim, const std::vector<Para
   if (const Doc* d = i->Find("simulations_per_round")) {
     inf->simulations_per_round = GetInt(*d, p + ".simulations_per_round", 2);
   }
-  if (const Doc* c = i->Find("condition")) ParseCondition(*c, p + ".condition", context_dim, &inf->condition);
+  if (const Doc* c = i->Find("condition"))
+    ParseCondition(*c, p + ".condition", context_dim, &inf->condition);
 
   if (const Doc* f = i->Find("flow")) {
     const std::string fp = p + ".flow";
@@ -180,7 +189,8 @@ void ParseInference(const Doc& root, int64_t context_dim, const std::vector<Para
         }
         flow->support_low(low).support_high(high);
       } else if (support != "unbounded") {
-        Fail(d->origin, fp + ".support", "unknown support " + Quote(support) + " (expected " + expected + ")");
+        Fail(d->origin, fp + ".support",
+             "unknown support " + Quote(support) + " (expected " + expected + ")");
       }
     }
   }
@@ -188,13 +198,16 @@ void ParseInference(const Doc& root, int64_t context_dim, const std::vector<Para
   if (const Doc* t = i->Find("training")) {
     const std::string tp = p + ".training";
     TrainingOptions& o = inf->training;
-    CheckMap(*t, tp, {"batch_size", "learning_rate", "validation_fraction", "patience", "max_epochs",
-                      "clip_norm", "atoms", "combined_loss", "discard_prior_samples", "retrain_from_scratch"});
+    CheckMap(
+        *t, tp,
+        {"batch_size", "learning_rate", "validation_fraction", "patience", "max_epochs",
+         "clip_norm", "atoms", "combined_loss", "discard_prior_samples", "retrain_from_scratch"});
     const Doc* batch = t->Find("batch_size");
     const Doc* atoms = t->Find("atoms");
     if (batch != nullptr) o.batch_size = GetInt(*batch, tp + ".batch_size", 2);
     if (const Doc* d = t->Find("learning_rate")) {
-      o.learning_rate = GetNumber(*d, tp + ".learning_rate", "a number > 0", [](double v) { return v > 0; });
+      o.learning_rate =
+          GetNumber(*d, tp + ".learning_rate", "a number > 0", [](double v) { return v > 0; });
     }
     if (const Doc* d = t->Find("validation_fraction")) {
       o.validation_fraction = GetNumber(*d, tp + ".validation_fraction", "a number in (0, 1)",
@@ -207,7 +220,8 @@ void ParseInference(const Doc& root, int64_t context_dim, const std::vector<Para
                               [](double v) { return v >= 0; });
     }
     if (atoms != nullptr) o.atoms = GetInt(*atoms, tp + ".atoms", 2);
-    if (const Doc* d = t->Find("combined_loss")) o.combined_loss = GetBool(*d, tp + ".combined_loss");
+    if (const Doc* d = t->Find("combined_loss"))
+      o.combined_loss = GetBool(*d, tp + ".combined_loss");
     if (const Doc* d = t->Find("discard_prior_samples")) {
       o.discard_prior_samples = GetBool(*d, tp + ".discard_prior_samples");
     }
@@ -232,9 +246,11 @@ void ParseInference(const Doc& root, int64_t context_dim, const std::vector<Para
       o.warn_acceptance = GetNumber(*d, sp + ".warn_acceptance", "a number in [0, 1]",
                                     [](double v) { return v >= 0 && v <= 1; });
     }
-    if (const Doc* d = s->Find("max_proposals")) o.max_proposals = GetInt(*d, sp + ".max_proposals", 1);
+    if (const Doc* d = s->Find("max_proposals"))
+      o.max_proposals = GetInt(*d, sp + ".max_proposals", 1);
     if (const Doc* d = s->Find("max_seconds")) {
-      o.max_seconds = GetNumber(*d, sp + ".max_seconds", "a finite number of seconds (<= 0 disables the limit)");
+      o.max_seconds = GetNumber(*d, sp + ".max_seconds",
+                                "a finite number of seconds (<= 0 disables the limit)");
     }
   }
 }
@@ -242,9 +258,11 @@ void ParseInference(const Doc& root, int64_t context_dim, const std::vector<Para
 /// Validates the merged tree and fills the spec.
 ExperimentSpec Validate(const Doc& root, const std::string& path) {
   if (!root.IsMap() || root.items.empty()) {
-    Fail({path, 1}, "", "the spec is empty; expected a map with at least name, parameters and simulator");
+    Fail({path, 1}, "",
+         "the spec is empty; expected a map with at least name, parameters and simulator");
   }
-  CheckMap(root, "", {"name", "seed", "device", "threads", "parameters", "simulator", "inference", "output"});
+  CheckMap(root, "",
+           {"name", "seed", "device", "threads", "parameters", "simulator", "inference", "output"});
   ExperimentSpec spec;
 
   ParseCommonKeys(root, &spec.name, &spec.seed, &spec.device, &spec.threads);
@@ -262,7 +280,8 @@ ExperimentSpec Validate(const Doc& root, const std::string& path) {
     Fail(type.origin, "simulator.type", e.what());
   }
   if (context_dim < 1) {
-    Fail(type.origin, "simulator", "the simulator reports " + std::to_string(context_dim) + " outputs; expected >= 1");
+    Fail(type.origin, "simulator",
+         "the simulator reports " + std::to_string(context_dim) + " outputs; expected >= 1");
   }
 
   ParseInference(root, context_dim, spec.parameters, &spec.inference, &spec.flow);
@@ -271,12 +290,14 @@ ExperimentSpec Validate(const Doc& root, const std::string& path) {
 
   if (const Doc* o = root.Find("output")) {
     CheckMap(*o, "output", {"dir"});
-    if (const Doc* d = o->Find("dir")) spec.output.dir = GetString(*d, "output.dir", "a directory path");
+    if (const Doc* d = o->Find("dir"))
+      spec.output.dir = GetString(*d, "output.dir", "a directory path");
   }
   return spec;
 }
 
-ExperimentSpec Build(const std::string& text, const std::string& path, const std::vector<std::string>& overrides) {
+ExperimentSpec Build(const std::string& text, const std::string& path,
+                     const std::vector<std::string>& overrides) {
   const Doc root = MergedTree(text, path, overrides);
   ExperimentSpec spec = Validate(root, path);
   spec.source_path = path;
@@ -288,7 +309,8 @@ ExperimentSpec Build(const std::string& text, const std::string& path, const std
 
 ExperimentSpec LoadSpec(const std::string& path, const std::vector<std::string>& overrides) {
   std::string text, reason;
-  if (!ReadText(path, &text, &reason)) throw SpecError(OneLine(path + ": cannot read spec file: " + reason));
+  if (!ReadText(path, &text, &reason))
+    throw SpecError(OneLine(path + ": cannot read spec file: " + reason));
   return Build(text, path, overrides);
 }
 

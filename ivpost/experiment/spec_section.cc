@@ -1,15 +1,16 @@
 #include "ivpost/experiment/spec_section.h"
 
-#include "ivpost/experiment/spec_values.h"
-
 #include <algorithm>
 #include <charconv>
 #include <stdexcept>
 #include <utility>
 
+#include "ivpost/experiment/spec_values.h"
+
 namespace ivpost::experiment::spec_detail {
 
-std::vector<std::string> SectionKeys(const std::vector<std::string>& names, const std::string& prefix) {
+std::vector<std::string> SectionKeys(const std::vector<std::string>& names,
+                                     const std::string& prefix) {
   std::vector<std::string> out;
   for (const auto& name : names) {
     if (name.compare(0, prefix.size(), prefix) != 0 || name.size() == prefix.size()) continue;
@@ -48,7 +49,8 @@ double DocSection::Number(const std::string& key, double fallback, const std::st
   return d != nullptr ? GetNumber(*d, PathOf(key), expected, in_range) : fallback;
 }
 
-int64_t DocSection::Integer(const std::string& key, int64_t fallback, int64_t min, int64_t max) const {
+int64_t DocSection::Integer(const std::string& key, int64_t fallback, int64_t min,
+                            int64_t max) const {
   const Doc* d = Value(key);
   return d != nullptr ? GetInt(*d, PathOf(key), min, max) : fallback;
 }
@@ -73,8 +75,9 @@ std::string DocSection::Choice(const std::string& key, const std::string& fallba
   std::string value = GetString(*d, p, "one of: " + JoinList(choices));
   if (std::find(choices.begin(), choices.end(), value) == choices.end()) {
     spec_detail::Fail(d->origin, p,
-                      "unknown " + noun + " " + Quote(value) + spec_detail::Suggestion(value, choices) +
-                          " (known " + nouns + ": " + JoinList(choices) + ")");
+                      "unknown " + noun + " " + Quote(value) +
+                          spec_detail::Suggestion(value, choices) + " (known " + nouns + ": " +
+                          JoinList(choices) + ")");
   }
   return value;
 }
@@ -92,7 +95,8 @@ std::vector<std::vector<double>> DocSection::NumberRows(
   const Doc* m = Value(key);
   if (m == nullptr) return fallback;
   const std::string p = PathOf(key);
-  if (!m->IsSeq()) spec_detail::Fail(m->origin, p, "expected " + expected + ", got " + Describe(*m));
+  if (!m->IsSeq())
+    spec_detail::Fail(m->origin, p, "expected " + expected + ", got " + Describe(*m));
   std::vector<std::vector<double>> rows;
   for (size_t r = 0; r < m->items.size(); ++r) {
     std::vector<double> row = GetNumbers(m->items[r], Index(p, r), row_expected);
@@ -109,8 +113,9 @@ std::vector<std::string> DocSection::Strings(const std::string& key,
   if (d == nullptr) return fallback;
   const std::string p = PathOf(key);
   if (!d->IsSeq() || d->items.empty()) {
-    spec_detail::Fail(d->origin, p,
-                      "expected " + expected + ", got " + (d->IsSeq() ? "an empty sequence" : Describe(*d)));
+    spec_detail::Fail(
+        d->origin, p,
+        "expected " + expected + ", got " + (d->IsSeq() ? "an empty sequence" : Describe(*d)));
   }
   std::vector<std::string> out;
   for (size_t i = 0; i < d->items.size(); ++i) {
@@ -127,7 +132,8 @@ std::string DocSection::File(const std::string& key, const std::string& expected
   bool found = false;
   const std::string resolved = ResolveExisting(written, spec_dir_, &found);
   if (!found) {
-    spec_detail::Fail(d->origin, p, "file not found: " + Quote(written) + " (looked for " + resolved + ")");
+    spec_detail::Fail(d->origin, p,
+                      "file not found: " + Quote(written) + " (looked for " + resolved + ")");
   }
   return resolved;
 }
@@ -140,7 +146,8 @@ std::unique_ptr<envs::SpecSection> DocSection::Section(const std::string& key) c
     if (name.compare(0, prefix.size(), prefix) == 0) names.push_back(name.substr(prefix.size()));
   }
   if (schema_ && names.empty()) {
-    throw std::logic_error("spec section " + path_ + ": key '" + key + "' is not documented as a map");
+    throw std::logic_error("spec section " + path_ + ": key '" + key +
+                           "' is not documented as a map");
   }
   const Origin absent = node_ != nullptr ? node_->key_origin : absent_origin_;
   return std::make_unique<DocSection>(d, PathOf(key), absent, std::move(names), spec_dir_, schema_);

@@ -4,18 +4,19 @@
 // spec parser.
 #pragma once
 
-#include "ivpost/envs/env_type.h"
-#include "ivpost/experiment/spec_tree.h"
-
 #include <memory>
 #include <string>
 #include <vector>
+
+#include "ivpost/envs/env_type.h"
+#include "ivpost/experiment/spec_tree.h"
 
 namespace ivpost::experiment::spec_detail {
 
 /// The section's own keys from its KeyDoc names: the first segment of each
 /// name below `prefix` ("puck." for the nested puck map), in order, once.
-std::vector<std::string> SectionKeys(const std::vector<std::string>& names, const std::string& prefix);
+std::vector<std::string> SectionKeys(const std::vector<std::string>& names,
+                                     const std::string& prefix);
 
 class DocSection : public envs::SpecSection {
  public:
@@ -26,8 +27,8 @@ class DocSection : public envs::SpecSection {
   /// `schema` true the map is checked against them now (unknown keys fail) and
   /// asking for an undocumented key throws std::logic_error; readers of
   /// already-checked maps (the root, `simulator:`) pass false.
-  DocSection(const Doc* node, std::string path, Origin absent_origin, std::vector<std::string> names,
-             std::string spec_dir, bool schema);
+  DocSection(const Doc* node, std::string path, Origin absent_origin,
+             std::vector<std::string> names, std::string spec_dir, bool schema);
 
   std::string path() const override { return path_; }
   bool present() const override { return node_ != nullptr; }
@@ -35,7 +36,8 @@ class DocSection : public envs::SpecSection {
 
   double Number(const std::string& key, double fallback, const std::string& expected,
                 const std::function<bool(double)>& in_range) const override;
-  int64_t Integer(const std::string& key, int64_t fallback, int64_t min, int64_t max) const override;
+  int64_t Integer(const std::string& key, int64_t fallback, int64_t min,
+                  int64_t max) const override;
   bool Bool(const std::string& key, bool fallback) const override;
   std::string String(const std::string& key, const std::string& fallback,
                      const std::string& expected) const override;

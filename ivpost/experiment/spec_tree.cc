@@ -49,10 +49,14 @@ std::string Quote(const std::string& text) {
 /// What was found, for "expected X, got Y".
 std::string Describe(const Doc& d) {
   switch (d.kind) {
-    case Doc::Kind::kNull: return "nothing (null)";
-    case Doc::Kind::kMap: return "a map";
-    case Doc::Kind::kSeq: return "a sequence";
-    case Doc::Kind::kScalar: break;
+    case Doc::Kind::kNull:
+      return "nothing (null)";
+    case Doc::Kind::kMap:
+      return "a map";
+    case Doc::Kind::kSeq:
+      return "a sequence";
+    case Doc::Kind::kScalar:
+      break;
   }
   return d.plain ? Quote(d.text) : "the quoted string " + Quote(d.text);
 }
@@ -112,8 +116,9 @@ Doc FromYaml(const YAML::Node& n, const Origin& here, const std::string& path, b
       for (auto it = n.begin(); it != n.end(); ++it) {
         Origin key_origin = origin_of(it->first, here.line);
         if (!it->first.IsScalar()) {
-          Fail(key_origin, path, "map keys must be names, got a " +
-                                     std::string(it->first.IsMap() ? "map" : "sequence"));
+          Fail(key_origin, path,
+               "map keys must be names, got a " +
+                   std::string(it->first.IsMap() ? "map" : "sequence"));
         }
         const std::string key = it->first.Scalar();
         const std::string key_path = Join(path, key);
@@ -124,7 +129,8 @@ Doc FromYaml(const YAML::Node& n, const Origin& here, const std::string& path, b
         }
         // yaml-cpp marks an empty value at the *next* token; the key's line is
         // where the user looks.
-        Origin value_origin = it->second.IsNull() ? key_origin : origin_of(it->second, key_origin.line);
+        Origin value_origin =
+            it->second.IsNull() ? key_origin : origin_of(it->second, key_origin.line);
         Doc value = FromYaml(it->second, value_origin, key_path, with_lines);
         value.key_origin = key_origin;
         d.keys.push_back(key);
@@ -285,7 +291,8 @@ void ApplyOverride(const std::string& spec, Doc* root) {
   {
     size_t i = 0;
     const auto bad = [&](const std::string& why) {
-      Fail(here, key_path, "bad key path (" + why + "); expected keys joined by '.' with [i] for items");
+      Fail(here, key_path,
+           "bad key path (" + why + "); expected keys joined by '.' with [i] for items");
     };
     while (i < key_path.size()) {
       size_t end = key_path.find_first_of(".[", i);
@@ -299,7 +306,8 @@ void ApplyOverride(const std::string& spec, Doc* root) {
         const std::string digits = key_path.substr(i + 1, close - i - 1);
         int64_t index = 0;
         auto [ptr, ec] = std::from_chars(digits.data(), digits.data() + digits.size(), index);
-        if (digits.empty() || ec != std::errc() || ptr != digits.data() + digits.size() || index < 0) {
+        if (digits.empty() || ec != std::errc() || ptr != digits.data() + digits.size() ||
+            index < 0) {
           bad("index '" + digits + "' is not a non-negative integer");
         }
         segments.push_back({"", index});
@@ -343,14 +351,15 @@ void ApplyOverride(const std::string& spec, Doc* root) {
     } else {
       if (node->IsNull()) node->kind = Doc::Kind::kSeq;
       if (!node->IsSeq()) {
-        Fail(here, path, "cannot index [" + std::to_string(s.index) + "] into " + Describe(*node) +
-                             "; expected a sequence");
+        Fail(here, path,
+             "cannot index [" + std::to_string(s.index) + "] into " + Describe(*node) +
+                 "; expected a sequence");
       }
       const size_t size = node->items.size();
       if (static_cast<size_t>(s.index) > size) {
         Fail(here, Index(path, s.index),
-             "index out of range: the sequence has " + std::to_string(size) +
-                 " items (use [" + std::to_string(size) + "] to append one)");
+             "index out of range: the sequence has " + std::to_string(size) + " items (use [" +
+                 std::to_string(size) + "] to append one)");
       }
       if (static_cast<size_t>(s.index) == size) {
         node->items.push_back(Doc{Doc::Kind::kNull, "", true, {}, {}, here, here});
@@ -405,7 +414,8 @@ void Emit(YAML::Emitter& out, const Doc& d, bool in_seq) {
 }  // namespace
 
 /// The merged tree of a spec text: `base:` files, then `--set` overrides.
-Doc MergedTree(const std::string& text, const std::string& path, const std::vector<std::string>& overrides) {
+Doc MergedTree(const std::string& text, const std::string& path,
+               const std::vector<std::string>& overrides) {
   LoadState state;
   state.chain_canonical.push_back(Canonical(path).string());
   state.chain_display.push_back(path);
@@ -423,6 +433,5 @@ std::string ResolvedYaml(const Doc& root, const std::string& path) {
   if (!out.good()) throw SpecError(path + ": cannot re-emit the spec: " + out.GetLastError());
   return std::string(out.c_str()) + "\n";
 }
-
 
 }  // namespace ivpost::experiment::spec_detail

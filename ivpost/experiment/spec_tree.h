@@ -7,11 +7,11 @@
 // spec parser.
 #pragma once
 
-#include "ivpost/experiment/spec.h"
-
 #include <cstdint>
 #include <string>
 #include <vector>
+
+#include "ivpost/experiment/spec.h"
 
 namespace ivpost::experiment::spec_detail {
 

@@ -28,7 +28,6 @@ size_t EditDistance(const std::string& a, const std::string& b) {
   return row[b.size()];
 }
 
-
 bool IsIntegerText(const std::string& s) {
   static const std::regex kInteger("[-+]?[0-9]+");
   return std::regex_match(s, kInteger);
@@ -40,7 +39,8 @@ bool ParseNumberText(const std::string& s, double* out) {
   static const std::regex kInf(R"([-+]?\.(inf|Inf|INF))");
   static const std::regex kNan(R"(\.(nan|NaN|NAN))");
   if (std::regex_match(s, kInf)) {
-    *out = s[0] == '-' ? -std::numeric_limits<double>::infinity() : std::numeric_limits<double>::infinity();
+    *out = s[0] == '-' ? -std::numeric_limits<double>::infinity()
+                       : std::numeric_limits<double>::infinity();
     return true;
   }
   if (std::regex_match(s, kNan)) {
@@ -103,8 +103,7 @@ const Doc& Require(const Doc& map, const std::string& path, const std::string& k
 
 /// An integer in [min, max]. Integral floats (1e8, 200.0) are accepted so that
 /// large counts can be written in exponent form.
-int64_t GetInt(const Doc& d, const std::string& path, int64_t min,
-               int64_t max) {
+int64_t GetInt(const Doc& d, const std::string& path, int64_t min, int64_t max) {
   std::string expected = "an integer >= " + std::to_string(min);
   if (max != std::numeric_limits<int64_t>::max()) {
     expected = "an integer in [" + std::to_string(min) + ", " + std::to_string(max) + "]";
@@ -122,7 +121,8 @@ int64_t GetInt(const Doc& d, const std::string& path, int64_t min,
       ok = true;
     }
   }
-  if (!ok || v < min || v > max) Fail(d.origin, path, "expected " + expected + ", got " + Describe(d));
+  if (!ok || v < min || v > max)
+    Fail(d.origin, path, "expected " + expected + ", got " + Describe(d));
   return v;
 }
 
@@ -158,7 +158,8 @@ bool GetBool(const Doc& d, const std::string& path) {
 
 /// Any scalar, quoted or plain; `expected` describes what it should be.
 std::string GetString(const Doc& d, const std::string& path, const std::string& expected) {
-  if (!d.IsScalar() || d.text.empty()) Fail(d.origin, path, "expected " + expected + ", got " + Describe(d));
+  if (!d.IsScalar() || d.text.empty())
+    Fail(d.origin, path, "expected " + expected + ", got " + Describe(d));
   return d.text;
 }
 
@@ -198,24 +199,26 @@ std::string ResolveExisting(const std::string& relative, const std::string& spec
 /// `simulator.fetchbox` (docs/fetchbox.md), and the checks that type fetchbox
 
 /// name (required), seed, device, threads: the keys every spec kind shares.
-void ParseCommonKeys(const Doc& root, std::string* name_out, uint64_t* seed, std::string* device, int64_t* threads) {
+void ParseCommonKeys(const Doc& root, std::string* name_out, uint64_t* seed, std::string* device,
+                     int64_t* threads) {
   static const std::regex kName("[A-Za-z0-9_.-]+");
   const std::string name_expected = "a run name matching [A-Za-z0-9_.-]+";
   const Doc& name = Require(root, "", "name", name_expected);
   *name_out = GetString(name, "name", name_expected);
   // "." and ".." match the pattern but would escape the run directory.
   if (!std::regex_match(*name_out, kName) || *name_out == "." || *name_out == "..") {
-    Fail(name.origin, "name", "expected " + name_expected + " (not . or ..), got " + Describe(name));
+    Fail(name.origin, "name",
+         "expected " + name_expected + " (not . or ..), got " + Describe(name));
   }
   if (const Doc* d = root.Find("seed")) *seed = GetUInt64(*d, "seed");
   if (const Doc* d = root.Find("device")) {
     static const std::regex kDevice("cpu|cuda(:[0-9]+)?");
     const std::string expected = "a torch device: cpu, cuda or cuda:N";
     *device = GetString(*d, "device", expected);
-    if (!std::regex_match(*device, kDevice)) Fail(d->origin, "device", "expected " + expected + ", got " + Describe(*d));
+    if (!std::regex_match(*device, kDevice))
+      Fail(d->origin, "device", "expected " + expected + ", got " + Describe(*d));
   }
   if (const Doc* d = root.Find("threads")) *threads = GetInt(*d, "threads", 1);
 }
-
 
 }  // namespace ivpost::experiment::spec_detail

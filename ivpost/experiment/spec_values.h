@@ -4,13 +4,13 @@
 // Internal to the spec parser.
 #pragma once
 
-#include "ivpost/experiment/spec_tree.h"
-
 #include <cstdint>
 #include <functional>
 #include <limits>
 #include <string>
 #include <vector>
+
+#include "ivpost/experiment/spec_tree.h"
 
 namespace ivpost::experiment::spec_detail {
 

@@ -1,10 +1,9 @@
 // The task-selection spec (task_selection.h): its schema on the located YAML tree.
-#include "ivpost/experiment/task_selection.h"
+#include <filesystem>
 
 #include "ivpost/experiment/spec_tree.h"
 #include "ivpost/experiment/spec_values.h"
-
-#include <filesystem>
+#include "ivpost/experiment/task_selection.h"
 
 namespace ivpost::experiment {
 namespace {
@@ -14,7 +13,8 @@ namespace fs = std::filesystem;
 
 /// The task-selection spec (experiment/task_selection.h).
 TaskSelectionSpec ValidateTaskSelection(const Doc& root, const std::string& path) {
-  if (!root.IsMap() || root.items.empty()) Fail({path, 1}, "", "the spec is empty; expected name, policies and subsets");
+  if (!root.IsMap() || root.items.empty())
+    Fail({path, 1}, "", "the spec is empty; expected name, policies and subsets");
   CheckMap(root, "", {"name", "seed", "trials", "belief", "policies", "subsets", "output"});
   TaskSelectionSpec t;
   std::string device;
@@ -24,9 +24,13 @@ TaskSelectionSpec ValidateTaskSelection(const Doc& root, const std::string& path
   if (const Doc* b = root.Find("belief")) {
     CheckMap(*b, "belief", {"centre_mean", "centre_std", "width", "samples", "rollouts"});
     const auto positive = [](double v) { return v > 0; };
-    if (const Doc* d = b->Find("centre_mean")) t.belief.centre_mean = GetNumber(*d, "belief.centre_mean", "a number in [0, 1]", [](double v) { return v >= 0 && v <= 1; });
-    if (const Doc* d = b->Find("centre_std")) t.belief.centre_std = GetNumber(*d, "belief.centre_std", "a number > 0", positive);
-    if (const Doc* d = b->Find("width")) t.belief.width = GetNumber(*d, "belief.width", "a number > 0", positive);
+    if (const Doc* d = b->Find("centre_mean"))
+      t.belief.centre_mean = GetNumber(*d, "belief.centre_mean", "a number in [0, 1]",
+                                       [](double v) { return v >= 0 && v <= 1; });
+    if (const Doc* d = b->Find("centre_std"))
+      t.belief.centre_std = GetNumber(*d, "belief.centre_std", "a number > 0", positive);
+    if (const Doc* d = b->Find("width"))
+      t.belief.width = GetNumber(*d, "belief.width", "a number > 0", positive);
     if (const Doc* d = b->Find("samples")) t.belief.samples = GetInt(*d, "belief.samples", 1);
     if (const Doc* d = b->Find("rollouts")) t.belief.rollouts = GetInt(*d, "belief.rollouts", 0);
   }
@@ -44,15 +48,20 @@ TaskSelectionSpec ValidateTaskSelection(const Doc& root, const std::string& path
     const std::string rel = GetString(sp, ip + ".spec", "an experiment spec path");
     bool found = false;
     ps.spec = ResolveExisting(rel, spec_dir, &found);
-    if (!found) Fail(sp.origin, ip + ".spec", "file not found: " + Quote(rel) + " (looked for " + ps.spec + ")");
+    if (!found)
+      Fail(sp.origin, ip + ".spec",
+           "file not found: " + Quote(rel) + " (looked for " + ps.spec + ")");
     if (const Doc* set = item.Find("set")) {
-      if (!set->IsSeq()) Fail(set->origin, ip + ".set", "expected a sequence of key.path=value strings");
+      if (!set->IsSeq())
+        Fail(set->origin, ip + ".set", "expected a sequence of key.path=value strings");
       for (size_t k = 0; k < set->items.size(); ++k) {
-        ps.overrides.push_back(GetString(set->items[k], Index(ip + ".set", k), "a key.path=value string"));
+        ps.overrides.push_back(
+            GetString(set->items[k], Index(ip + ".set", k), "a key.path=value string"));
       }
     }
     for (const auto& other : t.policies) {
-      if (other.name == ps.name) Fail(item.origin, ip + ".name", "duplicate policy name " + Quote(ps.name));
+      if (other.name == ps.name)
+        Fail(item.origin, ip + ".name", "duplicate policy name " + Quote(ps.name));
     }
     t.policies.push_back(ps);
   }
@@ -66,15 +75,18 @@ TaskSelectionSpec ValidateTaskSelection(const Doc& root, const std::string& path
     SelectionSubsetSpec ss;
     ss.name = GetString(Require(item, ip, "name", "a name"), ip + ".name", "a name");
     const Doc& params = Require(item, ip, "parameters", "a sequence of parameter names");
-    if (!params.IsSeq() || params.items.empty()) Fail(params.origin, ip + ".parameters", "expected a non-empty sequence of parameter names");
+    if (!params.IsSeq() || params.items.empty())
+      Fail(params.origin, ip + ".parameters", "expected a non-empty sequence of parameter names");
     for (size_t k = 0; k < params.items.size(); ++k) {
-      ss.parameters.push_back(GetString(params.items[k], Index(ip + ".parameters", k), "a parameter name"));
+      ss.parameters.push_back(
+          GetString(params.items[k], Index(ip + ".parameters", k), "a parameter name"));
     }
     t.subsets.push_back(ss);
   }
   if (const Doc* o = root.Find("output")) {
     CheckMap(*o, "output", {"dir", "certificates"});
-    if (const Doc* d = o->Find("dir")) t.output_dir = GetString(*d, "output.dir", "a directory path");
+    if (const Doc* d = o->Find("dir"))
+      t.output_dir = GetString(*d, "output.dir", "a directory path");
     if (const Doc* d = o->Find("certificates")) {
       t.certificates_dir = GetString(*d, "output.certificates", "a directory path");
     }
@@ -85,11 +97,12 @@ TaskSelectionSpec ValidateTaskSelection(const Doc& root, const std::string& path
 
 }  // namespace
 
-TaskSelectionSpec LoadTaskSelectionSpec(const std::string& path, const std::vector<std::string>& overrides) {
+TaskSelectionSpec LoadTaskSelectionSpec(const std::string& path,
+                                        const std::vector<std::string>& overrides) {
   std::string text, reason;
-  if (!ReadText(path, &text, &reason)) throw SpecError(OneLine(path + ": cannot read spec file: " + reason));
+  if (!ReadText(path, &text, &reason))
+    throw SpecError(OneLine(path + ": cannot read spec file: " + reason));
   return ValidateTaskSelection(MergedTree(text, path, overrides), path);
 }
-
 
 }  // namespace ivpost::experiment

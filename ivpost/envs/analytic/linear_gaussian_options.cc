@@ -1,16 +1,17 @@
 #include "ivpost/envs/analytic/linear_gaussian_options.h"
 
+#include <string>
+
 #include "ivpost/envs/analytic/linear_gaussian.h"
 #include "ivpost/envs/env_type.h"
-
-#include <string>
 
 namespace ivpost::envs {
 
 EnvType LinearGaussianEnvType() {
   return MakeEnvType<LinearGaussianSpec>(
       "linear_gaussian", "linear_gaussian",
-      {{"matrix", "sequence of rows of numbers", "`[]` (identity, C = D)", "every row has D numbers"},
+      {{"matrix", "sequence of rows of numbers", "`[]` (identity, C = D)",
+        "every row has D numbers"},
        {"offset", "sequence of numbers", "`[]` (zeros)",
         "as many numbers as matrix rows (D if the matrix is empty)"},
        {"noise_std", "number", "`0.1`", "`> 0`"}},
@@ -18,16 +19,14 @@ EnvType LinearGaussianEnvType() {
         LinearGaussianSpec o;
         const size_t parameter_dim = ctx.parameters.size();
         const std::string d_text = std::to_string(parameter_dim);
-        o.matrix = s.NumberRows("matrix", o.matrix,
-                                "a sequence of rows of " + d_text + " numbers (one per parameter)",
-                                "a row of " + d_text + " numbers",
-                                [&](size_t r, const std::vector<double>& row) {
-                                  if (row.size() == parameter_dim) return;
-                                  s.Fail("matrix[" + std::to_string(r) + "]",
-                                         "expected a row of " + d_text +
-                                             " numbers (one per parameter), got " +
-                                             std::to_string(row.size()));
-                                });
+        o.matrix = s.NumberRows(
+            "matrix", o.matrix, "a sequence of rows of " + d_text + " numbers (one per parameter)",
+            "a row of " + d_text + " numbers", [&](size_t r, const std::vector<double>& row) {
+              if (row.size() == parameter_dim) return;
+              s.Fail("matrix[" + std::to_string(r) + "]", "expected a row of " + d_text +
+                                                              " numbers (one per parameter), got " +
+                                                              std::to_string(row.size()));
+            });
         const size_t rows = o.matrix.empty() ? parameter_dim : o.matrix.size();
         const std::string expected = std::to_string(rows) + " numbers (one per matrix row)";
         o.offset = s.Numbers("offset", o.offset, expected);

@@ -15,7 +15,8 @@ EnvType CommandEnvType() {
        {"outputs", "integer", "`1`", "`>= 1`: C, the numbers per answer line"}},
       [](const SpecSection& s, const EnvContext&) {
         CommandSimulatorSpec o;
-        o.argv = s.Strings("argv", o.argv, "a non-empty sequence of strings (program and arguments)");
+        o.argv =
+            s.Strings("argv", o.argv, "a non-empty sequence of strings (program and arguments)");
         o.timeout_s = s.Number("timeout_s", o.timeout_s, "a number > 0 (seconds)",
                                [](double v) { return v > 0; });
         o.outputs = s.Integer("outputs", o.outputs, 1);

@@ -1,11 +1,11 @@
 #include "ivpost/envs/fetchbox/fetchbox_options.h"
 
+#include <stdexcept>
+#include <string>
+
 #include "ivpost/envs/env_type.h"
 #include "ivpost/envs/fetchbox/fetchbox.h"
 #include "ivpost/envs/fetchbox/fetchbox_simulator.h"
-
-#include <stdexcept>
-#include <string>
 
 namespace ivpost::envs {
 
@@ -42,15 +42,17 @@ EnvType FetchBoxEnvType() {
         FetchBoxSpec o;
         o.model = s.File("model", "the path of a FetchBox MJCF file");
         o.task = s.Choice("task", o.task, {"push", "pickplace"}, "task", "tasks");
-        const std::string expected = "[x, y]: the puck's start on the table when theta has no x / y";
+        const std::string expected =
+            "[x, y]: the puck's start on the table when theta has no x / y";
         if (s.Has("start")) {
           o.start = s.Numbers("start", o.start, expected);
           if (o.start.size() != 2) {
-            s.Fail("start", "expected " + expected + ", got " + std::to_string(o.start.size()) +
-                                " numbers");
+            s.Fail("start",
+                   "expected " + expected + ", got " + std::to_string(o.start.size()) + " numbers");
           }
           for (int i = 0; i < 2; ++i) {
-            const std::string why = fetchbox::CheckParameter(i == 0 ? "x" : "y", o.start[i], o.start[i]);
+            const std::string why =
+                fetchbox::CheckParameter(i == 0 ? "x" : "y", o.start[i], o.start[i]);
             if (!why.empty()) s.Fail("start", why);
           }
         }
@@ -89,7 +91,8 @@ EnvType FetchBoxEnvType() {
           if (why.empty()) continue;
           const std::string item = "parameters[" + std::to_string(i) + "]";
           if (why.rfind("unknown", 0) == 0) {
-            ctx.root.Fail(item + ".name", why + ctx.root.Suggestion(q.name, fetchbox::ParameterNames()));
+            ctx.root.Fail(item + ".name",
+                          why + ctx.root.Suggestion(q.name, fetchbox::ParameterNames()));
           }
           ctx.root.Fail(item, why);
         }
@@ -99,9 +102,10 @@ EnvType FetchBoxEnvType() {
       [](const SimulatorSpec& s, int64_t d, const std::string&) -> std::unique_ptr<Simulator> {
         if (static_cast<int64_t>(s.parameter_names.size()) != d) {
           // FetchBox maps theta columns by name; the spec parser fills the names.
-          throw std::invalid_argument("fetchbox: theta has " + std::to_string(d) + " columns but " +
-                                      std::to_string(s.parameter_names.size()) +
-                                      " parameter names are known; run it from a spec (its parameters name the columns)");
+          throw std::invalid_argument(
+              "fetchbox: theta has " + std::to_string(d) + " columns but " +
+              std::to_string(s.parameter_names.size()) +
+              " parameter names are known; run it from a spec (its parameters name the columns)");
         }
         return std::make_unique<FetchBoxSimulator>(s.options<FetchBoxSpec>(), s.workers,
                                                    s.parameter_names, s.policy);

@@ -1,10 +1,10 @@
 #include "ivpost/envs/kitchen2d/kitchen2d_options.h"
 
+#include <string>
+
 #include "ivpost/envs/env_type.h"
 #include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
 #include "ivpost/envs/kitchen2d/pour.h"
-
-#include <string>
 
 namespace ivpost::envs {
 

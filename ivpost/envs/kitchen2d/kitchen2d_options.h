@@ -14,9 +14,9 @@ struct Kitchen2dSpec {
   double target_height = 4.060;  ///< ch1
   double source_width = 3.614;   ///< cw2, the grasped cup (> 3: Kitchen2D's liquid fit check)
   double source_height = 4.511;  ///< ch2
-  bool literal = false;          ///< the literal port instead of the fast path (same x, ~1.7x the cost)
-  std::string snapshot_png;      ///< if set, a PNG of one pour's final state is written here
-  int64_t snapshot_row = 0;      ///< the global row index whose final state is drawn
+  bool literal = false;      ///< the literal port instead of the fast path (same x, ~1.7x the cost)
+  std::string snapshot_png;  ///< if set, a PNG of one pour's final state is written here
+  int64_t snapshot_row = 0;  ///< the global row index whose final state is drawn
 };
 
 struct EnvType;
