@@ -4,6 +4,7 @@
 #include "ivpost/envs/analytic/linear_gaussian_options.h"
 #include "ivpost/envs/command/command_options.h"
 #include "ivpost/envs/kitchen2d/kitchen2d_options.h"
+#include "ivpost/experiment/her_spec.h"
 #include "ivpost/experiment/spec.h"
 
 #include <gtest/gtest.h>
@@ -738,6 +739,31 @@ TEST(SpecKindTest, ShippedSpecsAreToldApart) {
   std::ofstream(bad) << "name: [unclosed\n";
   EXPECT_EQ(DetectSpecKind(bad.string()), SpecKind::kExperiment);
   std::filesystem::remove(bad);
+}
+
+// The puck map has one reader (envs::ReadPuck) for both spec kinds; each keeps
+// its wording: the HER spec names the units, the FetchBox section does not.
+TEST(PuckKeys, OneReaderBothWordings) {
+  const std::string her =
+      "name: h\n"
+      "task: push\n"
+      "puck: {mass: 0, radius: 0.03}\n"
+      "output: {training_dir: t}\n";
+  try {
+    ParseHerSpec(her, "h.yaml");
+    ADD_FAILURE() << "parsed";
+  } catch (const SpecError& e) {
+    EXPECT_STREQ(e.what(), "h.yaml:3: puck.mass: expected a number > 0 (kg), got '0'");
+  }
+  try {
+    ParseHerSpec(Replace(her, "mass: 0", "mas: 1"), "h.yaml");
+    ADD_FAILURE() << "parsed";
+  } catch (const SpecError& e) {
+    EXPECT_STREQ(e.what(), "h.yaml:3: puck.mas: unknown key 'mas'; did you mean 'mass'?");
+  }
+  EXPECT_DOUBLE_EQ(ParseHerSpec(Replace(her, "mass: 0", "mass: 3"), "h.yaml").puck.radius, 0.03);
+  const std::string box = std::string(kMin) + "  fetchbox: {puck: {radius: -1}}\n";
+  EXPECT_EQ(ErrorOf(box), "x.yaml:6: simulator.fetchbox.puck.radius: expected a number > 0, got '-1'");
 }
 
 }  // namespace

@@ -6,6 +6,8 @@
 #include <stdexcept>
 
 #include "ivpost/envs/fetch/fetch_env.h"
+#include "ivpost/envs/fetchbox/fetchbox_options.h"
+#include "ivpost/experiment/spec_section.h"
 #include "ivpost/experiment/spec_tree.h"
 #include "ivpost/experiment/spec_values.h"
 
@@ -48,19 +50,9 @@ rl::HerConfig ValidateHer(const Doc& root, const std::string& path) {
   }
   const auto positive = [](double v) { return v > 0; };
   if (const Doc* p = root.Find("puck")) {
-    CheckMap(*p, "puck",
-             {"mass", "radius", "half_height", "sliding_friction", "torsional_friction",
-              "rolling_friction"});
-    auto get = [&](const char* key, double* out, const std::string& expected) {
-      if (const Doc* d = p->Find(key))
-        *out = GetNumber(*d, std::string("puck.") + key, expected, positive);
-    };
-    get("mass", &c.puck.mass, "a number > 0 (kg)");
-    get("radius", &c.puck.radius, "a number > 0 (m)");
-    get("half_height", &c.puck.half_height, "a number > 0 (m)");
-    get("sliding_friction", &c.puck.sliding_friction, "a number > 0");
-    get("torsional_friction", &c.puck.torsional_friction, "a number > 0");
-    get("rolling_friction", &c.puck.rolling_friction, "a number > 0");
+    // The FetchBox section's puck reader, with the units this spec has always named.
+    const DocSection puck(p, "puck", root.key_origin, envs::PuckKeys(), spec_dir, true);
+    c.puck = envs::ReadPuck(puck, c.puck, true);
   }
   if (const Doc* d = root.Find("ddpg")) {
     rl::DdpgOptions& o = c.ddpg;

@@ -9,6 +9,33 @@
 
 namespace ivpost::envs {
 
+const std::vector<std::string>& PuckKeys() {
+  static const std::vector<std::string> keys = {"mass",
+                                                "radius",
+                                                "half_height",
+                                                "sliding_friction",
+                                                "torsional_friction",
+                                                "rolling_friction"};
+  return keys;
+}
+
+fetch::PuckParams ReadPuck(const SpecSection& section, fetch::PuckParams puck, bool with_units) {
+  const auto positive = [](double v) { return v > 0; };
+  const std::string number = "a number > 0";
+  const std::string kg = with_units ? number + " (kg)" : number;
+  const std::string m = with_units ? number + " (m)" : number;
+  puck.mass = section.Number("mass", puck.mass, kg, positive);
+  puck.radius = section.Number("radius", puck.radius, m, positive);
+  puck.half_height = section.Number("half_height", puck.half_height, m, positive);
+  puck.sliding_friction =
+      section.Number("sliding_friction", puck.sliding_friction, number, positive);
+  puck.torsional_friction =
+      section.Number("torsional_friction", puck.torsional_friction, number, positive);
+  puck.rolling_friction =
+      section.Number("rolling_friction", puck.rolling_friction, number, positive);
+  return puck;
+}
+
 EnvType FetchBoxEnvType() {
   const std::string puck_valid = "`> 0`; the value when theta does not name it";
   return MakeEnvType<FetchBoxSpec>(
@@ -56,20 +83,7 @@ EnvType FetchBoxEnvType() {
             if (!why.empty()) s.Fail("start", why);
           }
         }
-        if (s.Has("puck")) {
-          const std::unique_ptr<SpecSection> pk = s.Section("puck");
-          const auto positive = [](double v) { return v > 0; };
-          const std::pair<const char*, double*> fields[] = {
-              {"mass", &o.puck.mass},
-              {"radius", &o.puck.radius},
-              {"half_height", &o.puck.half_height},
-              {"sliding_friction", &o.puck.sliding_friction},
-              {"torsional_friction", &o.puck.torsional_friction},
-              {"rolling_friction", &o.puck.rolling_friction}};
-          for (const auto& [key, field] : fields) {
-            *field = pk->Number(key, *field, "a number > 0", positive);
-          }
-        }
+        if (s.Has("puck")) o.puck = ReadPuck(*s.Section("puck"), o.puck, false);
         o.settle_steps = s.Integer("settle_steps", o.settle_steps, 0);
         o.settle_rest_steps = s.Integer("settle_rest_steps", o.settle_rest_steps, 0);
         o.pickplace_goal_height =

@@ -35,4 +35,13 @@ struct EnvType;
 /// The registry entry of type `fetchbox` (keys, reader, checks, factory).
 EnvType FetchBoxEnvType();
 
+class SpecSection;
+/// The keys of a puck map, in order: mass, radius, half_height,
+/// sliding_friction, torsional_friction, rolling_friction.
+const std::vector<std::string>& PuckKeys();
+/// Reads a puck map (`simulator.fetchbox.puck`, the HER spec's `puck`) over
+/// `puck`; every value must be > 0. `with_units` names kg / m in the expected
+/// text (the HER spec's wording; the FetchBox section's has none).
+fetch::PuckParams ReadPuck(const SpecSection& section, fetch::PuckParams puck, bool with_units);
+
 }  // namespace ivpost::envs
