@@ -145,6 +145,29 @@ TEST(EnvRegistry, RegisterRefusesClashes) {
   EXPECT_THROW(envs::FindEnvType("nope"), std::invalid_argument);
 }
 
+TEST(EnvRegistry, ReadingAnUndocumentedKeyIsAProgrammingError) {
+  // A reader that asks for a key its KeyDoc rows do not name would let the
+  // docs miss it: refused with std::logic_error, not as a spec error.
+  static const bool registered = [] {
+    envs::RegisterEnvType(envs::MakeEnvType<ToyOptions>(
+        "toy_undocumented", "toy_undocumented", {{"scale", "number", "`2`", "`> 0`"}},
+        [](const envs::SpecSection& s, const envs::EnvContext&) {
+          ToyOptions o;
+          o.label = s.String("label", o.label, "a name");
+          return o;
+        },
+        nullptr, [](const envs::SimulatorSpec&, int64_t) -> int64_t { return 1; },
+        [](const envs::SimulatorSpec&, int64_t, const std::string&) -> std::unique_ptr<Simulator> {
+          return nullptr;
+        }));
+    return true;
+  }();
+  (void)registered;
+  const std::string text =
+      std::string(kHead) + "simulator:\n  type: toy_undocumented\n  toy_undocumented: {scale: 1}\n";
+  EXPECT_THROW(experiment::ParseSpec(text, "toy.yaml"), std::logic_error);
+}
+
 // ---- docs/specs.md against the schemas ---------------------------------------
 
 /// The cells of a markdown table row "| a | b | c |".
@@ -194,7 +217,7 @@ TEST(EnvRegistry, DocsTablesMatchEverySchema) {
   const std::string doc = buffer.str();
   int checked = 0;
   for (const envs::EnvType& env : envs::EnvTypes()) {
-    if (env.type == kToyType) continue;  // this test's own toy is not a documented env
+    if (env.type.rfind("toy_", 0) == 0) continue;  // this test's own toys are not documented envs
     SCOPED_TRACE(env.type);
     const auto rows = DocTable(doc, env.section_key, env.type);
     ASSERT_EQ(rows.size(), env.keys.size())
