@@ -4,6 +4,13 @@ set(IVPOST_FLOWS_SOURCES
   flows/fast_math.cc
   flows/fused_adam.cc
   flows/fused_flow.cc
+  flows/fused/autograd.cc
+  flows/fused/blas.cc
+  flows/fused/chunks.cc
+  flows/fused/kernels_avx2.cc
+  flows/fused/kernels_avx512.cc
+  flows/fused/passes.cc
+  flows/fused/plan.cc
   flows/made.cc
   flows/maf.cc
 )
@@ -109,8 +116,12 @@ set_source_files_properties(util/paths.cc experiment/report.cc PROPERTIES
   COMPILE_DEFINITIONS "IVPOST_SOURCE_DIR=\"${PROJECT_SOURCE_DIR}\"")
 
 # The fast elementwise kernels are written so that GCC vectorises them; they are
-# the only code compiled with AVX2/FMA, behind a runtime CPU check (fast_math.cc).
-set_source_files_properties(flows/fast_math.cc flows/fused_adam.cc flows/fused_flow.cc PROPERTIES
+# the only code compiled with AVX2/FMA or AVX-512 (target attributes, no -m
+# flags), behind a runtime CPU check (fast_math.cc, flows/fused/kernels.h).
+# The whole fused pass keeps these flags, so that its numbers stay the same.
+set_source_files_properties(flows/fast_math.cc flows/fused_adam.cc flows/fused_flow.cc
+  flows/fused/autograd.cc flows/fused/blas.cc flows/fused/chunks.cc flows/fused/kernels_avx2.cc
+  flows/fused/kernels_avx512.cc flows/fused/passes.cc flows/fused/plan.cc PROPERTIES
   COMPILE_OPTIONS "-O3;-fno-math-errno" SKIP_PRECOMPILE_HEADERS ON)
 
 add_executable(ivpost

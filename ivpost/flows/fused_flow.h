@@ -1,7 +1,8 @@
 // Fused CPU pass of the whole conditional MAF (data -> noise) with a
 // hand-written backward, used by MafImpl for float32 CPU tensors without batch
 // norm (the plain autograd path remains for everything else). Implemented in
-// fused_flow.cc.
+// fused_flow.cc and ivpost/flows/fused/ (one file per part: plan, kernels per
+// instruction set, row passes, chunks, autograd node).
 //
 // The math is exactly MadeImpl::ScaleShift + the affine step of MafImpl; only
 // the way it is computed differs:

@@ -1,5 +1,5 @@
 // Internal: AVX2 primitives (exp, tanh) shared by the elementwise kernels
-// (fast_math.cc) and the fused MAF pass (fused_flow.cc). Include only from
+// (fast_math.cc) and the fused MAF pass (fused/kernels_avx2.cc). Include only from
 // sources compiled with the flags of fast_math.cc (ivpost/CMakeLists.txt); the
 // vector code is behind target attributes and a runtime CPU check (kUseAvx2).
 #pragma once
