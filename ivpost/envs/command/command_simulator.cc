@@ -14,6 +14,8 @@
 #include "ivpost/envs/command/command_simulator.h"
 
 #include "ivpost/envs/command/command_protocol.h"
+#include "ivpost/io/log.h"
+#include "ivpost/util/shape_string.h"
 #include "ivpost/util/subprocess.h"
 
 #include <ATen/ATen.h>
@@ -63,19 +65,6 @@ constexpr double kStderrDrainS = 0.3;
 constexpr size_t kStderrTailLines = 5;
 constexpr size_t kIoChunk = 64 * 1024;
 
-std::shared_ptr<spdlog::logger> Logger() {
-  // Looked up on every use: the run's logger may be installed after the
-  // simulator was built, and tests swap it.
-  auto logger = spdlog::get("ivpost");
-  return logger ? logger : spdlog::default_logger();
-}
-
-std::string ShapeText(const at::Tensor& t) {
-  std::ostringstream os;
-  os << t.sizes();
-  return os.str();
-}
-
 std::string ErrnoText(int err) { return std::strerror(err); }
 
 void CloseFd(int& fd) {
@@ -98,7 +87,7 @@ struct StderrState {
 
 void EmitStderrLine(StderrState& state, std::string line) {
   if (!line.empty() && line.back() == '\r') line.pop_back();
-  Logger()->info("[command] {}", line);
+  io::Logger()->info("[command] {}", line);
   std::lock_guard<std::mutex> lock(state.mu);
   state.tail.push_back(std::move(line));
   while (state.tail.size() > kStderrTailLines) state.tail.pop_front();
@@ -210,7 +199,7 @@ struct CommandSimulator::Impl {
     next_row = first_row;
     err_state = std::make_unique<StderrState>();
     err_thread = std::thread(StderrReader, proc->stderr_fd(), wake_rd, err_state.get());
-    Logger()->info("[command] started {} (pid {}, IVPOST_SEED={}, IVPOST_FIRST_ROW={})", label,
+    io::Logger()->info("[command] started {} (pid {}, IVPOST_SEED={}, IVPOST_FIRST_ROW={})", label,
                    static_cast<long>(proc->pid()), run_seed, first_row);
   }
 
@@ -476,7 +465,7 @@ at::Tensor CommandSimulator::simulate(const at::Tensor& theta, const BatchInfo& 
   if (!theta.defined() || theta.dim() != 2 || theta.scalar_type() != at::kFloat) {
     throw std::invalid_argument(fmt::format(
         "command simulator: simulate expects theta of shape [B, D] and dtype float32, got {}",
-        theta.defined() ? fmt::format("shape {} and dtype {}", ShapeText(theta),
+        theta.defined() ? fmt::format("shape {} and dtype {}", util::ShapeString(theta.sizes()),
                                       c10::toString(theta.scalar_type()))
                         : std::string("an undefined tensor")));
   }
@@ -489,7 +478,7 @@ at::Tensor CommandSimulator::simulate(const at::Tensor& theta, const BatchInfo& 
     // A program that counts rows itself is only deterministic if it sees rows
     // in one consecutive run from IVPOST_FIRST_ROW: restart it otherwise.
     if (s.Running() && (batch.seed != s.seed || batch.first_row != s.next_row)) {
-      Logger()->info(
+      io::Logger()->info(
           "[command] restarting {}: batch {} has seed {} and first row {}, the program expects "
           "seed {} and row {}",
           s.label, s.batch_count, batch.seed, batch.first_row, s.seed, s.next_row);
@@ -508,7 +497,7 @@ at::Tensor CommandSimulator::simulate(const at::Tensor& theta, const BatchInfo& 
     // is unknown now: stop it and refuse further batches.
     s.broken = e.what();
     s.Stop(0);
-    Logger()->error("[command] {}", s.broken);
+    io::Logger()->error("[command] {}", s.broken);
     throw;
   }
 }

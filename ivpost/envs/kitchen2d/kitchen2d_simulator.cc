@@ -1,26 +1,18 @@
 #include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
 
 #include "ivpost/envs/kitchen2d/snapshot.h"
+#include "ivpost/io/log.h"
+#include "ivpost/util/timer.h"
 
 #include <spdlog/spdlog.h>
 
 #include <atomic>
-#include <chrono>
 #include <cmath>
 #include <limits>
 #include <stdexcept>
 #include <string>
 
 namespace ivpost::envs {
-namespace {
-
-std::shared_ptr<spdlog::logger> Logger() {
-  auto logger = spdlog::get("ivpost");
-  return logger ? logger : spdlog::default_logger();
-}
-
-}  // namespace
-
 Kitchen2dPourSimulator::Kitchen2dPourSimulator(const Kitchen2dSpec& spec, int64_t workers, int64_t parameter_dim)
     : spec_(spec) {
   if (parameter_dim != 4) {
@@ -49,7 +41,7 @@ at::Tensor Kitchen2dPourSimulator::simulate(const at::Tensor& theta, const Batch
   const bool want_snapshot = !spec_.snapshot_png.empty() && snapshot_local >= 0 && snapshot_local < rows;
 
   last_.assign(static_cast<size_t>(rows), kitchen2d::PourResult{});
-  const auto start = std::chrono::steady_clock::now();
+  const auto start = util::Clock::now();
   // Each item owns its PourResult slot; SimulatePour builds its own world, so
   // the workers share nothing but read-only inputs (and the progress count).
   std::atomic<int64_t> done{0};
@@ -69,7 +61,7 @@ at::Tensor Kitchen2dPourSimulator::simulate(const at::Tensor& theta, const Batch
     const int64_t finished = ++done;
     if (batch.progress) batch.progress(finished);
   });
-  const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  const double seconds = util::SecondsSince(start);
 
   at::Tensor x = at::empty({rows, 1}, at::kFloat);
   float* out = x.data_ptr<float>();
@@ -81,15 +73,15 @@ at::Tensor Kitchen2dPourSimulator::simulate(const at::Tensor& theta, const Batch
     failed += std::isnan(r.reward) ? 1 : 0;
     good += r.reward > 0 ? 1 : 0;
   }
-  Logger()->info("kitchen2d_pour: round {} rows {}..{}: {} feasible, {} with x > 0.95, {} failed; {:.1f} s on {} workers",
+  io::Logger()->info("kitchen2d_pour: round {} rows {}..{}: {} feasible, {} with x > 0.95, {} failed; {:.1f} s on {} workers",
                  batch.round, batch.first_row, batch.first_row + rows - 1, feasible, good, failed, seconds,
                  pool_->size());
   if (want_snapshot) {
     try {
       kitchen2d::WriteScenePng(last_[static_cast<size_t>(snapshot_local)].scene, spec_.snapshot_png);
-      Logger()->info("kitchen2d_pour: wrote the final state of row {} to {}", spec_.snapshot_row, spec_.snapshot_png);
+      io::Logger()->info("kitchen2d_pour: wrote the final state of row {} to {}", spec_.snapshot_row, spec_.snapshot_png);
     } catch (const std::exception& e) {
-      Logger()->warn("kitchen2d_pour: cannot write snapshot {}: {}", spec_.snapshot_png, e.what());
+      io::Logger()->warn("kitchen2d_pour: cannot write snapshot {}: {}", spec_.snapshot_png, e.what());
     }
     last_[static_cast<size_t>(snapshot_local)].scene.clear();
   }
