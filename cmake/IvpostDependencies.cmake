@@ -7,6 +7,8 @@ find_package(Threads REQUIRED)
 find_package(box2d 2.4.1 REQUIRED)    # libbox2d-dev 2.4.1 (envs/kitchen2d)
 find_package(ZLIB REQUIRED)           # zlib1g-dev (kitchen2d PNG snapshots)
 find_package(mujoco 2.2.2 REQUIRED)   # libmujoco-dev 2.2.2 (its config needs libqhull-dev)
+find_package(nlohmann_json 3.11 CONFIG REQUIRED)  # nlohmann-json3-dev 3.11 (header only: JSON output)
+find_package(CLI11 2.1 CONFIG REQUIRED)           # libcli11-dev 2.1 (header only: the ivpost command line)
 if(IVPOST_BUILD_TESTS)
   find_package(GTest REQUIRED)        # libgtest-dev 1.12
 endif()

@@ -71,6 +71,7 @@ set(IVPOST_EXPERIMENT_SOURCES
   experiment/task_selection.cc
   experiment/run.cc
   experiment/report.cc
+  experiment/simulate.cc
 )
 set(IVPOST_IO_SOURCES
   io/csv.cc
@@ -105,6 +106,7 @@ add_library(ivpost_core STATIC
 )
 target_include_directories(ivpost_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(ivpost_core PUBLIC ${TORCH_LIBRARIES} yaml-cpp spdlog::spdlog Threads::Threads mujoco::mujoco)
+target_link_libraries(ivpost_core PUBLIC nlohmann_json::nlohmann_json)  # io/json.h
 # envs/kitchen2d: the Box2D library file only (no usage requirements, see above), zlib for PNGs.
 target_link_libraries(ivpost_core PRIVATE $<TARGET_LINKER_FILE:box2d::box2d> ZLIB::ZLIB)
 target_compile_options(ivpost_core PUBLIC ${IVPOST_TORCH_CXX_FLAGS})
@@ -131,7 +133,17 @@ add_executable(ivpost
   cli/bench_memory.cc
   cli/bench_her.cc
   cli/bench_rollout.cc
+  cli/version.cc
 )
-target_link_libraries(ivpost PRIVATE ivpost_core)
+target_link_libraries(ivpost PRIVATE ivpost_core CLI11::CLI11)
+# `ivpost --version`: the commit this tree was configured at ("unknown" outside git).
+execute_process(COMMAND git rev-parse --short HEAD WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}
+  OUTPUT_VARIABLE IVPOST_GIT_HASH OUTPUT_STRIP_TRAILING_WHITESPACE ERROR_QUIET RESULT_VARIABLE IVPOST_GIT_RC)
+if(NOT IVPOST_GIT_RC EQUAL 0 OR IVPOST_GIT_HASH STREQUAL "")
+  set(IVPOST_GIT_HASH "unknown")
+endif()
+set_source_files_properties(cli/version.cc PROPERTIES COMPILE_DEFINITIONS
+  "IVPOST_VERSION=\"${PROJECT_VERSION}\";IVPOST_GIT_HASH=\"${IVPOST_GIT_HASH}\";IVPOST_BOX2D_PACKAGE_VERSION=\"${box2d_VERSION}\""
+  SKIP_PRECOMPILE_HEADERS ON)
 target_precompile_headers(ivpost REUSE_FROM ivpost_core)
 set_target_properties(ivpost PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)

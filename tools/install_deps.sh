@@ -12,6 +12,7 @@ PACKAGES=(
   libgtest-dev libgmock-dev libbenchmark-dev
   libmujoco-dev libqhull-dev   # libmujoco-dev's CMake config references libqhull
   libbox2d-dev zlib1g-dev        # zlib: kitchen2d PNG snapshots
+  libcli11-dev nlohmann-json3-dev  # header only: the ivpost command line, its JSON output
   python3-torch python3-matplotlib python3-numpy   # tools/ scripts, via /usr/bin/python3
   python3-yaml
   python3-protobuf protobuf-compiler   # the independent TensorBoard event-file check (tools/check_tfevents.py)

@@ -9,6 +9,7 @@
 #include "ivpost/inference/random_streams.h"
 
 #include <ATen/Parallel.h>
+#include <CLI/CLI.hpp>
 
 #include <unistd.h>
 
@@ -18,8 +19,8 @@
 #include <fstream>
 #include <iostream>
 #include <map>
+#include <memory>
 #include <numeric>
-#include <sstream>
 #include <string>
 
 namespace ivpost::cli {
@@ -188,54 +189,29 @@ int BenchApt(const AptBenchConfig& cfg) {
 
 }  // namespace
 
-std::vector<int64_t> ParseIntList(const std::string& text) {
-  std::vector<int64_t> out;
-  std::stringstream ss(text);
-  std::string item;
-  while (std::getline(ss, item, ',')) {
-    size_t used = 0;
-    const long long v = std::stoll(item, &used);  // throws std::invalid_argument on junk
-    if (used != item.size()) throw std::invalid_argument("'" + item + "' is not an integer");
-    out.push_back(v);
-  }
-  if (out.empty()) throw std::invalid_argument("'" + text + "' lists no integers");
-  return out;
-}
-
-int Bench(const Args& args) {
-  if (!args.empty() && args[0] == "pour") return BenchPour(Args(args.begin() + 1, args.end()));
-  if (!args.empty() && args[0] == "her") return BenchHer(Args(args.begin() + 1, args.end()));
-  if (!args.empty() && args[0] == "rollout") return BenchRollout(Args(args.begin() + 1, args.end()));
-  if (args.empty() || args[0] != "apt") {
-    std::cerr << "usage: ivpost bench apt [--threads 1,2] [--rows N] [--epochs E] [--reference] [--no-memory]\n"
-                 "       ivpost bench pour ...\n"
-                 "       ivpost bench her [--batch 256,2048] [--threads 1,2] [--steps N]\n"
-                 "       ivpost bench rollout [--workers 1,2] [--envs E] [--rollouts N] [--policy P.pt] [--task T]\n";
-    return 2;
-  }
-  AptBenchConfig cfg;
-  bool memory = true;
-  for (size_t i = 1; i < args.size(); ++i) {
-    const bool has_value = i + 1 < args.size();
-    if (args[i] == "--threads" && has_value) {
-      cfg.threads = ParseIntList(args[++i]);
-    } else if (args[i] == "--rows" && has_value) {
-      cfg.rows = std::stoll(args[++i]);
-    } else if (args[i] == "--epochs" && has_value) {
-      cfg.epochs = std::stoll(args[++i]);
-    } else if (args[i] == "--reference") {
-      cfg.reference = true;
-    } else if (args[i] == "--no-memory") {
-      memory = false;
-    } else {
-      std::cerr << "ivpost bench apt: unknown argument '" << args[i] << "'\n";
-      return 2;
-    }
-  }
-  const int rc = BenchApt(cfg);
-  if (rc != 0 || !memory) return rc;
-  at::set_num_threads(1);
-  return BenchAptMemory();
+void AddBenchApt(CLI::App* bench, Action* action) {
+  struct Options {
+    AptBenchConfig config;
+    bool no_memory = false;
+  };
+  auto o = std::make_shared<Options>();
+  CLI::App* cmd = bench->add_subcommand(
+      "apt", "seconds per NLL and atomic APT epoch, samples/s, and memory over a 10-round run");
+  AddIntList(cmd, "--threads", &o->config.threads, "torch thread counts to time");
+  cmd->add_option("--rows", o->config.rows, "training rows N")->check(AtLeast(1))->capture_default_str();
+  // The first epoch is dropped as warm-up, so at least one more is timed.
+  cmd->add_option("--epochs", o->config.epochs, "epochs per training")->check(AtLeast(2))->capture_default_str();
+  cmd->add_flag("--reference", o->config.reference,
+                "also time the Python reference (tools/bench_apt_reference.py: nflows + sbi)");
+  cmd->add_flag("--no-memory", o->no_memory, "skip the 10-round memory run");
+  cmd->callback([o, action] {
+    *action = [o] {
+      const int rc = BenchApt(o->config);
+      if (rc != 0 || o->no_memory) return rc;
+      at::set_num_threads(1);
+      return BenchAptMemory();
+    };
+  });
 }
 
 }  // namespace ivpost::cli

@@ -12,10 +12,11 @@
 #include "ivpost/util/random.h"
 
 #include <ATen/Parallel.h>
+#include <CLI/CLI.hpp>
 
 #include <chrono>
 #include <cstdio>
-#include <sstream>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -27,22 +28,7 @@ using Clock = std::chrono::steady_clock;
 
 double Since(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
 
-
-}  // namespace
-
-int BenchHer(const Args& args) {
-  std::vector<int64_t> batches = {256, 2048}, threads = {1, 2};
-  int64_t steps = 1000;
-  for (size_t i = 0; i < args.size(); ++i) {
-    auto value = [&]() -> std::string {
-      if (i + 1 >= args.size()) throw std::invalid_argument(args[i] + " needs a value");
-      return args[++i];
-    };
-    if (args[i] == "--batch") batches = ParseIntList(value());
-    else if (args[i] == "--threads") threads = ParseIntList(value());
-    else if (args[i] == "--steps") steps = std::stoll(value());
-    else throw std::invalid_argument("unknown option '" + args[i] + "' (bench her [--batch 256,2048] [--threads 1,2] [--steps N])");
-  }
+int BenchHer(const std::vector<int64_t>& batches, const std::vector<int64_t>& threads, int64_t steps) {
   const int prev_threads = at::get_num_threads();
 
   std::printf("DDPG update (actor + critic step, 3 x 256 ReLU, obs 25 + goal 3):\n");
@@ -102,6 +88,21 @@ int BenchHer(const Args& args) {
   }
   at::set_num_threads(prev_threads);
   return 0;
+}
+
+}  // namespace
+
+void AddBenchHer(CLI::App* bench, Action* action) {
+  struct Options {
+    std::vector<int64_t> batches = {256, 2048}, threads = {1, 2};
+    int64_t steps = 1000;
+  };
+  auto o = std::make_shared<Options>();
+  CLI::App* cmd = bench->add_subcommand("her", "DDPG update cost, Fetch env steps/s");
+  AddIntList(cmd, "--batch", &o->batches, "DDPG batch sizes");
+  AddIntList(cmd, "--threads", &o->threads, "torch thread counts");
+  cmd->add_option("--steps", o->steps, "env steps per task")->check(AtLeast(1))->capture_default_str();
+  cmd->callback([o, action] { *action = [o] { return BenchHer(o->batches, o->threads, o->steps); }; });
 }
 
 }  // namespace ivpost::cli

@@ -1,8 +1,8 @@
 // Memory over a 10-round sequential run: sbi users saw 6 GB grow to 24 GB over
-// 30 rounds from per-round copies of the network (research/sbi_apt_maf.md §4,
-// issue #812). Here the flow is trained in place, the dataset grows by B rows
-// per round and nothing else accumulates; this prints the resident set after
-// every round so that growth is visible.
+// 30 rounds from per-round copies of the network (sbi-dev/sbi issue #812).
+// Here the flow is trained in place, the dataset grows by B rows per round and
+// nothing else accumulates; this prints the resident set after every round so
+// that growth is visible.
 #include "ivpost/cli/commands.h"
 
 #include "ivpost/envs/analytic/linear_gaussian.h"

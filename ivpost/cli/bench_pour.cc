@@ -10,12 +10,13 @@
 #include "ivpost/util/worker_pool.h"
 #include "ivpost/util/random.h"
 
+#include <CLI/CLI.hpp>
 #include <time.h>
 
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
-#include <iostream>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -25,7 +26,8 @@ namespace {
 namespace k2d = envs::kitchen2d;
 
 constexpr double kPi = 3.14159265358979323846;
-// The paper's prior box, research §1: grasp 0..1, rel_x -10..10, rel_y 1..10, dangle pi/2..pi.
+// The paper's prior box: grasp 0..1, rel_x -10..10, rel_y 1..10, dangle pi/2..pi (the
+// first four x_range bounds in zi-w/Kitchen2D, `kitchen2d/pour.py`, Pour.__init__).
 constexpr double kLow[4] = {0.0, -10.0, 1.0, kPi / 2};
 constexpr double kHigh[4] = {1.0, 10.0, 10.0, kPi};
 
@@ -145,32 +147,29 @@ int Compare(int64_t k, uint64_t seed, int64_t workers, double tolerance) {
 
 }  // namespace
 
-int BenchPour(const Args& args) {
-  int64_t n = 40, compare = 0, workers = 1;
-  uint64_t seed = 1;
-  double tolerance = 0.02;
-  const char* usage =
-      "usage: ivpost bench pour [--n N] [--seed S] [--workers W]            cost over N prior draws\n"
-      "       ivpost bench pour --compare K [--seed S] [--workers W] [--tolerance T]\n";
-  try {
-    for (size_t i = 0; i < args.size(); ++i) {
-      const bool has_value = i + 1 < args.size();
-      if (args[i] == "--n" && has_value) n = std::stoll(args[++i]);
-      else if (args[i] == "--compare" && has_value) compare = std::stoll(args[++i]);
-      else if (args[i] == "--seed" && has_value) seed = std::stoull(args[++i]);
-      else if (args[i] == "--workers" && has_value) workers = std::stoll(args[++i]);
-      else if (args[i] == "--tolerance" && has_value) tolerance = std::stod(args[++i]);
-      else throw std::invalid_argument(args[i]);
-    }
-  } catch (const std::exception&) {
-    std::cerr << usage;
-    return 2;
-  }
-  if (n < 1 || workers < 1 || compare < 0) {
-    std::cerr << usage;
-    return 2;
-  }
-  return compare > 0 ? Compare(compare, seed, workers, tolerance) : Cost(n, seed, workers);
+void AddBenchPour(CLI::App* bench, Action* action) {
+  struct Options {
+    int64_t n = 40, compare = 0, workers = 1;
+    uint64_t seed = 1;
+    double tolerance = 0.02;
+  };
+  auto o = std::make_shared<Options>();
+  CLI::App* cmd = bench->add_subcommand(
+      "pour", "Kitchen2D pour cost, fast vs literal path (--compare K: their x on K feasible pours)");
+  cmd->add_option("--n", o->n, "prior draws to time")->check(AtLeast(1))->capture_default_str();
+  cmd->add_option("--compare", o->compare, "instead: compare x on the first K feasible prior draws")
+      ->type_name("K")
+      ->check(AtLeast(0));
+  cmd->add_option("--seed", o->seed, "prior draw stream")->capture_default_str();
+  cmd->add_option("--workers", o->workers, "pours run side by side")->check(AtLeast(1))->capture_default_str();
+  cmd->add_option("--tolerance", o->tolerance, "--compare: largest |x_fast - x_literal| accepted")
+      ->capture_default_str();
+  cmd->callback([o, action] {
+    *action = [o] {
+      return o->compare > 0 ? Compare(o->compare, o->seed, o->workers, o->tolerance)
+                            : Cost(o->n, o->seed, o->workers);
+    };
+  });
 }
 
 }  // namespace ivpost::cli

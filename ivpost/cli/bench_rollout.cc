@@ -20,6 +20,7 @@
 #include "ivpost/util/random.h"
 
 #include <ATen/Parallel.h>
+#include <CLI/CLI.hpp>
 
 #include <time.h>
 #include <unistd.h>
@@ -28,7 +29,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
-#include <sstream>
+#include <memory>
 #include <string>
 #include <thread>
 #include <vector>
@@ -138,31 +139,24 @@ double RawPhysics(const std::shared_ptr<const fetch::FetchModel>& model, fetch::
   return static_cast<double>(workers * envs_per_worker * steps_per_env) / Since(start);
 }
 
-}  // namespace
-
-int BenchRollout(const Args& args) {
+struct RolloutBenchConfig {
   std::vector<int64_t> workers = {1, 2};
   int64_t envs_per_worker = 32, rollouts = 256, settle = 20, settle_rest = 3;
   std::string policy_path, task_name = "push";
-  for (size_t i = 0; i < args.size(); ++i) {
-    auto value = [&]() -> std::string {
-      if (i + 1 >= args.size()) throw std::invalid_argument(args[i] + " needs a value");
-      return args[++i];
-    };
-    if (args[i] == "--workers") workers = ParseIntList(value());
-    else if (args[i] == "--envs") envs_per_worker = std::stoll(value());
-    else if (args[i] == "--rollouts") rollouts = std::stoll(value());
-    else if (args[i] == "--settle") settle = std::stoll(value());
-    else if (args[i] == "--settle-rest") settle_rest = std::stoll(value());
-    else if (args[i] == "--policy") policy_path = value();
-    else if (args[i] == "--task") task_name = value();
-    else {
-      throw std::invalid_argument("unknown option '" + args[i] +
-                                  "' (bench rollout [--workers 1,2] [--envs E] [--rollouts N] [--settle S] [--settle-rest R] "
-                                  "[--policy P.pt] [--task push|pickplace])");
-    }
+};
+
+int BenchRollout(const RolloutBenchConfig& cfg) {
+  const std::vector<int64_t>& workers = cfg.workers;
+  const int64_t envs_per_worker = cfg.envs_per_worker, rollouts = cfg.rollouts, settle = cfg.settle,
+                settle_rest = cfg.settle_rest;
+  std::string policy_path = cfg.policy_path;
+  const std::string& task_name = cfg.task_name;
+  fetch::Task task;
+  try {
+    task = fetch::ParseTask(task_name);
+  } catch (const std::invalid_argument& e) {
+    throw UsageError(std::string("--task: ") + e.what());
   }
-  const fetch::Task task = fetch::ParseTask(task_name);
   at::set_num_threads(1);  // the rollout's policy calls run on one thread (docs/policies.md, "Cost")
   const std::string model_path = fetchbox::DefaultFetchBoxPath();
   auto model = fetch::FetchModel::Load(model_path);
@@ -245,6 +239,24 @@ int BenchRollout(const Args& args) {
     std::filesystem::remove(policies::MetadataPath(policy_path), ec);
   }
   return 0;
+}
+
+}  // namespace
+
+void AddBenchRollout(CLI::App* bench, Action* action) {
+  auto o = std::make_shared<RolloutBenchConfig>();
+  CLI::App* cmd = bench->add_subcommand("rollout", "FetchBox env steps/s, raw physics vs full rollouts");
+  AddIntList(cmd, "--workers", &o->workers, "worker counts");
+  cmd->add_option("--envs", o->envs_per_worker, "envs per worker")->check(AtLeast(1))->capture_default_str();
+  cmd->add_option("--rollouts", o->rollouts, "rollouts per run")->check(AtLeast(1))->capture_default_str();
+  cmd->add_option("--settle", o->settle, "settle steps after the policy's 50")->check(AtLeast(0))->capture_default_str();
+  cmd->add_option("--settle-rest", o->settle_rest, "early stop after this many steps at rest")
+      ->check(AtLeast(0))
+      ->capture_default_str();
+  cmd->add_option("--policy", o->policy_path, "TorchScript policy (default: random 3 x 256 weights)")
+      ->type_name("P.pt");
+  cmd->add_option("--task", o->task_name, "push | pickplace")->capture_default_str();
+  cmd->callback([o, action] { *action = [o] { return BenchRollout(*o); }; });
 }
 
 }  // namespace ivpost::cli

@@ -1,40 +1,48 @@
-// The ivpost subcommands. Each parses its own arguments and calls the library;
-// each returns the process exit code and prints one clear line on bad input.
+// The ivpost subcommands. Each Add* function declares one command's options on
+// a CLI11 app (so `ivpost CMD --help` describes it) and, when that command is
+// the one given, sets the action that runs it. Actions call the library and
+// return the process exit code: 0 on success, 1 for bad input data; bad usage
+// throws UsageError (exit 2).
 #pragma once
 
 #include <cstdint>
+#include <functional>
+#include <stdexcept>
 #include <string>
 #include <vector>
 
+namespace CLI {
+class App;
+class Validator;
+}  // namespace CLI
+
 namespace ivpost::cli {
 
-using Args = std::vector<std::string>;
+/// Bad command-line usage (exit 2), as opposed to bad input data (exit 1).
+struct UsageError : std::runtime_error {
+  using std::runtime_error::runtime_error;
+};
 
-/// "1,2,4" -> {1, 2, 4} (the benchmarks' list options); std::invalid_argument on junk.
-std::vector<int64_t> ParseIntList(const std::string& text);
+/// What runs once the command line is parsed.
+using Action = std::function<int()>;
 
-int Run(const Args& args);
-int Validate(const Args& args);
-int Sample(const Args& args);
-int LogProb(const Args& args);
-int Simulate(const Args& args);
-int Bench(const Args& args);
-int Report(const Args& args);
-int Her(const Args& args);        ///< her train SPEC [--set ...] [--fresh]
-int PolicyCmd(const Args& args);  ///< policy eval POLICY --task T ...
+/// An integer option's check: a whole integer (no trailing text) >= `min`.
+/// Applies to each item of a comma-separated list option.
+CLI::Validator AtLeast(int64_t min);
+
+/// A comma-separated list of integers >= 1 (thread, worker or batch counts):
+/// `--threads 1,2`; `values` holds the defaults and gets the parsed list.
+void AddIntList(CLI::App* cmd, const std::string& name, std::vector<int64_t>* values,
+                const std::string& description);
+
+/// Declares `bench apt|pour|her|rollout` under `bench`.
+void AddBenchApt(CLI::App* bench, Action* action);
+void AddBenchPour(CLI::App* bench, Action* action);
+void AddBenchHer(CLI::App* bench, Action* action);
+void AddBenchRollout(CLI::App* bench, Action* action);
 
 /// Part of `ivpost bench apt`: RSS after each round of a sequential run (theta
 /// dim 4, context dim 1) and the peak; prints, returns 0.
 int BenchAptMemory(int64_t rounds = 10, int64_t simulations = 300, int64_t max_epochs = 30);
-
-/// `ivpost bench pour [...]` (cli/bench_pour.cc): Kitchen2D pour cost, fast vs
-/// literal path, and their x on a fixed set of feasible pours. args exclude "pour".
-int BenchPour(const Args& args);
-
-/// `ivpost bench her [...]` (cli/bench_her.cc): DDPG update cost, Fetch env steps/s.
-int BenchHer(const Args& args);
-
-/// `ivpost bench rollout [...]` (cli/bench_rollout.cc): FetchBox env steps/s, raw physics vs full rollouts.
-int BenchRollout(const Args& args);
 
 }  // namespace ivpost::cli

@@ -1,5 +1,6 @@
 #include "ivpost/selection/selection.h"
 
+#include "ivpost/io/json.h"
 #include "ivpost/util/random.h"
 
 #include <yaml-cpp/yaml.h>
@@ -61,6 +62,21 @@ at::Tensor Belief::Sample(int64_t n, const std::vector<double>& low, const std::
     }
   }
   return out;
+}
+
+at::Tensor Belief::SampleInBox(int64_t n, const ParameterSpace& box, uint64_t seed,
+                               const std::string& box_source) const {
+  std::vector<double> low, high;
+  const auto& box_names = box.names();
+  for (const std::string& name : names) {
+    auto it = std::find(box_names.begin(), box_names.end(), name);
+    if (it == box_names.end()) {
+      throw std::invalid_argument("belief parameter '" + name + "' is not a parameter of " + box_source);
+    }
+    low.push_back(box.low()[it - box_names.begin()]);
+    high.push_back(box.high()[it - box_names.begin()]);
+  }
+  return Sample(n, low, high, seed);
 }
 
 Belief LoadBelief(const std::string& path, int64_t* samples) {
@@ -240,32 +256,20 @@ std::string FormatSelectionTable(const Selection& s) {
 }
 
 std::string FormatSelectionJson(const Selection& s) {
-  auto num = [](double v) {
-    if (!std::isfinite(v)) return std::string("null");
-    char b[32];
-    std::snprintf(b, sizeof(b), "%.17g", v);
-    return std::string(b);
-  };
-  auto str = [](const std::string& v) {
-    std::string out = "\"";
-    for (char ch : v) {
-      if (ch == '"' || ch == '\\') out += '\\';
-      out += ch;
-    }
-    return out + "\"";
-  };
-  std::ostringstream o;
-  o << "{\"criterion\": " << str(CriterionName(s.criterion)) << ", \"chosen\": " << str(s.scores[s.chosen].name)
-    << ", \"policies\": [";
-  for (size_t i = 0; i < s.scores.size(); ++i) {
-    const PolicyScore& p = s.scores[i];
-    o << (i ? ", " : "") << "{\"name\": " << str(p.name) << ", \"mean_log_prob\": " << num(p.mean_log_prob)
-      << ", \"expected_success\": " << (p.expected_success >= 0 ? num(p.expected_success) : "null")
-      << ", \"prior_success\": " << (p.prior_success >= 0 ? num(p.prior_success) : "null")
-      << ", \"acceptance\": " << num(p.acceptance) << "}";
+  // Unknown scores are null; io::JsonLine also writes a non-finite mean log-prob as null.
+  auto known = [](double v) { return v >= 0 ? io::Json(v) : io::Json(nullptr); };
+  io::Json policies = io::Json::array();
+  for (const PolicyScore& p : s.scores) {
+    policies.push_back({{"name", p.name},
+                        {"mean_log_prob", p.mean_log_prob},
+                        {"expected_success", known(p.expected_success)},
+                        {"prior_success", known(p.prior_success)},
+                        {"acceptance", p.acceptance}});
   }
-  o << "]}\n";
-  return o.str();
+  const io::Json out = {{"criterion", CriterionName(s.criterion)},
+                        {"chosen", s.scores[s.chosen].name},
+                        {"policies", policies}};
+  return io::JsonLine(out) + "\n";
 }
 
 }  // namespace ivpost::selection

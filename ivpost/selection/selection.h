@@ -56,6 +56,12 @@ struct Belief {
   /// Throws std::runtime_error if a dimension's box holds no mass.
   at::Tensor Sample(int64_t n, const std::vector<double>& low, const std::vector<double>& high,
                     uint64_t seed) const;
+  /// Sample truncated to a parameter box, each belief name looked up in `box`
+  /// (what `ivpost select` does with its first certificate's box). Throws
+  /// std::invalid_argument "belief parameter '<name>' is not a parameter of
+  /// <box_source>" for a name the box lacks; otherwise as Sample.
+  at::Tensor SampleInBox(int64_t n, const ParameterSpace& box, uint64_t seed,
+                         const std::string& box_source) const;
 };
 
 /// Reads a belief file:

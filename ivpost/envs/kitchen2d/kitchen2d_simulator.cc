@@ -13,6 +13,12 @@
 #include <string>
 
 namespace ivpost::envs {
+void RequestKitchen2dSnapshot(SimulatorSpec* spec, const std::string& png_path, int64_t row) {
+  if (spec->type != "kitchen2d_pour") throw std::invalid_argument("only kitchen2d_pour draws a snapshot");
+  spec->mutable_options<Kitchen2dSpec>().snapshot_png = png_path;
+  spec->mutable_options<Kitchen2dSpec>().snapshot_row = row;
+}
+
 Kitchen2dPourSimulator::Kitchen2dPourSimulator(const Kitchen2dSpec& spec, int64_t workers, int64_t parameter_dim)
     : spec_(spec) {
   if (parameter_dim != 4) {

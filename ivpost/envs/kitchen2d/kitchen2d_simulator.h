@@ -5,15 +5,23 @@
 // only, never on the worker count or the batch split.
 #pragma once
 
+#include "ivpost/envs/env_options.h"
 #include "ivpost/envs/kitchen2d/kitchen2d_options.h"
 #include "ivpost/envs/kitchen2d/pour.h"
 #include "ivpost/inference/simulator.h"
 #include "ivpost/util/worker_pool.h"
 
+#include <cstdint>
 #include <memory>
+#include <string>
 #include <vector>
 
 namespace ivpost::envs {
+
+/// Asks the simulator `spec` describes for a PNG of row `row`'s final state at
+/// `png_path` (Kitchen2dSpec::snapshot_png). Throws std::invalid_argument if
+/// spec->type is not "kitchen2d_pour", the only env that draws one.
+void RequestKitchen2dSnapshot(SimulatorSpec* spec, const std::string& png_path, int64_t row = 0);
 
 class Kitchen2dPourSimulator : public Simulator {
  public:
