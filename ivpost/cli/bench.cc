@@ -7,6 +7,7 @@
 #include "ivpost/flows/fused_flow.h"
 #include "ivpost/inference/apt_trainer.h"
 #include "ivpost/inference/random_streams.h"
+#include "ivpost/util/subprocess.h"
 
 #include <ATen/Parallel.h>
 #include <CLI/CLI.hpp>
@@ -21,6 +22,7 @@
 #include <map>
 #include <memory>
 #include <numeric>
+#include <sstream>
 #include <string>
 
 namespace ivpost::cli {
@@ -71,23 +73,28 @@ std::map<int, ReferenceFigures> RunReference(const AptBenchConfig& cfg) {
   for (size_t i = 0; i < cfg.threads.size(); ++i) {
     threads += (i ? "," : "") + std::to_string(cfg.threads[i]);
   }
-  const std::string cmd = python + " '" + script + "' --threads " + threads + " --rows " +
-                          std::to_string(cfg.rows) + " --epochs " + std::to_string(cfg.epochs) +
-                          " --dim " + std::to_string(cfg.theta_dim) + " 2>&1";
-  FILE* pipe = popen(cmd.c_str(), "r");
-  if (pipe == nullptr) return out;
-  char line[1024];
-  while (std::fgets(line, sizeof(line), pipe) != nullptr) {
+  util::RunOptions run;
+  run.stderr_mode = util::Stream::kStdout;  // one stream: figures and any error, in order
+  util::ProcessResult result;
+  try {
+    result = util::RunProcess({python, script, "--threads", threads, "--rows", std::to_string(cfg.rows), "--epochs",
+                               std::to_string(cfg.epochs), "--dim", std::to_string(cfg.theta_dim)},
+                              run);
+  } catch (const util::SpawnError& e) {
+    std::fprintf(stderr, "%s\n", e.what());
+    return out;
+  }
+  std::istringstream lines(result.stdout_text);
+  for (std::string line; std::getline(lines, line);) {
     int t = 0;
     double nll = 0.0, atomic = 0.0;
-    if (std::sscanf(line, "REFERENCE threads=%d nll_epoch_s=%lf atomic_epoch_s=%lf", &t, &nll,
-                    &atomic) == 3) {
+    if (std::sscanf(line.c_str(), "REFERENCE threads=%d nll_epoch_s=%lf atomic_epoch_s=%lf", &t, &nll, &atomic) ==
+        3) {
       out[t] = {nll, atomic};
     } else {
-      std::fputs(line, stderr);
+      std::fprintf(stderr, "%s\n", line.c_str());
     }
   }
-  pclose(pipe);
   return out;
 }
 

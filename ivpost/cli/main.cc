@@ -22,11 +22,11 @@
 #include "ivpost/selection/selection.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/stats.h"
+#include "ivpost/util/subprocess.h"
 
 #include <CLI/CLI.hpp>
 #include <malloc.h>
 
-#include <cstdlib>
 #include <filesystem>
 #include <iostream>
 #include <memory>
@@ -347,8 +347,15 @@ void AddExplain(CLI::App* app, Action* action) {
       if (!csv_path.empty()) util::AtomicWriteText(csv_path, csv);
       if (!o->plot.empty()) {
         const std::string script = (std::filesystem::path(experiment::ToolsDir()) / "plot_regions.py").string();
-        const std::string cmd = "/usr/bin/python3 '" + script + "' '" + csv_path + "' '" + o->plot + "' >/dev/null";
-        if (std::system(cmd.c_str()) != 0) throw std::runtime_error("cannot draw " + o->plot + " (" + script + ")");
+        util::RunOptions run;
+        run.stdout_mode = util::Stream::kNull;
+        run.stderr_mode = util::Stream::kInherit;  // the script's own error, if any, then ours
+        bool drawn = false;
+        try {
+          drawn = util::RunProcess({"/usr/bin/python3", script, csv_path, o->plot}, run).ok();
+        } catch (const util::SpawnError&) {
+        }
+        if (!drawn) throw std::runtime_error("cannot draw " + o->plot + " (" + script + ")");
         std::cerr << "wrote " << o->plot << "\n";
       }
       return 0;

@@ -1,6 +1,7 @@
 // Small statistics helpers shared by the command line and the reports.
 #pragma once
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 
@@ -18,12 +19,13 @@ struct Interval {
 /// rates near 0 or 1 (Wilson, "Probable inference, the law of succession, and
 /// statistical inference", JASA 22(158), 1927; Brown, Cai and DasGupta,
 /// "Interval estimation for a binomial proportion", Statistical Science 16(2), 2001, §4.1.1).
-/// n = 0 gives NaN bounds.
+/// The bounds are clamped to [0, 1]: at rate 1 rounding puts the upper one at
+/// 1 + 2.2e-16. n = 0 (no information) gives [0, 1].
 inline Interval WilsonInterval(double rate, int64_t n, double z = 1.959964) {
   const double nd = static_cast<double>(n);
   const double centre = (rate + z * z / (2 * nd)) / (1 + z * z / nd);
   const double half = z * std::sqrt(rate * (1 - rate) / nd + z * z / (4 * nd * nd)) / (1 + z * z / nd);
-  return {centre - half, centre + half};
+  return {std::max(0.0, centre - half), std::min(1.0, centre + half)};
 }
 
 }  // namespace ivpost::util
