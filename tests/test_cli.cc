@@ -1,12 +1,8 @@
 // The ivpost command line (cli/main.cc): help for every command, --version,
 // usage errors (exit 2, naming the command) and JSON output. The binary runs
 // as a child process with an argv (no shell), so paths need no quoting.
-#include "ivpost/policies/torchscript_policy.h"
-
-#include <gtest/gtest.h>
-#include <nlohmann/json.hpp>
-
 #include <fcntl.h>
+#include <gtest/gtest.h>
 #include <spawn.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -14,9 +10,12 @@
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+#include <nlohmann/json.hpp>
 #include <sstream>
 #include <string>
 #include <vector>
+
+#include "ivpost/policies/torchscript_policy.h"
 
 extern char** environ;
 
@@ -38,7 +37,8 @@ std::string ReadFile(const fs::path& p) {
 
 /// Runs IVPOST_BINARY with `args`; stdout and stderr through temporary files.
 Result Ivpost(const std::vector<std::string>& args) {
-  const fs::path dir = fs::temp_directory_path() / ("ivpost_test_cli_" + std::to_string(::getpid()));
+  const fs::path dir =
+      fs::temp_directory_path() / ("ivpost_test_cli_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   const std::string out_path = (dir / "stdout").string(), err_path = (dir / "stderr").string();
   std::vector<std::string> argv_text{IVPOST_BINARY};
@@ -48,8 +48,10 @@ Result Ivpost(const std::vector<std::string>& args) {
   argv.push_back(nullptr);
   posix_spawn_file_actions_t actions;
   posix_spawn_file_actions_init(&actions);
-  posix_spawn_file_actions_addopen(&actions, 1, out_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  posix_spawn_file_actions_addopen(&actions, 2, err_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  posix_spawn_file_actions_addopen(&actions, 1, out_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC,
+                                   0644);
+  posix_spawn_file_actions_addopen(&actions, 2, err_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC,
+                                   0644);
   Result r;
   pid_t pid = 0;
   const int spawned = posix_spawn(&pid, argv[0], &actions, nullptr, argv.data(), environ);
@@ -65,11 +67,26 @@ Result Ivpost(const std::vector<std::string>& args) {
 }
 
 TEST(Cli, HelpExitsZeroForEveryCommand) {
-  const std::vector<std::vector<std::string>> commands = {
-      {},         {"run"},    {"validate"},          {"sample"},        {"log-prob"},      {"export-cert"},
-      {"simulate"}, {"report"}, {"select"},          {"explain"},       {"select-experiment"},
-      {"her"},    {"her", "train"}, {"policy"},      {"policy", "eval"}, {"bench"},        {"bench", "apt"},
-      {"bench", "pour"}, {"bench", "her"}, {"bench", "rollout"}};
+  const std::vector<std::vector<std::string>> commands = {{},
+                                                          {"run"},
+                                                          {"validate"},
+                                                          {"sample"},
+                                                          {"log-prob"},
+                                                          {"export-cert"},
+                                                          {"simulate"},
+                                                          {"report"},
+                                                          {"select"},
+                                                          {"explain"},
+                                                          {"select-experiment"},
+                                                          {"her"},
+                                                          {"her", "train"},
+                                                          {"policy"},
+                                                          {"policy", "eval"},
+                                                          {"bench"},
+                                                          {"bench", "apt"},
+                                                          {"bench", "pour"},
+                                                          {"bench", "her"},
+                                                          {"bench", "rollout"}};
   for (std::vector<std::string> args : commands) {
     std::string name = "ivpost";
     for (const auto& a : args) name += " " + a;
@@ -80,13 +97,15 @@ TEST(Cli, HelpExitsZeroForEveryCommand) {
   }
   // The top-level help lists every command.
   const Result top = Ivpost({"--help"});
-  for (const char* c : {"run", "validate", "sample", "log-prob", "export-cert", "simulate", "report", "select",
-                        "explain", "select-experiment", "her", "policy", "bench"}) {
+  for (const char* c :
+       {"run", "validate", "sample", "log-prob", "export-cert", "simulate", "report", "select",
+        "explain", "select-experiment", "her", "policy", "bench"}) {
     EXPECT_NE(top.out.find(std::string("  ") + c + " "), std::string::npos) << c << "\n" << top.out;
   }
   const Result bench = Ivpost({"bench", "--help"});
   for (const char* c : {"apt", "pour", "her", "rollout"}) {
-    EXPECT_NE(bench.out.find(std::string("  ") + c + " "), std::string::npos) << c << "\n" << bench.out;
+    EXPECT_NE(bench.out.find(std::string("  ") + c + " "), std::string::npos) << c << "\n"
+                                                                              << bench.out;
   }
 }
 
@@ -110,7 +129,8 @@ TEST(Cli, UsageErrorsExitTwoNamingTheCommand) {
       {{"sample", "c.yaml", "--bogus"}, "ivpost sample: "},
       {{"sample", "c.yaml", "-n", "0"}, "ivpost sample: -n"},
       {{"explain", "c.yaml", "--bins", "1"}, "ivpost explain: --bins"},
-      {{"policy", "eval", "p.pt", "--task", "push", "--episodes", "2.5"}, "ivpost policy eval: --episodes"},
+      {{"policy", "eval", "p.pt", "--task", "push", "--episodes", "2.5"},
+       "ivpost policy eval: --episodes"},
       {{"log-prob", "c.yaml"}, "ivpost log-prob: "},
       {{"her"}, "ivpost her: "},
       {{"bench"}, "ivpost bench: "},
@@ -151,12 +171,14 @@ TEST(Cli, PolicyEvalJsonEscapesThePath) {
   }
   ivpost::policies::PolicyMetadata meta;
   meta.task = "reach";
-  const fs::path dir = fs::temp_directory_path() / ("ivpost_cli_json_" + std::to_string(::getpid()));
+  const fs::path dir =
+      fs::temp_directory_path() / ("ivpost_cli_json_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   const std::string path = (dir / "my \"quoted\\ policy.pt").string();
   ivpost::policies::SavePolicy(a, meta, path);
 
-  const Result r = Ivpost({"policy", "eval", path, "--task", "reach", "--episodes", "2", "--workers", "1", "--json"});
+  const Result r = Ivpost(
+      {"policy", "eval", path, "--task", "reach", "--episodes", "2", "--workers", "1", "--json"});
   ASSERT_EQ(r.code, 0) << r.err;
   nlohmann::json j;
   ASSERT_NO_THROW(j = nlohmann::json::parse(r.out)) << r.out;
@@ -168,7 +190,8 @@ TEST(Cli, PolicyEvalJsonEscapesThePath) {
   EXPECT_GE(j.at("ci95")[1].get<double>(), j.at("success_rate").get<double>());
   // Keys in the documented order, on one line with ", " and ": " separators.
   EXPECT_EQ(r.out.rfind("{\"policy\": \"", 0), 0u) << r.out;
-  EXPECT_NE(r.out.find("\\\"quoted\\\\ policy.pt\", \"task\": \"reach\", \"episodes\": 2, "), std::string::npos)
+  EXPECT_NE(r.out.find("\\\"quoted\\\\ policy.pt\", \"task\": \"reach\", \"episodes\": 2, "),
+            std::string::npos)
       << r.out;
   fs::remove_all(dir);
 }

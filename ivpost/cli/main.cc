@@ -1,8 +1,16 @@
 // The ivpost command: the command line (CLI11) and dispatch to the library. No
 // logic a test would want to reach lives here.
+#include <malloc.h>
+
+#include <CLI/CLI.hpp>
+#include <filesystem>
+#include <iostream>
+#include <memory>
+#include <string>
+#include <vector>
+
 #include "ivpost/cli/commands.h"
 #include "ivpost/cli/version.h"
-
 #include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
 #include "ivpost/experiment/her_spec.h"
 #include "ivpost/experiment/report.h"
@@ -23,15 +31,6 @@
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/stats.h"
 #include "ivpost/util/subprocess.h"
-
-#include <CLI/CLI.hpp>
-#include <malloc.h>
-
-#include <filesystem>
-#include <iostream>
-#include <memory>
-#include <string>
-#include <vector>
 
 namespace ivpost::cli {
 
@@ -63,7 +62,8 @@ void AddIntList(CLI::App* cmd, const std::string& name, std::vector<int64_t>* va
 
 namespace {
 
-void Emit(const std::string& out_path, const std::vector<std::string>& header, const at::Tensor& t) {
+void Emit(const std::string& out_path, const std::vector<std::string>& header,
+          const at::Tensor& t) {
   if (out_path.empty() || out_path == "-") {
     std::cout << io::FormatCsv(header, t);
   } else {
@@ -93,7 +93,8 @@ void AddOverrides(CLI::App* cmd, std::vector<std::string>* overrides) {
 
 /// --context V[,V...]: the observation r* to condition on.
 void AddContext(CLI::App* cmd, std::vector<double>* context) {
-  cmd->add_option("--context", *context, "condition on these values instead of the certificate's r*")
+  cmd->add_option("--context", *context,
+                  "condition on these values instead of the certificate's r*")
       ->type_name("V[,V...]")
       ->delimiter(',')
       ->allow_extra_args(false);
@@ -107,15 +108,19 @@ void AddRun(CLI::App* app, Action* action) {
     std::vector<std::string> overrides;
   };
   auto o = std::make_shared<Options>();
-  CLI::App* cmd = app->add_subcommand("run", "run an experiment, or continue a stopped one with --resume");
+  CLI::App* cmd =
+      app->add_subcommand("run", "run an experiment, or continue a stopped one with --resume");
   cmd->add_option("SPEC", o->spec, "experiment spec (YAML)");
   AddOverrides(cmd, &o->overrides);
-  cmd->add_option("--out", o->out, "run directory (default: <output.dir>/<name>/<time>)")->type_name("RUN_DIR");
-  cmd->add_option("--resume", o->resume, "continue the run in RUN_DIR (no SPEC, no --set)")->type_name("RUN_DIR");
+  cmd->add_option("--out", o->out, "run directory (default: <output.dir>/<name>/<time>)")
+      ->type_name("RUN_DIR");
+  cmd->add_option("--resume", o->resume, "continue the run in RUN_DIR (no SPEC, no --set)")
+      ->type_name("RUN_DIR");
   cmd->callback([o, action] {
     *action = [o] {
       if (!o->resume.empty()) {
-        if (!o->spec.empty() || !o->overrides.empty()) throw UsageError("--resume takes only RUN_DIR");
+        if (!o->spec.empty() || !o->overrides.empty())
+          throw UsageError("--resume takes only RUN_DIR");
         const auto out = experiment::ResumeExperiment(o->resume);
         std::cout << out.run_dir << "\n";
         return 0;
@@ -135,7 +140,8 @@ void AddValidate(CLI::App* app, Action* action) {
     std::vector<std::string> overrides;
   };
   auto o = std::make_shared<Options>();
-  CLI::App* cmd = app->add_subcommand("validate", "check a spec (experiment, her, selection), run nothing");
+  CLI::App* cmd =
+      app->add_subcommand("validate", "check a spec (experiment, her, selection), run nothing");
   cmd->add_option("SPEC", o->spec, "spec (YAML)")->required();
   AddOverrides(cmd, &o->overrides);
   cmd->callback([o, action] {
@@ -144,23 +150,25 @@ void AddValidate(CLI::App* app, Action* action) {
       switch (experiment::DetectSpecKind(path)) {
         case experiment::SpecKind::kTaskSelection: {
           const auto t = experiment::LoadTaskSelectionSpec(path, o->overrides);
-          std::cout << path << ": ok (task selection " << t.name << ": " << t.policies.size() << " policies, "
-                    << t.subsets.size() << " subsets, " << t.trials << " trials)\n";
+          std::cout << path << ": ok (task selection " << t.name << ": " << t.policies.size()
+                    << " policies, " << t.subsets.size() << " subsets, " << t.trials
+                    << " trials)\n";
           return 0;
         }
         case experiment::SpecKind::kHerTraining: {
           const auto h = experiment::LoadHerSpec(path, o->overrides);
-          std::cout << path << ": ok (HER training " << h.name << ": task " << envs::fetch::TaskName(h.task)
-                    << ", " << h.her.epochs << " epochs, training dir " << h.training_dir << ")\n";
+          std::cout << path << ": ok (HER training " << h.name << ": task "
+                    << envs::fetch::TaskName(h.task) << ", " << h.her.epochs
+                    << " epochs, training dir " << h.training_dir << ")\n";
           return 0;
         }
         case experiment::SpecKind::kExperiment:
           break;
       }
       const auto spec = experiment::LoadSpec(path, o->overrides);
-      std::cout << path << ": ok (" << spec.name << ": " << spec.parameters.size() << " parameters, simulator "
-                << spec.simulator.type << ", " << spec.inference.rounds << " rounds x "
-                << spec.inference.simulations_per_round << " simulations)\n";
+      std::cout << path << ": ok (" << spec.name << ": " << spec.parameters.size()
+                << " parameters, simulator " << spec.simulator.type << ", " << spec.inference.rounds
+                << " rounds x " << spec.inference.simulations_per_round << " simulations)\n";
       return 0;
     };
   });
@@ -173,7 +181,8 @@ void AddSample(CLI::App* app, Action* action) {
     int64_t n = 1000, seed = 0;
   };
   auto o = std::make_shared<Options>();
-  CLI::App* cmd = app->add_subcommand("sample", "draw parameters from a certificate's posterior (CSV)");
+  CLI::App* cmd =
+      app->add_subcommand("sample", "draw parameters from a certificate's posterior (CSV)");
   cmd->add_option("CERT", o->cert, "certificate (.yaml)")->required();
   AddContext(cmd, &o->context);
   cmd->add_option("-n", o->n, "number of samples")->check(AtLeast(1))->capture_default_str();
@@ -183,7 +192,8 @@ void AddSample(CLI::App* app, Action* action) {
     *action = [o] {
       const Certificate cert = LoadCertificate(o->cert);
       const at::Tensor samples = cert.MakePosterior().Sample(
-          o->n, ContextFor(cert, o->context), MakeGenerator(static_cast<uint64_t>(o->seed), 0, Stream::kSampling));
+          o->n, ContextFor(cert, o->context),
+          MakeGenerator(static_cast<uint64_t>(o->seed), 0, Stream::kSampling));
       Emit(o->out, cert.space.names(), samples);
       return 0;
     };
@@ -199,7 +209,8 @@ void AddLogProb(CLI::App* app, Action* action) {
   auto o = std::make_shared<Options>();
   CLI::App* cmd = app->add_subcommand("log-prob", "log q(theta | r*) of parameter rows (CSV)");
   cmd->add_option("CERT", o->cert, "certificate (.yaml)")->required();
-  cmd->add_option("--theta", o->theta, "parameter rows, columns named as the certificate's parameters")
+  cmd->add_option("--theta", o->theta,
+                  "parameter rows, columns named as the certificate's parameters")
       ->type_name("F.csv")
       ->required();
   AddContext(cmd, &o->context);
@@ -209,8 +220,10 @@ void AddLogProb(CLI::App* app, Action* action) {
     *action = [o] {
       const Certificate cert = LoadCertificate(o->cert);
       const io::CsvTable table = io::ReadCsv(o->theta);
-      const at::Tensor theta = io::SelectColumns(table, cert.space.names(), o->theta).to(at::kFloat);
-      const at::Tensor lp = cert.MakePosterior().LogProb(theta, ContextFor(cert, o->context), o->normalize);
+      const at::Tensor theta =
+          io::SelectColumns(table, cert.space.names(), o->theta).to(at::kFloat);
+      const at::Tensor lp =
+          cert.MakePosterior().LogProb(theta, ContextFor(cert, o->context), o->normalize);
       Emit(o->out, {"log_prob"}, lp.unsqueeze(1));
       return 0;
     };
@@ -225,22 +238,27 @@ void AddSimulate(CLI::App* app, Action* action) {
   };
   auto o = std::make_shared<Options>();
   CLI::App* cmd = app->add_subcommand("simulate", "run a simulator on parameter rows (CSV)");
-  cmd->add_option("TARGET", o->target,
-                  "an experiment spec, or a simulator type with default options (a unique family prefix "
-                  "works: kitchen2d = kitchen2d_pour)")
+  cmd->add_option(
+         "TARGET", o->target,
+         "an experiment spec, or a simulator type with default options (a unique family prefix "
+         "works: kitchen2d = kitchen2d_pour)")
       ->type_name("SPEC|TYPE")
       ->required();
   cmd->add_option("--theta", o->theta, "parameter rows")->type_name("F.csv")->required();
-  cmd->add_option("--policy", o->policy, "TorchScript policy, for envs that take one")->type_name("P.pt");
-  o->seed_option = cmd->add_option("--seed", o->seed, "batch seed (default: the spec's seed, else 1)");
+  cmd->add_option("--policy", o->policy, "TorchScript policy, for envs that take one")
+      ->type_name("P.pt");
+  o->seed_option =
+      cmd->add_option("--seed", o->seed, "batch seed (default: the spec's seed, else 1)");
   cmd->add_option("--out", o->out, "CSV file (default: stdout)")->type_name("F.csv");
-  cmd->add_option("--png", o->png, "kitchen2d_pour only: a picture of row 0's final state")->type_name("F.png");
+  cmd->add_option("--png", o->png, "kitchen2d_pour only: a picture of row 0's final state")
+      ->type_name("F.png");
   cmd->callback([o, action] {
     *action = [o] {
       const io::CsvTable table = io::ReadCsv(o->theta);
       experiment::SimulateJob job = experiment::ResolveSimulateTarget(o->target, table, o->theta);
       if (!o->policy.empty()) {
-        if (!std::filesystem::is_regular_file(o->policy)) throw UsageError("--policy: file not found: " + o->policy);
+        if (!std::filesystem::is_regular_file(o->policy))
+          throw UsageError("--policy: file not found: " + o->policy);
         job.simulator.policy = std::filesystem::absolute(o->policy).string();
       }
       if (!o->png.empty()) {
@@ -283,11 +301,13 @@ void AddSelect(CLI::App* app, Action* action) {
   auto o = std::make_shared<Options>();
   CLI::App* cmd = app->add_subcommand("select", "choose the policy for an uncertain object");
   cmd->add_option("CERT", o->certs, "one certificate per policy")->required();
-  cmd->add_option("--belief", o->belief, "belief over the object's parameters")->type_name("BELIEF.yaml")->required();
+  cmd->add_option("--belief", o->belief, "belief over the object's parameters")
+      ->type_name("BELIEF.yaml")
+      ->required();
   cmd->add_option("--criterion", o->criterion, "logprob | success")->capture_default_str();
-  o->samples_option =
-      cmd->add_option("--samples", o->samples, "belief samples (default: the belief file's, else 1000)")
-          ->check(AtLeast(1));
+  o->samples_option = cmd->add_option("--samples", o->samples,
+                                      "belief samples (default: the belief file's, else 1000)")
+                          ->check(AtLeast(1));
   cmd->add_option("--seed", o->seed, "belief sampling seed")->capture_default_str();
   cmd->add_flag("--json", o->json, "print one JSON object instead of the table");
   cmd->callback([o, action] {
@@ -309,13 +329,14 @@ void AddSelect(CLI::App* app, Action* action) {
       // The belief is truncated to the box of the first certificate, per name.
       at::Tensor theta;
       try {
-        theta = belief.SampleInBox(samples, candidates.front().certificate.space, static_cast<uint64_t>(o->seed),
-                                   o->certs.front());
+        theta = belief.SampleInBox(samples, candidates.front().certificate.space,
+                                   static_cast<uint64_t>(o->seed), o->certs.front());
       } catch (const std::invalid_argument& e) {
         throw UsageError(e.what());
       }
       const selection::Selection s = selection::Select(candidates, theta, belief.names, criterion);
-      std::cout << (o->json ? selection::FormatSelectionJson(s) : selection::FormatSelectionTable(s));
+      std::cout << (o->json ? selection::FormatSelectionJson(s)
+                            : selection::FormatSelectionTable(s));
       return 0;
     };
   });
@@ -327,14 +348,19 @@ void AddExplain(CLI::App* app, Action* action) {
     int64_t bins = 10, samples = 5000, seed = 0;
   };
   auto o = std::make_shared<Options>();
-  CLI::App* cmd =
-      app->add_subcommand("explain", "most and least favourable regions of each parameter under r*");
+  CLI::App* cmd = app->add_subcommand(
+      "explain", "most and least favourable regions of each parameter under r*");
   cmd->add_option("CERT", o->cert, "certificate (.yaml)")->required();
-  cmd->add_option("--bins", o->bins, "bins per parameter")->check(AtLeast(2))->capture_default_str();
-  cmd->add_option("--samples", o->samples, "posterior samples")->check(AtLeast(1))->capture_default_str();
+  cmd->add_option("--bins", o->bins, "bins per parameter")
+      ->check(AtLeast(2))
+      ->capture_default_str();
+  cmd->add_option("--samples", o->samples, "posterior samples")
+      ->check(AtLeast(1))
+      ->capture_default_str();
   cmd->add_option("--seed", o->seed, "sampling seed")->capture_default_str();
   cmd->add_option("--out", o->out, "the regions as CSV")->type_name("F.csv");
-  cmd->add_option("--plot", o->plot, "a bar chart (needs /usr/bin/python3 with matplotlib)")->type_name("F.png");
+  cmd->add_option("--plot", o->plot, "a bar chart (needs /usr/bin/python3 with matplotlib)")
+      ->type_name("F.png");
   cmd->callback([o, action] {
     *action = [o] {
       const Certificate cert = LoadCertificate(o->cert);
@@ -346,7 +372,8 @@ void AddExplain(CLI::App* app, Action* action) {
       if (!o->plot.empty() && csv_path.empty()) csv_path = o->plot + ".csv";
       if (!csv_path.empty()) util::AtomicWriteText(csv_path, csv);
       if (!o->plot.empty()) {
-        const std::string script = (std::filesystem::path(experiment::ToolsDir()) / "plot_regions.py").string();
+        const std::string script =
+            (std::filesystem::path(experiment::ToolsDir()) / "plot_regions.py").string();
         util::RunOptions run;
         run.stdout_mode = util::Stream::kNull;
         run.stderr_mode = util::Stream::kInherit;  // the script's own error, if any, then ours
@@ -392,7 +419,8 @@ void AddHer(CLI::App* app, Action* action) {
   auto o = std::make_shared<Options>();
   CLI::App* her = app->add_subcommand("her", "DDPG+HER on a Fetch task");
   her->require_subcommand(1);
-  CLI::App* cmd = her->add_subcommand("train", "train; resumes from the spec's training_dir unless --fresh");
+  CLI::App* cmd =
+      her->add_subcommand("train", "train; resumes from the spec's training_dir unless --fresh");
   cmd->add_option("SPEC", o->spec, "HER spec (YAML)")->required();
   AddOverrides(cmd, &o->overrides);
   cmd->add_flag("--fresh", o->fresh, "start over instead of resuming");
@@ -402,13 +430,15 @@ void AddHer(CLI::App* app, Action* action) {
       const rl::TrainResult r = rl::HerTrainer(config).Train(o->fresh);
       if (!r.history.empty()) {
         const rl::EpochRecord& last = r.history.back();
-        std::cout << "epochs " << last.epoch << ", env steps " << last.env_steps << ", evaluation success "
-                  << last.success_rate << ", wall " << last.wall_s << " s\n";
+        std::cout << "epochs " << last.epoch << ", env steps " << last.env_steps
+                  << ", evaluation success " << last.success_rate << ", wall " << last.wall_s
+                  << " s\n";
       }
       if (!r.policy_path.empty()) {
         std::cout << "policy " << r.policy_path;
         if (r.final_success >= 0) {
-          std::cout << ": success " << r.final_success << " over " << config.final_eval_episodes << " episodes";
+          std::cout << ": success " << r.final_success << " over " << config.final_eval_episodes
+                    << " episodes";
         }
         std::cout << "\n";
       }
@@ -426,13 +456,19 @@ void AddPolicy(CLI::App* app, Action* action) {
   auto o = std::make_shared<Options>();
   CLI::App* policy = app->add_subcommand("policy", "TorchScript policies");
   policy->require_subcommand(1);
-  CLI::App* cmd = policy->add_subcommand("eval", "success rate of a TorchScript policy on a Fetch task");
+  CLI::App* cmd =
+      policy->add_subcommand("eval", "success rate of a TorchScript policy on a Fetch task");
   cmd->add_option("POLICY", o->policy, "TorchScript policy (.pt)")->required();
   cmd->add_option("--task", o->task, "reach | push | pickplace")->required();
-  cmd->add_option("--episodes", o->episodes, "evaluation episodes")->check(AtLeast(1))->capture_default_str();
+  cmd->add_option("--episodes", o->episodes, "evaluation episodes")
+      ->check(AtLeast(1))
+      ->capture_default_str();
   cmd->add_option("--seed", o->seed, "episode seed")->capture_default_str();
-  cmd->add_option("--workers", o->workers, "worker threads")->check(AtLeast(1))->capture_default_str();
-  cmd->add_option("--model", o->model, "MJCF model (default: the Fetch tabletop)")->type_name("MJCF");
+  cmd->add_option("--workers", o->workers, "worker threads")
+      ->check(AtLeast(1))
+      ->capture_default_str();
+  cmd->add_option("--model", o->model, "MJCF model (default: the Fetch tabletop)")
+      ->type_name("MJCF");
   cmd->add_flag("--json", o->json, "print one JSON object");
   cmd->callback([o, action] {
     *action = [o] {
@@ -442,8 +478,8 @@ void AddPolicy(CLI::App* app, Action* action) {
       } catch (const std::invalid_argument& e) {
         throw UsageError(std::string("--task: ") + e.what());
       }
-      const rl::PolicyEvalResult r = rl::EvaluatePolicyFile(o->policy, task, o->episodes,
-                                                            static_cast<uint64_t>(o->seed), o->workers, o->model);
+      const rl::PolicyEvalResult r = rl::EvaluatePolicyFile(
+          o->policy, task, o->episodes, static_cast<uint64_t>(o->seed), o->workers, o->model);
       const util::Interval ci = util::WilsonInterval(r.success_rate, r.episodes);
       if (o->json) {
         const io::Json out = {{"policy", o->policy},
@@ -459,17 +495,18 @@ void AddPolicy(CLI::App* app, Action* action) {
                               {"seconds", r.seconds}};
         std::cout << io::JsonLine(out) << "\n";
       } else {
-        std::cout << o->policy << " on " << envs::fetch::TaskName(task) << ": success " << r.success_rate << " ("
-                  << r.successes << "/" << r.episodes << ", 95% CI " << ci.low << ".." << ci.high << "), diverged "
-                  << r.diverged << ", " << r.seconds << " s\n";
+        std::cout << o->policy << " on " << envs::fetch::TaskName(task) << ": success "
+                  << r.success_rate << " (" << r.successes << "/" << r.episodes << ", 95% CI "
+                  << ci.low << ".." << ci.high << "), diverged " << r.diverged << ", " << r.seconds
+                  << " s\n";
         // Goals above the table need a lift: a pick-and-place policy stuck at
         // pushing succeeds on the table goals only (half the goals are in the
         // air: openai/gym, `gym/envs/robotics/fetch_env.py`, _sample_goal,
         // target_in_the_air with probability 0.5).
         if (r.lifted_episodes > 0) {
-          std::cout << "  goals above the table (need a lift): " << r.lifted_successes << "/" << r.lifted_episodes
-                    << "; on the table: " << r.successes - r.lifted_successes << "/"
-                    << r.episodes - r.lifted_episodes << "\n";
+          std::cout << "  goals above the table (need a lift): " << r.lifted_successes << "/"
+                    << r.lifted_episodes << "; on the table: " << r.successes - r.lifted_successes
+                    << "/" << r.episodes - r.lifted_episodes << "\n";
         }
       }
       return 0;
@@ -483,7 +520,8 @@ void AddExportCert(CLI::App* app, Action* action) {
   };
   auto o = std::make_shared<Options>();
   CLI::App* cmd = app->add_subcommand(
-      "export-cert", "the certificate as a self-contained TorchScript module (docs/certificates.md)");
+      "export-cert",
+      "the certificate as a self-contained TorchScript module (docs/certificates.md)");
   cmd->add_option("CERT", o->cert, "certificate (.yaml)")->required();
   cmd->add_option("OUT", o->out, "TorchScript file")->type_name("OUT.pt")->required();
   cmd->callback([o, action] {
@@ -496,7 +534,8 @@ void AddExportCert(CLI::App* app, Action* action) {
 }
 
 void AddBench(CLI::App* app, Action* action) {
-  CLI::App* bench = app->add_subcommand("bench", "benchmarks (figures are printed, never asserted)");
+  CLI::App* bench =
+      app->add_subcommand("bench", "benchmarks (figures are printed, never asserted)");
   bench->require_subcommand(1);
   AddBenchApt(bench, action);
   AddBenchPour(bench, action);
@@ -529,8 +568,10 @@ int main(int argc, char** argv) {
   mallopt(M_TOP_PAD, 256 << 20);
 
   using namespace ivpost::cli;
-  CLI::App app{"IV-Posterior: policy certificates by sequential neural posterior estimation", "ivpost"};
-  app.set_version_flag("--version", VersionText, "print the version of ivpost and its libraries and exit");
+  CLI::App app{"IV-Posterior: policy certificates by sequential neural posterior estimation",
+               "ivpost"};
+  app.set_version_flag("--version", VersionText,
+                       "print the version of ivpost and its libraries and exit");
   app.require_subcommand(1);
   Action action;
   AddRun(&app, &action);
@@ -546,7 +587,8 @@ int main(int argc, char** argv) {
   AddHer(&app, &action);
   AddPolicy(&app, &action);
   AddBench(&app, &action);
-  app.footer("Run 'ivpost COMMAND --help' for a command's options.");  // after the commands: not inherited
+  app.footer(
+      "Run 'ivpost COMMAND --help' for a command's options.");  // after the commands: not inherited
 
   if (argc < 2) {
     std::cerr << app.help();

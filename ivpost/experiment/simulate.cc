@@ -1,11 +1,11 @@
 #include "ivpost/experiment/simulate.h"
 
-#include "ivpost/envs/registry.h"
-#include "ivpost/experiment/spec.h"
-
 #include <algorithm>
 #include <filesystem>
 #include <vector>
+
+#include "ivpost/envs/registry.h"
+#include "ivpost/experiment/spec.h"
 
 namespace ivpost::experiment {
 

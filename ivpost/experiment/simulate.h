@@ -3,13 +3,13 @@
 // or an env type from the registry with its default options.
 #pragma once
 
-#include "ivpost/envs/env_options.h"
-#include "ivpost/io/csv.h"
-
 #include <ATen/core/Tensor.h>
 
 #include <cstdint>
 #include <string>
+
+#include "ivpost/envs/env_options.h"
+#include "ivpost/io/csv.h"
 
 namespace ivpost::experiment {
 

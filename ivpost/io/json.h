@@ -3,10 +3,9 @@
 // with ", " and ": " separators, the layout `ivpost ... --json` has always had.
 #pragma once
 
-#include <nlohmann/json.hpp>
-
 #include <charconv>
 #include <cmath>
+#include <nlohmann/json.hpp>
 #include <string>
 
 namespace ivpost::io {

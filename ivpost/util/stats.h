@@ -24,7 +24,8 @@ struct Interval {
 inline Interval WilsonInterval(double rate, int64_t n, double z = 1.959964) {
   const double nd = static_cast<double>(n);
   const double centre = (rate + z * z / (2 * nd)) / (1 + z * z / nd);
-  const double half = z * std::sqrt(rate * (1 - rate) / nd + z * z / (4 * nd * nd)) / (1 + z * z / nd);
+  const double half =
+      z * std::sqrt(rate * (1 - rate) / nd + z * z / (4 * nd * nd)) / (1 + z * z / nd);
   return {std::max(0.0, centre - half), std::min(1.0, centre + half)};
 }
 
