@@ -16,6 +16,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <memory>
 #include <string>
 #include <vector>
@@ -163,6 +164,11 @@ void AddBenchPour(CLI::App* bench, Action* action) {
   cmd->add_option("--seed", o->seed, "prior draw stream")->capture_default_str();
   cmd->add_option("--workers", o->workers, "pours run side by side")->check(AtLeast(1))->capture_default_str();
   cmd->add_option("--tolerance", o->tolerance, "--compare: largest |x_fast - x_literal| accepted")
+      ->check(CLI::Validator(
+          [](std::string& text) -> std::string {
+            return std::strtod(text.c_str(), nullptr) >= 0 ? "" : "must be >= 0, got " + text;
+          },
+          ">=0"))
       ->capture_default_str();
   cmd->callback([o, action] {
     *action = [o] {

@@ -1,8 +1,8 @@
 // The ivpost subcommands. Each Add* function declares one command's options on
 // a CLI11 app (so `ivpost CMD --help` describes it) and, when that command is
 // the one given, sets the action that runs it. Actions call the library and
-// return the process exit code: 0 on success, 1 for bad input data; bad usage
-// throws UsageError (exit 2).
+// return the process exit code; bad input data throws what the library throws
+// (exit 1), bad usage the parser catches or UsageError reports (exit 2).
 #pragma once
 
 #include <cstdint>

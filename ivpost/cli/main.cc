@@ -183,7 +183,7 @@ void AddSample(CLI::App* app, Action* action) {
   auto o = std::make_shared<Options>();
   CLI::App* cmd =
       app->add_subcommand("sample", "draw parameters from a certificate's posterior (CSV)");
-  cmd->add_option("CERT", o->cert, "certificate (.yaml)")->required();
+  cmd->add_option("CERT", o->cert, "certificate (.pt)")->required();
   AddContext(cmd, &o->context);
   cmd->add_option("-n", o->n, "number of samples")->check(AtLeast(1))->capture_default_str();
   cmd->add_option("--seed", o->seed, "sampling seed")->capture_default_str();
@@ -208,7 +208,7 @@ void AddLogProb(CLI::App* app, Action* action) {
   };
   auto o = std::make_shared<Options>();
   CLI::App* cmd = app->add_subcommand("log-prob", "log q(theta | r*) of parameter rows (CSV)");
-  cmd->add_option("CERT", o->cert, "certificate (.yaml)")->required();
+  cmd->add_option("CERT", o->cert, "certificate (.pt)")->required();
   cmd->add_option("--theta", o->theta,
                   "parameter rows, columns named as the certificate's parameters")
       ->type_name("F.csv")
@@ -350,7 +350,7 @@ void AddExplain(CLI::App* app, Action* action) {
   auto o = std::make_shared<Options>();
   CLI::App* cmd = app->add_subcommand(
       "explain", "most and least favourable regions of each parameter under r*");
-  cmd->add_option("CERT", o->cert, "certificate (.yaml)")->required();
+  cmd->add_option("CERT", o->cert, "certificate (.pt)")->required();
   cmd->add_option("--bins", o->bins, "bins per parameter")
       ->check(AtLeast(2))
       ->capture_default_str();
@@ -522,7 +522,7 @@ void AddExportCert(CLI::App* app, Action* action) {
   CLI::App* cmd = app->add_subcommand(
       "export-cert",
       "the certificate as a self-contained TorchScript module (docs/certificates.md)");
-  cmd->add_option("CERT", o->cert, "certificate (.yaml)")->required();
+  cmd->add_option("CERT", o->cert, "certificate (.pt)")->required();
   cmd->add_option("OUT", o->out, "TorchScript file")->type_name("OUT.pt")->required();
   cmd->callback([o, action] {
     *action = [o] {
