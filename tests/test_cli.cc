@@ -66,7 +66,7 @@ Result Ivpost(const std::vector<std::string>& args) {
   return r;
 }
 
-TEST(Cli, HelpExitsZeroForEveryCommand) {
+TEST(CommandLine, HelpExitsZeroForEveryCommand) {
   const std::vector<std::vector<std::string>> commands = {{},
                                                           {"run"},
                                                           {"validate"},
@@ -109,7 +109,7 @@ TEST(Cli, HelpExitsZeroForEveryCommand) {
   }
 }
 
-TEST(Cli, VersionListsTheLibraries) {
+TEST(CommandLine, VersionListsTheLibraries) {
   const Result r = Ivpost({"--version"});
   EXPECT_EQ(r.code, 0) << r.err;
   for (const char* part : {"ivpost 0.", "(git ", "LibTorch 1.", "MuJoCo 2.", "Box2D 2."}) {
@@ -117,7 +117,7 @@ TEST(Cli, VersionListsTheLibraries) {
   }
 }
 
-TEST(Cli, UsageErrorsExitTwoNamingTheCommand) {
+TEST(CommandLine, UsageErrorsExitTwoNamingTheCommand) {
   struct Case {
     std::vector<std::string> args;
     std::string prefix;  ///< stderr starts with this
@@ -126,12 +126,13 @@ TEST(Cli, UsageErrorsExitTwoNamingTheCommand) {
       {{"bench", "apt", "--rows", "x"}, "ivpost bench apt: --rows"},
       {{"bench", "apt", "--threads", "1,0"}, "ivpost bench apt: --threads"},
       {{"bench", "pour", "--n", "0"}, "ivpost bench pour: --n"},
-      {{"sample", "c.yaml", "--bogus"}, "ivpost sample: "},
-      {{"sample", "c.yaml", "-n", "0"}, "ivpost sample: -n"},
-      {{"explain", "c.yaml", "--bins", "1"}, "ivpost explain: --bins"},
+      {{"sample", "c.pt", "--bogus"}, "ivpost sample: unknown option '--bogus'"},
+      {{"export-cert", "c.pt"}, "ivpost export-cert: export-cert needs CERT and OUT.pt"},
+      {{"sample", "c.pt", "-n", "0"}, "ivpost sample: -n"},
+      {{"explain", "c.pt", "--bins", "1"}, "ivpost explain: --bins"},
       {{"policy", "eval", "p.pt", "--task", "push", "--episodes", "2.5"},
        "ivpost policy eval: --episodes"},
-      {{"log-prob", "c.yaml"}, "ivpost log-prob: "},
+      {{"log-prob", "c.pt"}, "ivpost log-prob: "},
       {{"her"}, "ivpost her: "},
       {{"bench"}, "ivpost bench: "},
       {{"no-such-command"}, "ivpost: unknown command 'no-such-command'"},
@@ -156,7 +157,7 @@ TEST(Cli, UsageErrorsExitTwoNamingTheCommand) {
 
 // `policy eval --json`: one JSON object that parses, with the policy path
 // (here holding a quote and a backslash) escaped.
-TEST(Cli, PolicyEvalJsonEscapesThePath) {
+TEST(CommandLine, PolicyEvalJsonEscapesThePath) {
   at::Generator gen = at::detail::createCPUGenerator(3);
   ivpost::policies::ActorWeights a;
   a.o_mean = at::zeros({25});

@@ -3,8 +3,10 @@
 #include <malloc.h>
 
 #include <CLI/CLI.hpp>
+#include <cctype>
 #include <filesystem>
 #include <iostream>
+#include <map>
 #include <memory>
 #include <string>
 #include <vector>
@@ -544,16 +546,49 @@ void AddBench(CLI::App* app, Action* action) {
 }
 
 /// "bench apt": the chain of subcommands the parser reached (empty: none).
-std::string CommandPath(const CLI::App& app) {
-  std::string path;
-  const CLI::App* at = &app;
+/// The deepest subcommand the parser reached (`app` itself if none); its
+/// path ("bench apt", empty for none) in *path.
+CLI::App* LeafCommand(CLI::App* app, std::string* path) {
+  path->clear();
+  CLI::App* at = app;
   while (true) {
     const auto subs = at->get_subcommands();
     if (subs.empty()) break;
     at = subs.front();
-    path += (path.empty() ? "" : " ") + at->get_name();
+    *path += (path->empty() ? "" : " ") + at->get_name();
   }
-  return path;
+  return at;
+}
+
+/// A parse error in the words ivpost has always used where it had some: a
+/// missing or extra argument names what the command needs, an unknown option
+/// is "unknown option '--x'". Otherwise CLI11's own message.
+std::string UsageMessage(const CLI::ParseError& e, CLI::App* leaf, const std::string& path) {
+  static const std::map<std::string, std::string> kNeeds = {
+      {"validate", "validate needs exactly one SPEC"},
+      {"sample", "sample needs exactly one CERT"},
+      {"log-prob", "log-prob needs CERT and --theta F.csv"},
+      {"simulate", "simulate needs SPEC|TYPE and --theta F.csv"},
+      {"report", "report needs exactly one RUN_DIR"},
+      {"select", "select needs CERT... and --belief BELIEF.yaml"},
+      {"explain", "explain needs exactly one CERT"},
+      {"select-experiment", "select-experiment needs exactly one SPEC"},
+      {"her train", "her train needs exactly one SPEC"},
+      {"policy eval", "policy eval needs POLICY and --task"},
+      {"export-cert", "export-cert needs CERT and OUT.pt"},
+      {"run", "run needs exactly one SPEC"}};
+  const auto needs = kNeeds.find(path);
+  if (dynamic_cast<const CLI::ExtrasError*>(&e) != nullptr) {
+    const std::vector<std::string> rest = leaf->remaining();
+    const bool option =
+        !rest.empty() && rest[0].size() > 1 && rest[0][0] == '-' &&
+        !(std::isdigit(static_cast<unsigned char>(rest[0][1])) || rest[0][1] == '.');
+    if (option) return "unknown option '" + rest[0] + "'";
+    if (needs != kNeeds.end()) return needs->second;
+  }
+  if (dynamic_cast<const CLI::RequiredError*>(&e) != nullptr && needs != kNeeds.end())
+    return needs->second;
+  return e.what();
 }
 
 }  // namespace
@@ -603,15 +638,18 @@ int main(int argc, char** argv) {
   } catch (const CLI::Success& e) {  // --help, --version
     return app.exit(e);
   } catch (const CLI::ParseError& e) {
-    const std::string path = CommandPath(app);
+    std::string path;
+    CLI::App* leaf = LeafCommand(&app, &path);
     if (path.empty() && argv[1][0] != '-') {
       std::cerr << "ivpost: unknown command '" << argv[1] << "' (ivpost --help lists them)\n";
     } else {
-      std::cerr << "ivpost" << (path.empty() ? "" : " " + path) << ": " << e.what() << "\n";
+      std::cerr << "ivpost" << (path.empty() ? "" : " " + path) << ": "
+                << UsageMessage(e, leaf, path) << "\n";
     }
     return 2;
   }
-  const std::string path = CommandPath(app);
+  std::string path;
+  LeafCommand(&app, &path);
   // Data errors keep their old prefix, the first word of the command.
   const std::string command = path.substr(0, path.find(' '));
   ivpost::io::SetupLogging();
