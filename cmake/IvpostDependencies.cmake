@@ -14,5 +14,5 @@ if(IVPOST_BUILD_TESTS)
 endif()
 
 # Torch's exported flags add -D_GLIBCXX_USE_CXX11_ABI; keep them on every target
-# that includes torch headers through the ivpost_core interface.
+# that includes torch headers through the ivpost_base interface (ivpost/CMakeLists.txt).
 string(REPLACE " " ";" IVPOST_TORCH_CXX_FLAGS "${TORCH_CXX_FLAGS}")

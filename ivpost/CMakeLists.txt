@@ -1,5 +1,21 @@
-# ivpost_core: the library. Explicit source lists, one block per module
-# (docs/architecture.md has the module map and what each may include).
+# The library, one STATIC library per layer (docs/architecture.md, "Layers"):
+# ivpost_<layer> links only the layers its row of the table allows, so an
+# include that points up fails to link; tools/check_layers.py (ctest Layers)
+# checks every include, and the ivpost_layer() lines below, against the table.
+#
+# Sources: one explicit list per layer (add a new file to its layer's list).
+set(IVPOST_UTIL_SOURCES
+  util/atomic_file.cc
+  util/paths.cc
+  util/subprocess.cc
+  util/worker_pool.cc
+)
+set(IVPOST_IO_SOURCES
+  io/csv.cc
+  io/log.cc
+  io/progress.cc
+  io/tfevents.cc
+)
 set(IVPOST_FLOWS_SOURCES
   flows/fast_math.cc
   flows/fused_adam.cc
@@ -23,27 +39,29 @@ set(IVPOST_INFERENCE_SOURCES
   inference/certificate.cc
   inference/certificate_export.cc
 )
+set(IVPOST_POLICIES_SOURCES
+  policies/torchscript_policy.cc
+)
 set(IVPOST_ENVS_SOURCES
   envs/registry.cc
   envs/analytic/linear_gaussian.cc
-  envs/command/command_protocol.cc
   envs/analytic/linear_gaussian_options.cc
   envs/command/command_options.cc
+  envs/command/command_protocol.cc
   envs/command/command_simulator.cc
   envs/kitchen2d/kitchen2d_options.cc
   envs/kitchen2d/kitchen2d_simulator.cc
   envs/kitchen2d/snapshot.cc
   envs/fetch/fetch_env.cc
+  envs/fetch/lockstep.cc
+  envs/fetch/rollout_pool.cc
   envs/fetchbox/fetchbox.cc
   envs/fetchbox/fetchbox_options.cc
   envs/fetchbox/fetchbox_simulator.cc
 )
 # The only sources that include Box2D (see ivpost_box2d below).
-set(IVPOST_BOX2D_SOURCES
+set(IVPOST_ENVS_BOX2D_SOURCES
   envs/kitchen2d/pour.cc
-)
-set(IVPOST_POLICIES_SOURCES
-  policies/torchscript_policy.cc
 )
 set(IVPOST_RL_SOURCES
   rl/normalizer.cc
@@ -52,9 +70,6 @@ set(IVPOST_RL_SOURCES
   rl/ddpg.cc
   rl/her_trainer.cc
   rl/evaluate.cc
-)
-set(IVPOST_ROLLOUT_SOURCES
-  rollout/fetch_rollout.cc
 )
 set(IVPOST_SELECTION_SOURCES
   selection/selection.cc
@@ -73,45 +88,79 @@ set(IVPOST_EXPERIMENT_SOURCES
   experiment/report.cc
   experiment/simulate.cc
 )
-set(IVPOST_IO_SOURCES
-  io/csv.cc
-  io/log.cc
-  io/progress.cc
-  io/tfevents.cc
-  util/atomic_file.cc
-  util/paths.cc
-  util/worker_pool.cc
-  util/subprocess.cc
+set(IVPOST_CLI_SOURCES
+  cli/main.cc
+  cli/bench.cc
+  cli/bench_pour.cc
+  cli/bench_memory.cc
+  cli/bench_her.cc
+  cli/bench_rollout.cc
+  cli/version.cc
 )
+
+# What every layer shares: the include root, LibTorch, spdlog (pch.h includes
+# it, so its definitions must be the same everywhere the header is reused) and
+# threads.
+add_library(ivpost_base INTERFACE)
+target_include_directories(ivpost_base INTERFACE ${PROJECT_SOURCE_DIR})
+target_link_libraries(ivpost_base INTERFACE ${TORCH_LIBRARIES} spdlog::spdlog Threads::Threads)
+target_compile_options(ivpost_base INTERFACE ${IVPOST_TORCH_CXX_FLAGS})
+set(IVPOST_WARNINGS -Wall -Wextra -Wno-unused-parameter)
+
+# One precompiled header for the whole tree: built once here, reused by every
+# layer, the CLI and the tests (REUSE_FROM needs the same compile definitions,
+# hence ivpost_base everywhere and nothing with definitions of its own, see
+# ivpost_box2d).
+add_library(ivpost_pch OBJECT pch.cc)
+target_link_libraries(ivpost_pch PUBLIC ivpost_base)
+target_compile_options(ivpost_pch PRIVATE ${IVPOST_WARNINGS})
+target_precompile_headers(ivpost_pch PRIVATE pch.h)
 
 # Box2D code is compiled apart: box2d::box2d's usage requirements (B2_SHARED,
-# only visibility attributes on Linux) would otherwise reach ivpost_core's
-# precompiled header and make it unusable for every target that reuses it.
-add_library(ivpost_box2d OBJECT ${IVPOST_BOX2D_SOURCES})
+# only visibility attributes on Linux) would otherwise reach the precompiled
+# header's users and make it unusable for every target that reuses it. Its
+# objects go into ivpost_envs.
+add_library(ivpost_box2d OBJECT ${IVPOST_ENVS_BOX2D_SOURCES})
 target_include_directories(ivpost_box2d PRIVATE ${PROJECT_SOURCE_DIR})
 target_link_libraries(ivpost_box2d PRIVATE box2d::box2d)
-target_compile_options(ivpost_box2d PRIVATE ${IVPOST_TORCH_CXX_FLAGS} -Wall -Wextra -Wno-unused-parameter)
+target_compile_options(ivpost_box2d PRIVATE ${IVPOST_TORCH_CXX_FLAGS} ${IVPOST_WARNINGS})
 
-add_library(ivpost_core STATIC
-  ${IVPOST_FLOWS_SOURCES}
-  ${IVPOST_INFERENCE_SOURCES}
-  ${IVPOST_ENVS_SOURCES}
-  ${IVPOST_ROLLOUT_SOURCES}
-  ${IVPOST_POLICIES_SOURCES}
-  ${IVPOST_RL_SOURCES}
-  ${IVPOST_SELECTION_SOURCES}
-  $<TARGET_OBJECTS:ivpost_box2d>
-  ${IVPOST_EXPERIMENT_SOURCES}
-  ${IVPOST_IO_SOURCES}
-)
-target_include_directories(ivpost_core PUBLIC ${PROJECT_SOURCE_DIR})
-target_link_libraries(ivpost_core PUBLIC ${TORCH_LIBRARIES} yaml-cpp spdlog::spdlog Threads::Threads mujoco::mujoco)
-target_link_libraries(ivpost_core PUBLIC nlohmann_json::nlohmann_json)  # io/json.h
-# envs/kitchen2d: the Box2D library file only (no usage requirements, see above), zlib for PNGs.
-target_link_libraries(ivpost_core PRIVATE $<TARGET_LINKER_FILE:box2d::box2d> ZLIB::ZLIB)
-target_compile_options(ivpost_core PUBLIC ${IVPOST_TORCH_CXX_FLAGS})
-target_compile_options(ivpost_core PRIVATE -Wall -Wextra -Wno-unused-parameter)
-target_precompile_headers(ivpost_core PRIVATE pch.h)
+# ivpost_layer(<layer> [<lower layer>...]): ivpost_<layer> from
+# IVPOST_<LAYER>_SOURCES, linking the lower layers its table row allows.
+function(ivpost_layer layer)
+  string(TOUPPER ${layer} upper)
+  add_library(ivpost_${layer} STATIC ${IVPOST_${upper}_SOURCES})
+  target_link_libraries(ivpost_${layer} PUBLIC ivpost_base)
+  foreach(lower IN LISTS ARGN)
+    target_link_libraries(ivpost_${layer} PUBLIC ivpost_${lower})
+  endforeach()
+  target_compile_options(ivpost_${layer} PRIVATE ${IVPOST_WARNINGS})
+  target_precompile_headers(ivpost_${layer} REUSE_FROM ivpost_pch)
+endfunction()
+
+# The layer order, bottom first; each line must match its row of the table.
+ivpost_layer(util)
+ivpost_layer(io util)
+ivpost_layer(flows util io)
+ivpost_layer(inference util io flows)
+ivpost_layer(policies util io)
+ivpost_layer(envs util io inference policies)
+ivpost_layer(rl util io policies envs)
+ivpost_layer(selection util io inference)
+ivpost_layer(experiment util io flows inference policies envs rl selection)
+
+# Third-party code per layer.
+target_link_libraries(ivpost_io PUBLIC nlohmann_json::nlohmann_json)  # io/json.h
+target_link_libraries(ivpost_inference PUBLIC yaml-cpp)
+target_link_libraries(ivpost_policies PUBLIC yaml-cpp)
+target_link_libraries(ivpost_envs PUBLIC mujoco::mujoco)
+# envs/kitchen2d: the Box2D objects and library file only (no usage
+# requirements, see above), zlib for PNGs.
+target_sources(ivpost_envs PRIVATE $<TARGET_OBJECTS:ivpost_box2d>)
+target_link_libraries(ivpost_envs PRIVATE $<TARGET_LINKER_FILE:box2d::box2d> ZLIB::ZLIB)
+target_link_libraries(ivpost_selection PUBLIC yaml-cpp)
+target_link_libraries(ivpost_experiment PUBLIC yaml-cpp)
+
 # assets/ and tools/ are found in the source tree unless IVPOST_ASSETS_DIR or
 # IVPOST_TOOLS_DIR says otherwise (util/paths.cc).
 set_source_files_properties(util/paths.cc experiment/report.cc PROPERTIES
@@ -126,16 +175,15 @@ set_source_files_properties(flows/fast_math.cc flows/fused_adam.cc flows/fused_f
   flows/fused/kernels_avx512.cc flows/fused/passes.cc flows/fused/plan.cc PROPERTIES
   COMPILE_OPTIONS "-O3;-fno-math-errno" SKIP_PRECOMPILE_HEADERS ON)
 
-add_executable(ivpost
-  cli/main.cc
-  cli/bench.cc
-  cli/bench_pour.cc
-  cli/bench_memory.cc
-  cli/bench_her.cc
-  cli/bench_rollout.cc
-  cli/version.cc
-)
-target_link_libraries(ivpost PRIVATE ivpost_core CLI11::CLI11)
+# Every layer at once, for the tests and tools that want the whole library.
+add_library(ivpost_core INTERFACE)
+target_link_libraries(ivpost_core INTERFACE ivpost_util ivpost_io ivpost_flows ivpost_inference ivpost_policies
+  ivpost_envs ivpost_rl ivpost_selection ivpost_experiment)
+
+# The top layer: the `ivpost` command.
+add_executable(ivpost ${IVPOST_CLI_SOURCES})
+target_link_libraries(ivpost PRIVATE ivpost_base ivpost_util ivpost_io ivpost_flows ivpost_inference ivpost_policies
+  ivpost_envs ivpost_rl ivpost_selection ivpost_experiment CLI11::CLI11)
 # `ivpost --version`: the commit this tree was configured at ("unknown" outside git).
 execute_process(COMMAND git rev-parse --short HEAD WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}
   OUTPUT_VARIABLE IVPOST_GIT_HASH OUTPUT_STRIP_TRAILING_WHITESPACE ERROR_QUIET RESULT_VARIABLE IVPOST_GIT_RC)
@@ -145,5 +193,5 @@ endif()
 set_source_files_properties(cli/version.cc PROPERTIES COMPILE_DEFINITIONS
   "IVPOST_VERSION=\"${PROJECT_VERSION}\";IVPOST_GIT_HASH=\"${IVPOST_GIT_HASH}\";IVPOST_BOX2D_PACKAGE_VERSION=\"${box2d_VERSION}\""
   SKIP_PRECOMPILE_HEADERS ON)
-target_precompile_headers(ivpost REUSE_FROM ivpost_core)
+target_precompile_headers(ivpost REUSE_FROM ivpost_pch)
 set_target_properties(ivpost PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)

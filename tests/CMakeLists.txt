@@ -5,7 +5,7 @@ include(GoogleTest)
 function(ivpost_test name)
   add_executable(${name} ${ARGN})
   target_link_libraries(${name} PRIVATE ivpost_core GTest::gtest GTest::gtest_main)
-  target_precompile_headers(${name} REUSE_FROM ivpost_core)
+  target_precompile_headers(${name} REUSE_FROM ivpost_pch)
   target_compile_definitions(${name} PRIVATE
     IVPOST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
     IVPOST_BINARY="$<TARGET_FILE:ivpost>")

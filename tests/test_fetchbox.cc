@@ -1,4 +1,4 @@
-// FetchBox (ivpost/envs/fetchbox, ivpost/rollout/fetch_rollout, docs/fetchbox.md):
+// FetchBox (ivpost/envs/fetchbox, ivpost/envs/fetch/rollout_pool, docs/fetchbox.md):
 // the box geometry and goals, parameters reaching the physics (mass via the
 // table's normal force, radius via a wall contact), the hole (a short puck
 // slides through, a tall one is stopped), the inside-the-box test, bit-exact
@@ -10,7 +10,7 @@
 #include "ivpost/envs/registry.h"
 #include "ivpost/experiment/spec.h"
 #include "ivpost/policies/torchscript_policy.h"
-#include "ivpost/rollout/fetch_rollout.h"
+#include "ivpost/envs/fetch/rollout_pool.h"
 
 #include <gtest/gtest.h>
 #include <mujoco/mujoco.h>
@@ -415,20 +415,20 @@ TEST(FetchBox, ResetRestoresBitIdenticalState) {
   }
   EXPECT_TRUE(SameState(a, b));
   // The same through the pool: a job gives the same bits whatever ran before it on that env.
-  rollout::FetchRolloutOptions opt;
+  fetch::FetchRolloutOptions opt;
   opt.envs_per_worker = 1;
   opt.policy_steps = 20;
   opt.settle_steps = 5;
   const BoxGeometry box = Box();
-  rollout::FetchRolloutPool pool(BoxModel(), Task::kPush, opt, [box](const FetchEnv& env) {
+  fetch::FetchRolloutPool pool(BoxModel(), Task::kPush, opt, [box](const FetchEnv& env) {
     return fetchbox::GoalFor(Task::kPush, box, env.height_offset(), 0.18);
   });
-  const rollout::BatchPolicyFn push = ScriptedPush;
-  std::vector<rollout::FetchRolloutJob> jobs(3);
+  const fetch::BatchPolicyFn push = ScriptedPush;
+  std::vector<fetch::FetchRolloutJob> jobs(3);
   jobs[0] = {p1, {1.30, 0.62}, 0};
   jobs[1] = {p2, {1.40, 0.66}, 1};
   jobs[2] = {p1, {1.30, 0.62}, 2};
-  std::vector<rollout::FetchRolloutResult> r;
+  std::vector<fetch::FetchRolloutResult> r;
   pool.Run(jobs, push, &r);
   EXPECT_EQ(pool.last_stats().puck_changes, 3);
   ASSERT_TRUE(r[0].ok && r[2].ok);
@@ -474,7 +474,7 @@ TEST(FetchBox, SameRewardsForAnyWorkerCountWaveSizeAndBatchSplit) {
   const policies::Policy policy = policies::Policy::Load(path);
   // The scripted push moves the pucks; the TorchScript actor perturbs every
   // action, so each trajectory depends on the forward's exact bits.
-  const rollout::BatchPolicyFn act = [policy](const at::Tensor& o, const at::Tensor& g) {
+  const fetch::BatchPolicyFn act = [policy](const at::Tensor& o, const at::Tensor& g) {
     return (ScriptedPush(o, g) + 0.05 * policy.Act(o, g)).clamp(-1, 1);
   };
   // 24 rows over the whole prior, plus a refused one (mass < 0) at row 5.
@@ -495,11 +495,11 @@ TEST(FetchBox, SameRewardsForAnyWorkerCountWaveSizeAndBatchSplit) {
     std::vector<int64_t> split;  // first rows of the batches
   };
   const std::vector<Config> configs = {{1, 4, {0}}, {2, 5, {0}}, {2, 16, {0, 7, 13}}, {1, 24, {0, 1, 24}}};
-  std::vector<std::vector<rollout::FetchRolloutResult>> all;
+  std::vector<std::vector<fetch::FetchRolloutResult>> all;
   std::vector<at::Tensor> rewards;
   for (const Config& c : configs) {
     FetchBoxSimulator sim(SmallSpec(c.envs), c.workers, names, Task::kPush, act);
-    std::vector<rollout::FetchRolloutResult> results;
+    std::vector<fetch::FetchRolloutResult> results;
     std::vector<at::Tensor> parts;
     for (size_t s = 0; s < c.split.size(); ++s) {
       const int64_t lo = c.split[s], hi = s + 1 < c.split.size() ? c.split[s + 1] : theta.size(0);
@@ -554,7 +554,7 @@ TEST(FetchBox, ScriptedStraightPushOfAShortPuckGoesThroughTheHole) {
 
 TEST(FetchBox, ScriptedPickAndPlaceOverTheWall) {
   // The training puck (r 0.025): held once the fingers are closed below 0.03.
-  const rollout::BatchPolicyFn pick = [](const at::Tensor& o, const at::Tensor& g) { return ScriptedPick(o, g, 0.03); };
+  const fetch::BatchPolicyFn pick = [](const at::Tensor& o, const at::Tensor& g) { return ScriptedPick(o, g, 0.03); };
   FetchBoxSimulator sim(SmallSpec(), 1, {"x", "y", "half_height"}, Task::kPickAndPlace, pick);
   const at::Tensor x = sim.simulate(Theta({{1.345, 0.64, 0.025}, {1.30, 0.62, 0.03}}), BatchInfo{});
   const auto& rows = sim.last_rows();

@@ -1,7 +1,7 @@
 // `ivpost bench rollout`: env steps/s of FetchBox (docs/fetchbox.md) for
 //   (a) raw physics: each worker steps its own envs of the FetchBox model with
 //       random actions (a ResetTo every 50 steps), no policy, no lockstep;
-//   (b) the full rollout: rollout::FetchRolloutPool with a TorchScript policy,
+//   (b) the full rollout: fetch::FetchRolloutPool with a TorchScript policy,
 //       a new puck per rollout (SetPuck), 50 policy steps + the settle steps,
 //       one batched policy call per chunk and env step;
 //   (c) the same pool driven by random actions instead of the policy: the
@@ -15,7 +15,7 @@
 
 #include "ivpost/envs/fetchbox/fetchbox.h"
 #include "ivpost/policies/torchscript_policy.h"
-#include "ivpost/rollout/fetch_rollout.h"
+#include "ivpost/envs/fetch/rollout_pool.h"
 #include "ivpost/util/worker_pool.h"
 #include "ivpost/util/random.h"
 
@@ -164,7 +164,7 @@ int BenchRollout(const RolloutBenchConfig& cfg) {
   const bool random_policy = policy_path.empty();
   if (random_policy) policy_path = WriteRandomPolicy(task);
   const policies::Policy policy = policies::Policy::Load(policy_path);
-  const rollout::BatchPolicyFn act = [&policy](const at::Tensor& o, const at::Tensor& g) { return policy.Act(o, g); };
+  const fetch::BatchPolicyFn act = [&policy](const at::Tensor& o, const at::Tensor& g) { return policy.Act(o, g); };
   const int64_t steps_per_rollout = fetch::kEpisodeSteps + settle;
 
   std::printf("ivpost bench rollout: FetchBox %s, %lld rollouts x (%d policy + <= %lld settle, early stop after %lld "
@@ -180,7 +180,7 @@ int BenchRollout(const RolloutBenchConfig& cfg) {
               "SetPuck", "settle", "cores used (a) (b) (c)");
   double a1 = 0, b1 = 0, c1 = 0;
   at::Generator gen = at::detail::createCPUGenerator(5);
-  const rollout::BatchPolicyFn random_actions = [&gen](const at::Tensor& o, const at::Tensor&) {
+  const fetch::BatchPolicyFn random_actions = [&gen](const at::Tensor& o, const at::Tensor&) {
     return 2 * at::rand({o.size(0), fetch::kActionDim}, gen) - 1;
   };
   for (int64_t w : workers) {
@@ -189,20 +189,20 @@ int BenchRollout(const RolloutBenchConfig& cfg) {
     const double raw = RawPhysics(model, task, w, envs_per_worker,
                                   std::max<int64_t>(steps_per_rollout, rollouts * steps_per_rollout / (w * envs_per_worker)));
     const double cores_a = (CpuSeconds() - cpu0) / Since(wall0);
-    rollout::FetchRolloutOptions opt;
+    fetch::FetchRolloutOptions opt;
     opt.workers = w;
     opt.envs_per_worker = envs_per_worker;
     opt.settle_steps = settle;
     opt.settle_rest_steps = settle_rest;
-    rollout::FetchRolloutPool pool(model, task, opt, [box, task](const fetch::FetchEnv& env) {
+    fetch::FetchRolloutPool pool(model, task, opt, [box, task](const fetch::FetchEnv& env) {
       return fetchbox::GoalFor(task, box, env.height_offset(), 0.18);
     });
-    std::vector<rollout::FetchRolloutJob> jobs(static_cast<size_t>(rollouts));
+    std::vector<fetch::FetchRolloutJob> jobs(static_cast<size_t>(rollouts));
     for (int64_t i = 0; i < rollouts; ++i) {
       jobs[i].puck = BenchPuck(i, &jobs[i].object_xy);
       jobs[i].row = i;
     }
-    std::vector<rollout::FetchRolloutResult> results;
+    std::vector<fetch::FetchRolloutResult> results;
     cpu0 = CpuSeconds();
     pool.Run(jobs, random_actions, &results);
     const double rand = static_cast<double>(pool.last_stats().env_steps) / pool.last_stats().total_seconds;
@@ -210,7 +210,7 @@ int BenchRollout(const RolloutBenchConfig& cfg) {
     cpu0 = CpuSeconds();
     pool.Run(jobs, act, &results);
     const double cores_b = (CpuSeconds() - cpu0) / pool.last_stats().total_seconds;
-    const rollout::FetchRolloutStats& s = pool.last_stats();
+    const fetch::FetchRolloutStats& s = pool.last_stats();
     const double full = static_cast<double>(s.env_steps) / s.total_seconds;
     double settle_mean = 0;
     for (const auto& r : results) settle_mean += static_cast<double>(r.settle_steps) / static_cast<double>(rollouts);

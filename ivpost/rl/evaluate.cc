@@ -1,7 +1,6 @@
 #include "ivpost/rl/evaluate.h"
 
 #include "ivpost/util/random.h"
-#include "ivpost/util/shape_string.h"
 
 #include <algorithm>
 #include <cmath>
@@ -13,23 +12,26 @@ namespace ivpost::rl {
 
 namespace fetch = envs::fetch;
 
+namespace {
+
+int64_t CheckedEnvs(int64_t envs) {
+  if (envs < 1) throw std::invalid_argument("EpisodeRunner: envs must be >= 1");
+  return envs;
+}
+
+}  // namespace
+
 EpisodeRunner::EpisodeRunner(std::shared_ptr<const fetch::FetchModel> model, fetch::Task task, int64_t envs,
                              int64_t workers, const fetch::PuckParams& puck)
-    : pool_(std::max<int64_t>(1, std::min(workers, envs))) {
-  if (envs < 1) throw std::invalid_argument("EpisodeRunner: envs must be >= 1");
-  envs_.reserve(envs);
-  for (int64_t i = 0; i < envs; ++i) {
-    envs_.push_back(std::make_unique<fetch::FetchEnv>(model, task));
-    envs_.back()->SetPuck(puck);
-  }
-}
+    : lockstep_(std::move(model), task, CheckedEnvs(envs), std::max<int64_t>(1, std::min(workers, envs)),
+                /*slices_per_worker=*/1, puck) {}
 
 void EpisodeRunner::set_grasped_start(double fraction) {
   if (!(fraction >= 0.0 && fraction <= 1.0)) {
     throw std::invalid_argument("EpisodeRunner: grasped-start fraction must be in [0, 1], got " +
                                 std::to_string(fraction));
   }
-  if (fraction > 0.0 && envs_.front()->task() != fetch::Task::kPickAndPlace) {
+  if (fraction > 0.0 && lockstep_.task() != fetch::Task::kPickAndPlace) {
     throw std::invalid_argument("EpisodeRunner: grasped starts need the PickAndPlace task");
   }
   grasped_fraction_ = fraction;
@@ -43,58 +45,45 @@ void EpisodeRunner::Run(int64_t n, uint64_t seed, uint64_t first_episode, const 
   }
   constexpr int64_t T = fetch::kEpisodeSteps, od = fetch::kObsDim, gd = fetch::kGoalDim, ad = fetch::kActionDim;
   out->Resize(n, T, od, gd, ad);
-  at::Tensor obs = at::empty({n, od}, at::kFloat);
-  at::Tensor goal = at::empty({n, gd}, at::kFloat);
-  float* obs_p = obs.data_ptr<float>();
-  float* goal_p = goal.data_ptr<float>();
-  const int64_t slices = pool_.size();
-  // Each worker takes one contiguous slice of envs per phase; which worker runs
-  // which slice cannot change any env's numbers.
-  auto for_each_env = [&](const std::function<void(int64_t)>& fn) {
-    pool_.ParallelFor(slices, [&](int64_t s, int64_t) {
-      const int64_t lo = n * s / slices, hi = n * (s + 1) / slices;
-      for (int64_t i = lo; i < hi; ++i) fn(i);
-    });
-  };
+  // The actor sees the whole call as one [n, .] batch, episode i in row i.
+  lockstep_.Place(fetch::LockstepPlacement::OneChunk(n));
+  int64_t t_next = 0;  // the step whose observations the workers record
   auto record = [&](int64_t i, int64_t t, const fetch::Observation& o) {
     std::memcpy(out->obs.data() + (i * (T + 1) + t) * od, o.obs.data(), sizeof(float) * od);
     std::memcpy(out->ag.data() + (i * (T + 1) + t) * gd, o.achieved_goal.data(), sizeof(float) * gd);
-    std::memcpy(obs_p + i * od, o.obs.data(), sizeof(float) * od);
-    std::memcpy(goal_p + i * gd, o.desired_goal.data(), sizeof(float) * gd);
   };
   // The grasp coin has its own key so that it is independent of the env's
   // own draws for the same (seed, episode).
   constexpr uint64_t kGraspCoinSalt = 0x6772617370ULL;  // "grasp"
   const uint64_t coin_key = util::Mix64(seed ^ kGraspCoinSalt);
-  for_each_env([&](int64_t i) {
+  lockstep_.ForEach([&](int64_t i) {
     const uint64_t episode = first_episode + static_cast<uint64_t>(i);
     const bool grasped = grasped_fraction_ > 0.0 && util::CounterUniform(coin_key, episode) < grasped_fraction_;
-    record(i, 0, grasped ? envs_[i]->ResetGrasped(seed, episode) : envs_[i]->Reset(seed, episode));
+    fetch::FetchEnv& env = lockstep_.env(i);
+    const fetch::Observation o = grasped ? env.ResetGrasped(seed, episode) : env.Reset(seed, episode);
+    lockstep_.Load(i, o);
+    record(i, 0, o);
   });
 
+  const fetch::LockstepEnvs::ObservedFn observed = [&](int64_t i, const fetch::Observation& o) {
+    record(i, t_next, o);
+  };
   for (int64_t t = 0; t < T; ++t) {
-    at::Tensor actions = act(obs, goal, t).to(at::kFloat).contiguous();
-    if (actions.dim() != 2 || actions.size(0) != n || actions.size(1) != ad) {
-      throw std::runtime_error("policy returned actions of shape " + util::ShapeString(actions.sizes()) +
-                               ", expected [" + std::to_string(n) + ", " + std::to_string(ad) + "]");
-    }
-    const float* a = actions.data_ptr<float>();
+    lockstep_.Act(act, t);
     for (int64_t i = 0; i < n; ++i) {
-      std::memcpy(out->g.data() + (i * T + t) * gd, goal_p + i * gd, sizeof(float) * gd);
-      std::memcpy(out->actions.data() + (i * T + t) * ad, a + i * ad, sizeof(float) * ad);
+      std::memcpy(out->g.data() + (i * T + t) * gd, lockstep_.goal(i), sizeof(float) * gd);
+      std::memcpy(out->actions.data() + (i * T + t) * ad, lockstep_.action(i), sizeof(float) * ad);
     }
-    for_each_env([&](int64_t i) {
-      std::array<float, ad> action;
-      std::memcpy(action.data(), a + i * ad, sizeof(float) * ad);
-      record(i, t + 1, envs_[i]->Step(action));
-    });
+    t_next = t + 1;
+    lockstep_.Step(observed);
   }
+  lockstep_.ReleaseActions();
   diverged_ = 0;
   for (int64_t i = 0; i < n; ++i) {
     const float* ag = out->ag.data() + (i * (T + 1) + T) * gd;
-    const bool bad = envs_[i]->diverged();
+    const bool bad = lockstep_.env(i).diverged();
     diverged_ += bad ? 1 : 0;
-    out->success[i] = !bad && fetch::FetchEnv::IsSuccess(ag, goal_p + i * gd) ? 1 : 0;
+    out->success[i] = !bad && fetch::FetchEnv::IsSuccess(ag, lockstep_.goal(i)) ? 1 : 0;
   }
 }
 
@@ -111,7 +100,7 @@ double EpisodeRunner::SuccessRate(int64_t episodes, uint64_t seed, uint64_t firs
     for (int64_t i = 0; i < n; ++i) {
       successes += batch.success[i];
       const float goal_z = batch.g[(i * T + T - 1) * gd + 2];
-      if (lifted && goal_z > envs_[i]->height_offset() + fetch::kDistanceThreshold) {
+      if (lifted && goal_z > lockstep_.env(i).height_offset() + fetch::kDistanceThreshold) {
         ++lifted->episodes;
         lifted->successes += batch.success[i];
       }

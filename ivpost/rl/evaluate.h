@@ -1,18 +1,19 @@
-// Lockstep episodes over a fixed set of Fetch envs: every env step is one
-// batched action call for all live envs, then the envs step in parallel on a
-// worker pool (contiguous slices, one per worker). Used for HER exploration,
-// per-epoch evaluation and `ivpost policy eval`.
+// HER's episodes over a fixed set of Fetch envs, run on envs::fetch::LockstepEnvs
+// (envs/fetch/lockstep.h, shared with the FetchBox rollouts): every env step is
+// one batched action call for all the call's episodes, then the envs step in
+// parallel on the worker threads. Used for HER exploration, per-epoch
+// evaluation and `ivpost policy eval`.
 //
 // Determinism: episode i of a call is reset from (seed, first_episode + i) and
-// the action function sees the whole batch, so results do not depend on the
-// worker count (tests/test_rl.cc).
+// the action function sees the whole batch (one chunk of n rows, episode i in
+// row i), so results do not depend on the worker count (tests/test_rl.cc).
 #pragma once
 
 #include "ivpost/envs/fetch/fetch_env.h"
+#include "ivpost/envs/fetch/lockstep.h"
 #include "ivpost/rl/replay_buffer.h"
-#include "ivpost/util/worker_pool.h"
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include <functional>
 #include <string>
@@ -22,15 +23,16 @@
 namespace ivpost::rl {
 
 /// (obs [n, 25], goal [n, 3], t) -> actions [n, 4] float32. Called once per env step.
-using BatchActFn = std::function<at::Tensor(const at::Tensor& obs, const at::Tensor& goal, int64_t t)>;
+using BatchActFn = envs::fetch::LockstepPolicyFn;
 
 class EpisodeRunner {
  public:
-  /// `envs` env copies of `task` with puck `puck`, stepped by `workers` threads.
+  /// `envs` env copies of `task` with puck `puck`, stepped by min(workers, envs)
+  /// threads (at least one).
   EpisodeRunner(std::shared_ptr<const envs::fetch::FetchModel> model, envs::fetch::Task task, int64_t envs,
                 int64_t workers, const envs::fetch::PuckParams& puck = {});
 
-  int64_t envs() const { return static_cast<int64_t>(envs_.size()); }
+  int64_t envs() const { return lockstep_.size(); }
 
   /// From the next Run on, episode (seed, e) starts grasped (FetchEnv::ResetGrasped)
   /// when a counter coin keyed by (seed, e) falls below `fraction`; 0 turns it
@@ -38,6 +40,7 @@ class EpisodeRunner {
   void set_grasped_start(double fraction);
 
   /// Runs n <= envs() episodes of kEpisodeSteps steps; fills `out` (resized to n).
+  /// std::runtime_error for actions that are not [n, 4].
   void Run(int64_t n, uint64_t seed, uint64_t first_episode, const BatchActFn& act, EpisodeBatch* out);
 
   /// Episodes whose goal lies more than the success threshold above the
@@ -48,8 +51,10 @@ class EpisodeRunner {
   };
 
   /// Runs `episodes` episodes in chunks of envs() and returns the fraction that
-  /// succeed at the last step (gym's evaluation, research §2.7); `lifted`, when
-  /// given, receives the counts over the lifted goals.
+  /// succeed at the last step (the HER evaluation: deterministic actor, success
+  /// at step 50; TianhongDai/hindsight-experience-replay rl_modules/ddpg_agent.py
+  /// `_eval_agent`); `lifted`, when given, receives the counts over the lifted
+  /// goals.
   double SuccessRate(int64_t episodes, uint64_t seed, uint64_t first_episode, const BatchActFn& act,
                      LiftedGoals* lifted = nullptr);
 
@@ -57,9 +62,8 @@ class EpisodeRunner {
   int64_t diverged() const { return diverged_; }
 
  private:
-  std::vector<std::unique_ptr<envs::fetch::FetchEnv>> envs_;
+  envs::fetch::LockstepEnvs lockstep_;
   double grasped_fraction_ = 0.0;
-  util::WorkerPool pool_;
   int64_t diverged_ = 0;
 };
 

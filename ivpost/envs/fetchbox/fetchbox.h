@@ -8,7 +8,7 @@
 // This header holds what is FetchBox-specific and pure: the box geometry (read
 // from the MJCF, assets/fetchbox/fetchbox.xml), the goal each policy gets, the
 // inside-the-box test, and the mapping of theta columns (by name) onto the
-// puck and its start. The batched rollouts live in rollout/fetch_rollout.h and
+// puck and its start. The batched rollouts live in envs/fetch/rollout_pool.h and
 // the Simulator in fetchbox_simulator.h.
 #pragma once
 

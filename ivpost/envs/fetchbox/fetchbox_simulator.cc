@@ -58,7 +58,7 @@ FetchBoxSimulator::FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers,
 
 FetchBoxSimulator::FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers,
                                      const std::vector<std::string>& parameter_names, fetch::Task task,
-                                     rollout::BatchPolicyFn policy)
+                                     fetch::BatchPolicyFn policy)
     : task_(task), policy_(std::move(policy)) {
   if (task_ == fetch::Task::kReach) throw std::invalid_argument("fetchbox: the task must be push or pickplace");
   if (!policy_) throw std::invalid_argument("fetchbox: no policy function");
@@ -77,7 +77,7 @@ void FetchBoxSimulator::Init(const FetchBoxSpec& spec, int64_t workers, const st
   } catch (const std::runtime_error& e) {
     throw SimulatorError(std::string("fetchbox: ") + e.what());
   }
-  rollout::FetchRolloutOptions opt;
+  fetch::FetchRolloutOptions opt;
   opt.workers = workers;
   opt.envs_per_worker = spec.envs_per_worker;
   opt.settle_steps = spec.settle_steps;
@@ -85,10 +85,10 @@ void FetchBoxSimulator::Init(const FetchBoxSpec& spec, int64_t workers, const st
   const fetchbox::BoxGeometry box = box_;
   const fetch::Task task = task_;
   const double air = spec.pickplace_goal_height;
-  rollout::GoalFn goal = [box, task, air](const fetch::FetchEnv& env) {
+  fetch::GoalFn goal = [box, task, air](const fetch::FetchEnv& env) {
     return fetchbox::GoalFor(task, box, env.height_offset(), air);
   };
-  pool_ = std::make_unique<rollout::FetchRolloutPool>(model_, task_, opt, std::move(goal));
+  pool_ = std::make_unique<fetch::FetchRolloutPool>(model_, task_, opt, std::move(goal));
 }
 
 at::Tensor FetchBoxSimulator::simulate(const at::Tensor& theta, const BatchInfo& batch) {
@@ -113,7 +113,7 @@ at::Tensor FetchBoxSimulator::simulate(const at::Tensor& theta, const BatchInfo&
   rows_.assign(static_cast<size_t>(n), FetchBoxRow{});
   int64_t inside = 0, refused = 0, diverged = 0;
   for (int64_t i = 0; i < n; ++i) {
-    const rollout::FetchRolloutResult& r = results_[i];
+    const fetch::FetchRolloutResult& r = results_[i];
     FetchBoxRow& row = rows_[i];
     row.ok = r.ok;
     row.diverged = r.diverged;
@@ -131,7 +131,7 @@ at::Tensor FetchBoxSimulator::simulate(const at::Tensor& theta, const BatchInfo&
     }
     out[i] = row.reward;
   }
-  const rollout::FetchRolloutStats& s = pool_->last_stats();
+  const fetch::FetchRolloutStats& s = pool_->last_stats();
   Logger()->info("fetchbox: round {} rows {}..{}: {} inside the box, {} refused, {} diverged; {:.1f} s on {} workers "
                  "({:.0f} env steps/s; setup {:.1f} s, {} SetPuck, policy {:.1f} s)",
                  batch.round, batch.first_row, batch.first_row + n - 1, inside, refused, diverged, s.total_seconds,

@@ -3,7 +3,7 @@
 // sliding_friction, torsional_friction, rolling_friction; any subset, any
 // order) -> x [B, 1] = 1 if the puck rests inside the box after the policy's
 // 50 steps and the settle phase, else 0; NaN for a row whose puck or start is
-// refused or whose physics diverged. Rollouts run on a rollout::FetchRolloutPool
+// refused or whose physics diverged. Rollouts run on a fetch::FetchRolloutPool
 // (lockstep, one batched policy call per env step and chunk), so x depends on
 // (theta row, global row) only, never on workers or batch splits.
 #pragma once
@@ -11,7 +11,7 @@
 #include "ivpost/envs/fetchbox/fetchbox_options.h"
 #include "ivpost/envs/fetchbox/fetchbox.h"
 #include "ivpost/inference/simulator.h"
-#include "ivpost/rollout/fetch_rollout.h"
+#include "ivpost/envs/fetch/rollout_pool.h"
 
 #include <memory>
 #include <string>
@@ -40,7 +40,7 @@ class FetchBoxSimulator : public Simulator {
 
   /// With any batched controller (tests, scripted checks, benchmarks).
   FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers, const std::vector<std::string>& parameter_names,
-                    fetch::Task task, rollout::BatchPolicyFn policy);
+                    fetch::Task task, fetch::BatchPolicyFn policy);
 
   /// One rollout per row; about 20-30 ms of one core per row (70 env steps plus
   /// a SetPuck when the puck changes). Rows beyond a failed one still run.
@@ -52,20 +52,20 @@ class FetchBoxSimulator : public Simulator {
   const fetchbox::BoxGeometry& box() const { return box_; }
   const std::vector<FetchBoxRow>& last_rows() const { return rows_; }
   /// The rollouts behind last_rows() (final observation and all).
-  const std::vector<rollout::FetchRolloutResult>& last_results() const { return results_; }
-  const rollout::FetchRolloutStats& last_stats() const { return pool_->last_stats(); }
+  const std::vector<fetch::FetchRolloutResult>& last_results() const { return results_; }
+  const fetch::FetchRolloutStats& last_stats() const { return pool_->last_stats(); }
 
  private:
   void Init(const FetchBoxSpec& spec, int64_t workers, const std::vector<std::string>& parameter_names);
 
   fetch::Task task_ = fetch::Task::kPush;
-  rollout::BatchPolicyFn policy_;
+  fetch::BatchPolicyFn policy_;
   std::shared_ptr<const fetch::FetchModel> model_;
   fetchbox::BoxGeometry box_;
   std::unique_ptr<fetchbox::ThetaMapper> mapper_;
-  std::unique_ptr<rollout::FetchRolloutPool> pool_;
-  std::vector<rollout::FetchRolloutJob> jobs_;
-  std::vector<rollout::FetchRolloutResult> results_;
+  std::unique_ptr<fetch::FetchRolloutPool> pool_;
+  std::vector<fetch::FetchRolloutJob> jobs_;
+  std::vector<fetch::FetchRolloutResult> results_;
   std::vector<FetchBoxRow> rows_;
 };
 

@@ -1,31 +1,26 @@
-// Batched, lockstep policy rollouts on Fetch-like MuJoCo envs (style habit 6,
-// docs/fetchbox.md "Batched rollouts").
+// Batched, lockstep policy rollouts on Fetch-like MuJoCo envs (docs/fetchbox.md
+// "Batched rollouts"): the FetchBox simulator's engine, built on LockstepEnvs
+// (envs/fetch/lockstep.h, which HER's episode runner shares).
 //
-// A FetchRolloutPool owns workers x envs_per_worker FetchEnvs (each env its own
-// mjModel copy, mjData and snapshot, so the puck can differ per rollout) and a
-// WorkerPool of `workers` threads. Run() takes the rollouts in waves of at most
+// A FetchRolloutPool owns workers x envs_per_worker FetchEnvs and `workers`
+// threads (a LockstepEnvs). Run() takes the rollouts in waves of at most
 // workers x envs_per_worker. Per wave: every env gets its job's puck (SetPuck
 // only when it differs from the env's current one) and start, then all envs of
-// the wave step in lockstep: one batched policy call on the caller's thread,
-// then the threads step the envs in parallel, in contiguous slices
-// (slices_per_worker per thread, handed out one at a time, so that a thread
-// slowed by another process on its core takes fewer: a lockstep step waits
-// for its slowest slice). A slice is stepped by one thread at a time. After
-// `policy_steps` env steps the grippers open and the scene settles for up to
-// `settle_steps` steps (FetchEnv::SettleUntilRest), and the final puck state
-// is read.
+// the wave step in lockstep: one batched policy call per chunk on the caller's
+// thread, then the threads step the envs in parallel, in contiguous slices
+// (slices_per_worker per thread). After `policy_steps` env steps the grippers
+// open and the scene settles for up to `settle_steps` steps
+// (FetchEnv::SettleUntilRest), and the final puck state is read.
 //
-// Determinism (tests/test_fetchbox.cc): a rollout's result depends only on its
-// job (puck, start, global row) and the policy, never on the worker count, the
-// wave size or the batch split:
+// Determinism (tests/test_fetchbox.cc, tests/test_rollout.cc): a rollout's
+// result depends only on its job (puck, start, global row) and the policy,
+// never on the worker count, the wave size or the batch split:
 //  - an env's state is a pure function of its current puck (SetPuck re-runs the
 //    setup from mj_resetData) and ResetTo restores that snapshot bit for bit;
-//  - the policy sees fixed-shape chunks: row r of the experiment always sits in
-//    slot r % policy_chunk of a [policy_chunk, .] batch whose other slots hold
-//    other rollouts or zeros. A float GEMM's row results can depend on the
-//    number of rows (OpenBLAS takes other kernels for small M, gemv for M = 1)
-//    but not on the values in other rows, so fixing the shape and the slot
-//    makes every action independent of how rows are grouped.
+//  - the policy sees fixed-shape chunks (LockstepPlacement::ByRow): row r of
+//    the experiment always sits in slot r % policy_chunk of a [policy_chunk, .]
+//    batch whose other slots hold other rollouts or zeros, so no action depends
+//    on how rows are grouped (see lockstep.h).
 //
 // Nothing is allocated per env step by this code (buffers are sized per wave,
 // the per-step work functions are built once per Run); the TorchScript forward
@@ -33,9 +28,9 @@
 #pragma once
 
 #include "ivpost/envs/fetch/fetch_env.h"
-#include "ivpost/util/worker_pool.h"
+#include "ivpost/envs/fetch/lockstep.h"
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include <array>
 #include <cstdint>
@@ -44,7 +39,7 @@
 #include <string>
 #include <vector>
 
-namespace ivpost::rollout {
+namespace ivpost::envs::fetch {
 
 /// The batched controller: obs [K, 25], goal [K, 3] float32 -> actions [K, 4]
 /// (float32, or anything .to(kFloat) converts), K = policy_chunk. Called on the
@@ -55,13 +50,13 @@ using BatchPolicyFn = std::function<at::Tensor(const at::Tensor& obs, const at::
 
 /// The goal of a rollout, given its env after SetPuck (so it may use
 /// height_offset()). Called on worker threads: must be pure.
-using GoalFn = std::function<std::array<double, 3>(const envs::fetch::FetchEnv& env)>;
+using GoalFn = std::function<std::array<double, 3>(const FetchEnv& env)>;
 
 struct FetchRolloutOptions {
   int64_t workers = 1;          ///< threads (>= 1)
   int64_t envs_per_worker = 32; ///< envs per thread (>= 1); ~2.5 MB resident each
   int64_t slices_per_worker = 4;  ///< work items per thread and phase (>= 1); does not change results
-  int64_t policy_steps = envs::fetch::kEpisodeSteps;  ///< 50 (gym's max_episode_steps)
+  int64_t policy_steps = kEpisodeSteps;  ///< 50 (gym's max_episode_steps)
   int64_t settle_steps = 20;    ///< at most this many settle steps after the policy (0.04 s each)
   /// The settle phase ends early after this many consecutive steps at rest
   /// (FetchEnv::SettleUntilRest: puck slower than 0.01 m/s, 0.1 rad/s, fingers
@@ -76,7 +71,7 @@ struct FetchRolloutOptions {
 
 /// One rollout. Rows must be strictly increasing within a Run.
 struct FetchRolloutJob {
-  envs::fetch::PuckParams puck;
+  PuckParams puck;
   std::array<double, 2> object_xy{};  ///< start on the table, m
   int64_t row = 0;                    ///< global row index (BatchInfo::first_row + i)
 };
@@ -90,7 +85,7 @@ struct FetchRolloutResult {
   std::array<double, 3> object_policy_end{};  ///< puck centre after the policy steps
   std::array<double, 3> object_end{};      ///< puck centre after settling (double, site object0)
   int64_t settle_steps = 0;                ///< settle steps run (<= the option: early stop at rest)
-  envs::fetch::Observation final_obs;      ///< the observation after settling
+  Observation final_obs;      ///< the observation after settling
 };
 
 /// Where the time of the last Run went (wall seconds on the calling thread).
@@ -108,7 +103,7 @@ class FetchRolloutPool {
   /// Builds workers x envs_per_worker envs of `task` (each SetPuck'd once to the
   /// model's puck, so every env state comes from SetPuck) and starts the
   /// threads. std::invalid_argument for options < 1 or a null model / goal.
-  FetchRolloutPool(std::shared_ptr<const envs::fetch::FetchModel> model, envs::fetch::Task task,
+  FetchRolloutPool(std::shared_ptr<const FetchModel> model, Task task,
                    const FetchRolloutOptions& options, GoalFn goal);
   ~FetchRolloutPool();
   FetchRolloutPool(const FetchRolloutPool&) = delete;
@@ -123,42 +118,33 @@ class FetchRolloutPool {
            std::vector<FetchRolloutResult>* results,
            const std::function<void(int64_t done)>& progress = nullptr);
 
-  int64_t capacity() const { return static_cast<int64_t>(envs_.size()); }
+  int64_t capacity() const { return lockstep_.size(); }
   int64_t workers() const { return options_.workers; }
   const FetchRolloutOptions& options() const { return options_; }
-  envs::fetch::Task task() const { return task_; }
+  Task task() const { return task_; }
   const FetchRolloutStats& last_stats() const { return stats_; }
 
  private:
-  // Per-wave phases, run for one slice of the wave's envs on a worker thread.
-  void SetupSlice(int64_t slice);
-  void StepSlice(int64_t slice);
-  void SettleSlice(int64_t slice);
+  // Per-wave phases for env e (job wave_first_ + e), run on a worker thread.
+  void SetupEnv(int64_t e);
+  void SettleEnv(int64_t e);
   void RunWave(size_t first, size_t count, const BatchPolicyFn& policy);
 
-  std::shared_ptr<const envs::fetch::FetchModel> model_;
-  envs::fetch::Task task_;
+  std::shared_ptr<const FetchModel> model_;
+  Task task_;
   FetchRolloutOptions options_;
   GoalFn goal_;
   int object_site_ = -1;
-  std::vector<std::unique_ptr<envs::fetch::FetchEnv>> envs_;
-  util::WorkerPool pool_;
+  LockstepEnvs lockstep_;
+  const LockstepEnvs::EnvFn setup_, settle_;
 
   // The current wave (valid during Run).
   const std::vector<FetchRolloutJob>* jobs_ = nullptr;
   std::vector<FetchRolloutResult>* results_ = nullptr;
-  int64_t wave_size_ = 0;           // envs 0 .. wave_size_ - 1 run jobs wave_first_ + e
-  int64_t slices_ = 0;              // work items per phase in this wave
   size_t wave_first_ = 0;
-  std::vector<int64_t> env_job_;    // per env: index into jobs, -1 = idle
-  std::vector<char> env_live_;      // per env: running (set up, not refused)
-  std::vector<char> env_changed_;   // per env: SetPuck ran in this wave's setup
-  std::vector<int64_t> env_chunk_;  // per env: chunk buffer index
-  std::vector<int64_t> env_slot_;   // per env: row within the chunk
-  std::vector<at::Tensor> obs_chunks_, goal_chunks_, act_chunks_;
-  std::vector<const float*> act_ptr_;
-  int64_t wave_chunks_ = 0;
+  std::vector<int64_t> wave_rows_;   // per wave env: its job's row
+  std::vector<char> env_changed_;    // per env: SetPuck ran in this wave's setup
   FetchRolloutStats stats_;
 };
 
-}  // namespace ivpost::rollout
+}  // namespace ivpost::envs::fetch
