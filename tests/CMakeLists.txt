@@ -39,3 +39,6 @@ ivpost_test(test_cli test_cli.cc)
 # Every repository path that README.md, docs/*.md and results/**/*.md cite exists.
 add_test(NAME DocPaths COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/check_doc_paths.py
          --root ${PROJECT_SOURCE_DIR})
+
+# The layer table of docs/architecture.md against every include and ivpost_layer() line.
+add_test(NAME Layers COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/check_layers.py ${PROJECT_SOURCE_DIR})
