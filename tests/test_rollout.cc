@@ -5,7 +5,12 @@
 // (envs/fetch/lockstep.h, rollout_pool.h; see below).
 #include "ivpost/util/worker_pool.h"
 
+#include "ivpost/envs/fetch/lockstep.h"
+#include "ivpost/envs/fetch/rollout_pool.h"
+#include "ivpost/rl/evaluate.h"
 #include "ivpost/util/random.h"
+
+#include <ATen/ATen.h>
 
 #include <gtest/gtest.h>
 
@@ -159,12 +164,6 @@ TEST(WorkerPool, ConstructAndDestroyRepeatedly) {
 // envs::fetch::LockstepEnvs and FetchRolloutPool, the lockstep batcher behind
 // FetchBox and HER: numbers independent of workers, slices and the chunk
 // layout; bad placements and bad policy outputs refused.
-#include "ivpost/envs/fetch/lockstep.h"
-#include "ivpost/envs/fetch/rollout_pool.h"
-#include "ivpost/rl/evaluate.h"
-
-#include <ATen/ATen.h>
-
 namespace ivpost::envs::fetch {
 namespace {
 
@@ -176,7 +175,8 @@ std::shared_ptr<const FetchModel> Tabletop() {
 // A policy with a GEMM (its rows' results could depend on the batch shape) that
 // reacts to the observation, so that any difference in the physics would show.
 at::Tensor GemmPolicy(const at::Tensor& obs, const at::Tensor& goal, int64_t t) {
-  const at::Tensor w = at::linspace(-1, 1, kObsDim * kActionDim, at::kFloat).reshape({kObsDim, kActionDim});
+  const at::Tensor w =
+      at::linspace(-1, 1, kObsDim * kActionDim, at::kFloat).reshape({kObsDim, kActionDim});
   at::Tensor a = at::tanh(at::matmul(obs, w) * 0.5);
   a.narrow(1, 0, 3).add_(((goal - obs.narrow(1, 3, 3)) * 10).clamp(-1, 1));
   a.select(1, 3).fill_(t % 7 < 3 ? 1.f : -1.f);
@@ -185,7 +185,8 @@ at::Tensor GemmPolicy(const at::Tensor& obs, const at::Tensor& goal, int64_t t) 
 
 // Envs 0..n-1 from Reset(seed 3, episode 10 + e), `steps` lockstep steps;
 // every observation of every env, env by env.
-std::vector<float> Trajectories(LockstepEnvs& lock, const LockstepPlacement& placement, int64_t steps) {
+std::vector<float> Trajectories(LockstepEnvs& lock, const LockstepPlacement& placement,
+                                int64_t steps) {
   lock.Place(placement);
   const int64_t n = lock.placed();
   std::vector<float> out(static_cast<size_t>(n * (steps + 1) * kObsDim));
@@ -198,7 +199,9 @@ std::vector<float> Trajectories(LockstepEnvs& lock, const LockstepPlacement& pla
     keep(e, 0, o);
   });
   int64_t t_next = 0;
-  const LockstepEnvs::ObservedFn observed = [&](int64_t e, const Observation& o) { keep(e, t_next, o); };
+  const LockstepEnvs::ObservedFn observed = [&](int64_t e, const Observation& o) {
+    keep(e, t_next, o);
+  };
   for (int64_t t = 0; t < steps; ++t) {
     EXPECT_EQ(lock.Act(GemmPolicy, t), lock.chunks());
     t_next = t + 1;
@@ -219,15 +222,18 @@ TEST(LockstepEnvs, SameStepsForAnyWorkerCountSlicingAndChunkOrder) {
   for (int64_t& c : swapped.chunk) c = 1 - c;
   LockstepEnvs reference(Tabletop(), Task::kPickAndPlace, kEnvs, 1);
   const std::vector<float> expected = Trajectories(reference, by_row, kSteps);
-  const std::vector<std::pair<int64_t, int64_t>> configs = {{2, 1}, {3, 4}, {7, 2}};  // workers, slices each
+  const std::vector<std::pair<int64_t, int64_t>> configs = {
+      {2, 1}, {3, 4}, {7, 2}};  // workers, slices each
   for (const auto& [workers, slices] : configs) {
     LockstepEnvs lock(Tabletop(), Task::kPickAndPlace, kEnvs, workers, slices);
-    EXPECT_EQ(Trajectories(lock, by_row, kSteps), expected) << workers << " workers, " << slices << " slices each";
+    EXPECT_EQ(Trajectories(lock, by_row, kSteps), expected)
+        << workers << " workers, " << slices << " slices each";
     EXPECT_EQ(Trajectories(lock, swapped, kSteps), expected) << "chunks in the other order";
   }
   // Fewer envs than the lockstep owns: the first three, the same numbers.
   LockstepEnvs wide(Tabletop(), Task::kPickAndPlace, 10, 3);
-  const std::vector<float> three = Trajectories(wide, LockstepPlacement::ByRow({0, 1, 2}, kRows), kSteps);
+  const std::vector<float> three =
+      Trajectories(wide, LockstepPlacement::ByRow({0, 1, 2}, kRows), kSteps);
   EXPECT_TRUE(std::equal(three.begin(), three.end(), expected.begin()));
 }
 
@@ -242,7 +248,8 @@ TEST(LockstepEnvs, RefusesBadPlacementsAndKeepsTheLastGoodOne) {
 
   LockstepEnvs lock(Tabletop(), Task::kPush, 4, 2);
   lock.Place(LockstepPlacement::OneChunk(3));
-  auto refused = [&](std::vector<int64_t> chunk, std::vector<int64_t> slot, int64_t rows, const std::string& why) {
+  auto refused = [&](std::vector<int64_t> chunk, std::vector<int64_t> slot, int64_t rows,
+                     const std::string& why) {
     LockstepPlacement p;
     p.chunk = std::move(chunk);
     p.slot = std::move(slot);
@@ -278,9 +285,13 @@ TEST(LockstepEnvs, RefusesActionsOfTheWrongShape) {
     }
     return "accepted";
   };
-  EXPECT_EQ(message([](const at::Tensor& o, const at::Tensor&, int64_t) { return at::zeros({o.size(0), 3}); }),
+  EXPECT_EQ(message([](const at::Tensor& o, const at::Tensor&, int64_t) {
+              return at::zeros({o.size(0), 3});
+            }),
             "policy returned actions of shape [4, 3], expected [4, 4]");
-  EXPECT_EQ(message([](const at::Tensor&, const at::Tensor&, int64_t) { return at::zeros({3, 4}); }),
+  EXPECT_EQ(message([](const at::Tensor&, const at::Tensor&, int64_t) {
+              return at::zeros({3, 4});
+            }),
             "policy returned actions of shape [3, 4], expected [4, 4]");
   EXPECT_EQ(message([](const at::Tensor&, const at::Tensor&, int64_t) { return at::zeros({16}); }),
             "policy returned actions of shape [16], expected [4, 4]");
@@ -295,7 +306,10 @@ TEST(LockstepEnvs, RefusesActionsOfTheWrongShape) {
   EXPECT_EQ(lock.action(0), nullptr);
   EXPECT_THROW(lock.Step(), std::logic_error);
   // Still usable; an action that aliases the observation is copied before the envs write it.
-  EXPECT_EQ(lock.Act([](const at::Tensor& o, const at::Tensor&, int64_t) { return o.narrow(1, 0, 4).mul_(0); }, 0), 2);
+  EXPECT_EQ(lock.Act([](const at::Tensor& o, const at::Tensor&,
+                        int64_t) { return o.narrow(1, 0, 4).mul_(0); },
+                     0),
+            2);
   lock.Step();
   EXPECT_EQ(lock.env(0).steps(), 1);
   EXPECT_EQ(lock.action(2)[0], 0.0f);
@@ -304,7 +318,12 @@ TEST(LockstepEnvs, RefusesActionsOfTheWrongShape) {
   rl::EpisodeRunner runner(Tabletop(), Task::kPush, 2, 1);
   rl::EpisodeBatch batch;
   try {
-    runner.Run(2, 1, 0, [](const at::Tensor&, const at::Tensor&, int64_t) { return at::zeros({2, 3}); }, &batch);
+    runner.Run(
+        2, 1, 0,
+        [](const at::Tensor&, const at::Tensor&, int64_t) {
+          return at::zeros({2, 3});
+        },
+        &batch);
     ADD_FAILURE() << "accepted [2, 3]";
   } catch (const std::runtime_error& e) {
     EXPECT_STREQ(e.what(), "policy returned actions of shape [2, 3], expected [2, 4]");
@@ -318,22 +337,37 @@ TEST(LockstepEnvs, RefusesActionsOfTheWrongShape) {
   jobs[1].row = 1;
   for (auto& j : jobs) j.object_xy = {1.3, 0.7};
   std::vector<FetchRolloutResult> results;
-  EXPECT_THROW(pool.Run(jobs, [](const at::Tensor&, const at::Tensor&) { return at::zeros({2, 4}); }, &results),
+  EXPECT_THROW(pool.Run(
+                   jobs,
+                   [](const at::Tensor&, const at::Tensor&) {
+                     return at::zeros({2, 4});
+                   },
+                   &results),
                std::runtime_error);
-  pool.Run(jobs, [](const at::Tensor& o, const at::Tensor&) { return at::zeros({o.size(0), 4}); }, &results);
+  pool.Run(
+      jobs,
+      [](const at::Tensor& o, const at::Tensor&) {
+        return at::zeros({o.size(0), 4});
+      },
+      &results);
   EXPECT_TRUE(results[0].ok && results[1].ok);
 }
 
 TEST(FetchRolloutPool, SameResultsForAnyWorkersSlicesWavesAndSplits) {
-  auto goal = [](const FetchEnv& env) { return std::array<double, 3>{1.35, 0.8, env.height_offset()}; };
+  auto goal = [](const FetchEnv& env) {
+    return std::array<double, 3>{1.35, 0.8, env.height_offset()};
+  };
   std::vector<FetchRolloutJob> jobs(11);
   for (size_t i = 0; i < jobs.size(); ++i) {
     jobs[i].puck.mass = 1.0 + 0.5 * static_cast<double>(i % 3);
-    jobs[i].puck.radius = i == 6 ? -0.01 : 0.02 + 0.002 * static_cast<double>(i % 2);  // row 6 refused
+    jobs[i].puck.radius =
+        i == 6 ? -0.01 : 0.02 + 0.002 * static_cast<double>(i % 2);  // row 6 refused
     jobs[i].object_xy = {1.25 + 0.01 * static_cast<double>(i), 0.7};
     jobs[i].row = 4 + static_cast<int64_t>(i) + (i > 7 ? 9 : 0);
   }
-  const BatchPolicyFn policy = [](const at::Tensor& o, const at::Tensor& g) { return GemmPolicy(o, g, 0); };
+  const BatchPolicyFn policy = [](const at::Tensor& o, const at::Tensor& g) {
+    return GemmPolicy(o, g, 0);
+  };
   auto summary = [](const std::vector<FetchRolloutResult>& rs) {
     std::vector<double> v;
     for (const auto& r : rs) {
@@ -356,7 +390,8 @@ TEST(FetchRolloutPool, SameResultsForAnyWorkersSlicesWavesAndSplits) {
     opt.policy_chunk = 8;
     FetchRolloutPool pool(Tabletop(), Task::kPush, opt, goal);
     std::vector<FetchRolloutResult> all, part;
-    const std::vector<FetchRolloutJob> a(jobs.begin(), jobs.begin() + split), b(jobs.begin() + split, jobs.end());
+    const std::vector<FetchRolloutJob> a(jobs.begin(), jobs.begin() + split),
+        b(jobs.begin() + split, jobs.end());
     pool.Run(a, policy, &part);
     all = part;
     pool.Run(b, policy, &part);

@@ -1,12 +1,12 @@
 #include "ivpost/rl/evaluate.h"
 
-#include "ivpost/util/random.h"
-
 #include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <stdexcept>
 #include <string>
+
+#include "ivpost/util/random.h"
 
 namespace ivpost::rl {
 
@@ -21,9 +21,10 @@ int64_t CheckedEnvs(int64_t envs) {
 
 }  // namespace
 
-EpisodeRunner::EpisodeRunner(std::shared_ptr<const fetch::FetchModel> model, fetch::Task task, int64_t envs,
-                             int64_t workers, const fetch::PuckParams& puck)
-    : lockstep_(std::move(model), task, CheckedEnvs(envs), std::max<int64_t>(1, std::min(workers, envs)),
+EpisodeRunner::EpisodeRunner(std::shared_ptr<const fetch::FetchModel> model, fetch::Task task,
+                             int64_t envs, int64_t workers, const fetch::PuckParams& puck)
+    : lockstep_(std::move(model), task, CheckedEnvs(envs),
+                std::max<int64_t>(1, std::min(workers, envs)),
                 /*slices_per_worker=*/1, puck) {}
 
 void EpisodeRunner::set_grasped_start(double fraction) {
@@ -50,7 +51,8 @@ void EpisodeRunner::Run(int64_t n, uint64_t seed, uint64_t first_episode, const 
   int64_t t_next = 0;  // the step whose observations the workers record
   auto record = [&](int64_t i, int64_t t, const fetch::Observation& o) {
     std::memcpy(out->obs.data() + (i * (T + 1) + t) * od, o.obs.data(), sizeof(float) * od);
-    std::memcpy(out->ag.data() + (i * (T + 1) + t) * gd, o.achieved_goal.data(), sizeof(float) * gd);
+    std::memcpy(out->ag.data() + (i * (T + 1) + t) * gd, o.achieved_goal.data(),
+                sizeof(float) * gd);
   };
   // The grasp coin has its own key so that it is independent of the env's
   // own draws for the same (seed, episode).
@@ -60,7 +62,8 @@ void EpisodeRunner::Run(int64_t n, uint64_t seed, uint64_t first_episode, const 
     const uint64_t episode = first_episode + static_cast<uint64_t>(i);
     const bool grasped = grasped_fraction_ > 0.0 && util::CounterUniform(coin_key, episode) < grasped_fraction_;
     fetch::FetchEnv& env = lockstep_.env(i);
-    const fetch::Observation o = grasped ? env.ResetGrasped(seed, episode) : env.Reset(seed, episode);
+    const fetch::Observation o =
+        grasped ? env.ResetGrasped(seed, episode) : env.Reset(seed, episode);
     lockstep_.Load(i, o);
     record(i, 0, o);
   });

@@ -9,16 +9,16 @@
 // row i), so results do not depend on the worker count (tests/test_rl.cc).
 #pragma once
 
-#include "ivpost/envs/fetch/fetch_env.h"
-#include "ivpost/envs/fetch/lockstep.h"
-#include "ivpost/rl/replay_buffer.h"
-
 #include <ATen/core/Tensor.h>
 
 #include <functional>
-#include <string>
 #include <memory>
+#include <string>
 #include <vector>
+
+#include "ivpost/envs/fetch/fetch_env.h"
+#include "ivpost/envs/fetch/lockstep.h"
+#include "ivpost/rl/replay_buffer.h"
 
 namespace ivpost::rl {
 

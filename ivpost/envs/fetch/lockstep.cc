@@ -1,7 +1,5 @@
 #include "ivpost/envs/fetch/lockstep.h"
 
-#include "ivpost/util/shape_string.h"
-
 #include <ATen/ATen.h>
 
 #include <algorithm>
@@ -10,11 +8,15 @@
 #include <stdexcept>
 #include <string>
 
+#include "ivpost/util/shape_string.h"
+
 namespace ivpost::envs::fetch {
 namespace {
 
 void CheckCount(int64_t v, const char* name) {
-  if (v < 1) throw std::invalid_argument(std::string("LockstepEnvs: ") + name + " must be >= 1, got " + std::to_string(v));
+  if (v < 1)
+    throw std::invalid_argument(std::string("LockstepEnvs: ") + name + " must be >= 1, got " +
+                                std::to_string(v));
 }
 
 }  // namespace
@@ -29,7 +31,8 @@ LockstepPlacement LockstepPlacement::OneChunk(int64_t n) {
 }
 
 LockstepPlacement LockstepPlacement::ByRow(const std::vector<int64_t>& rows, int64_t chunk_rows) {
-  if (chunk_rows < 1) throw std::invalid_argument("LockstepPlacement::ByRow: chunk_rows must be >= 1");
+  if (chunk_rows < 1)
+    throw std::invalid_argument("LockstepPlacement::ByRow: chunk_rows must be >= 1");
   LockstepPlacement p;
   p.chunk_rows = chunk_rows;
   p.chunk.resize(rows.size());
@@ -37,8 +40,9 @@ LockstepPlacement LockstepPlacement::ByRow(const std::vector<int64_t>& rows, int
   int64_t chunks = 0, last = -1;
   for (size_t e = 0; e < rows.size(); ++e) {
     if (rows[e] < 0 || (e > 0 && rows[e] <= rows[e - 1])) {
-      throw std::invalid_argument("LockstepPlacement::ByRow: rows must be >= 0 and strictly increasing (entry " +
-                                  std::to_string(e) + " is " + std::to_string(rows[e]) + ")");
+      throw std::invalid_argument(
+          "LockstepPlacement::ByRow: rows must be >= 0 and strictly increasing (entry " +
+          std::to_string(e) + " is " + std::to_string(rows[e]) + ")");
     }
     const int64_t c = rows[e] / chunk_rows;
     if (c != last) {
@@ -51,9 +55,12 @@ LockstepPlacement LockstepPlacement::ByRow(const std::vector<int64_t>& rows, int
   return p;
 }
 
-LockstepEnvs::LockstepEnvs(std::shared_ptr<const FetchModel> model, Task task, int64_t envs, int64_t workers,
-                           int64_t slices_per_worker, const std::optional<PuckParams>& puck)
-    : task_(task), pool_((CheckCount(workers, "workers"), workers)), slices_per_worker_(slices_per_worker) {
+LockstepEnvs::LockstepEnvs(std::shared_ptr<const FetchModel> model, Task task, int64_t envs,
+                           int64_t workers, int64_t slices_per_worker,
+                           const std::optional<PuckParams>& puck)
+    : task_(task),
+      pool_((CheckCount(workers, "workers"), workers)),
+      slices_per_worker_(slices_per_worker) {
   CheckCount(envs, "envs");
   CheckCount(slices_per_worker, "slices_per_worker");
   if (!model) throw std::invalid_argument("LockstepEnvs: null FetchModel");
@@ -83,31 +90,36 @@ LockstepEnvs::~LockstepEnvs() = default;
 void LockstepEnvs::Place(const LockstepPlacement& p) {
   const int64_t n = static_cast<int64_t>(p.chunk.size()), K = p.chunk_rows;
   if (n < 1 || n > size()) {
-    throw std::invalid_argument("LockstepEnvs::Place: " + std::to_string(n) + " envs, expected 1 to " +
-                                std::to_string(size()));
+    throw std::invalid_argument("LockstepEnvs::Place: " + std::to_string(n) +
+                                " envs, expected 1 to " + std::to_string(size()));
   }
   if (p.slot.size() != p.chunk.size()) {
-    throw std::invalid_argument("LockstepEnvs::Place: " + std::to_string(p.chunk.size()) + " chunks but " +
-                                std::to_string(p.slot.size()) + " slots");
+    throw std::invalid_argument("LockstepEnvs::Place: " + std::to_string(p.chunk.size()) +
+                                " chunks but " + std::to_string(p.slot.size()) + " slots");
   }
-  if (K < 1) throw std::invalid_argument("LockstepEnvs::Place: chunk_rows must be >= 1, got " + std::to_string(K));
+  if (K < 1)
+    throw std::invalid_argument("LockstepEnvs::Place: chunk_rows must be >= 1, got " +
+                                std::to_string(K));
   int64_t chunks = 0;
   for (int64_t e = 0; e < n; ++e) {
     const int64_t c = p.chunk[static_cast<size_t>(e)], s = p.slot[static_cast<size_t>(e)];
     if (c < 0 || s < 0 || s >= K) {
-      throw std::invalid_argument("LockstepEnvs::Place: env " + std::to_string(e) + " placed in chunk " +
-                                  std::to_string(c) + ", row " + std::to_string(s) + " (rows are 0 to " +
-                                  std::to_string(K - 1) + ")");
+      throw std::invalid_argument("LockstepEnvs::Place: env " + std::to_string(e) +
+                                  " placed in chunk " + std::to_string(c) + ", row " +
+                                  std::to_string(s) + " (rows are 0 to " + std::to_string(K - 1) +
+                                  ")");
     }
     chunks = std::max(chunks, c + 1);
   }
   // Two envs in one row would overwrite each other's observations.
   std::vector<int64_t> owner(static_cast<size_t>(chunks * K), -1);
   for (int64_t e = 0; e < n; ++e) {
-    int64_t& o = owner[static_cast<size_t>(p.chunk[static_cast<size_t>(e)] * K + p.slot[static_cast<size_t>(e)])];
+    int64_t& o = owner[static_cast<size_t>(p.chunk[static_cast<size_t>(e)] * K +
+                                           p.slot[static_cast<size_t>(e)])];
     if (o >= 0) {
-      throw std::invalid_argument("LockstepEnvs::Place: envs " + std::to_string(o) + " and " + std::to_string(e) +
-                                  " share row " + std::to_string(p.slot[static_cast<size_t>(e)]) + " of chunk " +
+      throw std::invalid_argument("LockstepEnvs::Place: envs " + std::to_string(o) + " and " +
+                                  std::to_string(e) + " share row " +
+                                  std::to_string(p.slot[static_cast<size_t>(e)]) + " of chunk " +
                                   std::to_string(p.chunk[static_cast<size_t>(e)]));
     }
     o = e;
@@ -156,7 +168,8 @@ void LockstepEnvs::ForEach(const EnvFn& fn) {
 
 void LockstepEnvs::Load(int64_t e, const Observation& o) {
   std::memcpy(obs_ptr_[chunk_[e]] + slot_[e] * kObsDim, o.obs.data(), sizeof(float) * kObsDim);
-  std::memcpy(goal_ptr_[chunk_[e]] + slot_[e] * kGoalDim, o.desired_goal.data(), sizeof(float) * kGoalDim);
+  std::memcpy(goal_ptr_[chunk_[e]] + slot_[e] * kGoalDim, o.desired_goal.data(),
+              sizeof(float) * kGoalDim);
   live_[static_cast<size_t>(e)] = 1;
 }
 
@@ -166,10 +179,10 @@ int64_t LockstepEnvs::Act(const LockstepPolicyFn& policy, int64_t t) {
     if (!a.defined() || a.dim() != 2 || a.size(0) != chunk_rows_ || a.size(1) != kActionDim) {
       // Nothing may step on a partial set of actions.
       ReleaseActions();
-      throw std::runtime_error("policy returned actions of shape " +
-                               (a.defined() ? util::ShapeString(a.sizes()) : std::string("(undefined)")) +
-                               ", expected [" + std::to_string(chunk_rows_) + ", " + std::to_string(kActionDim) +
-                               "]");
+      throw std::runtime_error(
+          "policy returned actions of shape " +
+          (a.defined() ? util::ShapeString(a.sizes()) : std::string("(undefined)")) +
+          ", expected [" + std::to_string(chunk_rows_) + ", " + std::to_string(kActionDim) + "]");
     }
     // The workers overwrite the obs buffers while they read the actions: never let them alias.
     if (a.is_alias_of(obs_[b]) || a.is_alias_of(goal_[b])) a = a.clone();
@@ -196,7 +209,8 @@ void LockstepEnvs::Step(const ObservedFn& observed) {
 void LockstepEnvs::StepEnv(int64_t e) {
   if (!live_[static_cast<size_t>(e)]) return;
   std::array<float, kActionDim> action;
-  std::memcpy(action.data(), act_ptr_[chunk_[e]] + slot_[e] * kActionDim, sizeof(float) * kActionDim);
+  std::memcpy(action.data(), act_ptr_[chunk_[e]] + slot_[e] * kActionDim,
+              sizeof(float) * kActionDim);
   const Observation o = envs_[static_cast<size_t>(e)]->Step(action);
   Load(e, o);
   if (observed_) (*observed_)(e, o);
@@ -210,7 +224,9 @@ void LockstepEnvs::ReleaseActions() {
 }
 
 const float* LockstepEnvs::obs(int64_t e) const { return obs_ptr_[chunk_[e]] + slot_[e] * kObsDim; }
-const float* LockstepEnvs::goal(int64_t e) const { return goal_ptr_[chunk_[e]] + slot_[e] * kGoalDim; }
+const float* LockstepEnvs::goal(int64_t e) const {
+  return goal_ptr_[chunk_[e]] + slot_[e] * kGoalDim;
+}
 const float* LockstepEnvs::action(int64_t e) const {
   const float* a = act_ptr_[chunk_[e]];
   return a ? a + slot_[e] * kActionDim : nullptr;

@@ -25,9 +25,6 @@
 // tensors.
 #pragma once
 
-#include "ivpost/envs/fetch/fetch_env.h"
-#include "ivpost/util/worker_pool.h"
-
 #include <ATen/core/Tensor.h>
 
 #include <cstdint>
@@ -36,6 +33,9 @@
 #include <optional>
 #include <vector>
 
+#include "ivpost/envs/fetch/fetch_env.h"
+#include "ivpost/util/worker_pool.h"
+
 namespace ivpost::envs::fetch {
 
 /// The batched controller of one lockstep step: obs [K, 25], goal [K, 3]
@@ -43,7 +43,8 @@ namespace ivpost::envs::fetch {
 /// .to(kFloat) converts), K = the placement's chunk_rows. Called on the thread
 /// that calls LockstepEnvs::Act, once per chunk, chunks in order. Rows without
 /// a live env hold zeros and their actions are ignored.
-using LockstepPolicyFn = std::function<at::Tensor(const at::Tensor& obs, const at::Tensor& goal, int64_t t)>;
+using LockstepPolicyFn =
+    std::function<at::Tensor(const at::Tensor& obs, const at::Tensor& goal, int64_t t)>;
 
 /// Which policy row each taking-part env uses: envs 0 .. n-1, n = chunk.size().
 struct LockstepPlacement {
@@ -126,8 +127,8 @@ class LockstepEnvs {
 
   // The current batch (Place).
   int64_t placed_ = 0, chunk_rows_ = 0, chunks_ = 0, slices_ = 0;
-  std::vector<int64_t> chunk_, slot_;  // per env
-  std::vector<char> live_;             // per env
+  std::vector<int64_t> chunk_, slot_;         // per env
+  std::vector<char> live_;                    // per env
   std::vector<at::Tensor> obs_, goal_, act_;  // per chunk buffer
   std::vector<float*> obs_ptr_, goal_ptr_;
   std::vector<const float*> act_ptr_;
