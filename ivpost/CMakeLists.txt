@@ -163,7 +163,7 @@ target_link_libraries(ivpost_experiment PUBLIC yaml-cpp)
 
 # assets/ and tools/ are found in the source tree unless IVPOST_ASSETS_DIR or
 # IVPOST_TOOLS_DIR says otherwise (util/paths.cc).
-set_source_files_properties(util/paths.cc experiment/report.cc PROPERTIES
+set_source_files_properties(util/paths.cc PROPERTIES
   COMPILE_DEFINITIONS "IVPOST_SOURCE_DIR=\"${PROJECT_SOURCE_DIR}\"")
 
 # The fast elementwise kernels are written so that GCC vectorises them; they are

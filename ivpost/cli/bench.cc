@@ -2,6 +2,7 @@
 // training, samples/s, and memory over a 10-round run. Figures are printed,
 // never asserted (the machines are shared and noisy).
 #include "ivpost/cli/commands.h"
+#include "ivpost/util/timer.h"
 
 #include "ivpost/flows/fast_math.h"
 #include "ivpost/flows/fused_flow.h"
@@ -15,7 +16,6 @@
 #include <unistd.h>
 
 #include <array>
-#include <chrono>
 #include <cstdio>
 #include <fstream>
 #include <iostream>
@@ -163,9 +163,9 @@ int BenchApt(const AptBenchConfig& cfg) {
       }
       flow->eval();
       flow->Sample(1000, ctx, MakeGenerator(1, 0, Stream::kSampling));
-      const auto t0 = std::chrono::steady_clock::now();
+      const auto t0 = util::Clock::now();
       flow->Sample(n_samples, ctx, MakeGenerator(1, 1, Stream::kSampling));
-      const double sample_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      const double sample_s = util::SecondsSince(t0);
       return std::array<double, 3>{MeanEpochSeconds(nll), MeanEpochSeconds(atomic), sample_s};
     };
     const auto [nll_s, atomic_s, ss] = measure(flows::MafOptions(cfg.theta_dim, 1).seed(1));

@@ -4,6 +4,7 @@
 // exploration episodes with the actor in the loop. Figures are printed; an
 // epoch is cycles x (rollouts x 50 env steps + batches updates).
 #include "ivpost/cli/commands.h"
+#include "ivpost/util/timer.h"
 
 #include "ivpost/envs/fetch/fetch_env.h"
 #include "ivpost/rl/ddpg.h"
@@ -14,7 +15,6 @@
 #include <ATen/Parallel.h>
 #include <CLI/CLI.hpp>
 
-#include <chrono>
 #include <cstdio>
 #include <memory>
 #include <string>
@@ -24,9 +24,8 @@ namespace ivpost::cli {
 namespace {
 
 namespace fetch = envs::fetch;
-using Clock = std::chrono::steady_clock;
-
-double Since(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
+using util::Clock;
+using util::SecondsSince;
 
 int BenchHer(const std::vector<int64_t>& batches, const std::vector<int64_t>& threads, int64_t steps) {
   const int prev_threads = at::get_num_threads();
@@ -48,7 +47,7 @@ int BenchHer(const std::vector<int64_t>& batches, const std::vector<int64_t>& th
       const int reps = b >= 2048 ? 10 : 40;
       const auto t0 = Clock::now();
       for (int r = 0; r < reps; ++r) agent.Update(tr);
-      const double ms = 1000.0 * Since(t0) / reps;
+      const double ms = 1000.0 * SecondsSince(t0) / reps;
       std::printf("  %8lld %8lld %12.2f %14.1f\n", static_cast<long long>(b), static_cast<long long>(t), ms,
                   ms * 2000 / 1000.0);
     }
@@ -69,7 +68,7 @@ int BenchHer(const std::vector<int64_t>& batches, const std::vector<int64_t>& th
       for (int j = 0; j < 4; ++j) a[j] = static_cast<float>(2 * util::CounterUniform(9, s * 4 + j) - 1);
       env.Step(a);
     }
-    const double sec = Since(t0);
+    const double sec = SecondsSince(t0);
     std::printf("  %-10s %9.0f env steps/s  (%.0f mj_step/s)\n", fetch::TaskName(task).c_str(), steps / sec,
                 steps * fetch::kSubsteps / sec);
   }
@@ -82,7 +81,7 @@ int BenchHer(const std::vector<int64_t>& batches, const std::vector<int64_t>& th
     const rl::BatchActFn act = [&](const at::Tensor& o, const at::Tensor& g, int64_t) { return agent.Act(o, g); };
     const auto t0 = Clock::now();
     runner.Run(16, 1, 0, act, &batch);
-    const double sec = Since(t0);
+    const double sec = SecondsSince(t0);
     std::printf("  16 envs, %lld workers: %9.0f env steps/s\n", static_cast<long long>(w),
                 16.0 * fetch::kEpisodeSteps / sec);
   }

@@ -12,6 +12,7 @@
 // 2 workers >= 1.7x one. Figures are printed, never asserted; the load
 // average is printed with them because the project machines are shared.
 #include "ivpost/cli/commands.h"
+#include "ivpost/util/timer.h"
 
 #include "ivpost/envs/fetchbox/fetchbox.h"
 #include "ivpost/policies/torchscript_policy.h"
@@ -25,7 +26,6 @@
 #include <time.h>
 #include <unistd.h>
 
-#include <chrono>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -39,9 +39,8 @@ namespace {
 
 namespace fetch = envs::fetch;
 namespace fetchbox = envs::fetchbox;
-using Clock = std::chrono::steady_clock;
-
-double Since(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
+using util::Clock;
+using util::SecondsSince;
 
 // CPU seconds of the whole process (all threads): CPU / wall = cores actually used.
 double CpuSeconds() {
@@ -136,7 +135,7 @@ double RawPhysics(const std::shared_ptr<const fetch::FetchModel>& model, fetch::
       }
     }
   });
-  return static_cast<double>(workers * envs_per_worker * steps_per_env) / Since(start);
+  return static_cast<double>(workers * envs_per_worker * steps_per_env) / SecondsSince(start);
 }
 
 struct RolloutBenchConfig {
@@ -188,7 +187,7 @@ int BenchRollout(const RolloutBenchConfig& cfg) {
     auto wall0 = Clock::now();
     const double raw = RawPhysics(model, task, w, envs_per_worker,
                                   std::max<int64_t>(steps_per_rollout, rollouts * steps_per_rollout / (w * envs_per_worker)));
-    const double cores_a = (CpuSeconds() - cpu0) / Since(wall0);
+    const double cores_a = (CpuSeconds() - cpu0) / SecondsSince(wall0);
     fetch::FetchRolloutOptions opt;
     opt.workers = w;
     opt.envs_per_worker = envs_per_worker;

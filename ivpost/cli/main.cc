@@ -16,6 +16,7 @@
 #include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
 #include "ivpost/experiment/her_spec.h"
 #include "ivpost/experiment/report.h"
+#include "ivpost/util/paths.h"
 #include "ivpost/experiment/run.h"
 #include "ivpost/experiment/simulate.h"
 #include "ivpost/experiment/spec.h"
@@ -375,7 +376,7 @@ void AddExplain(CLI::App* app, Action* action) {
       if (!csv_path.empty()) util::AtomicWriteText(csv_path, csv);
       if (!o->plot.empty()) {
         const std::string script =
-            (std::filesystem::path(experiment::ToolsDir()) / "plot_regions.py").string();
+            (std::filesystem::path(util::ToolsDir()) / "plot_regions.py").string();
         util::RunOptions run;
         run.stdout_mode = util::Stream::kNull;
         run.stderr_mode = util::Stream::kInherit;  // the script's own error, if any, then ours

@@ -4,6 +4,7 @@
 #include "ivpost/experiment/spec.h"
 #include "ivpost/io/csv.h"
 #include "ivpost/util/atomic_file.h"
+#include "ivpost/util/paths.h"
 #include "ivpost/util/subprocess.h"
 
 #include <spdlog/spdlog.h>
@@ -16,9 +17,6 @@
 #include <sstream>
 #include <stdexcept>
 
-#ifndef IVPOST_SOURCE_DIR
-#define IVPOST_SOURCE_DIR "."
-#endif
 
 namespace ivpost::experiment {
 namespace fs = std::filesystem;
@@ -96,11 +94,6 @@ void WriteSummary(const std::string& run_dir, const SummaryInfo& info,
   util::AtomicWriteText((fs::path(run_dir) / "summary.md").string(), md.str());
 }
 
-std::string ToolsDir() {
-  if (const char* env = std::getenv("IVPOST_TOOLS_DIR")) return env;
-  return (fs::path(IVPOST_SOURCE_DIR) / "tools").string();
-}
-
 ReportResult WriteReport(const std::string& run_dir) {
   const fs::path spec_path = fs::path(run_dir) / "spec.yaml";
   const fs::path metrics_path = fs::path(run_dir) / "metrics.csv";
@@ -130,7 +123,7 @@ ReportResult WriteReport(const std::string& run_dir) {
   }
 
   ReportResult result;
-  const fs::path script = fs::path(ToolsDir()) / "plot_run.py";
+  const fs::path script = fs::path(util::ToolsDir()) / "plot_run.py";
   const std::string python = "/usr/bin/python3";
   if (!fs::exists(python)) {
     result.warning = "no " + python + ": plots skipped (apt-get install python3-matplotlib)";

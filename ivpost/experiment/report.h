@@ -42,8 +42,4 @@ struct ReportResult {
 /// when RUN_DIR is not a run directory.
 ReportResult WriteReport(const std::string& run_dir);
 
-/// The folder holding tools/plot_run.py: $IVPOST_TOOLS_DIR, else the source
-/// tree this binary was built from.
-std::string ToolsDir();
-
 }  // namespace ivpost::experiment

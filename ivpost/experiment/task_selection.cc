@@ -3,6 +3,7 @@
 #include "ivpost/envs/fetchbox/fetchbox.h"
 #include "ivpost/envs/registry.h"
 #include "ivpost/experiment/report.h"
+#include "ivpost/util/paths.h"
 #include "ivpost/experiment/run.h"
 #include "ivpost/inference/certificate.h"
 #include "ivpost/util/atomic_file.h"
@@ -367,7 +368,7 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   util::AtomicWriteText(out.table_path, out.table);
 
   // The bar chart (Debian matplotlib); a missing Python is a warning.
-  const std::string script = (fs::path(ToolsDir()) / "plot_selection.py").string();
+  const std::string script = (fs::path(util::ToolsDir()) / "plot_selection.py").string();
   const std::string png = (out_dir / "selection.png").string();
   auto plot = [&] {
     util::RunOptions options;  // the script's stdout is dropped, its stderr shown

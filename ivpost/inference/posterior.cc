@@ -1,4 +1,5 @@
 #include "ivpost/inference/posterior.h"
+#include "ivpost/util/timer.h"
 
 #include "ivpost/util/random.h"
 
@@ -7,7 +8,6 @@
 #include <torch/autograd.h>
 
 #include <algorithm>
-#include <chrono>
 #include <cmath>
 #include <cstring>
 #include <limits>
@@ -39,7 +39,7 @@ Posterior::Posterior(flows::Maf flow, BoxUniform prior, PosteriorSamplingOptions
 
 at::Tensor Posterior::Sample(int64_t n, const at::Tensor& context, at::Generator generator) const {
   torch::NoGradGuard no_grad;
-  const auto t0 = std::chrono::steady_clock::now();
+  const auto t0 = util::Clock::now();
   std::vector<at::Tensor> accepted;
   int64_t have = 0, proposed = 0, kept = 0;
   bool warned = false;
@@ -62,8 +62,7 @@ at::Tensor Posterior::Sample(int64_t n, const at::Tensor& context, at::Generator
       warned = true;
     }
     if (have >= n) break;
-    const double seconds =
-        std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    const double seconds = util::SecondsSince(t0);
     if (proposed >= options_.max_proposals ||
         (options_.max_seconds > 0 && seconds > options_.max_seconds)) {
       throw SamplingError("posterior sampling gave up for x = " + ContextString(context) + ": " +

@@ -6,7 +6,9 @@
 #include <stdexcept>
 #include <string>
 
+#include "ivpost/policies/torchscript_policy.h"
 #include "ivpost/util/random.h"
+#include "ivpost/util/timer.h"
 
 namespace ivpost::rl {
 
@@ -115,18 +117,11 @@ double EpisodeRunner::SuccessRate(int64_t episodes, uint64_t seed, uint64_t firs
   return static_cast<double>(successes) / static_cast<double>(episodes);
 }
 
-}  // namespace ivpost::rl
-
-#include "ivpost/policies/torchscript_policy.h"
-
-#include <chrono>
-
-namespace ivpost::rl {
 
 PolicyEvalResult EvaluatePolicyFile(const std::string& policy_path, envs::fetch::Task task, int64_t episodes,
                                     uint64_t seed, int64_t workers, const std::string& model_path,
                                     const envs::fetch::PuckParams& puck, int64_t envs_per_batch) {
-  const auto start = std::chrono::steady_clock::now();
+  const auto start = util::Clock::now();
   const policies::Policy policy = policies::Policy::Load(policy_path);
   auto model = envs::fetch::FetchModel::Load(model_path.empty() ? envs::fetch::DefaultTabletopPath() : model_path);
   EpisodeRunner runner(model, task, std::min(episodes, envs_per_batch), workers, puck);
@@ -141,7 +136,7 @@ PolicyEvalResult EvaluatePolicyFile(const std::string& policy_path, envs::fetch:
   r.lifted_successes = lifted.successes;
   r.successes = static_cast<int64_t>(std::llround(r.success_rate * static_cast<double>(episodes)));
   r.diverged = runner.diverged();
-  r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  r.seconds = util::SecondsSince(start);
   return r;
 }
 

@@ -1,18 +1,16 @@
 #include "ivpost/envs/fetch/rollout_pool.h"
+#include "ivpost/util/timer.h"
 
 #include <mujoco/mujoco.h>
 
 #include <algorithm>
-#include <chrono>
 #include <cmath>
 #include <stdexcept>
 
 namespace ivpost::envs::fetch {
 namespace {
 
-using Clock = std::chrono::steady_clock;
-
-double Seconds(Clock::time_point since) { return std::chrono::duration<double>(Clock::now() - since).count(); }
+using util::Clock;
 
 bool SamePuck(const PuckParams& a, const PuckParams& b) {
   return a.mass == b.mass && a.radius == b.radius && a.half_height == b.half_height &&
@@ -81,7 +79,7 @@ void FetchRolloutPool::Run(const std::vector<FetchRolloutJob>& jobs, const Batch
   jobs_ = nullptr;
   results_ = nullptr;
   stats_.rollouts = static_cast<int64_t>(jobs.size());
-  stats_.total_seconds = Seconds(start);
+  stats_.total_seconds = util::SecondsSince(start);
 }
 
 void FetchRolloutPool::RunWave(size_t first, size_t count, const BatchPolicyFn& policy) {
@@ -98,20 +96,20 @@ void FetchRolloutPool::RunWave(size_t first, size_t count, const BatchPolicyFn& 
 
   auto t0 = Clock::now();
   lockstep_.ForEach(setup_);
-  stats_.setup_seconds += Seconds(t0);
+  stats_.setup_seconds += util::SecondsSince(t0);
   for (char c : env_changed_) stats_.puck_changes += c;
 
   for (int64_t t = 0; t < options_.policy_steps; ++t) {
     t0 = Clock::now();
     stats_.policy_calls += lockstep_.Act(act, t);
-    stats_.policy_seconds += Seconds(t0);
+    stats_.policy_seconds += util::SecondsSince(t0);
     t0 = Clock::now();
     lockstep_.Step();
-    stats_.step_seconds += Seconds(t0);
+    stats_.step_seconds += util::SecondsSince(t0);
   }
   t0 = Clock::now();
   lockstep_.ForEach(settle_);
-  stats_.settle_seconds += Seconds(t0);
+  stats_.settle_seconds += util::SecondsSince(t0);
   for (int64_t e = 0; e < lockstep_.placed(); ++e) {
     if (lockstep_.live(e)) stats_.env_steps += lockstep_.env(e).steps();  // policy + settle steps since ResetTo
   }

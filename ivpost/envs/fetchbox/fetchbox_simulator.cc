@@ -1,4 +1,5 @@
 #include "ivpost/envs/fetchbox/fetchbox_simulator.h"
+#include "ivpost/io/log.h"
 
 #include "ivpost/policies/torchscript_policy.h"
 
@@ -10,11 +11,6 @@
 
 namespace ivpost::envs {
 namespace {
-
-std::shared_ptr<spdlog::logger> Logger() {
-  auto logger = spdlog::get("ivpost");
-  return logger ? logger : spdlog::default_logger();
-}
 
 // The spec's task, else the policy's; they must agree when both are given.
 fetch::Task ResolveTask(const std::string& spec_task, const std::string& policy_task, const std::string& policy_path) {
@@ -51,7 +47,7 @@ FetchBoxSimulator::FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers,
   task_ = ResolveTask(spec.task, policy->metadata().task, policy_path);
   policy_ = [policy](const at::Tensor& obs, const at::Tensor& goal) { return policy->Act(obs, goal); };
   Init(spec, workers, parameter_names);
-  Logger()->info("fetchbox: task {}, policy {} (metadata: task '{}', measured success {}), model {}",
+  io::Logger()->info("fetchbox: task {}, policy {} (metadata: task '{}', measured success {}), model {}",
                  fetch::TaskName(task_), policy_path, policy->metadata().task, policy->metadata().measured_success,
                  model_->path());
 }
@@ -124,7 +120,7 @@ at::Tensor FetchBoxSimulator::simulate(const at::Tensor& theta, const BatchInfo&
       row.reward = std::numeric_limits<float>::quiet_NaN();
       refused += r.ok ? 0 : 1;
       diverged += r.diverged ? 1 : 0;
-      if (!r.ok && refused <= 3) Logger()->warn("fetchbox: row {} refused: {}", batch.first_row + i, r.error);
+      if (!r.ok && refused <= 3) io::Logger()->warn("fetchbox: row {} refused: {}", batch.first_row + i, r.error);
     } else {
       row.reward = fetchbox::InsideBox(box_, r.object_end) ? 1.0f : 0.0f;
       inside += row.reward > 0 ? 1 : 0;
@@ -132,7 +128,7 @@ at::Tensor FetchBoxSimulator::simulate(const at::Tensor& theta, const BatchInfo&
     out[i] = row.reward;
   }
   const fetch::FetchRolloutStats& s = pool_->last_stats();
-  Logger()->info("fetchbox: round {} rows {}..{}: {} inside the box, {} refused, {} diverged; {:.1f} s on {} workers "
+  io::Logger()->info("fetchbox: round {} rows {}..{}: {} inside the box, {} refused, {} diverged; {:.1f} s on {} workers "
                  "({:.0f} env steps/s; setup {:.1f} s, {} SetPuck, policy {:.1f} s)",
                  batch.round, batch.first_row, batch.first_row + n - 1, inside, refused, diverged, s.total_seconds,
                  pool_->workers(), s.total_seconds > 0 ? static_cast<double>(s.env_steps) / s.total_seconds : 0.0,
