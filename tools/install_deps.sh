@@ -16,6 +16,7 @@ PACKAGES=(
   python3-torch python3-matplotlib python3-numpy   # tools/ scripts, via /usr/bin/python3
   python3-yaml
   python3-protobuf protobuf-compiler   # the independent TensorBoard event-file check (tools/check_tfevents.py)
+  clang-format            # tools/check_format.sh (.ci/run); Debian's 14 for bookworm
 )
 
 missing=()
