@@ -190,6 +190,8 @@ def canonical(obj):
         return tuple(canonical(x) for x in obj)
     if isinstance(obj, float) and math.isnan(obj):
         return "nan"
+    if isinstance(obj, str):  # metadata text (certificate YAML): its clock lines left out
+        return "\n".join(line for line in obj.split("\n") if not CLOCK_TEXT.match(line))
     return obj
 
 
