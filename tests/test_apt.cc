@@ -9,7 +9,7 @@
 
 #include <filesystem>
 
-namespace ivpost {
+namespace ivpost::inference {
 namespace {
 
 // x = A theta + 0.3 eps with A = [[1, 0.5], [0, 1]] under U(-3, 3)^2. At
@@ -300,4 +300,4 @@ TEST(Sequential, ConditionRules) {
 }
 
 }  // namespace
-}  // namespace ivpost
+}  // namespace ivpost::inference

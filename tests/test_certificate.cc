@@ -16,7 +16,7 @@
 #include <limits>
 #include <sstream>
 
-namespace ivpost {
+namespace ivpost::inference {
 namespace {
 namespace fs = std::filesystem;
 
@@ -234,4 +234,4 @@ TEST(CliSlow, CrashedSimulatorKeepsFinishedRoundsAndResumeCompletesTheRun) {
 }
 
 }  // namespace
-}  // namespace ivpost
+}  // namespace ivpost::inference

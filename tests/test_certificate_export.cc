@@ -25,7 +25,7 @@
 #include <limits>
 #include <sstream>
 
-namespace ivpost {
+namespace ivpost::inference {
 namespace {
 namespace fs = std::filesystem;
 
@@ -688,4 +688,4 @@ TEST(CertificateExportCli, ExportCertWritesAModuleThatMatchesTheCertificate) {
 }
 
 }  // namespace
-}  // namespace ivpost
+}  // namespace ivpost::inference

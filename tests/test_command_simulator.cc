@@ -29,8 +29,8 @@
 
 namespace {
 
-using ivpost::BatchInfo;
-using ivpost::SimulatorError;
+using ivpost::inference::BatchInfo;
+using ivpost::inference::SimulatorError;
 using ivpost::envs::CommandSimulator;
 using ivpost::envs::CommandSimulatorSpec;
 using Clock = std::chrono::steady_clock;

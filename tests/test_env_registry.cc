@@ -25,10 +25,10 @@ struct ToyOptions {
   std::string label = "toy";
 };
 
-class ToySimulator : public Simulator {
+class ToySimulator : public inference::Simulator {
  public:
   explicit ToySimulator(ToyOptions o) : o_(std::move(o)) {}
-  at::Tensor simulate(const at::Tensor& theta, const BatchInfo&) override {
+  at::Tensor simulate(const at::Tensor& theta, const inference::BatchInfo&) override {
     at::Tensor y = o_.scale * theta.square().sum(1, /*keepdim=*/true);
     return o_.two_outputs ? at::cat({y, -y}, 1) : y;
   }
@@ -64,7 +64,7 @@ void RegisterToyOnce() {
           return s.options<ToyOptions>().two_outputs ? 2 : 1;
         },
         [](const envs::SimulatorSpec& s, int64_t,
-           const std::string&) -> std::unique_ptr<Simulator> {
+           const std::string&) -> std::unique_ptr<inference::Simulator> {
           return std::make_unique<ToySimulator>(s.options<ToyOptions>());
         }));
     return true;
@@ -111,7 +111,7 @@ TEST(EnvRegistry, ToyEnvFromATestIsParsedAndRuns) {
   auto sim = envs::MakeSimulator(s.simulator, 2, ".");
   EXPECT_EQ(sim->name(), "mytoy");
   const at::Tensor theta = at::tensor({1.0f, 2.0f, 0.0f, -1.0f}).reshape({2, 2});
-  const at::Tensor x = sim->simulate(theta, BatchInfo{});
+  const at::Tensor x = sim->simulate(theta, inference::BatchInfo{});
   ASSERT_EQ(x.sizes(), (at::IntArrayRef{2, 2}));
   EXPECT_FLOAT_EQ(x[0][0].item<float>(), 2.5f);
   EXPECT_FLOAT_EQ(x[1][1].item<float>(), -0.5f);
@@ -157,7 +157,7 @@ TEST(EnvRegistry, ReadingAnUndocumentedKeyIsAProgrammingError) {
           return o;
         },
         nullptr, [](const envs::SimulatorSpec&, int64_t) -> int64_t { return 1; },
-        [](const envs::SimulatorSpec&, int64_t, const std::string&) -> std::unique_ptr<Simulator> {
+        [](const envs::SimulatorSpec&, int64_t, const std::string&) -> std::unique_ptr<inference::Simulator> {
           return nullptr;
         }));
     return true;

@@ -504,7 +504,7 @@ TEST(FetchBox, SameRewardsForAnyWorkerCountWaveSizeAndBatchSplit) {
     for (size_t s = 0; s < c.split.size(); ++s) {
       const int64_t lo = c.split[s], hi = s + 1 < c.split.size() ? c.split[s + 1] : theta.size(0);
       if (lo == hi) continue;
-      BatchInfo info;
+      inference::BatchInfo info;
       info.seed = 3;
       info.first_row = 100 + lo;  // rows of a later round: not aligned to the policy chunks
       parts.push_back(sim.simulate(theta.slice(0, lo, hi), info));
@@ -538,7 +538,7 @@ TEST(FetchBox, ScriptedStraightPushOfAShortPuckGoesThroughTheHole) {
                                            {1.30, 0.62, 0.02},      // short, from the left
                                            {1.345, 0.64, 0.03},     // tall: stopped by the lintel
                                            {1.345, 0.64, 0.025}}),  // the policies' training puck
-                                    BatchInfo{});
+                                    inference::BatchInfo{});
   const auto& rows = sim.last_rows();
   EXPECT_EQ(x[0][0].item<float>(), 1.0f) << "ended at y " << rows[0].puck_end[1];
   EXPECT_EQ(x[1][0].item<float>(), 1.0f) << "ended at y " << rows[1].puck_end[1];
@@ -549,14 +549,14 @@ TEST(FetchBox, ScriptedStraightPushOfAShortPuckGoesThroughTheHole) {
   // A policy that does nothing leaves the puck where it started: 0.
   FetchBoxSimulator idle(SmallSpec(), 1, {"x", "y"}, Task::kPush,
                          [](const at::Tensor& o, const at::Tensor&) { return at::zeros({o.size(0), 4}); });
-  EXPECT_EQ(idle.simulate(Theta({{1.345, 0.64}}), BatchInfo{})[0][0].item<float>(), 0.0f);
+  EXPECT_EQ(idle.simulate(Theta({{1.345, 0.64}}), inference::BatchInfo{})[0][0].item<float>(), 0.0f);
 }
 
 TEST(FetchBox, ScriptedPickAndPlaceOverTheWall) {
   // The training puck (r 0.025): held once the fingers are closed below 0.03.
   const fetch::BatchPolicyFn pick = [](const at::Tensor& o, const at::Tensor& g) { return ScriptedPick(o, g, 0.03); };
   FetchBoxSimulator sim(SmallSpec(), 1, {"x", "y", "half_height"}, Task::kPickAndPlace, pick);
-  const at::Tensor x = sim.simulate(Theta({{1.345, 0.64, 0.025}, {1.30, 0.62, 0.03}}), BatchInfo{});
+  const at::Tensor x = sim.simulate(Theta({{1.345, 0.64, 0.025}, {1.30, 0.62, 0.03}}), inference::BatchInfo{});
   const auto& rows = sim.last_rows();
   for (int i = 0; i < 2; ++i) {
     EXPECT_EQ(x[i][0].item<float>(), 1.0f) << "row " << i << " ended at (" << rows[i].puck_end[0] << ", "
@@ -568,18 +568,18 @@ TEST(FetchBox, ScriptedPickAndPlaceOverTheWall) {
   FetchBoxSpec no_settle = SmallSpec();
   no_settle.settle_steps = 0;
   FetchBoxSimulator held(no_settle, 1, {"x", "y"}, Task::kPickAndPlace, pick);
-  EXPECT_EQ(held.simulate(Theta({{1.345, 0.64}}), BatchInfo{})[0][0].item<float>(), 0.0f);
+  EXPECT_EQ(held.simulate(Theta({{1.345, 0.64}}), inference::BatchInfo{})[0][0].item<float>(), 0.0f);
 }
 
 TEST(FetchBox, RefusedRowsAreNaNAndTheBatchGoesOn) {
   FetchBoxSimulator sim(SmallSpec(), 1, {"x", "mass"}, Task::kPush, ScriptedPush);
   const double nan = std::numeric_limits<double>::quiet_NaN();
-  const at::Tensor x = sim.simulate(Theta({{1.345, 2.0}, {1.345, -1.0}, {nan, 2.0}, {1.345, 0.0}}), BatchInfo{});
+  const at::Tensor x = sim.simulate(Theta({{1.345, 2.0}, {1.345, -1.0}, {nan, 2.0}, {1.345, 0.0}}), inference::BatchInfo{});
   EXPECT_FALSE(std::isnan(x[0][0].item<float>()));
   for (int i = 1; i < 4; ++i) EXPECT_TRUE(std::isnan(x[i][0].item<float>())) << i;
   EXPECT_FALSE(sim.last_rows()[1].ok);
   EXPECT_NE(sim.last_results()[1].error.find("mass"), std::string::npos) << sim.last_results()[1].error;
-  EXPECT_THROW(sim.simulate(at::zeros({2, 3}), BatchInfo{}), std::invalid_argument);
+  EXPECT_THROW(sim.simulate(at::zeros({2, 3}), inference::BatchInfo{}), std::invalid_argument);
 }
 
 // ---------------------------------------------------------------------------
@@ -665,7 +665,7 @@ TEST(FetchBoxSpec, KeysNamesAndChecks) {
     const std::string file = std::string(IVPOST_SOURCE_DIR) + "/experiments/" + name + ".yaml";
     const auto e = experiment::LoadSpec(file, {"simulator.policy=" + (f.dir / "p.pt").string()});
     EXPECT_EQ(e.simulator.type, "fetchbox") << name;
-    EXPECT_EQ(e.inference.condition.kind, ConditionRule::Kind::kFixed) << name;
+    EXPECT_EQ(e.inference.condition.kind, inference::ConditionRule::Kind::kFixed) << name;
   }
 }
 
@@ -676,7 +676,7 @@ TEST(FetchBoxSpec, MakeSimulatorRefusesABadPolicy) {
   try {
     MakeSimulator(spec.simulator, 1, f.dir.string());
     ADD_FAILURE() << "no throw";
-  } catch (const SimulatorError& e) {
+  } catch (const inference::SimulatorError& e) {
     EXPECT_NE(std::string(e.what()).find("p.pt"), std::string::npos) << e.what();
   }
 }

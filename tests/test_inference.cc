@@ -12,7 +12,7 @@
 #include <filesystem>
 #include <fstream>
 
-namespace ivpost {
+namespace ivpost::inference {
 namespace {
 
 at::Generator Gen(uint64_t s) { return at::detail::createCPUGenerator(s); }
@@ -133,4 +133,4 @@ TEST(Posterior, WarnsAtLowAcceptanceAndGivesUpWithAClearError) {
 }
 
 }  // namespace
-}  // namespace ivpost
+}  // namespace ivpost::inference

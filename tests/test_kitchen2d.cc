@@ -87,7 +87,7 @@ TEST(Kitchen2dFeasibility, InfeasiblePosesReturnExactlyMinusOne) {
   }
   // Through the Simulator: exactly -1.0f in the output.
   Kitchen2dPourSimulator sim(Kitchen2dSpec{}, 1, 4);
-  const at::Tensor x = sim.simulate(Theta({kOverlapsTarget, kSweepHitsTarget}), BatchInfo{});
+  const at::Tensor x = sim.simulate(Theta({kOverlapsTarget, kSweepHitsTarget}), inference::BatchInfo{});
   ASSERT_EQ(x.sizes(), (at::IntArrayRef{2, 1}));
   EXPECT_EQ(x[0][0].item<float>(), -1.0f);
   EXPECT_EQ(x[1][0].item<float>(), -1.0f);
@@ -163,8 +163,8 @@ TEST(Kitchen2dSimulator, SameRewardsWithOneAndTwoWorkers) {
   const std::vector<k2d::PourAction> rows = {kOverlapsTarget, kBadPour, kSweepHitsTarget,
                                              {0.124, -6.63, 4.30, 2.091}, kBelowTable, kOverlapsTarget};
   Kitchen2dPourSimulator one(Kitchen2dSpec{}, 1, 4), two(Kitchen2dSpec{}, 2, 4);
-  const at::Tensor x1 = one.simulate(Theta(rows), BatchInfo{7, 0, 0});
-  const at::Tensor x2 = two.simulate(Theta(rows), BatchInfo{7, 0, 0});
+  const at::Tensor x1 = one.simulate(Theta(rows), inference::BatchInfo{7, 0, 0});
+  const at::Tensor x2 = two.simulate(Theta(rows), inference::BatchInfo{7, 0, 0});
   EXPECT_EQ(HashRewards(x1), HashRewards(x2));
   EXPECT_TRUE(at::equal(x1, x2));
   // x = 0 gives exp(-19) - 1, which float32 rounds to -1 like an infeasible row:
@@ -184,10 +184,10 @@ TEST(Kitchen2dSimulator, NonFiniteRowIsNaNAndShapesAreChecked) {
   Kitchen2dPourSimulator sim(Kitchen2dSpec{}, 2, 4);
   at::Tensor theta = Theta({kOverlapsTarget, kOverlapsTarget});
   theta[1][2] = std::numeric_limits<float>::quiet_NaN();
-  const at::Tensor x = sim.simulate(theta, BatchInfo{});
+  const at::Tensor x = sim.simulate(theta, inference::BatchInfo{});
   EXPECT_EQ(x[0][0].item<float>(), -1.0f);
   EXPECT_TRUE(std::isnan(x[1][0].item<float>()));
-  EXPECT_THROW(sim.simulate(at::zeros({2, 3}), BatchInfo{}), std::invalid_argument);
+  EXPECT_THROW(sim.simulate(at::zeros({2, 3}), inference::BatchInfo{}), std::invalid_argument);
   EXPECT_THROW(Kitchen2dPourSimulator(Kitchen2dSpec{}, 1, 3), std::invalid_argument);
   Kitchen2dSpec bad;
   bad.source_width = 3.0;
@@ -204,7 +204,7 @@ TEST(Kitchen2dSimulator, RegisteredAndWritesASnapshot) {
   spec.mutable_options<Kitchen2dSpec>().snapshot_row = 11;  // global row 11 = local row 1 of a batch starting at row 10
   auto sim = MakeSimulator(spec, 4, ".");
   EXPECT_EQ(sim->name(), "kitchen2d_pour");
-  sim->simulate(Theta({kOverlapsTarget, kSweepHitsTarget}), BatchInfo{1, 0, 10});
+  sim->simulate(Theta({kOverlapsTarget, kSweepHitsTarget}), inference::BatchInfo{1, 0, 10});
   std::ifstream in(png, std::ios::binary);
   ASSERT_TRUE(in.good());
   const std::string bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());

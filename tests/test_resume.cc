@@ -84,8 +84,8 @@ TEST(ResumeSlow, SigkillAtRandomPointsThenResumeGivesTheUninterruptedCertificate
   ASSERT_EQ(code, 0);
   EXPECT_GE(kills, 1);
 
-  const Certificate a = LoadCertificate((ref / "certificate.pt").string());
-  const Certificate b = LoadCertificate((run / "certificate.pt").string());
+  const inference::Certificate a = inference::LoadCertificate((ref / "certificate.pt").string());
+  const inference::Certificate b = inference::LoadCertificate((run / "certificate.pt").string());
   EXPECT_EQ(b.provenance.rounds, 4);
   EXPECT_EQ(a.condition, b.condition);
   const at::Tensor probe = at::rand({200, 2}) * 6 - 3;

@@ -33,13 +33,13 @@ fs::path TempDir(const std::string& name) { return testing::TempDir("sel", name)
 // A certificate whose q(theta | r*) is fitted by maximum likelihood to
 // N(mean, sd^2 I) samples inside the unit box: a stand-in for a policy that
 // succeeds around `mean`.
-Certificate TrainedCertificate(double mx, double my, double sd, double prior_success, uint64_t seed) {
-  Certificate c;
-  c.space = ParameterSpace({"x", "mass"}, {0.0, 0.0}, {1.0, 1.0});
+inference::Certificate TrainedCertificate(double mx, double my, double sd, double prior_success, uint64_t seed) {
+  inference::Certificate c;
+  c.space = inference::ParameterSpace({"x", "mass"}, {0.0, 0.0}, {1.0, 1.0});
   c.flow_options = flows::MafOptions(2, 1).hidden(16).transforms(2).seed(seed);
   c.flow = flows::Maf(c.flow_options);
-  InitializeFlowParameters(*c.flow, MakeGenerator(seed, 0, Stream::kInit));
-  at::Generator gen = MakeGenerator(seed, 0, Stream::kSampling);
+  inference::InitializeFlowParameters(*c.flow, inference::MakeGenerator(seed, 0, inference::Stream::kInit));
+  at::Generator gen = inference::MakeGenerator(seed, 0, inference::Stream::kSampling);
   at::Tensor theta = at::randn({3000, 2}, gen) * sd + at::tensor(std::vector<float>{float(mx), float(my)});
   theta = theta.index({(theta >= 0).all(1).logical_and((theta <= 1).all(1))});
   const at::Tensor ctx = at::ones({theta.size(0), 1});
@@ -125,7 +125,7 @@ TEST(Select, PicksThePolicyWhoseCertificateCoversTheBelief) {
 // prior success rate (no clamping at these values: 0.2 q vol stays below 1).
 TEST(Select, CalibratedSuccessAveragesToThePriorRateUnderThePrior) {
   const Candidate wide{"wide", TrainedCertificate(0.5, 0.5, 0.25, 0.2, 5)};
-  const at::Tensor uniform = at::rand({40000, 2}, MakeGenerator(9, 0, Stream::kSampling));
+  const at::Tensor uniform = at::rand({40000, 2}, inference::MakeGenerator(9, 0, inference::Stream::kSampling));
   const at::Tensor p = SuccessProbability(wide, uniform, {"x", "mass"});
   EXPECT_LE(p.max().item<double>(), 1.0);
   EXPECT_NEAR(p.mean().item<double>(), 0.2, 0.01);
@@ -144,8 +144,8 @@ TEST(Select, SuccessCriterionNeedsCalibration) {
 
 TEST(Select, CommandPrintsTheChoiceAsTableAndJson) {
   const fs::path d = TempDir("cli");
-  SaveCertificate(Candidates()[0].certificate, (d / "left.pt").string());
-  SaveCertificate(Candidates()[1].certificate, (d / "right.pt").string());
+  inference::SaveCertificate(Candidates()[0].certificate, (d / "left.pt").string());
+  inference::SaveCertificate(Candidates()[1].certificate, (d / "right.pt").string());
   std::ofstream(d / "belief.yaml") << "parameters:\n  - {name: x, mean: 0.8, std: 0.05}\n"
                                       "  - {name: mass, mean: 0.5, std: 0.1}\nsamples: 300\n";
   auto run = [&](const std::string& extra) {
@@ -193,10 +193,10 @@ TEST(Explain, FindsWhereTheCertificateConcentrates) {
 
 // A policy that succeeds exactly where x is on its side of 0.5: the
 // certificates of Candidates() describe these two policies.
-class SideSimulator : public Simulator {
+class SideSimulator : public inference::Simulator {
  public:
   explicit SideSimulator(bool left) : left_(left) {}
-  at::Tensor simulate(const at::Tensor& theta, const BatchInfo&) override {
+  at::Tensor simulate(const at::Tensor& theta, const inference::BatchInfo&) override {
     const at::Tensor x = theta.select(1, 0);
     return (left_ ? x.lt(0.5) : x.gt(0.5)).to(at::kFloat).unsqueeze(1);
   }

@@ -111,8 +111,8 @@ void ExpectSameSpec(const ExperimentSpec& a, const ExperimentSpec& b) {
   EXPECT_EQ(a.flow.support_low(), b.flow.support_low());
   EXPECT_EQ(a.flow.support_high(), b.flow.support_high());
   EXPECT_EQ(a.flow.seed(), b.flow.seed());
-  const SequentialOptions& x = a.inference;
-  const SequentialOptions& y = b.inference;
+  const inference::SequentialOptions& x = a.inference;
+  const inference::SequentialOptions& y = b.inference;
   EXPECT_EQ(x.rounds, y.rounds);
   EXPECT_EQ(x.simulations_per_round, y.simulations_per_round);
   EXPECT_EQ(x.condition.kind, y.condition.kind);
@@ -186,7 +186,7 @@ TEST(Spec, FullSpecParsesEveryKey) {
 
   EXPECT_EQ(s.inference.rounds, 4);
   EXPECT_EQ(s.inference.simulations_per_round, 50);
-  EXPECT_EQ(s.inference.condition.kind, ConditionRule::Kind::kFixed);
+  EXPECT_EQ(s.inference.condition.kind, inference::ConditionRule::Kind::kFixed);
   EXPECT_EQ(s.inference.condition.value, (std::vector<double>{1.0, 2.0, 3.0}));
   EXPECT_EQ(s.flow.transforms(), 3);
   EXPECT_EQ(s.flow.hidden(), 20);
@@ -195,7 +195,7 @@ TEST(Spec, FullSpecParsesEveryKey) {
   // support: box takes the parameters' ranges.
   EXPECT_EQ(s.flow.support_low(), (std::vector<double>{1.05, 1.0}));
   EXPECT_EQ(s.flow.support_high(), (std::vector<double>{1.45, 20.0}));
-  const TrainingOptions& t = s.inference.training;
+  const inference::TrainingOptions& t = s.inference.training;
   EXPECT_EQ(t.batch_size, 32);
   EXPECT_EQ(t.learning_rate, 1.0e-3);
   EXPECT_EQ(t.validation_fraction, 0.2);
@@ -232,10 +232,10 @@ TEST(Spec, OmittedKeysTakeTheStructDefaults) {
   EXPECT_EQ(s.simulator.options<envs::LinearGaussianSpec>().noise_std, d.simulator.options<envs::LinearGaussianSpec>().noise_std);
   EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().timeout_s, d.simulator.options<envs::CommandSimulatorSpec>().timeout_s);
   EXPECT_EQ(s.output.dir, "runs");
-  const SequentialOptions o;
+  const inference::SequentialOptions o;
   EXPECT_EQ(s.inference.rounds, o.rounds);
   EXPECT_EQ(s.inference.simulations_per_round, o.simulations_per_round);
-  EXPECT_EQ(s.inference.condition.kind, ConditionRule::Kind::kMaxReward);
+  EXPECT_EQ(s.inference.condition.kind, inference::ConditionRule::Kind::kMaxReward);
   EXPECT_EQ(s.inference.training.batch_size, o.training.batch_size);
   EXPECT_EQ(s.inference.training.learning_rate, o.training.learning_rate);
   EXPECT_EQ(s.inference.training.max_epochs, o.training.max_epochs);
@@ -255,14 +255,14 @@ TEST(Spec, ConditionRuleForms) {
   auto condition = [](const std::string& c) {
     return ParseSpec(std::string(kMin) + "inference: {condition: " + c + "}\n", "x.yaml").inference.condition;
   };
-  EXPECT_EQ(condition("{rule: max_reward}").kind, ConditionRule::Kind::kMaxReward);
-  ConditionRule q = condition("{rule: quantile, quantile: 0.75}");
-  EXPECT_EQ(q.kind, ConditionRule::Kind::kQuantile);
+  EXPECT_EQ(condition("{rule: max_reward}").kind, inference::ConditionRule::Kind::kMaxReward);
+  inference::ConditionRule q = condition("{rule: quantile, quantile: 0.75}");
+  EXPECT_EQ(q.kind, inference::ConditionRule::Kind::kQuantile);
   EXPECT_EQ(q.quantile, 0.75);
   EXPECT_EQ(condition("{rule: quantile}").quantile, 0.9);
-  EXPECT_EQ(condition("{quantile: 1}").kind, ConditionRule::Kind::kQuantile);
-  ConditionRule v = condition("{value: [1.5]}");
-  EXPECT_EQ(v.kind, ConditionRule::Kind::kFixed);
+  EXPECT_EQ(condition("{quantile: 1}").kind, inference::ConditionRule::Kind::kQuantile);
+  inference::ConditionRule v = condition("{value: [1.5]}");
+  EXPECT_EQ(v.kind, inference::ConditionRule::Kind::kFixed);
   EXPECT_EQ(v.value, std::vector<double>{1.5});
   EXPECT_EQ(condition("{rule: fixed, value: [2]}").value, std::vector<double>{2.0});
 }
@@ -336,7 +336,7 @@ TEST(Spec, Kitchen2dExperimentFilesValidate) {
   EXPECT_EQ(full.simulator.type, "kitchen2d_pour");
   EXPECT_EQ(full.inference.rounds, 10);
   EXPECT_EQ(full.inference.simulations_per_round, 300);
-  EXPECT_EQ(full.inference.condition.kind, ConditionRule::Kind::kMaxReward);
+  EXPECT_EQ(full.inference.condition.kind, inference::ConditionRule::Kind::kMaxReward);
   ASSERT_EQ(full.parameters.size(), 4u);
   EXPECT_EQ(full.parameters[3].name, "dangle");
   EXPECT_DOUBLE_EQ(full.parameters[3].high, 3.141592653589793);
@@ -558,7 +558,7 @@ TEST_F(SpecFiles, BasesChainAndNullRemovesAKey) {
   const ExperimentSpec s = LoadSpec(path);
   EXPECT_EQ(s.name, "a");
   EXPECT_EQ(s.seed, 11u);
-  EXPECT_EQ(s.inference.condition.kind, ConditionRule::Kind::kFixed);
+  EXPECT_EQ(s.inference.condition.kind, inference::ConditionRule::Kind::kFixed);
   EXPECT_EQ(s.inference.condition.value, std::vector<double>{2.0});
 }
 
@@ -648,7 +648,7 @@ TEST(SpecOverrides, ScalarsItemsAndNewValueTypes) {
   EXPECT_EQ(s.parameters[0].high, 2.0);
   EXPECT_EQ(s.seed, 42u);
   EXPECT_EQ(s.flow.seed(), 42u);
-  EXPECT_EQ(s.inference.condition.kind, ConditionRule::Kind::kQuantile);
+  EXPECT_EQ(s.inference.condition.kind, inference::ConditionRule::Kind::kQuantile);
   EXPECT_EQ(s.inference.condition.quantile, 0.5);
   ASSERT_EQ(s.parameters.size(), 3u);  // [2] appended an item
   EXPECT_EQ(s.parameters[2].name, "extra");
@@ -661,7 +661,7 @@ TEST(SpecOverrides, CreateMissingSectionsAndSetSequences) {
   const ExperimentSpec s = ParseSpec(kMin, "x.yaml", {"inference.training.batch_size=50",
                                                       "inference.condition.value=[1.0]"});
   EXPECT_EQ(s.inference.training.batch_size, 50);
-  EXPECT_EQ(s.inference.condition.kind, ConditionRule::Kind::kFixed);
+  EXPECT_EQ(s.inference.condition.kind, inference::ConditionRule::Kind::kFixed);
   EXPECT_EQ(s.inference.condition.value, std::vector<double>{1.0});
   // Overrides can supply everything an empty file lacks.
   const ExperimentSpec t = ParseSpec("", "x.yaml", {"name=n", "parameters=[{name: a, low: 0, high: 1}]",

@@ -100,16 +100,16 @@ std::map<int, ReferenceFigures> RunReference(const AptBenchConfig& cfg) {
 
 // A 4-parameter box and a 1-d reward-like context: enough structure that the
 // flow trains normally; the figures do not depend on the values.
-Dataset MakeBenchData(const BoxUniform& prior, int64_t rows, int64_t round) {
-  at::Generator gen = MakeGenerator(17, round, Stream::kProposal);
+inference::Dataset MakeBenchData(const inference::BoxUniform& prior, int64_t rows, int64_t round) {
+  at::Generator gen = inference::MakeGenerator(17, round, inference::Stream::kProposal);
   const at::Tensor theta = prior.Sample(rows, gen);
   const at::Tensor x = (theta.sum(1, true) + 0.1 * at::randn({rows, 1}, gen));
-  Dataset d(theta.size(1), 1);
+  inference::Dataset d(theta.size(1), 1);
   d.Append(theta, x, round);
   return d;
 }
 
-double MeanEpochSeconds(const TrainResult& r) {
+double MeanEpochSeconds(const inference::TrainResult& r) {
   double s = 0.0;
   for (size_t i = 1; i < r.history.size(); ++i) s += r.history[i].seconds;
   return s / static_cast<double>(r.history.size() - 1);
@@ -118,12 +118,12 @@ double MeanEpochSeconds(const TrainResult& r) {
 int BenchApt(const AptBenchConfig& cfg) {
   std::vector<std::string> names;
   for (int64_t i = 0; i < cfg.theta_dim; ++i) names.push_back("p" + std::to_string(i));
-  BoxUniform prior(ParameterSpace(names, std::vector<double>(cfg.theta_dim, 0.0),
+  inference::BoxUniform prior(inference::ParameterSpace(names, std::vector<double>(cfg.theta_dim, 0.0),
                                   std::vector<double>(cfg.theta_dim, 1.0)));
-  const Dataset round0 = MakeBenchData(prior, cfg.rows, 0);
-  Dataset pooled = round0;
+  const inference::Dataset round0 = MakeBenchData(prior, cfg.rows, 0);
+  inference::Dataset pooled = round0;
   // Atomic epochs are timed on N rows too: the data is marked as round 1.
-  const Dataset round1 = MakeBenchData(prior, cfg.rows, 1);
+  const inference::Dataset round1 = MakeBenchData(prior, cfg.rows, 1);
 
   std::printf("ivpost bench apt: N = %lld, theta dim %lld, context dim 1, batch 200, M = 10, "
               "MAF 5 x 50 hidden, AVX2 kernels: %s, fused pass: %s (AVX-512 hidden layers: %s)\n",
@@ -143,7 +143,7 @@ int BenchApt(const AptBenchConfig& cfg) {
   for (const int64_t thread_count : cfg.threads) {
     const int threads = static_cast<int>(thread_count);
     at::set_num_threads(threads);
-    TrainingOptions opt;
+    inference::TrainingOptions opt;
     opt.max_epochs = cfg.epochs;
     opt.patience = cfg.epochs + 1;
     // One flow's NLL epoch, atomic epoch and sampling time on this data.
@@ -152,8 +152,8 @@ int BenchApt(const AptBenchConfig& cfg) {
     auto measure = [&](const flows::MafOptions& options) {
       torch::manual_seed(1);
       flows::Maf flow(options);
-      AptTrainer trainer(flow, prior, opt);
-      TrainResult nll, atomic;
+      inference::AptTrainer trainer(flow, prior, opt);
+      inference::TrainResult nll, atomic;
       {
         // Threads only inside the fused flow pass; every other op single-threaded
         // (see flows::FusedThreadsScope; AptTrainer::Train should hold one too).
@@ -162,9 +162,9 @@ int BenchApt(const AptBenchConfig& cfg) {
         atomic = trainer.Train(round1, 1, 1);
       }
       flow->eval();
-      flow->Sample(1000, ctx, MakeGenerator(1, 0, Stream::kSampling));
+      flow->Sample(1000, ctx, inference::MakeGenerator(1, 0, inference::Stream::kSampling));
       const auto t0 = util::Clock::now();
-      flow->Sample(n_samples, ctx, MakeGenerator(1, 1, Stream::kSampling));
+      flow->Sample(n_samples, ctx, inference::MakeGenerator(1, 1, inference::Stream::kSampling));
       const double sample_s = util::SecondsSince(t0);
       return std::array<double, 3>{MeanEpochSeconds(nll), MeanEpochSeconds(atomic), sample_s};
     };

@@ -24,9 +24,9 @@ long StatusKb(const std::string& field) {
   return -1;
 }
 
-class RssObserver : public SequentialObserver {
+class RssObserver : public inference::SequentialObserver {
  public:
-  void OnRoundEnd(const RoundSummary& s, const SequentialInference& state) override {
+  void OnRoundEnd(const inference::RoundSummary& s, const inference::SequentialInference& state) override {
     const long rss = StatusKb("VmRSS");
     rss_mb.push_back(rss / 1024.0);
     std::printf("    round %2lld: %5lld pooled rows, %3lld epochs, RSS %.1f MB\n",
@@ -44,15 +44,15 @@ int BenchAptMemory(int64_t rounds, int64_t simulations, int64_t max_epochs) {
   task.matrix = {{1.0, 1.0, 1.0, 1.0}};
   task.noise_std = 0.1;
   envs::LinearGaussianSimulator sim(task, 4);
-  SequentialOptions opt;
+  inference::SequentialOptions opt;
   opt.rounds = rounds;
   opt.simulations_per_round = simulations;
   // A fixed x inside the range: with max_reward, r* lands on the support's
   // corner (sum = 4) and the posterior leaks, which is not what this measures.
-  opt.condition.kind = ConditionRule::Kind::kFixed;
+  opt.condition.kind = inference::ConditionRule::Kind::kFixed;
   opt.condition.value = {2.0};
   opt.training.max_epochs = max_epochs;
-  SequentialInference inference(ParameterSpace({"p0", "p1", "p2", "p3"}, {0, 0, 0, 0}, {1, 1, 1, 1}),
+  inference::SequentialInference inference(inference::ParameterSpace({"p0", "p1", "p2", "p3"}, {0, 0, 0, 0}, {1, 1, 1, 1}),
                                 sim, flows::MafOptions(4, 1).seed(1), opt);
   std::printf("  memory over a %lld-round run (%lld simulations per round, <= %lld epochs per round):\n",
               static_cast<long long>(rounds), static_cast<long long>(simulations),

@@ -76,7 +76,7 @@ void Emit(const std::string& out_path, const std::vector<std::string>& header,
 }
 
 /// --context V[,V...] (empty: the certificate's own r*).
-at::Tensor ContextFor(const Certificate& cert, const std::vector<double>& context) {
+at::Tensor ContextFor(const inference::Certificate& cert, const std::vector<double>& context) {
   if (context.empty()) return cert.condition_tensor();
   if (static_cast<int64_t>(context.size()) != cert.flow_options.context_features()) {
     throw UsageError("--context: the certificate takes " +
@@ -193,10 +193,10 @@ void AddSample(CLI::App* app, Action* action) {
   cmd->add_option("--out", o->out, "CSV file (default: stdout)")->type_name("F.csv");
   cmd->callback([o, action] {
     *action = [o] {
-      const Certificate cert = LoadCertificate(o->cert);
+      const inference::Certificate cert = inference::LoadCertificate(o->cert);
       const at::Tensor samples = cert.MakePosterior().Sample(
           o->n, ContextFor(cert, o->context),
-          MakeGenerator(static_cast<uint64_t>(o->seed), 0, Stream::kSampling));
+          inference::MakeGenerator(static_cast<uint64_t>(o->seed), 0, inference::Stream::kSampling));
       Emit(o->out, cert.space.names(), samples);
       return 0;
     };
@@ -221,7 +221,7 @@ void AddLogProb(CLI::App* app, Action* action) {
   cmd->add_option("--out", o->out, "CSV file (default: stdout)")->type_name("F.csv");
   cmd->callback([o, action] {
     *action = [o] {
-      const Certificate cert = LoadCertificate(o->cert);
+      const inference::Certificate cert = inference::LoadCertificate(o->cert);
       const io::CsvTable table = io::ReadCsv(o->theta);
       const at::Tensor theta =
           io::SelectColumns(table, cert.space.names(), o->theta).to(at::kFloat);
@@ -327,7 +327,7 @@ void AddSelect(CLI::App* app, Action* action) {
       }
       std::vector<selection::Candidate> candidates;
       for (const std::string& path : o->certs) {
-        candidates.push_back({std::filesystem::path(path).stem().string(), LoadCertificate(path)});
+        candidates.push_back({std::filesystem::path(path).stem().string(), inference::LoadCertificate(path)});
       }
       // The belief is truncated to the box of the first certificate, per name.
       at::Tensor theta;
@@ -366,7 +366,7 @@ void AddExplain(CLI::App* app, Action* action) {
       ->type_name("F.png");
   cmd->callback([o, action] {
     *action = [o] {
-      const Certificate cert = LoadCertificate(o->cert);
+      const inference::Certificate cert = inference::LoadCertificate(o->cert);
       const auto regions =
           selection::ExplainCertificate(cert, o->samples, o->bins, static_cast<uint64_t>(o->seed));
       std::cout << selection::FormatRegions(regions, cert.calibration.prior_success_rate);
@@ -529,7 +529,7 @@ void AddExportCert(CLI::App* app, Action* action) {
   cmd->add_option("OUT", o->out, "TorchScript file")->type_name("OUT.pt")->required();
   cmd->callback([o, action] {
     *action = [o] {
-      ExportCertificate(LoadCertificate(o->cert), o->out);
+      inference::ExportCertificate(inference::LoadCertificate(o->cert), o->out);
       std::cerr << "wrote " << o->out << "\n";
       return 0;
     };

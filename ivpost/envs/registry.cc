@@ -71,7 +71,7 @@ int64_t SimulatorOutputDim(const SimulatorSpec& spec, int64_t parameter_dim) {
   return FindEnvType(spec.type).output_dim(spec, parameter_dim);
 }
 
-std::unique_ptr<Simulator> MakeSimulator(const SimulatorSpec& spec, int64_t parameter_dim,
+std::unique_ptr<inference::Simulator> MakeSimulator(const SimulatorSpec& spec, int64_t parameter_dim,
                                          const std::string& spec_dir) {
   return FindEnvType(spec.type).make(spec, parameter_dim, spec_dir);
 }

@@ -71,7 +71,7 @@ SummaryInfo SummaryInfoOf(const ExperimentSpec& spec) {
 // Everything a round leaves in the run directory. The order matters for
 // resume: round files, metrics and certificate first, the checkpoint last, so
 // a checkpoint always describes files that exist.
-class RunWriter : public SequentialObserver {
+class RunWriter : public inference::SequentialObserver {
  public:
   RunWriter(const ExperimentSpec& spec, std::string run_dir, std::vector<std::vector<double>> rows,
             int64_t epoch_offset)
@@ -101,7 +101,7 @@ class RunWriter : public SequentialObserver {
     epoch_progress_ = std::make_unique<io::Progress>("round " + std::to_string(round + 1) + " training",
                                                      -1, "epochs");
   }
-  void OnEpoch(int64_t round, const EpochRecord& r) override {
+  void OnEpoch(int64_t round, const inference::EpochRecord& r) override {
     ++global_epoch_;
     events_.AddScalar("training/train_loss", global_epoch_, r.train_loss);
     events_.AddScalar("training/validation_loss", global_epoch_, r.validation_loss);
@@ -112,14 +112,14 @@ class RunWriter : public SequentialObserver {
       epoch_progress_->Update(r.epoch, note);
     }
   }
-  void OnRoundEnd(const RoundSummary& s, const SequentialInference& state) override;
+  void OnRoundEnd(const inference::RoundSummary& s, const inference::SequentialInference& state) override;
 
   std::string certificate_path() const { return (fs::path(run_dir_) / "certificate.pt").string(); }
   io::EventWriter& events() { return events_; }
 
  private:
   void WriteMetrics() const;
-  void LogTensorBoard(const RoundSummary& s, const SequentialInference& state,
+  void LogTensorBoard(const inference::RoundSummary& s, const inference::SequentialInference& state,
                       const at::Tensor& samples, double success_rate);
 
   const ExperimentSpec& spec_;
@@ -130,7 +130,7 @@ class RunWriter : public SequentialObserver {
   std::unique_ptr<io::Progress> sim_progress_, epoch_progress_;
 };
 
-void RunWriter::OnRoundEnd(const RoundSummary& s, const SequentialInference& state) {
+void RunWriter::OnRoundEnd(const inference::RoundSummary& s, const inference::SequentialInference& state) {
   const fs::path round_dir = fs::path(run_dir_) / ("round_" + std::to_string(s.round));
   fs::create_directories(round_dir);
   const int64_t c = state.data().x_dim();
@@ -142,10 +142,10 @@ void RunWriter::OnRoundEnd(const RoundSummary& s, const SequentialInference& sta
                                    state.data().x().slice(0, begin, end)}, 1);
   io::WriteCsv((round_dir / "simulations.csv").string(), header, rows);
 
-  const Posterior post = state.posterior();
+  const inference::Posterior post = state.posterior();
   const at::Tensor r = at::tensor(s.condition, at::kDouble).to(at::kFloat);
   const at::Tensor samples = post.Sample(kPosteriorSamplesPerRound, r,
-                                         MakeGenerator(spec_.seed, s.round, Stream::kSampling));
+                                         inference::MakeGenerator(spec_.seed, s.round, inference::Stream::kSampling));
   io::WriteCsv((round_dir / "posterior_samples.csv").string(), state.space().names(), samples);
   if (epoch_progress_) {
     epoch_progress_->Finish("best epoch " + std::to_string(s.training.best_epoch));
@@ -183,7 +183,7 @@ void RunWriter::OnRoundEnd(const RoundSummary& s, const SequentialInference& sta
   metrics_rows_.push_back(m);
   WriteMetrics();
 
-  Certificate cert;
+  inference::Certificate cert;
   cert.space = state.space();
   cert.flow_options = state.flow_options();
   cert.flow = state.flow();
@@ -200,7 +200,7 @@ void RunWriter::OnRoundEnd(const RoundSummary& s, const SequentialInference& sta
   cert.provenance.ivpost_version = IVPOST_VERSION;
   if (c == 1 && state.data().size() > 0) {
     // P(x >= r* | theta ~ prior), from the prior round's valid simulations.
-    const Dataset& d = state.data();
+    const inference::Dataset& d = state.data();
     const at::Tensor prior_rows = d.round().eq(0).logical_and(d.valid());
     const int64_t n = prior_rows.sum().item<int64_t>();
     if (n > 0) {
@@ -210,11 +210,11 @@ void RunWriter::OnRoundEnd(const RoundSummary& s, const SequentialInference& sta
       cert.calibration.prior_simulations = n;
     }
   }
-  SaveCertificate(cert, certificate_path());
+  inference::SaveCertificate(cert, certificate_path());
   // Each round's certificate too (~0.3 MB): plots of the posterior at chosen
   // rounds (tools/plot_fetchbox.py draws 5000 samples at rounds 1, 7, 15) and
   // counterfactual queries against earlier rounds need them.
-  SaveCertificate(cert, (round_dir / "certificate.pt").string());
+  inference::SaveCertificate(cert, (round_dir / "certificate.pt").string());
   WriteSummary(run_dir_, SummaryInfoOf(spec_), metrics_rows_, {});
 
   fs::create_directories(fs::path(run_dir_) / "checkpoint");
@@ -225,7 +225,7 @@ void RunWriter::OnRoundEnd(const RoundSummary& s, const SequentialInference& sta
                s.train_seconds, s.acceptance, s.round_seconds);
 }
 
-void RunWriter::LogTensorBoard(const RoundSummary& s, const SequentialInference& state,
+void RunWriter::LogTensorBoard(const inference::RoundSummary& s, const inference::SequentialInference& state,
                                const at::Tensor& samples, double success_rate) {
   const int64_t step = s.round + 1;
   events_.AddScalar("round/reward_mean", step, s.reward_mean);
@@ -271,10 +271,10 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
     throw std::runtime_error(spec.source_path + ": device '" + spec.device +
                              "' requested but this LibTorch build has no CUDA");
   }
-  const ParameterSpace space = SpaceOf(spec);
-  std::unique_ptr<Simulator> simulator =
+  const inference::ParameterSpace space = SpaceOf(spec);
+  std::unique_ptr<inference::Simulator> simulator =
       envs::MakeSimulator(spec.simulator, space.dim(), SpecDir(spec));
-  SequentialInference inference(space, *simulator, spec.flow, spec.inference, device);
+  inference::SequentialInference inference(space, *simulator, spec.flow, spec.inference, device);
 
   std::vector<std::vector<double>> previous_rows;
   const std::string checkpoint = (fs::path(run_dir) / "checkpoint" / "state.pt").string();
@@ -328,7 +328,7 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
 
 }  // namespace
 
-ParameterSpace SpaceOf(const ExperimentSpec& spec) {
+inference::ParameterSpace SpaceOf(const ExperimentSpec& spec) {
   std::vector<std::string> names;
   std::vector<double> low, high;
   for (const auto& p : spec.parameters) {
@@ -336,7 +336,7 @@ ParameterSpace SpaceOf(const ExperimentSpec& spec) {
     low.push_back(p.low);
     high.push_back(p.high);
   }
-  return ParameterSpace(names, low, high);
+  return inference::ParameterSpace(names, low, high);
 }
 
 std::vector<std::string> ContextNames(int64_t c) {

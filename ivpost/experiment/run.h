@@ -14,7 +14,7 @@ namespace ivpost::experiment {
 struct RunOutcome {
   std::string run_dir;
   std::string certificate_path;
-  std::vector<RoundSummary> rounds;  ///< the rounds run by this call
+  std::vector<inference::RoundSummary> rounds;  ///< the rounds run by this call
 };
 
 /// Creates <output.dir>/<name>/<YYYYmmdd-HHMMSS>/ (or `run_dir` when given) and
@@ -26,7 +26,7 @@ RunOutcome RunExperiment(const ExperimentSpec& spec, const std::string& run_dir 
 RunOutcome ResumeExperiment(const std::string& run_dir);
 
 /// The spec's parameters as a ParameterSpace (names and ranges, in order).
-ParameterSpace SpaceOf(const ExperimentSpec& spec);
+inference::ParameterSpace SpaceOf(const ExperimentSpec& spec);
 
 /// Names of the x columns in files: "reward" for C = 1, x0..x(C-1) otherwise.
 std::vector<std::string> ContextNames(int64_t c);

@@ -38,7 +38,7 @@ SimulateJob ResolveSimulateTarget(const std::string& target, const io::CsvTable&
 
 at::Tensor RunSimulateJob(const SimulateJob& job) {
   auto sim = envs::MakeSimulator(job.simulator, job.theta.size(1), job.spec_dir);
-  BatchInfo batch;
+  inference::BatchInfo batch;
   batch.seed = job.seed;
   return sim->simulate(job.theta.to(at::kFloat), batch);
 }

@@ -106,7 +106,7 @@ void ParseSimulator(const Doc& root, const std::vector<ParameterSpec>& parameter
   }
 }
 
-void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim, ConditionRule* rule) {
+void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim, inference::ConditionRule* rule) {
   CheckMap(c, p, {"rule", "quantile", "value"});
   const std::vector<std::string> rules = {"max_reward", "quantile", "fixed"};
   const Doc* rule_doc = c.Find("rule");
@@ -134,15 +134,15 @@ void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim, Con
     Fail(value->key_origin, p + ".value", "only used with rule: fixed (the rule is " + name + ")");
   }
   if (name == "max_reward") {
-    rule->kind = ConditionRule::Kind::kMaxReward;
+    rule->kind = inference::ConditionRule::Kind::kMaxReward;
   } else if (name == "quantile") {
-    rule->kind = ConditionRule::Kind::kQuantile;
+    rule->kind = inference::ConditionRule::Kind::kQuantile;
     if (quantile != nullptr) {
       rule->quantile = GetNumber(*quantile, p + ".quantile", "a number in (0, 1]",
                                  [](double v) { return v > 0 && v <= 1; });
     }
   } else {
-    rule->kind = ConditionRule::Kind::kFixed;
+    rule->kind = inference::ConditionRule::Kind::kFixed;
     const std::string expected = std::to_string(context_dim) + " number" +
                                  (context_dim == 1 ? "" : "s") + " (one per simulator output)";
     if (value == nullptr)
@@ -157,7 +157,7 @@ void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim, Con
 }
 
 void ParseInference(const Doc& root, int64_t context_dim,
-                    const std::vector<ParameterSpec>& parameters, SequentialOptions* inf,
+                    const std::vector<ParameterSpec>& parameters, inference::SequentialOptions* inf,
                     flows::MafOptions* flow) {
   const Doc* i = root.Find("inference");
   if (i == nullptr) return;
@@ -197,7 +197,7 @@ void ParseInference(const Doc& root, int64_t context_dim,
 
   if (const Doc* t = i->Find("training")) {
     const std::string tp = p + ".training";
-    TrainingOptions& o = inf->training;
+    inference::TrainingOptions& o = inf->training;
     CheckMap(
         *t, tp,
         {"batch_size", "learning_rate", "validation_fraction", "patience", "max_epochs",
@@ -239,7 +239,7 @@ void ParseInference(const Doc& root, int64_t context_dim,
 
   if (const Doc* s = i->Find("sampling")) {
     const std::string sp = p + ".sampling";
-    PosteriorSamplingOptions& o = inf->sampling;
+    inference::PosteriorSamplingOptions& o = inf->sampling;
     CheckMap(*s, sp, {"max_batch", "warn_acceptance", "max_proposals", "max_seconds"});
     if (const Doc* d = s->Find("max_batch")) o.max_batch = GetInt(*d, sp + ".max_batch", 1);
     if (const Doc* d = s->Find("warn_acceptance")) {

@@ -32,7 +32,7 @@ struct ExperimentSpec {
   std::vector<ParameterSpec> parameters;
   envs::SimulatorSpec simulator;
   flows::MafOptions flow;          ///< features/context_features are filled from parameters/simulator
-  SequentialOptions inference;     ///< inference.seed mirrors the top-level seed
+  inference::SequentialOptions inference;     ///< inference.seed mirrors the top-level seed
   OutputSpec output;
   std::string source_path;         ///< the file it was read from (for messages)
   std::string resolved_yaml;       ///< the spec after base: merging and --set overrides, re-emitted

@@ -144,9 +144,9 @@ void WriteTrialsCsv(const std::string& path, const std::vector<std::string>& nam
 // ranges, flow options, seed, rounds, simulator, r* when fixed), not how it
 // is computed (workers and threads give the same numbers) nor the spec hash,
 // which covers both.
-std::string CertificateMismatch(const Certificate& c, const ExperimentSpec& spec) {
+std::string CertificateMismatch(const inference::Certificate& c, const ExperimentSpec& spec) {
   std::vector<std::string> diffs;
-  const ParameterSpace space = SpaceOf(spec);
+  const inference::ParameterSpace space = SpaceOf(spec);
   if (c.space.names() != space.names() || c.space.low() != space.low() || c.space.high() != space.high()) {
     diffs.push_back("its parameters or their ranges differ");
   }
@@ -163,7 +163,7 @@ std::string CertificateMismatch(const Certificate& c, const ExperimentSpec& spec
   if (c.provenance.seed != spec.seed) diffs.push_back("its seed differs");
   if (c.provenance.rounds != spec.inference.rounds) diffs.push_back("its number of rounds differs");
   if (c.provenance.simulator != spec.simulator.type) diffs.push_back("its simulator differs");
-  if (spec.inference.condition.kind == ConditionRule::Kind::kFixed && c.condition != spec.inference.condition.value) {
+  if (spec.inference.condition.kind == inference::ConditionRule::Kind::kFixed && c.condition != spec.inference.condition.value) {
     diffs.push_back("its r* differs");
   }
   std::string out;
@@ -190,7 +190,7 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
 
   for (const auto& subset : t.subsets) {
     std::vector<selection::Candidate> candidates;
-    std::vector<std::unique_ptr<Simulator>> sims;
+    std::vector<std::unique_ptr<inference::Simulator>> sims;
     for (const auto& policy : t.policies) {
       const ExperimentSpec base = LoadSpec(policy.spec, policy.overrides);
       std::vector<std::string> overrides = policy.overrides;
@@ -205,7 +205,7 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
                      policy.spec, subset.parameters.size());
         RunExperiment(spec, run_dir.string());
       }
-      Certificate cert = LoadCertificate(cert_path.string());
+      inference::Certificate cert = inference::LoadCertificate(cert_path.string());
       // A certificate is reused only for the model it was trained as: one left
       // by other settings (say, an unbounded flow when the policy's set now
       // asks for box support) would silently answer for the wrong model.
@@ -220,7 +220,7 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
       sims.push_back(envs::MakeSimulator(sim, static_cast<int64_t>(subset.parameters.size()),
                                          fs::path(policy.spec).parent_path().string()));
     }
-    std::vector<Simulator*> raw;
+    std::vector<inference::Simulator*> raw;
     for (auto& s : sims) raw.push_back(s.get());
     spdlog::info("task selection: {}: {} trials, {} rollouts per policy (true objects{})", subset.name, t.trials,
                  t.trials * (1 + t.belief.rollouts),

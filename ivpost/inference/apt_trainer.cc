@@ -16,7 +16,7 @@
 #include <mutex>
 #include <stdexcept>
 
-namespace ivpost {
+namespace ivpost::inference {
 namespace {
 
 using util::Clock;
@@ -270,4 +270,4 @@ TrainResult AptTrainer::Train(const Dataset& data, int64_t round, uint64_t seed,
   return result;
 }
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

@@ -24,7 +24,7 @@
 #include <functional>
 #include <vector>
 
-namespace ivpost {
+namespace ivpost::inference {
 
 struct EpochRecord {
   int64_t epoch = 0;
@@ -98,4 +98,4 @@ class AptTrainer {
   bool standardized_ = false;
 };
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

@@ -8,7 +8,7 @@
 #include <filesystem>
 #include <stdexcept>
 
-namespace ivpost {
+namespace ivpost::inference {
 namespace {
 
 constexpr const char* kFormatTag = "ivpost-certificate";
@@ -208,4 +208,4 @@ Certificate LoadCertificate(const std::string& path) {
   return c;
 }
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

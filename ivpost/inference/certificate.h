@@ -13,7 +13,7 @@
 #include <string>
 #include <vector>
 
-namespace ivpost {
+namespace ivpost::inference {
 
 /// Bumped whenever the on-disk layout changes; loaders refuse newer files.
 /// 2: the flow may have box support (metadata flow.support: box). A
@@ -64,4 +64,4 @@ void SaveCertificate(const Certificate& certificate, const std::string& path);
 /// file that is not a certificate, a newer format, or inconsistent contents.
 Certificate LoadCertificate(const std::string& path);
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

@@ -13,7 +13,7 @@
 #include <stdexcept>
 #include <vector>
 
-namespace ivpost {
+namespace ivpost::inference {
 namespace {
 
 constexpr const char* kClassName = "IvpostCertificate";
@@ -523,4 +523,4 @@ void ExportCertificate(const Certificate& certificate, const std::string& out_pa
   });
 }
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

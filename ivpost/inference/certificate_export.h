@@ -27,7 +27,7 @@
 
 #include <string>
 
-namespace ivpost {
+namespace ivpost::inference {
 
 /// Bumped whenever the exported module's buffers, attributes or methods change
 /// incompatibly; the module carries it as `format_version`.
@@ -48,4 +48,4 @@ torch::jit::Module ExportCertificateModule(const Certificate& certificate);
 /// errors.
 void ExportCertificate(const Certificate& certificate, const std::string& out_path);
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

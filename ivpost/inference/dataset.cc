@@ -4,7 +4,7 @@
 
 #include <stdexcept>
 
-namespace ivpost {
+namespace ivpost::inference {
 
 Dataset::Dataset(int64_t theta_dim, int64_t x_dim)
     : theta_(at::empty({0, theta_dim}, at::kFloat)),
@@ -78,4 +78,4 @@ Dataset Dataset::Load(const std::string& path) {
   return d;
 }
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

@@ -7,7 +7,7 @@
 #include <cstdint>
 #include <string>
 
-namespace ivpost {
+namespace ivpost::inference {
 
 class Dataset {
  public:
@@ -43,4 +43,4 @@ class Dataset {
   at::Tensor theta_, x_, round_, valid_;
 };
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

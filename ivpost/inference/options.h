@@ -9,7 +9,7 @@
 #include <string>
 #include <vector>
 
-namespace ivpost {
+namespace ivpost::inference {
 
 /// APT / SNPE-C training of the flow on the pooled dataset (one call per round).
 struct TrainingOptions {
@@ -51,4 +51,4 @@ struct SequentialOptions {
   uint64_t seed = 1;
 };
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

@@ -5,7 +5,7 @@
 #include <set>
 #include <stdexcept>
 
-namespace ivpost {
+namespace ivpost::inference {
 
 ParameterSpace::ParameterSpace(std::vector<std::string> names, std::vector<double> low,
                                std::vector<double> high)
@@ -64,4 +64,4 @@ at::Tensor BoxUniform::Sample(int64_t n, at::Generator generator) const {
   return at::max(at::min(draw, space_.high_tensor()), space_.low_tensor());
 }
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

@@ -7,7 +7,7 @@
 #include <string>
 #include <vector>
 
-namespace ivpost {
+namespace ivpost::inference {
 
 /// The parameters theta = (s0, xi) by name, each with a closed range [low, high]
 /// in simulator units (metres, kilograms, radians, ...).
@@ -48,4 +48,4 @@ class BoxUniform {
   double log_volume_ = 0.0;
 };
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

@@ -12,7 +12,7 @@
 #include <cstring>
 #include <limits>
 
-namespace ivpost {
+namespace ivpost::inference {
 namespace {
 
 std::vector<float> Key(const at::Tensor& context) {
@@ -122,4 +122,4 @@ at::Tensor Posterior::LogProb(const at::Tensor& theta, const at::Tensor& context
   return lp;
 }
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

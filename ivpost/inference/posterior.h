@@ -15,7 +15,7 @@
 #include <stdexcept>
 #include <vector>
 
-namespace ivpost {
+namespace ivpost::inference {
 
 /// Rejection sampling could not produce the requested samples within its limits.
 class SamplingError : public std::runtime_error {
@@ -56,4 +56,4 @@ class Posterior {
   mutable std::map<std::vector<float>, double> acceptance_cache_;
 };
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

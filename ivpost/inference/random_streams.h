@@ -9,7 +9,7 @@
 
 #include <cstdint>
 
-namespace ivpost {
+namespace ivpost::inference {
 
 enum class Stream : uint64_t {
   kSplit = 1,          // train/validation split
@@ -30,4 +30,4 @@ inline at::Generator MakeGenerator(uint64_t seed, int64_t round, Stream stream) 
   return at::detail::createCPUGenerator(StreamSeed(seed, round, stream));
 }
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

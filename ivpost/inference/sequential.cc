@@ -11,7 +11,7 @@
 #include <cmath>
 #include <stdexcept>
 
-namespace ivpost {
+namespace ivpost::inference {
 namespace {
 
 using util::Clock;
@@ -219,4 +219,4 @@ void SequentialInference::LoadCheckpoint(const std::string& path) {
   trainer_.set_standardized(next_round_ > 0);
 }
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

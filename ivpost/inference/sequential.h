@@ -22,7 +22,7 @@
 #include <string>
 #include <vector>
 
-namespace ivpost {
+namespace ivpost::inference {
 
 struct RoundSummary {
   int64_t round = 0;
@@ -98,4 +98,4 @@ class SequentialInference {
   int64_t next_round_ = 0;
 };
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

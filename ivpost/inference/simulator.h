@@ -8,7 +8,7 @@
 #include <functional>
 #include <string>
 
-namespace ivpost {
+namespace ivpost::inference {
 
 /// Where a batch sits in an experiment. Simulators derive every random draw
 /// from (seed, global row index) so that results do not depend on how rows are
@@ -43,4 +43,4 @@ class SimulatorError : public std::runtime_error {
   using std::runtime_error::runtime_error;
 };
 
-}  // namespace ivpost
+}  // namespace ivpost::inference

@@ -9,11 +9,11 @@
 
 namespace ivpost::selection {
 
-std::vector<ParameterRegions> ExplainCertificate(const Certificate& c, int64_t samples, int64_t bins, uint64_t seed) {
+std::vector<ParameterRegions> ExplainCertificate(const inference::Certificate& c, int64_t samples, int64_t bins, uint64_t seed) {
   if (samples < 1 || bins < 2) throw std::invalid_argument("explain: need samples >= 1 and bins >= 2");
-  const Posterior post = c.MakePosterior();
+  const inference::Posterior post = c.MakePosterior();
   const at::Tensor theta =
-      post.Sample(samples, c.condition_tensor(), MakeGenerator(seed, 0, Stream::kSampling)).to(at::kDouble).contiguous();
+      post.Sample(samples, c.condition_tensor(), inference::MakeGenerator(seed, 0, inference::Stream::kSampling)).to(at::kDouble).contiguous();
   auto a = theta.accessor<double, 2>();
   std::vector<ParameterRegions> out;
   const double prior_mass = 1.0 / static_cast<double>(bins);

@@ -25,7 +25,7 @@ struct ParameterRegions {
 };
 
 /// `samples` draws of q(. | r*) (seeded), `bins` bins per parameter.
-std::vector<ParameterRegions> ExplainCertificate(const Certificate& certificate, int64_t samples, int64_t bins,
+std::vector<ParameterRegions> ExplainCertificate(const inference::Certificate& certificate, int64_t samples, int64_t bins,
                                                  uint64_t seed);
 
 /// One line per parameter: most and least favourable region with their ratio

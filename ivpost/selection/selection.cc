@@ -22,9 +22,9 @@ Criterion ParseCriterion(const std::string& name) {
 
 std::string CriterionName(Criterion c) { return c == Criterion::kLogProb ? "logprob" : "success"; }
 
-const Posterior& Candidate::posterior() const {
+const inference::Posterior& Candidate::posterior() const {
   if (!posterior_) {
-    posterior_ = std::make_shared<const Posterior>(certificate.flow, BoxUniform(certificate.space), certificate.sampling);
+    posterior_ = std::make_shared<const inference::Posterior>(certificate.flow, inference::BoxUniform(certificate.space), certificate.sampling);
   }
   return *posterior_;
 }
@@ -64,7 +64,7 @@ at::Tensor Belief::Sample(int64_t n, const std::vector<double>& low, const std::
   return out;
 }
 
-at::Tensor Belief::SampleInBox(int64_t n, const ParameterSpace& box, uint64_t seed,
+at::Tensor Belief::SampleInBox(int64_t n, const inference::ParameterSpace& box, uint64_t seed,
                                const std::string& box_source) const {
   std::vector<double> low, high;
   const auto& box_names = box.names();
@@ -138,7 +138,7 @@ Belief LoadBelief(const std::string& path, int64_t* samples) {
 namespace {
 
 /// Columns of `samples` (named `names`) in the order of the certificate's parameters.
-at::Tensor ColumnsFor(const Certificate& cert, const at::Tensor& samples, const std::vector<std::string>& names,
+at::Tensor ColumnsFor(const inference::Certificate& cert, const at::Tensor& samples, const std::vector<std::string>& names,
                       const std::string& who) {
   std::vector<int64_t> cols;
   for (const std::string& p : cert.space.names()) {
@@ -151,7 +151,7 @@ at::Tensor ColumnsFor(const Certificate& cert, const at::Tensor& samples, const 
   return samples.index_select(1, at::tensor(cols, at::kLong)).to(at::kFloat).contiguous();
 }
 
-double LogBoxVolume(const ParameterSpace& space) {
+double LogBoxVolume(const inference::ParameterSpace& space) {
   double v = 0;
   for (int64_t k = 0; k < space.dim(); ++k) v += std::log(space.high()[k] - space.low()[k]);
   return v;
@@ -171,7 +171,7 @@ void CheckCalibrated(const Candidate& candidate) {
 
 /// P(success | theta) from the leakage-normalised log q(theta | r*):
 /// log P(success) + log q(theta | r*) - log p(theta), log p = -log vol(box).
-at::Tensor SuccessFromLogProb(const Certificate& c, const at::Tensor& log_q_normalized) {
+at::Tensor SuccessFromLogProb(const inference::Certificate& c, const at::Tensor& log_q_normalized) {
   const at::Tensor lp = log_q_normalized.to(at::kDouble) + LogBoxVolume(c.space) +
                         std::log(std::max(c.calibration.prior_success_rate, 1e-300));
   return lp.exp().clamp_max(1.0);
@@ -182,7 +182,7 @@ at::Tensor SuccessFromLogProb(const Certificate& c, const at::Tensor& log_q_norm
 at::Tensor SuccessProbability(const Candidate& candidate, const at::Tensor& belief_samples,
                               const std::vector<std::string>& names) {
   CheckCalibrated(candidate);
-  const Certificate& c = candidate.certificate;
+  const inference::Certificate& c = candidate.certificate;
   const at::Tensor theta = ColumnsFor(c, belief_samples, names, candidate.name);
   return SuccessFromLogProb(c, candidate.posterior().LogProb(theta, c.condition_tensor(), /*normalize=*/true));
 }
@@ -197,10 +197,10 @@ Selection Select(const std::vector<Candidate>& candidates, const at::Tensor& bel
   Selection out;
   out.criterion = criterion;
   for (const Candidate& cand : candidates) {
-    const Certificate& c = cand.certificate;
+    const inference::Certificate& c = cand.certificate;
     PolicyScore s;
     s.name = cand.name;
-    const Posterior& post = cand.posterior();
+    const inference::Posterior& post = cand.posterior();
     s.acceptance = post.Acceptance(c.condition_tensor());
     const at::Tensor theta = ColumnsFor(c, belief_samples, names, cand.name);
     // One density pass serves both criteria.

@@ -32,19 +32,19 @@ std::string CriterionName(Criterion c);
 
 /// One policy's certificate.
 struct Candidate {
-  Candidate(std::string name_, Certificate certificate_)
+  Candidate(std::string name_, inference::Certificate certificate_)
       : name(std::move(name_)), certificate(std::move(certificate_)) {}
 
   std::string name;       ///< shown in tables (file stem or provenance name)
-  Certificate certificate;  ///< do not change its flow or box after the first posterior() call
+  inference::Certificate certificate;  ///< do not change its flow or box after the first posterior() call
 
   /// The support-aware posterior, made once and shared by copies, so that its
   /// cached leakage normaliser at r* is estimated once per candidate, not per
   /// selection. The first call is not thread-safe.
-  const Posterior& posterior() const;
+  const inference::Posterior& posterior() const;
 
  private:
-  mutable std::shared_ptr<const Posterior> posterior_;
+  mutable std::shared_ptr<const inference::Posterior> posterior_;
 };
 
 /// A diagonal Gaussian belief in simulator units, truncated to a box.
@@ -60,7 +60,7 @@ struct Belief {
   /// (what `ivpost select` does with its first certificate's box). Throws
   /// std::invalid_argument "belief parameter '<name>' is not a parameter of
   /// <box_source>" for a name the box lacks; otherwise as Sample.
-  at::Tensor SampleInBox(int64_t n, const ParameterSpace& box, uint64_t seed,
+  at::Tensor SampleInBox(int64_t n, const inference::ParameterSpace& box, uint64_t seed,
                          const std::string& box_source) const;
 };
 

@@ -51,7 +51,7 @@ std::vector<int64_t> ChooseByEstimate(const at::Tensor& estimate) {
 
 }  // namespace
 
-TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const std::vector<Simulator*>& simulators,
+TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const std::vector<inference::Simulator*>& simulators,
                                 const std::vector<std::string>& names, int64_t trials,
                                 const BeliefProtocol& protocol, uint64_t seed) {
   if (candidates.empty() || candidates.size() != simulators.size()) {
@@ -62,7 +62,7 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
   // The shared box, by name.
   std::vector<double> low(d), high(d);
   for (size_t c = 0; c < candidates.size(); ++c) {
-    const ParameterSpace& s = candidates[c].certificate.space;
+    const inference::ParameterSpace& s = candidates[c].certificate.space;
     if (s.dim() != d) {
       throw std::invalid_argument(candidates[c].name + ": the certificate has " + std::to_string(s.dim()) +
                                   " parameters, the subset " + std::to_string(d));
@@ -112,7 +112,7 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
   const int64_t p = static_cast<int64_t>(candidates.size());
   out.rewards = at::empty({trials, p}, at::kFloat);
   for (int64_t c = 0; c < p; ++c) {
-    BatchInfo info;
+    inference::BatchInfo info;
     info.seed = seed;
     const at::Tensor x = simulators[c]->simulate(out.truths, info);
     out.rewards.select(1, c).copy_(x.select(1, 0));
@@ -135,7 +135,7 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
     }
     at::Tensor estimate = at::empty({trials, p}, at::kFloat), half = at::empty({trials, p}, at::kFloat);
     for (int64_t c = 0; c < p; ++c) {
-      BatchInfo info;
+      inference::BatchInfo info;
       info.seed = Key(seed, kRolloutStream, static_cast<uint64_t>(trials));
       at::Tensor x = simulators[c]->simulate(draws, info).select(1, 0).contiguous();
       const at::Tensor bad = at::isnan(x);

@@ -91,7 +91,7 @@ struct TrialsResult {
 /// policy; every certificate must have the parameters `names` with the same
 /// box (std::invalid_argument otherwise). The expected-success selector runs
 /// only when every certificate is calibrated (otherwise it is left out).
-TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const std::vector<Simulator*>& simulators,
+TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const std::vector<inference::Simulator*>& simulators,
                                 const std::vector<std::string>& names, int64_t trials,
                                 const BeliefProtocol& protocol, uint64_t seed);
 

@@ -35,7 +35,7 @@ LinearGaussianSimulator::LinearGaussianSimulator(const LinearGaussianSpec& spec,
   if (!(noise_std_ > 0)) throw std::invalid_argument("linear_gaussian: noise_std must be > 0");
 }
 
-at::Tensor LinearGaussianSimulator::simulate(const at::Tensor& theta, const BatchInfo& batch) {
+at::Tensor LinearGaussianSimulator::simulate(const at::Tensor& theta, const inference::BatchInfo& batch) {
   if (theta.dim() != 2 || theta.size(1) != matrix_.size(1)) {
     throw std::invalid_argument("linear_gaussian: expected theta [B, " +
                                 std::to_string(matrix_.size(1)) + "]");

@@ -9,11 +9,11 @@
 
 namespace ivpost::envs {
 
-class LinearGaussianSimulator : public Simulator {
+class LinearGaussianSimulator : public inference::Simulator {
  public:
   /// Throws std::invalid_argument when A is not [C, D] or b not [C].
   LinearGaussianSimulator(const LinearGaussianSpec& spec, int64_t parameter_dim);
-  at::Tensor simulate(const at::Tensor& theta, const BatchInfo& batch) override;
+  at::Tensor simulate(const at::Tensor& theta, const inference::BatchInfo& batch) override;
   int64_t output_dim() const override { return matrix_.size(0); }
   std::string name() const override { return "linear_gaussian"; }
 

@@ -165,7 +165,7 @@ struct CommandSimulator::Impl {
   void Spawn(uint64_t run_seed, int64_t first_row) {
     int wake[2] = {-1, -1};
     if (::pipe2(wake, O_CLOEXEC) != 0) {
-      throw SimulatorError(
+      throw inference::SimulatorError(
           fmt::format("{}: cannot start the program: pipe: {}", Prefix(), ErrnoText(errno)));
     }
     util::SpawnOptions options;  // stdin, stdout and stderr: pipes
@@ -179,13 +179,13 @@ struct CommandSimulator::Impl {
       const std::string why = ErrnoText(e.error_number());
       switch (e.stage()) {
         case util::SpawnError::Stage::kPipe:
-          throw SimulatorError(
+          throw inference::SimulatorError(
               fmt::format("{}: cannot start the program: pipe: {}", Prefix(), why));
         case util::SpawnError::Stage::kFork:
-          throw SimulatorError(
+          throw inference::SimulatorError(
               fmt::format("{}: cannot start the program: fork: {}", Prefix(), why));
         default:  // kExec (argv[0] is a path by now, so never kNotFound)
-          throw SimulatorError(fmt::format("{}: cannot start the program {}: {}", Prefix(),
+          throw inference::SimulatorError(fmt::format("{}: cannot start the program {}: {}", Prefix(),
                                            Quote(argv[0]), why));
       }
     }
@@ -274,12 +274,12 @@ struct CommandSimulator::Impl {
     std::string tail = StderrTail();
     std::string msg = fmt::format("{}{} (the program {}{})", BatchPrefix(), what, how, tail);
     Stop(0);
-    throw SimulatorError(msg);
+    throw inference::SimulatorError(msg);
   }
 
   [[noreturn]] void FailNow(const std::string& msg) {
     Stop(0);
-    throw SimulatorError(msg);
+    throw inference::SimulatorError(msg);
   }
 
   // ---- one batch ------------------------------------------------------------------
@@ -431,18 +431,18 @@ CommandSimulator::CommandSimulator(const CommandSimulatorSpec& spec, const std::
   if (!from_spec_dir[0] && prog.find('/') == std::string::npos) {
     s.argv[0] = util::FindProgram(prog);
     if (s.argv[0].empty()) {
-      throw SimulatorError(fmt::format(
+      throw inference::SimulatorError(fmt::format(
           "command simulator {}: program {} not found (not in the spec's folder {}, not on PATH)",
           Quote(s.label), Quote(prog), Quote(spec_dir.empty() ? "." : spec_dir)));
     }
   } else {
     struct stat st {};
     if (::stat(s.argv[0].c_str(), &st) != 0) {
-      throw SimulatorError(fmt::format("command simulator {}: program {} not found",
+      throw inference::SimulatorError(fmt::format("command simulator {}: program {} not found",
                                        Quote(s.label), Quote(s.argv[0])));
     }
     if (!S_ISREG(st.st_mode) || ::access(s.argv[0].c_str(), X_OK) != 0) {
-      throw SimulatorError(fmt::format(
+      throw inference::SimulatorError(fmt::format(
           "command simulator {}: program {} is not an executable file (chmod +x, or name an "
           "interpreter first, e.g. argv: [python3, {}])",
           Quote(s.label), Quote(s.argv[0]), prog));
@@ -455,11 +455,11 @@ CommandSimulator::~CommandSimulator() {
   impl_->Stop(kExitGraceS);
 }
 
-at::Tensor CommandSimulator::simulate(const at::Tensor& theta, const BatchInfo& batch) {
+at::Tensor CommandSimulator::simulate(const at::Tensor& theta, const inference::BatchInfo& batch) {
   Impl& s = *impl_;
   std::lock_guard<std::mutex> lock(s.call_mu);
   if (!s.broken.empty()) {
-    throw SimulatorError(
+    throw inference::SimulatorError(
         fmt::format("{}: unusable after an earlier error: {}", s.Prefix(), s.broken));
   }
   if (!theta.defined() || theta.dim() != 2 || theta.scalar_type() != at::kFloat) {

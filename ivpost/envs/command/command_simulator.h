@@ -32,7 +32,7 @@ namespace ivpost::envs {
 /// After any SimulatorError (protocol violation, crash, timeout, start failure)
 /// the program has been stopped and the simulator is unusable: every further
 /// simulate() call throws SimulatorError repeating the first error.
-class CommandSimulator : public Simulator {
+class CommandSimulator : public inference::Simulator {
  public:
   /// Resolves the program and its arguments against `spec_dir` (a relative
   /// argument that names an existing file or folder there is rewritten to
@@ -53,7 +53,7 @@ class CommandSimulator : public Simulator {
   /// answers (`nan`, `inf`, `-inf`) pass through as failed rollouts. Throws
   /// std::invalid_argument for a theta that is not 2-D float32 (the simulator
   /// stays usable), SimulatorError when the program misbehaves (see class doc).
-  at::Tensor simulate(const at::Tensor& theta, const BatchInfo& batch) override;
+  at::Tensor simulate(const at::Tensor& theta, const inference::BatchInfo& batch) override;
 
   /// C = spec.outputs.
   int64_t output_dim() const override;

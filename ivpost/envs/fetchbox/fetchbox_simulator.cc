@@ -16,18 +16,18 @@ namespace {
 fetch::Task ResolveTask(const std::string& spec_task, const std::string& policy_task, const std::string& policy_path) {
   std::string name = spec_task.empty() ? policy_task : spec_task;
   if (name.empty()) {
-    throw SimulatorError("fetchbox: cannot tell the task: " + policy_path +
+    throw inference::SimulatorError("fetchbox: cannot tell the task: " + policy_path +
                          " has no metadata task; set simulator.fetchbox.task (push or pickplace)");
   }
   fetch::Task task;
   try {
     task = fetch::ParseTask(name);
   } catch (const std::invalid_argument& e) {
-    throw SimulatorError(std::string("fetchbox: ") + e.what());
+    throw inference::SimulatorError(std::string("fetchbox: ") + e.what());
   }
-  if (task == fetch::Task::kReach) throw SimulatorError("fetchbox: the task must be push or pickplace, not reach");
+  if (task == fetch::Task::kReach) throw inference::SimulatorError("fetchbox: the task must be push or pickplace, not reach");
   if (!spec_task.empty() && !policy_task.empty() && fetch::ParseTask(policy_task) != task) {
-    throw SimulatorError("fetchbox: simulator.fetchbox.task is " + spec_task + " but the policy " + policy_path +
+    throw inference::SimulatorError("fetchbox: simulator.fetchbox.task is " + spec_task + " but the policy " + policy_path +
                          " was trained for " + policy_task);
   }
   return task;
@@ -37,12 +37,12 @@ fetch::Task ResolveTask(const std::string& spec_task, const std::string& policy_
 
 FetchBoxSimulator::FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers,
                                      const std::vector<std::string>& parameter_names, const std::string& policy_path) {
-  if (policy_path.empty()) throw SimulatorError("fetchbox: simulator.policy is required (a TorchScript policy file)");
+  if (policy_path.empty()) throw inference::SimulatorError("fetchbox: simulator.policy is required (a TorchScript policy file)");
   std::shared_ptr<policies::Policy> policy;
   try {
     policy = std::make_shared<policies::Policy>(policies::Policy::Load(policy_path));
   } catch (const std::exception& e) {
-    throw SimulatorError(std::string("fetchbox: ") + e.what());
+    throw inference::SimulatorError(std::string("fetchbox: ") + e.what());
   }
   task_ = ResolveTask(spec.task, policy->metadata().task, policy_path);
   policy_ = [policy](const at::Tensor& obs, const at::Tensor& goal) { return policy->Act(obs, goal); };
@@ -71,7 +71,7 @@ void FetchBoxSimulator::Init(const FetchBoxSpec& spec, int64_t workers, const st
     model_ = fetch::FetchModel::Load(path);
     box_ = fetchbox::ReadBox(model_->model(), path);
   } catch (const std::runtime_error& e) {
-    throw SimulatorError(std::string("fetchbox: ") + e.what());
+    throw inference::SimulatorError(std::string("fetchbox: ") + e.what());
   }
   fetch::FetchRolloutOptions opt;
   opt.workers = workers;
@@ -87,7 +87,7 @@ void FetchBoxSimulator::Init(const FetchBoxSpec& spec, int64_t workers, const st
   pool_ = std::make_unique<fetch::FetchRolloutPool>(model_, task_, opt, std::move(goal));
 }
 
-at::Tensor FetchBoxSimulator::simulate(const at::Tensor& theta, const BatchInfo& batch) {
+at::Tensor FetchBoxSimulator::simulate(const at::Tensor& theta, const inference::BatchInfo& batch) {
   const int64_t d = static_cast<int64_t>(mapper_->names().size());
   if (theta.dim() != 2 || theta.size(1) != d) {
     throw std::invalid_argument("fetchbox: expected theta [B, " + std::to_string(d) + "], got " +

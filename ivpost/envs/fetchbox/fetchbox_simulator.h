@@ -28,7 +28,7 @@ struct FetchBoxRow {
   std::array<double, 3> puck_end{};         ///< after settling: what InsideBox judged
 };
 
-class FetchBoxSimulator : public Simulator {
+class FetchBoxSimulator : public inference::Simulator {
  public:
   /// From a spec: loads spec.model (or assets/fetchbox/fetchbox.xml) and the
   /// TorchScript policy. The task is spec.task, else the policy's metadata task.
@@ -44,7 +44,7 @@ class FetchBoxSimulator : public Simulator {
 
   /// One rollout per row; about 20-30 ms of one core per row (70 env steps plus
   /// a SetPuck when the puck changes). Rows beyond a failed one still run.
-  at::Tensor simulate(const at::Tensor& theta, const BatchInfo& batch) override;
+  at::Tensor simulate(const at::Tensor& theta, const inference::BatchInfo& batch) override;
   int64_t output_dim() const override { return 1; }
   std::string name() const override { return "fetchbox"; }
 

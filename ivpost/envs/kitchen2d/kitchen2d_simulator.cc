@@ -35,7 +35,7 @@ Kitchen2dPourSimulator::Kitchen2dPourSimulator(const Kitchen2dSpec& spec, int64_
   pool_ = std::make_unique<util::WorkerPool>(workers);
 }
 
-at::Tensor Kitchen2dPourSimulator::simulate(const at::Tensor& theta, const BatchInfo& batch) {
+at::Tensor Kitchen2dPourSimulator::simulate(const at::Tensor& theta, const inference::BatchInfo& batch) {
   if (theta.dim() != 2 || theta.size(1) != 4) {
     throw std::invalid_argument("kitchen2d_pour: expected theta [B, 4], got " + std::to_string(theta.dim()) +
                                 "-d with " + std::to_string(theta.dim() == 2 ? theta.size(1) : 0) + " columns");

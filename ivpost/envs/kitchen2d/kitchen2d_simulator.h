@@ -23,7 +23,7 @@ namespace ivpost::envs {
 /// spec->type is not "kitchen2d_pour", the only env that draws one.
 void RequestKitchen2dSnapshot(SimulatorSpec* spec, const std::string& png_path, int64_t row = 0);
 
-class Kitchen2dPourSimulator : public Simulator {
+class Kitchen2dPourSimulator : public inference::Simulator {
  public:
   /// Throws std::invalid_argument when parameter_dim != 4, workers < 1 or the
   /// cups fail kitchen2d::CheckContext. Starts `workers` threads.
@@ -33,7 +33,7 @@ class Kitchen2dPourSimulator : public Simulator {
   /// core (fast path). A row with a non-finite theta gets NaN. Writes the
   /// snapshot PNG when spec.snapshot_png is set and the batch holds
   /// spec.snapshot_row (a failed write is logged, not thrown).
-  at::Tensor simulate(const at::Tensor& theta, const BatchInfo& batch) override;
+  at::Tensor simulate(const at::Tensor& theta, const inference::BatchInfo& batch) override;
   int64_t output_dim() const override { return 1; }
   std::string name() const override { return "kitchen2d_pour"; }
 
