@@ -2,6 +2,7 @@
 // time; these are the narrow ones the library actually uses (no <torch/torch.h>).
 #pragma once
 #include <ATen/ATen.h>
+#include <spdlog/spdlog.h>
 #include <torch/nn/module.h>
 #include <torch/nn/modules/container/moduledict.h>
 #include <torch/nn/modules/container/modulelist.h>
@@ -9,8 +10,6 @@
 #include <torch/optim/adam.h>
 #include <torch/serialize.h>
 #include <torch/utils.h>
-
-#include <spdlog/spdlog.h>
 
 #include <cstdint>
 #include <memory>

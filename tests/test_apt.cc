@@ -1,13 +1,13 @@
 // APT against analytic posteriors (oracles), and the sequential loop's
 // determinism and resume behaviour.
+#include <gtest/gtest.h>
+
+#include <filesystem>
+
 #include "ivpost/envs/analytic/linear_gaussian.h"
 #include "ivpost/inference/apt_trainer.h"
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/inference/sequential.h"
-
-#include <gtest/gtest.h>
-
-#include <filesystem>
 
 namespace ivpost::inference {
 namespace {
@@ -27,9 +27,7 @@ envs::LinearGaussianSpec TaskSpec() {
 
 ParameterSpace Space() { return ParameterSpace({"a", "b"}, {-3, -3}, {3, 3}); }
 
-at::Tensor Observation() {
-  return at::tensor(std::vector<float>{0.5f + 0.5f * -0.4f, -0.4f});
-}
+at::Tensor Observation() { return at::tensor(std::vector<float>{0.5f + 0.5f * -0.4f, -0.4f}); }
 
 at::Tensor TrueCovariance() {
   return at::tensor(std::vector<double>{0.1125, -0.045, -0.045, 0.09}).view({2, 2});
@@ -234,7 +232,8 @@ class FailingSimulator : public Simulator {
  public:
   explicit FailingSimulator(int64_t fail_on_call) : fail_on_call_(fail_on_call) {}
   at::Tensor simulate(const at::Tensor& theta, const BatchInfo& b) override {
-    if (++calls_ == fail_on_call_) throw SimulatorError("batch " + std::to_string(calls_) + ": boom");
+    if (++calls_ == fail_on_call_)
+      throw SimulatorError("batch " + std::to_string(calls_) + ": boom");
     at::Tensor x = theta.sum(1, true);
     x[0][0] = std::nanf("");  // one failed rollout per batch: data, not an error
     return x;
@@ -283,7 +282,8 @@ TEST(Sequential, SimulatorErrorKeepsFinishedRoundsAndNanRowsAreExcluded) {
 
 TEST(Sequential, ConditionRules) {
   Dataset d(1, 1);
-  d.Append(at::zeros({5, 1}), at::tensor(std::vector<float>{1, 5, std::nanf(""), 3, 2}).view({5, 1}), 0);
+  d.Append(at::zeros({5, 1}),
+           at::tensor(std::vector<float>{1, 5, std::nanf(""), 3, 2}).view({5, 1}), 0);
   ConditionRule max;
   EXPECT_EQ(ChooseCondition(max, d), std::vector<double>{5.0});
   ConditionRule q;

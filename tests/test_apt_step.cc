@@ -1,13 +1,13 @@
 // The fused optimiser step (flows::FusedAdam) against torch::optim::Adam +
 // torch::nn::utils::clip_grad_norm_ on the same gradients.
-#include "ivpost/flows/fused_adam.h"
-#include "ivpost/flows/maf.h"
-
 #include <gtest/gtest.h>
 #include <torch/nn/utils/clip_grad.h>
 #include <torch/optim/adam.h>
 
 #include <vector>
+
+#include "ivpost/flows/fused_adam.h"
+#include "ivpost/flows/maf.h"
 
 namespace ivpost::flows {
 namespace {

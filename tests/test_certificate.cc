@@ -1,11 +1,6 @@
 // Certificates on disk, and the ivpost command line run as a separate process
 // (what users do): bit-identical log_prob in a fresh process, clear errors,
 // finished rounds kept when a simulator dies, and resume.
-#include "ivpost/inference/apt_trainer.h"
-#include "ivpost/inference/certificate.h"
-#include "ivpost/inference/random_streams.h"
-#include "ivpost/io/csv.h"
-
 #include <gtest/gtest.h>
 #include <torch/serialize.h>
 
@@ -15,6 +10,11 @@
 #include <fstream>
 #include <limits>
 #include <sstream>
+
+#include "ivpost/inference/apt_trainer.h"
+#include "ivpost/inference/certificate.h"
+#include "ivpost/inference/random_streams.h"
+#include "ivpost/io/csv.h"
 
 namespace ivpost::inference {
 namespace {
@@ -27,7 +27,8 @@ struct Result {
 
 // Runs the ivpost binary with `args`; stdout and stderr captured separately.
 Result Ivpost(const std::string& args) {
-  const fs::path err_file = fs::temp_directory_path() / ("ivpost_err_" + std::to_string(::getpid()));
+  const fs::path err_file =
+      fs::temp_directory_path() / ("ivpost_err_" + std::to_string(::getpid()));
   const std::string cmd = std::string(IVPOST_BINARY) + " " + args + " 2>" + err_file.string();
   Result r{};
   FILE* pipe = ::popen(cmd.c_str(), "r");
@@ -44,7 +45,8 @@ Result Ivpost(const std::string& args) {
 }
 
 fs::path TempDir(const std::string& name) {
-  const fs::path d = fs::temp_directory_path() / ("ivpost_" + name + "_" + std::to_string(::getpid()));
+  const fs::path d =
+      fs::temp_directory_path() / ("ivpost_" + name + "_" + std::to_string(::getpid()));
   fs::remove_all(d);
   fs::create_directories(d);
   return d;
@@ -81,7 +83,8 @@ TEST(Certificate, RoundTripKeepsEverythingAndLogProbIsBitIdentical) {
   EXPECT_EQ(back.flow_options.transforms(), 3);
   const at::Tensor theta = at::rand({100, 2}) * 20;
   const at::Tensor r = at::ones({1});
-  EXPECT_TRUE(at::equal(c.MakePosterior().LogProb(theta, r), back.MakePosterior().LogProb(theta, r)));
+  EXPECT_TRUE(
+      at::equal(c.MakePosterior().LogProb(theta, r), back.MakePosterior().LogProb(theta, r)));
   fs::remove_all(dir);
 }
 
@@ -108,7 +111,8 @@ TEST(Certificate, BoxSupportRoundTripsAsFormatTwoAndUnboundedStaysFormatOne) {
   EXPECT_EQ(back.flow_options.support_low(), c.space.low());
   EXPECT_EQ(back.flow_options.support_high(), c.space.high());
   EXPECT_FALSE(LoadCertificate((dir / "free.pt").string()).flow_options.bounded());
-  at::Tensor theta = c.space.low_tensor() + at::rand({100, 2}) * (c.space.high_tensor() - c.space.low_tensor());
+  at::Tensor theta =
+      c.space.low_tensor() + at::rand({100, 2}) * (c.space.high_tensor() - c.space.low_tensor());
   theta[0][0] = 25.0f;  // outside
   const at::Tensor r = at::ones({1});
   const at::Tensor lp = back.MakePosterior().LogProb(theta, r);
@@ -128,9 +132,11 @@ TEST(Certificate, FreshProcessLogProbIsBitIdentical) {
   const fs::path dir = TempDir("cert_cli");
   const Certificate c = MakeCertificate();
   SaveCertificate(c, (dir / "c.pt").string());
-  at::Tensor theta = c.space.low_tensor() + at::rand({64, 2}) * (c.space.high_tensor() - c.space.low_tensor());
+  at::Tensor theta =
+      c.space.low_tensor() + at::rand({64, 2}) * (c.space.high_tensor() - c.space.low_tensor());
   // Columns in a different order than the certificate's: they are matched by name.
-  io::WriteCsv((dir / "theta.csv").string(), {"width", "mass"}, theta.index_select(1, at::tensor(std::vector<int64_t>{1, 0})));
+  io::WriteCsv((dir / "theta.csv").string(), {"width", "mass"},
+               theta.index_select(1, at::tensor(std::vector<int64_t>{1, 0})));
   const Result r = Ivpost("log-prob " + (dir / "c.pt").string() + " --theta " +
                           (dir / "theta.csv").string() + " --context 1.0");
   ASSERT_EQ(r.code, 0) << r.err;
@@ -151,14 +157,17 @@ TEST(Certificate, BadFilesGiveOneClearError) {
     }
     return std::string("no error");
   };
-  EXPECT_EQ(message((dir / "missing.pt").string()), (dir / "missing.pt").string() + ": certificate file not found");
+  EXPECT_EQ(message((dir / "missing.pt").string()),
+            (dir / "missing.pt").string() + ": certificate file not found");
   std::ofstream(dir / "text.pt") << "hello";
-  EXPECT_NE(message((dir / "text.pt").string()).find("not an ivpost certificate"), std::string::npos);
+  EXPECT_NE(message((dir / "text.pt").string()).find("not an ivpost certificate"),
+            std::string::npos);
   // A torch archive that is some other file (a dataset).
   torch::serialize::OutputArchive other;
   other.write("theta", at::zeros({2, 2}));
   other.save_to((dir / "other.pt").string());
-  EXPECT_NE(message((dir / "other.pt").string()).find("not an ivpost certificate"), std::string::npos)
+  EXPECT_NE(message((dir / "other.pt").string()).find("not an ivpost certificate"),
+            std::string::npos)
       << message((dir / "other.pt").string());
   // A truncated certificate.
   SaveCertificate(MakeCertificate(), (dir / "c.pt").string());
@@ -172,7 +181,8 @@ TEST(Certificate, BadFilesGiveOneClearError) {
 TEST(Cli, SampleWritesNamedColumnsInsideTheSupportAndRefusesBadContexts) {
   const fs::path dir = TempDir("cli_sample");
   SaveCertificate(MakeCertificate(), (dir / "c.pt").string());
-  const Result ok = Ivpost("sample " + (dir / "c.pt").string() + " -n 500 --out " + (dir / "s.csv").string());
+  const Result ok =
+      Ivpost("sample " + (dir / "c.pt").string() + " -n 500 --out " + (dir / "s.csv").string());
   ASSERT_EQ(ok.code, 0) << ok.err;
   const io::CsvTable t = io::ReadCsv((dir / "s.csv").string());
   EXPECT_EQ(t.header, (std::vector<std::string>{"mass", "width"}));
@@ -187,7 +197,8 @@ TEST(Cli, SampleWritesNamedColumnsInsideTheSupportAndRefusesBadContexts) {
   EXPECT_EQ(bad.err, "ivpost sample: --context: the certificate takes 1 values, got 2\n");
   const Result missing = Ivpost("sample " + (dir / "nope.pt").string());
   EXPECT_EQ(missing.code, 1);
-  EXPECT_EQ(missing.err, "ivpost sample: " + (dir / "nope.pt").string() + ": certificate file not found\n");
+  EXPECT_EQ(missing.err,
+            "ivpost sample: " + (dir / "nope.pt").string() + ": certificate file not found\n");
   fs::remove_all(dir);
 }
 
@@ -198,18 +209,22 @@ TEST(Cli, ValidateRefusesABadSpecWithFileLineAndKey) {
                                      "inference: {rounds: zero}\n";
   const Result r = Ivpost("validate " + (dir / "bad.yaml").string());
   EXPECT_EQ(r.code, 1);
-  EXPECT_NE(r.err.find((dir / "bad.yaml").string() + ":5: inference.rounds"), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find((dir / "bad.yaml").string() + ":5: inference.rounds"), std::string::npos)
+      << r.err;
   EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 1) << r.err;
   fs::remove_all(dir);
 }
 
 TEST(CliSlow, CrashedSimulatorKeepsFinishedRoundsAndResumeCompletesTheRun) {
   const fs::path dir = TempDir("cli_resume");
-  const std::string script = std::string(IVPOST_SOURCE_DIR) + "/tests/data/cli/crash_on_second_batch.py";
+  const std::string script =
+      std::string(IVPOST_SOURCE_DIR) + "/tests/data/cli/crash_on_second_batch.py";
   std::ofstream(dir / "spec.yaml")
       << "name: crash\nseed: 3\nparameters:\n  - {name: a, low: -1, high: 1}\n"
          "  - {name: b, low: -1, high: 1}\n"
-         "simulator:\n  type: command\n  command: {argv: [" << script << "], timeout_s: 20}\n"
+         "simulator:\n  type: command\n  command: {argv: ["
+      << script
+      << "], timeout_s: 20}\n"
          "inference:\n  rounds: 3\n  simulations_per_round: 100\n"
          "  flow: {hidden: 10, transforms: 2}\n  training: {max_epochs: 5}\n";
   const fs::path run = dir / "run";

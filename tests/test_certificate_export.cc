@@ -6,13 +6,6 @@
 // distribution; the Philox generator meets the Random123 known answers; bad
 // inputs give clear errors; the file loads and agrees in Python
 // (tools/check_certificate.py with /usr/bin/python3) and through the CLI.
-#include "ivpost/inference/apt_trainer.h"
-#include "ivpost/inference/certificate_export.h"
-#include "ivpost/inference/random_streams.h"
-#include "ivpost/io/csv.h"
-
-#include "tests/test_support.h"
-
 #include <gtest/gtest.h>
 #include <torch/csrc/jit/serialization/import.h>
 
@@ -24,6 +17,12 @@
 #include <functional>
 #include <limits>
 #include <sstream>
+
+#include "ivpost/inference/apt_trainer.h"
+#include "ivpost/inference/certificate_export.h"
+#include "ivpost/inference/random_streams.h"
+#include "ivpost/io/csv.h"
+#include "tests/test_support.h"
 
 namespace ivpost::inference {
 namespace {
@@ -40,17 +39,20 @@ fs::path TempDir(const std::string& name) { return testing::TempDir("export", na
 // A certificate with random (torch default law) flow weights and z-scoring
 // fitted to draws over its box: D parameters with different ranges, C context
 // columns, r* drawn near the context statistics.
-Certificate MakeCertificate(int64_t d, int64_t c, uint64_t seed, bool batch_norm = false, bool box_support = false) {
+Certificate MakeCertificate(int64_t d, int64_t c, uint64_t seed, bool batch_norm = false,
+                            bool box_support = false) {
   std::vector<std::string> names;
   std::vector<double> low, high;
   for (int64_t i = 0; i < d; ++i) {
     names.push_back("p" + std::to_string(i));
     low.push_back(-1.0 - 0.5 * static_cast<double>(i));
-    high.push_back(0.45 + 2.0 * static_cast<double>(i));  // 0.45 is not a float: the box is float(high)
+    high.push_back(0.45 +
+                   2.0 * static_cast<double>(i));  // 0.45 is not a float: the box is float(high)
   }
   Certificate cert;
   cert.space = ParameterSpace(names, low, high);
-  cert.flow_options = flows::MafOptions(d, c).hidden(16).transforms(3).blocks(2).batch_norm(batch_norm).seed(seed);
+  cert.flow_options =
+      flows::MafOptions(d, c).hidden(16).transforms(3).blocks(2).batch_norm(batch_norm).seed(seed);
   if (box_support) cert.flow_options.support_low(low).support_high(high);
   cert.flow = flows::Maf(cert.flow_options);
   InitializeFlowParameters(*cert.flow, MakeGenerator(seed, 0, Stream::kInit));
@@ -62,8 +64,10 @@ Certificate MakeCertificate(int64_t d, int64_t c, uint64_t seed, bool batch_norm
   if (batch_norm) {
     torch::NoGradGuard no_grad;
     for (auto& item : cert.flow->named_buffers()) {
-      if (item.key().find("running_mean") != std::string::npos) item.value().copy_(0.3 * at::randn(item.value().sizes(), gen));
-      if (item.key().find("running_var") != std::string::npos) item.value().copy_(0.5 + at::rand(item.value().sizes(), gen));
+      if (item.key().find("running_mean") != std::string::npos)
+        item.value().copy_(0.3 * at::randn(item.value().sizes(), gen));
+      if (item.key().find("running_var") != std::string::npos)
+        item.value().copy_(0.5 + at::rand(item.value().sizes(), gen));
     }
     for (auto& item : cert.flow->named_parameters()) {
       if (item.key().find("batch_norm") == std::string::npos) continue;
@@ -71,7 +75,8 @@ Certificate MakeCertificate(int64_t d, int64_t c, uint64_t seed, bool batch_norm
       item.value().copy_((is_weight ? 1.0 : 0.0) + 0.2 * at::randn(item.value().sizes(), gen));
     }
   }
-  for (int64_t j = 0; j < c; ++j) cert.condition.push_back(0.5 + 0.7 * static_cast<double>(j) - 0.3);
+  for (int64_t j = 0; j < c; ++j)
+    cert.condition.push_back(0.5 + 0.7 * static_cast<double>(j) - 0.3);
   for (int64_t j = 0; j < c; ++j) cert.context_names.push_back("x" + std::to_string(j));
   cert.provenance.name = "unit";
   cert.provenance.spec_hash = "abc123";
@@ -93,7 +98,8 @@ at::Tensor LogProb(torch::jit::Module& m, const at::Tensor& theta, const at::Ten
   return m.get_method("log_prob")({theta, r}).toTensor();
 }
 
-at::Tensor Sample(torch::jit::Module& m, int64_t n, const at::Tensor& r, int64_t seed, int64_t max_proposals = -1) {
+at::Tensor Sample(torch::jit::Module& m, int64_t n, const at::Tensor& r, int64_t seed,
+                  int64_t max_proposals = -1) {
   return m.get_method("sample")({n, r, seed, max_proposals}).toTensor();
 }
 
@@ -151,7 +157,8 @@ at::Tensor TestTheta(const Certificate& cert, at::Generator& gen) {
   rows.push_back(lo.unsqueeze(0));
   rows.push_back(hi.unsqueeze(0));
   for (int64_t i = 0; i < d; ++i) {
-    at::Tensor at_low = mid.clone(), at_high = mid.clone(), below = mid.clone(), above = mid.clone();
+    at::Tensor at_low = mid.clone(), at_high = mid.clone(), below = mid.clone(),
+               above = mid.clone();
     at_low[0][i] = lo[i];
     at_high[0][i] = hi[i];
     below[0][i] = std::nextafter(lo[i].item<float>(), -kInf);
@@ -171,62 +178,67 @@ TEST(CertificateExport, LogProbMatchesNativeInsideOutsideAndOnTheBox) {
   const fs::path dir = TempDir("logprob");
   double worst_abs = 0, worst_rel = 0;
   for (bool box : {false, true}) {
-  for (int64_t d : {1, 2, 4}) {
-    for (int64_t c : {1, 2}) {
-      SCOPED_TRACE("D = " + std::to_string(d) + ", C = " + std::to_string(c) + (box ? ", box support" : ""));
-      const Certificate cert = MakeCertificate(d, c, static_cast<uint64_t>(10 * d + c), false, box);
-      torch::jit::Module m0 = SaveAndLoad(cert, dir / "m.pt");
-      EXPECT_EQ(m0.attr("support").toStringRef(), box ? "box" : "unbounded");
-      torch::jit::Module m = SaveAndLoad(cert, dir / "m.pt");
-      const Posterior native = cert.MakePosterior();
-      at::Generator gen = at::detail::createCPUGenerator(static_cast<uint64_t>(d * 7 + c));
-      const at::Tensor theta = TestTheta(cert, gen);
-      const int64_t n = theta.size(0);
-      const at::Tensor r_star = cert.condition_tensor();
-      const at::Tensor per_row = r_star + 0.8 * at::randn({n, c}, gen);
-      for (const at::Tensor& r : {r_star, r_star.unsqueeze(0), per_row}) {
-        const at::Tensor want = native.LogProb(theta, r);
-        const at::Tensor got = LogProb(m, theta, r);
-        ASSERT_EQ(got.sizes(), (std::vector<int64_t>{n}));
-        ASSERT_EQ(got.scalar_type(), at::kFloat);
-        const Diff diff = Compare(got, want);
-        EXPECT_TRUE(diff.infinities_match);
-        EXPECT_LE(diff.rel, kLogProbTolerance) << "max abs " << diff.abs;
-        EXPECT_GT(diff.finite, 200);
-        worst_abs = std::max(worst_abs, diff.abs);
-        worst_rel = std::max(worst_rel, diff.rel);
-      }
-      // The box is closed, and its bounds are the float32 values of low/high.
-      const at::Tensor lp = LogProb(m, theta, r_star);
-      for (int64_t i = 0; i < d; ++i) {
-        const int64_t base = 262 + 4 * i;
-        EXPECT_TRUE(std::isfinite(lp[base].item<float>()));
-        EXPECT_TRUE(std::isfinite(lp[base + 1].item<float>()));
-        EXPECT_EQ(lp[base + 2].item<float>(), -kInf);
-        EXPECT_EQ(lp[base + 3].item<float>(), -kInf);
-      }
-      EXPECT_EQ(lp[n - 1].item<float>(), -kInf);  // NaN row
-      if (box) {
-        // Draws of a flow with box support never leave the box: acceptance 1.
-        EXPECT_EQ(m.get_method("acceptance")({r_star, 2000, 1}).toDouble(), 1.0);
-        const at::Tensor drawn = Sample(m, 500, r_star, 3);
-        EXPECT_TRUE(cert.space.Contains(drawn).all().item<bool>());
-        const Diff back = Compare(LogProb(m, drawn, r_star), native.LogProb(drawn, r_star));
-        EXPECT_TRUE(back.infinities_match);
-        EXPECT_LE(back.rel, kLogProbTolerance);
+    for (int64_t d : {1, 2, 4}) {
+      for (int64_t c : {1, 2}) {
+        SCOPED_TRACE("D = " + std::to_string(d) + ", C = " + std::to_string(c) +
+                     (box ? ", box support" : ""));
+        const Certificate cert =
+            MakeCertificate(d, c, static_cast<uint64_t>(10 * d + c), false, box);
+        torch::jit::Module m0 = SaveAndLoad(cert, dir / "m.pt");
+        EXPECT_EQ(m0.attr("support").toStringRef(), box ? "box" : "unbounded");
+        torch::jit::Module m = SaveAndLoad(cert, dir / "m.pt");
+        const Posterior native = cert.MakePosterior();
+        at::Generator gen = at::detail::createCPUGenerator(static_cast<uint64_t>(d * 7 + c));
+        const at::Tensor theta = TestTheta(cert, gen);
+        const int64_t n = theta.size(0);
+        const at::Tensor r_star = cert.condition_tensor();
+        const at::Tensor per_row = r_star + 0.8 * at::randn({n, c}, gen);
+        for (const at::Tensor& r : {r_star, r_star.unsqueeze(0), per_row}) {
+          const at::Tensor want = native.LogProb(theta, r);
+          const at::Tensor got = LogProb(m, theta, r);
+          ASSERT_EQ(got.sizes(), (std::vector<int64_t>{n}));
+          ASSERT_EQ(got.scalar_type(), at::kFloat);
+          const Diff diff = Compare(got, want);
+          EXPECT_TRUE(diff.infinities_match);
+          EXPECT_LE(diff.rel, kLogProbTolerance) << "max abs " << diff.abs;
+          EXPECT_GT(diff.finite, 200);
+          worst_abs = std::max(worst_abs, diff.abs);
+          worst_rel = std::max(worst_rel, diff.rel);
+        }
+        // The box is closed, and its bounds are the float32 values of low/high.
+        const at::Tensor lp = LogProb(m, theta, r_star);
+        for (int64_t i = 0; i < d; ++i) {
+          const int64_t base = 262 + 4 * i;
+          EXPECT_TRUE(std::isfinite(lp[base].item<float>()));
+          EXPECT_TRUE(std::isfinite(lp[base + 1].item<float>()));
+          EXPECT_EQ(lp[base + 2].item<float>(), -kInf);
+          EXPECT_EQ(lp[base + 3].item<float>(), -kInf);
+        }
+        EXPECT_EQ(lp[n - 1].item<float>(), -kInf);  // NaN row
+        if (box) {
+          // Draws of a flow with box support never leave the box: acceptance 1.
+          EXPECT_EQ(m.get_method("acceptance")({r_star, 2000, 1}).toDouble(), 1.0);
+          const at::Tensor drawn = Sample(m, 500, r_star, 3);
+          EXPECT_TRUE(cert.space.Contains(drawn).all().item<bool>());
+          const Diff back = Compare(LogProb(m, drawn, r_star), native.LogProb(drawn, r_star));
+          EXPECT_TRUE(back.infinities_match);
+          EXPECT_LE(back.rel, kLogProbTolerance);
+        }
       }
     }
   }
-  }
-  std::printf("log_prob vs Posterior::LogProb (unbounded and box support): max abs diff %.3g, max rel diff %.3g\n",
-              worst_abs, worst_rel);
+  std::printf(
+      "log_prob vs Posterior::LogProb (unbounded and box support): max abs diff %.3g, max rel diff "
+      "%.3g\n",
+      worst_abs, worst_rel);
   fs::remove_all(dir);
 }
 
 TEST(CertificateExport, BatchNormIsExportedAsItsEvalModeAffine) {
   const fs::path dir = TempDir("bn");
   Certificate cert = MakeCertificate(3, 2, 5, /*batch_norm=*/true);
-  ASSERT_TRUE(cert.flow->is_training());  // a new flow; export must not depend on (or change) the mode
+  ASSERT_TRUE(
+      cert.flow->is_training());  // a new flow; export must not depend on (or change) the mode
   torch::jit::Module m = SaveAndLoad(cert, dir / "m.pt");
   EXPECT_TRUE(cert.flow->is_training());
   EXPECT_TRUE(m.attr("batch_norm").toBool());
@@ -234,7 +246,8 @@ TEST(CertificateExport, BatchNormIsExportedAsItsEvalModeAffine) {
   at::Generator gen = at::detail::createCPUGenerator(3);
   const at::Tensor theta = TestTheta(cert, gen);
   const at::Tensor r = cert.condition_tensor();
-  const at::Tensor want = cert.MakePosterior().LogProb(theta, r);  // Posterior runs the flow in eval mode
+  const at::Tensor want =
+      cert.MakePosterior().LogProb(theta, r);  // Posterior runs the flow in eval mode
   const Diff diff = Compare(LogProb(m, theta, r), want);
   EXPECT_TRUE(diff.infinities_match);
   EXPECT_LE(diff.rel, kLogProbTolerance);
@@ -261,7 +274,8 @@ TEST(CertificateExport, AcceptsOneThetaRowDoubleInputAndEmptyBatches) {
   EXPECT_FLOAT_EQ(one.item<float>(), LogProb(m, theta.unsqueeze(0), r.unsqueeze(0)).item<float>());
   // float64 input is rounded to float32 first, as Posterior::LogProb does.
   const at::Tensor theta64 = at::tensor({0.1, 0.2}, at::kDouble).unsqueeze(0);
-  EXPECT_TRUE(at::equal(LogProb(m, theta64, r.to(at::kDouble)), LogProb(m, theta64.to(at::kFloat), r)));
+  EXPECT_TRUE(
+      at::equal(LogProb(m, theta64, r.to(at::kDouble)), LogProb(m, theta64.to(at::kFloat), r)));
   EXPECT_EQ(LogProb(m, at::zeros({0, 2}), r).sizes(), (std::vector<int64_t>{0}));
   // forward is log_prob: module(theta, r).
   EXPECT_TRUE(at::equal(m.forward({theta.unsqueeze(0), r}).toTensor(), one));
@@ -271,23 +285,41 @@ TEST(CertificateExport, BadInputsGiveClearErrors) {
   const Certificate cert = MakeCertificate(2, 1, 3);
   torch::jit::Module m = ExportCertificateModule(cert);
   const at::Tensor r = cert.condition_tensor();
-  EXPECT_EQ(ErrorOf([&] { LogProb(m, at::zeros({3, 3}), r); }),
+  EXPECT_EQ(ErrorOf([&] {
+              LogProb(m, at::zeros({3, 3}), r);
+            }),
             "RuntimeError: AssertionError: theta: expected [N, 2] or [2], got [3, 3]");
   EXPECT_EQ(ErrorOf([&] { LogProb(m, at::zeros({3}), r); }),
             "RuntimeError: AssertionError: theta: expected [N, 2] or [2], got [3]");
-  EXPECT_EQ(ErrorOf([&] { LogProb(m, at::zeros({2, 3, 2}), r); }),
+  EXPECT_EQ(ErrorOf([&] {
+              LogProb(m, at::zeros({2, 3, 2}), r);
+            }),
             "RuntimeError: AssertionError: theta: expected [N, 2] or [2], got [2, 3, 2]");
-  EXPECT_EQ(ErrorOf([&] { LogProb(m, at::zeros({3, 2}), at::zeros({2})); }),
-            "RuntimeError: AssertionError: r: expected [1], [1, 1] or [3, 1] (one row per theta row), got [2]");
-  EXPECT_EQ(ErrorOf([&] { LogProb(m, at::zeros({3, 2}), at::zeros({2, 1})); }),
-            "RuntimeError: AssertionError: r: expected [1], [1, 1] or [3, 1] (one row per theta row), got [2, 1]");
-  EXPECT_EQ(ErrorOf([&] { Sample(m, -1, r, 0); }), "RuntimeError: AssertionError: sample: n must be >= 0, got -1");
-  EXPECT_EQ(ErrorOf([&] { Sample(m, 5, at::zeros({2, 1}), 0); }),
+  EXPECT_EQ(ErrorOf([&] {
+              LogProb(m, at::zeros({3, 2}), at::zeros({2}));
+            }),
+            "RuntimeError: AssertionError: r: expected [1], [1, 1] or [3, 1] (one row per theta "
+            "row), got [2]");
+  EXPECT_EQ(ErrorOf([&] {
+              LogProb(m, at::zeros({3, 2}), at::zeros({2, 1}));
+            }),
+            "RuntimeError: AssertionError: r: expected [1], [1, 1] or [3, 1] (one row per theta "
+            "row), got [2, 1]");
+  EXPECT_EQ(ErrorOf([&] { Sample(m, -1, r, 0); }),
+            "RuntimeError: AssertionError: sample: n must be >= 0, got -1");
+  EXPECT_EQ(ErrorOf([&] {
+              Sample(m, 5, at::zeros({2, 1}), 0);
+            }),
             "RuntimeError: AssertionError: r: expected [1] or [1, 1] (one context), got [2, 1]");
-  EXPECT_EQ(ErrorOf([&] { m.get_method("acceptance")({r, 0}); }),
+  EXPECT_EQ(ErrorOf([&] {
+              m.get_method("acceptance")({r, 0});
+            }),
             "RuntimeError: AssertionError: acceptance: num_samples must be > 0, got 0");
   // Wrong argument types are refused by the method schema.
-  EXPECT_NE(ErrorOf([&] { m.get_method("log_prob")({at::zeros({3, 2})}); }).find("r"), std::string::npos);
+  EXPECT_NE(ErrorOf([&] {
+              m.get_method("log_prob")({at::zeros({3, 2})});
+            }).find("r"),
+            std::string::npos);
 }
 
 TEST(CertificateExport, MetadataAttributesBuffersAndGetters) {
@@ -322,7 +354,8 @@ TEST(CertificateExport, MetadataAttributesBuffersAndGetters) {
   EXPECT_EQ(m.attr("provenance_simulator").toStringRef(), "linear_gaussian");
   EXPECT_EQ(m.attr("provenance_created").toStringRef(), "2026-01-02T03:04:05Z");
   EXPECT_EQ(m.attr("provenance_ivpost_version").toStringRef(), "0.test");
-  EXPECT_EQ(m.attr("r_star_acceptance").toDouble(), cert.MakePosterior().Acceptance(cert.condition_tensor()));
+  EXPECT_EQ(m.attr("r_star_acceptance").toDouble(),
+            cert.MakePosterior().Acceptance(cert.condition_tensor()));
 
   EXPECT_EQ(strings(m.run_method("parameter_names")), cert.space.names());
   const auto bounds = m.run_method("bounds").toTuple();
@@ -334,7 +367,8 @@ TEST(CertificateExport, MetadataAttributesBuffersAndGetters) {
   const flows::MadeTensors t = cert.flow->made(1)->Tensors();
   const at::Tensor w = m.attr("made_1_output_weight").toTensor();
   EXPECT_TRUE(at::equal(w, t.output_weight * t.output_mask));
-  EXPECT_TRUE(at::equal(w.masked_select(t.output_mask == 0), at::zeros({(t.output_mask == 0).sum().item<int64_t>()})));
+  EXPECT_TRUE(at::equal(w.masked_select(t.output_mask == 0),
+                        at::zeros({(t.output_mask == 0).sum().item<int64_t>()})));
   EXPECT_TRUE(at::equal(m.attr("permutation_2").toTensor(), cert.flow->permutation(2)));
   // Everything is a buffer: no parameters, nothing that requires grad.
   EXPECT_EQ(m.parameters().size(), 0u);
@@ -346,17 +380,19 @@ TEST(CertificateExport, PhiloxMeetsTheRandom123KnownAnswers) {
   // Random123 tests/kat_vectors, "philox4x32 10": counter[4] key[2] -> output[4].
   const std::vector<std::array<uint32_t, 10>> kat = {
       {0, 0, 0, 0, 0, 0, 0x6627e8d5, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8},
-      {0xffffffff, 0xffffffff, 0xffffffff, 0xffffffff, 0xffffffff, 0xffffffff, 0x408f276d, 0x41c83b0e, 0xa20bc7c6,
-       0x6d5451fd},
-      {0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344, 0xa4093822, 0x299f31d0, 0xd16cfe09, 0x94fdcceb, 0x5001e420,
-       0x24126ea1}};
+      {0xffffffff, 0xffffffff, 0xffffffff, 0xffffffff, 0xffffffff, 0xffffffff, 0x408f276d,
+       0x41c83b0e, 0xa20bc7c6, 0x6d5451fd},
+      {0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344, 0xa4093822, 0x299f31d0, 0xd16cfe09,
+       0x94fdcceb, 0x5001e420, 0x24126ea1}};
   for (const auto& v : kat) {
     std::vector<c10::IValue> args;
-    for (int i = 0; i < 4; ++i) args.emplace_back(at::full({1}, static_cast<int64_t>(v[i]), at::kLong));
+    for (int i = 0; i < 4; ++i)
+      args.emplace_back(at::full({1}, static_cast<int64_t>(v[i]), at::kLong));
     args.emplace_back(static_cast<int64_t>(v[4]));
     args.emplace_back(static_cast<int64_t>(v[5]));
     const auto out = m.get_method("_philox")(args).toTuple();
-    for (int i = 0; i < 4; ++i) EXPECT_EQ(out->elements()[i].toTensor().item<int64_t>(), static_cast<int64_t>(v[6 + i]));
+    for (int i = 0; i < 4; ++i)
+      EXPECT_EQ(out->elements()[i].toTensor().item<int64_t>(), static_cast<int64_t>(v[6 + i]));
   }
 }
 
@@ -395,7 +431,8 @@ TEST(CertificateExport, SeededSamplingIsReproducibleInsideTheBoxAndLeavesTheGlob
 
 // Two-sample Kolmogorov-Smirnov statistic of 1-D samples.
 double Ks(const at::Tensor& a, const at::Tensor& b) {
-  const at::Tensor x = std::get<0>(a.to(at::kDouble).sort()), y = std::get<0>(b.to(at::kDouble).sort());
+  const at::Tensor x = std::get<0>(a.to(at::kDouble).sort()),
+                   y = std::get<0>(b.to(at::kDouble).sort());
   const double* p = x.data_ptr<double>();
   const double* q = y.data_ptr<double>();
   const int64_t n = x.numel(), k = y.numel();
@@ -416,12 +453,14 @@ TEST(CertificateExport, SamplesFollowTheNativeSamplerDistribution) {
   const at::Tensor r = cert.condition_tensor();
   const int64_t n = 6000;
   const at::Tensor ours = Sample(m, n, r, 1);
-  const at::Tensor native = cert.MakePosterior().Sample(n, r, MakeGenerator(1, 0, Stream::kSampling));
+  const at::Tensor native =
+      cert.MakePosterior().Sample(n, r, MakeGenerator(1, 0, Stream::kSampling));
   // KS critical value at alpha = 1e-3 for two samples of n: 1.95 sqrt(2 / n).
   const double ks_limit = 1.95 * std::sqrt(2.0 / static_cast<double>(n));
   for (int64_t i = 0; i < 2; ++i) {
     const at::Tensor a = ours.select(1, i).to(at::kDouble), b = native.select(1, i).to(at::kDouble);
-    const double se = std::sqrt((a.var().item<double>() + b.var().item<double>()) / static_cast<double>(n));
+    const double se =
+        std::sqrt((a.var().item<double>() + b.var().item<double>()) / static_cast<double>(n));
     EXPECT_LT(std::abs(a.mean().item<double>() - b.mean().item<double>()), 4.5 * se) << "dim " << i;
     EXPECT_NEAR(a.std().item<double>() / b.std().item<double>(), 1.0, 0.06) << "dim " << i;
     EXPECT_LT(Ks(a, b), ks_limit) << "dim " << i;
@@ -485,7 +524,8 @@ TEST(CertificateExport, ZeroWeightFlowSamplesTheAnalyticTruncatedNormal) {
     const double z = Phi(b) - Phi(a);
     z_all *= z;
     const double mean = mu[j] + sd[j] * (phi(a) - phi(b)) / z;
-    const double var = sd[j] * sd[j] * (1 + (a * phi(a) - b * phi(b)) / z - std::pow((phi(a) - phi(b)) / z, 2));
+    const double var =
+        sd[j] * sd[j] * (1 + (a * phi(a) - b * phi(b)) / z - std::pow((phi(a) - phi(b)) / z, 2));
     const at::Tensor col = x.select(1, j);
     EXPECT_NEAR(col.mean().item<double>(), mean, 4.5 * std::sqrt(var / n)) << "dim " << j;
     EXPECT_NEAR(col.var().item<double>() / var, 1.0, 0.05) << "dim " << j;
@@ -514,8 +554,9 @@ TEST(CertificateExport, NormalizedLogProbAgreesWithNativeWithinMonteCarloError) 
   const Diff own = Compare(got, LogProb(m, theta, r) - static_cast<float>(std::log(acc)));
   EXPECT_TRUE(own.infinities_match);
   EXPECT_LE(own.abs, 1e-6);
-  const Diff vs_native = Compare(LogProb(m, theta, r) - static_cast<float>(std::log(m.attr("r_star_acceptance").toDouble())),
-                                 cert.MakePosterior().LogProb(theta, r, /*normalize=*/true));
+  const Diff vs_native = Compare(
+      LogProb(m, theta, r) - static_cast<float>(std::log(m.attr("r_star_acceptance").toDouble())),
+      cert.MakePosterior().LogProb(theta, r, /*normalize=*/true));
   EXPECT_LE(vs_native.rel, kLogProbTolerance);
   std::printf("acceptance at r*: module %.4f, native %.4f\n", acc, native_acc);
 }
@@ -533,19 +574,24 @@ TEST(CertificateExport, SamplingGivesUpWithAClearErrorInsteadOfHanging) {
   EXPECT_EQ(m.attr("r_star_acceptance").toDouble(), 0.0);
   const at::Tensor r = cert.condition_tensor();
   const std::string limit_from_certificate = ErrorOf([&] { Sample(m, 10, r, 0); });
-  EXPECT_NE(limit_from_certificate.find("sample: gave up for r = [0.2"), std::string::npos) << limit_from_certificate;
-  EXPECT_NE(limit_from_certificate.find("0 of 10 samples after 3010 flow draws (0 inside the prior box)"),
-            std::string::npos)
+  EXPECT_NE(limit_from_certificate.find("sample: gave up for r = [0.2"), std::string::npos)
+      << limit_from_certificate;
+  EXPECT_NE(
+      limit_from_certificate.find("0 of 10 samples after 3010 flow draws (0 inside the prior box)"),
+      std::string::npos)
       << limit_from_certificate;
   EXPECT_NE(limit_from_certificate.find("leaked out of the prior support"), std::string::npos);
   const std::string explicit_limit = ErrorOf([&] { Sample(m, 10, r, 0, 200); });
   EXPECT_NE(explicit_limit.find("after 1010 flow draws"), std::string::npos) << explicit_limit;
-  EXPECT_NE(ErrorOf([&] { m.get_method("log_prob_normalized")({at::zeros({1, 2}), r}); })
-                .find("no flow sample of 10000 lies inside the prior box for r = [0.2"),
+  EXPECT_NE(ErrorOf([&] {
+              m.get_method("log_prob_normalized")({at::zeros({1, 2}), r});
+            }).find("no flow sample of 10000 lies inside the prior box for r = [0.2"),
             std::string::npos);
-  // log_prob itself is still defined (and -inf far from the flow's mass is not needed: it is the box).
+  // log_prob itself is still defined (and -inf far from the flow's mass is not needed: it is the
+  // box).
   const at::Tensor theta = at::zeros({2, 2});
-  EXPECT_LE(Compare(LogProb(m, theta, r), cert.MakePosterior().LogProb(theta, r)).rel, kLogProbTolerance);
+  EXPECT_LE(Compare(LogProb(m, theta, r), cert.MakePosterior().LogProb(theta, r)).rel,
+            kLogProbTolerance);
 }
 
 TEST(CertificateExport, ExportWritesAtomicallyAndRefusesBadCertificates) {
@@ -554,14 +600,17 @@ TEST(CertificateExport, ExportWritesAtomicallyAndRefusesBadCertificates) {
   const fs::path out = dir / "push.pt";
   ExportCertificate(cert, out.string());
   ASSERT_TRUE(fs::exists(out));
-  EXPECT_EQ(std::distance(fs::directory_iterator(dir), fs::directory_iterator()), 1);  // no temporary left
+  EXPECT_EQ(std::distance(fs::directory_iterator(dir), fs::directory_iterator()),
+            1);  // no temporary left
   EXPECT_NO_THROW(torch::jit::load(out.string()));
   const std::string missing_dir = (dir / "no" / "such" / "m.pt").string();
-  EXPECT_NE(ErrorOf([&] { ExportCertificate(cert, missing_dir); }).find(missing_dir), std::string::npos);
+  EXPECT_NE(ErrorOf([&] { ExportCertificate(cert, missing_dir); }).find(missing_dir),
+            std::string::npos);
 
   Certificate no_flow = cert;
   no_flow.flow = nullptr;
-  EXPECT_EQ(ErrorOf([&] { ExportCertificateModule(no_flow); }), "ExportCertificateModule: the certificate has no flow");
+  EXPECT_EQ(ErrorOf([&] { ExportCertificateModule(no_flow); }),
+            "ExportCertificateModule: the certificate has no flow");
   Certificate wrong_r = cert;
   wrong_r.condition = {1.0, 2.0};
   EXPECT_EQ(ErrorOf([&] { ExportCertificateModule(wrong_r); }),
@@ -599,33 +648,37 @@ TEST(CertificateExportPython, CheckCertificateMatchesCpp) {
   const at::Tensor reversed = theta.flip({1});
   io::WriteCsv((dir / "theta.csv").string(), {"p3", "p2", "p1", "p0"}, reversed);
   const at::Tensor cpp = LogProb(m, theta, r);
-  const std::string tool = std::string(kPython) + " " + IVPOST_SOURCE_DIR + "/tools/check_certificate.py " +
-                           module_path.string();
+  const std::string tool = std::string(kPython) + " " + IVPOST_SOURCE_DIR +
+                           "/tools/check_certificate.py " + module_path.string();
   // %.9g of a float32 reads back exactly, so the context is the same float.
   char r_text[64];
   std::snprintf(r_text, sizeof(r_text), "%.9g,%.9g", r[0].item<float>(), r[1].item<float>());
-  const Result py = Shell(tool + " --theta " + (dir / "theta.csv").string() + " --context " + r_text + " --out " +
-                          (dir / "lp.csv").string());
+  const Result py = Shell(tool + " --theta " + (dir / "theta.csv").string() + " --context " +
+                          r_text + " --out " + (dir / "lp.csv").string());
   ASSERT_EQ(py.code, 0) << py.out;
-  EXPECT_NE(py.out.find("IvpostCertificate format 1, parameters p0,p1,p2,p3"), std::string::npos) << py.out;
+  EXPECT_NE(py.out.find("IvpostCertificate format 1, parameters p0,p1,p2,p3"), std::string::npos)
+      << py.out;
   const io::CsvTable table = io::ReadCsv((dir / "lp.csv").string());
   ASSERT_EQ(table.header, std::vector<std::string>{"log_prob"});
   const Diff diff = Compare(table.values.select(1, 0), cpp);
   EXPECT_TRUE(diff.infinities_match);
   EXPECT_LE(diff.abs, 1e-5);
-  std::printf("Python vs C++ log_prob: max abs diff %.3g over %lld finite values (%s as float32)\n", diff.abs,
-              static_cast<long long>(diff.finite),
-              at::equal(table.values.select(1, 0).to(at::kFloat), cpp) ? "identical" : "not identical");
+  std::printf(
+      "Python vs C++ log_prob: max abs diff %.3g over %lld finite values (%s as float32)\n",
+      diff.abs, static_cast<long long>(diff.finite),
+      at::equal(table.values.select(1, 0).to(at::kFloat), cpp) ? "identical" : "not identical");
 
   // --expect compares on the Python side and fails on a wrong expectation.
   io::WriteCsv((dir / "cpp.csv").string(), {"log_prob"}, cpp.unsqueeze(1));
-  const std::string expect = tool + " --theta " + (dir / "theta.csv").string() + " --context " + r_text + " --expect ";
+  const std::string expect =
+      tool + " --theta " + (dir / "theta.csv").string() + " --context " + r_text + " --expect ";
   EXPECT_EQ(Shell(expect + (dir / "cpp.csv").string()).code, 0);
   io::WriteCsv((dir / "off.csv").string(), {"log_prob"}, (cpp + 1e-3).unsqueeze(1));
   EXPECT_EQ(Shell(expect + (dir / "off.csv").string()).code, 1);
 
   // Seeded sampling in Python gives the C++ draws (same generator, same ops).
-  const Result sampled = Shell(tool + " --sample 300 --sample-seed 5 --out " + (dir / "s.csv").string());
+  const Result sampled =
+      Shell(tool + " --sample 300 --sample-seed 5 --out " + (dir / "s.csv").string());
   ASSERT_EQ(sampled.code, 0) << sampled.out;
   const io::CsvTable s = io::ReadCsv((dir / "s.csv").string());
   EXPECT_EQ(s.header, cert.space.names());
@@ -637,7 +690,8 @@ TEST(CertificateExportPython, CheckCertificateMatchesCpp) {
   WriteText(dir / "bad.csv", "a,b,c\n1,2,3\n");
   const Result bad = Shell(tool + " --theta " + (dir / "bad.csv").string());
   EXPECT_NE(bad.code, 0);
-  EXPECT_NE(bad.out.find("3 columns, expected the parameters p0, p1, p2, p3"), std::string::npos) << bad.out;
+  EXPECT_NE(bad.out.find("3 columns, expected the parameters p0, p1, p2, p3"), std::string::npos)
+      << bad.out;
   const Result bad_r = Shell(tool + " --seed 1 --context 1,2,3");
   EXPECT_NE(bad_r.code, 0);
   EXPECT_NE(bad_r.out.find("r: expected [2], [1, 2] or [8, 2]"), std::string::npos) << bad_r.out;
@@ -647,17 +701,22 @@ TEST(CertificateExportPython, CheckCertificateMatchesCpp) {
   const fs::path boxed_path = dir / "boxed.pt";
   torch::jit::Module mb = SaveAndLoad(boxed, boxed_path);
   io::WriteCsv((dir / "boxed_cpp.csv").string(), {"log_prob"}, LogProb(mb, theta, r).unsqueeze(1));
-  const std::string boxed_tool = std::string(kPython) + " " + IVPOST_SOURCE_DIR + "/tools/check_certificate.py " +
-                                 boxed_path.string();
+  const std::string boxed_tool = std::string(kPython) + " " + IVPOST_SOURCE_DIR +
+                                 "/tools/check_certificate.py " + boxed_path.string();
   io::WriteCsv((dir / "theta_in_order.csv").string(), boxed.space.names(), theta);
-  const Result boxed_py = Shell(boxed_tool + " --theta " + (dir / "theta_in_order.csv").string() + " --context " +
-                                r_text + " --expect " + (dir / "boxed_cpp.csv").string());
+  const Result boxed_py =
+      Shell(boxed_tool + " --theta " + (dir / "theta_in_order.csv").string() + " --context " +
+            r_text + " --expect " + (dir / "boxed_cpp.csv").string());
   EXPECT_EQ(boxed_py.code, 0) << boxed_py.out;
   EXPECT_NE(boxed_py.out.find(", support box, provenance"), std::string::npos) << boxed_py.out;
-  const Result boxed_sampled = Shell(boxed_tool + " --sample 200 --sample-seed 2 --out " + (dir / "bs.csv").string());
+  const Result boxed_sampled =
+      Shell(boxed_tool + " --sample 200 --sample-seed 2 --out " + (dir / "bs.csv").string());
   ASSERT_EQ(boxed_sampled.code, 0) << boxed_sampled.out;
   const at::Tensor boxed_samples = io::ReadCsv((dir / "bs.csv").string()).values;
-  EXPECT_LE((boxed_samples - Sample(mb, 200, boxed.condition_tensor(), 2).to(at::kDouble)).abs().max().item<double>(),
+  EXPECT_LE((boxed_samples - Sample(mb, 200, boxed.condition_tensor(), 2).to(at::kDouble))
+                .abs()
+                .max()
+                .item<double>(),
             1e-6);
   fs::remove_all(dir);
 }
@@ -667,22 +726,29 @@ TEST(CertificateExportCli, ExportCertWritesAModuleThatMatchesTheCertificate) {
   const Certificate cert = MakeCertificate(2, 1, 7);
   SaveCertificate(cert, (dir / "certificate.pt").string());
   const std::string ivpost = IVPOST_BINARY;
-  const Result ok = Shell(ivpost + " export-cert " + (dir / "certificate.pt").string() + " " + (dir / "push.pt").string());
+  const Result ok = Shell(ivpost + " export-cert " + (dir / "certificate.pt").string() + " " +
+                          (dir / "push.pt").string());
   ASSERT_EQ(ok.code, 0) << ok.out;
   torch::jit::Module m = torch::jit::load((dir / "push.pt").string());
   at::Generator gen = at::detail::createCPUGenerator(4);
   const at::Tensor theta = TestTheta(cert, gen);
   const at::Tensor r = cert.condition_tensor();
-  const Diff diff = Compare(LogProb(m, theta, r), LoadCertificate((dir / "certificate.pt").string()).MakePosterior().LogProb(theta, r));
+  const Diff diff =
+      Compare(LogProb(m, theta, r),
+              LoadCertificate((dir / "certificate.pt").string()).MakePosterior().LogProb(theta, r));
   EXPECT_TRUE(diff.infinities_match);
   EXPECT_LE(diff.rel, kLogProbTolerance);
 
   const Result usage = Shell(ivpost + " export-cert " + (dir / "certificate.pt").string());
   EXPECT_EQ(usage.code, 2);
-  EXPECT_NE(usage.out.find("ivpost export-cert: export-cert needs CERT and OUT.pt"), std::string::npos) << usage.out;
-  const Result missing = Shell(ivpost + " export-cert " + (dir / "nope.pt").string() + " " + (dir / "o.pt").string());
+  EXPECT_NE(usage.out.find("ivpost export-cert: export-cert needs CERT and OUT.pt"),
+            std::string::npos)
+      << usage.out;
+  const Result missing =
+      Shell(ivpost + " export-cert " + (dir / "nope.pt").string() + " " + (dir / "o.pt").string());
   EXPECT_EQ(missing.code, 1);
-  EXPECT_NE(missing.out.find("nope.pt: certificate file not found"), std::string::npos) << missing.out;
+  EXPECT_NE(missing.out.find("nope.pt: certificate file not found"), std::string::npos)
+      << missing.out;
   EXPECT_FALSE(fs::exists(dir / "o.pt"));
   fs::remove_all(dir);
 }

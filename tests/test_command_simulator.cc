@@ -1,14 +1,11 @@
 // Tests for the `command` simulator: real child processes (python3, /bin/sh)
 // speaking the batch line protocol, well-behaved and misbehaving.
 
-#include "ivpost/envs/command/command_simulator.h"
-
 #include <ATen/ATen.h>
 #include <gtest/gtest.h>
+#include <signal.h>
 #include <spdlog/sinks/ringbuffer_sink.h>
 #include <spdlog/spdlog.h>
-
-#include <signal.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -27,12 +24,14 @@
 #include <thread>
 #include <vector>
 
+#include "ivpost/envs/command/command_simulator.h"
+
 namespace {
 
-using ivpost::inference::BatchInfo;
-using ivpost::inference::SimulatorError;
 using ivpost::envs::CommandSimulator;
 using ivpost::envs::CommandSimulatorSpec;
+using ivpost::inference::BatchInfo;
+using ivpost::inference::SimulatorError;
 using Clock = std::chrono::steady_clock;
 
 const std::string kSource = IVPOST_SOURCE_DIR;
@@ -59,7 +58,8 @@ std::unique_ptr<CommandSimulator> Sh(const std::string& script, int64_t outputs 
 at::Tensor QuarterTheta(int64_t n, int64_t d, int64_t salt = 0) {
   at::Tensor t = at::empty({n, d}, at::kFloat);
   float* p = t.data_ptr<float>();
-  for (int64_t i = 0; i < n * d; ++i) p[i] = static_cast<float>((i * 37 + salt * 11) % 4001 - 2000) * 0.25f;
+  for (int64_t i = 0; i < n * d; ++i)
+    p[i] = static_cast<float>((i * 37 + salt * 11) % 4001 - 2000) * 0.25f;
   return t;
 }
 
@@ -67,8 +67,8 @@ at::Tensor QuarterTheta(int64_t n, int64_t d, int64_t salt = 0) {
 at::Tensor AwkwardTheta(int64_t n, int64_t d) {
   at::Tensor t = at::empty({n, d}, at::kFloat);
   float* p = t.data_ptr<float>();
-  const float special[] = {1.0f / 3.0f, -0.0f, 1e-30f, 3.4028235e38f, -1.17549435e-38f,
-                           1.4e-45f, 0.1f, 123456.789f};
+  const float special[] = {1.0f / 3.0f,      -0.0f,    1e-30f, 3.4028235e38f,
+                           -1.17549435e-38f, 1.4e-45f, 0.1f,   123456.789f};
   for (int64_t i = 0; i < n * d; ++i) {
     p[i] = i < 8 ? special[i] : std::sin(static_cast<float>(i)) * std::pow(10.0f, (i % 13) - 6);
   }
@@ -174,9 +174,11 @@ TEST(CommandSimulator, EchoRoundTripsFloatsExactlyWithoutDeadlock) {
 }
 
 TEST(CommandSimulator, NonFiniteAnswersPassThrough) {
-  auto sim = Sh("read h; i=0; while [ $i -lt 9 ]; do read row; i=$((i+1)); done;"
-                "echo nan; echo inf; echo -INF; echo NaN; echo Infinity; echo +1.5;"
-                "echo 1e39; echo -1e39; echo 1e-50", 1);
+  auto sim =
+      Sh("read h; i=0; while [ $i -lt 9 ]; do read row; i=$((i+1)); done;"
+         "echo nan; echo inf; echo -INF; echo NaN; echo Infinity; echo +1.5;"
+         "echo 1e39; echo -1e39; echo 1e-50",
+         1);
   at::Tensor x = sim->simulate(QuarterTheta(9, 2), BatchInfo{});
   ASSERT_EQ(x.size(0), 9);
   EXPECT_TRUE(std::isnan(x[0][0].item<float>()));
@@ -219,8 +221,9 @@ TEST(CommandSimulator, TooManyLinesIsAnError) {
 
 TEST(CommandSimulator, WrongNumberOfNumbersNamesBatchRowAndLine) {
   // The first batch is fine, the second answers two numbers on its row 1.
-  auto sim = Sh("read h; read a; echo 1;"
-                "read h; read a; read b; read c; echo 1; echo '0.5 0.7'; echo 2; cat >/dev/null");
+  auto sim =
+      Sh("read h; read a; echo 1;"
+         "read h; read a; read b; read c; echo 1; echo '0.5 0.7'; echo 2; cat >/dev/null");
   sim->simulate(QuarterTheta(1, 2), BatchInfo{});
   std::string msg = ErrorOf([&] { sim->simulate(QuarterTheta(3, 2), BatchInfo{0, 0, 1}); });
   EXPECT_NE(msg.find("batch 2, row 1: expected 1 number, got 2: '0.5 0.7'"), std::string::npos)
@@ -283,8 +286,7 @@ TEST(CommandSimulator, ProgramNotFoundIsReportedAtConstruction) {
   EXPECT_NE(msg2.find("not found"), std::string::npos) << msg2;
   EXPECT_THROW({ CommandSimulator s(Spec({}), kDataDir); }, std::invalid_argument);
   EXPECT_THROW({ CommandSimulator s(Spec({"/bin/sh"}, 0), kDataDir); }, std::invalid_argument);
-  EXPECT_THROW({ CommandSimulator s(Spec({"/bin/sh"}, 1, 0.0), kDataDir); },
-               std::invalid_argument);
+  EXPECT_THROW({ CommandSimulator s(Spec({"/bin/sh"}, 1, 0.0), kDataDir); }, std::invalid_argument);
 }
 
 TEST(CommandSimulator, NonExecutableAndUnexecutableFilesAreReported) {
@@ -343,8 +345,9 @@ TEST(CommandSimulator, StderrLinesReachTheLog) {
   spdlog::drop("ivpost");
   spdlog::register_logger(logger);
   {
-    auto sim = Sh("echo 'hello from the program' >&2; read h; read a; echo 1;"
-                  "printf 'second line\\nno newline at the end' >&2");
+    auto sim =
+        Sh("echo 'hello from the program' >&2; read h; read a; echo 1;"
+           "printf 'second line\\nno newline at the end' >&2");
     at::Tensor x = sim->simulate(QuarterTheta(1, 1), BatchInfo{});
     EXPECT_EQ(x[0][0].item<float>(), 1.0f);
   }  // destruction joins the stderr reader
@@ -482,7 +485,8 @@ TEST_F(CommandExample, DeterministicGivenSeedAndRowWhateverTheBatching) {
   // Another seed, other noise.
   at::Tensor other = Make()->simulate(theta, BatchInfo{8, 0, 0});
   int differ = 0;
-  for (int64_t r = 3; r < 100; ++r) differ += other[r][0].item<float>() != whole[r][0].item<float>();
+  for (int64_t r = 3; r < 100; ++r)
+    differ += other[r][0].item<float>() != whole[r][0].item<float>();
   EXPECT_GT(differ, 50);
 }
 

@@ -1,10 +1,7 @@
 // CSV: exact round trips for float32 and float64, non-finite values, every
 // read error with its file:line, atomic writes, and column selection.
-#include "ivpost/io/csv.h"
-
 #include <ATen/ATen.h>
 #include <gtest/gtest.h>
-
 #include <stdlib.h>
 
 #include <cmath>
@@ -14,6 +11,8 @@
 #include <limits>
 #include <string>
 #include <vector>
+
+#include "ivpost/io/csv.h"
 
 namespace ivpost::io {
 namespace {
@@ -45,9 +44,11 @@ class CsvFiles : public ::testing::Test {
 /// negative zero, and many random mantissas.
 at::Tensor HardValues(at::ScalarType dtype) {
   at::manual_seed(0);
-  at::Tensor random = (at::randn({200, 3}, at::kDouble) * at::pow(10.0, at::randint(-30, 30, {200, 3}, at::kDouble)))
+  at::Tensor random = (at::randn({200, 3}, at::kDouble) *
+                       at::pow(10.0, at::randint(-30, 30, {200, 3}, at::kDouble)))
                           .to(dtype);
-  std::vector<double> special = {0.1, -0.0, 1e-40, 3.4e38, 1.0 / 3.0, 123456789.0, 1e-7, -2.5e-12, 16777217.0};
+  std::vector<double> special = {0.1,         -0.0, 1e-40,    3.4e38,    1.0 / 3.0,
+                                 123456789.0, 1e-7, -2.5e-12, 16777217.0};
   at::Tensor extra = at::tensor(special, at::kDouble).to(dtype).reshape({3, 3});
   return at::cat({random, extra}, 0);
 }
@@ -60,7 +61,8 @@ TEST(Csv, Float32RoundTripsExactly) {
   ASSERT_EQ(t.values.sizes(), v.sizes());
   EXPECT_TRUE(at::equal(t.values.to(at::kFloat), v));
   // The text is short: at most 9 significant digits per float32 value.
-  EXPECT_NE(FormatCsv({"x"}, at::tensor({0.1f}).reshape({1, 1})).find("\n0.1\n"), std::string::npos);
+  EXPECT_NE(FormatCsv({"x"}, at::tensor({0.1f}).reshape({1, 1})).find("\n0.1\n"),
+            std::string::npos);
 }
 
 TEST(Csv, WholeNumbersAreWrittenInPlainDigits) {
@@ -79,7 +81,8 @@ TEST(Csv, Float64RoundTripsExactly) {
 }
 
 TEST(Csv, OtherFloatTypesAndNonContiguousInput) {
-  const at::Tensor half = at::tensor({0.5, 1.25, -3.0, 1000.0}, at::kDouble).reshape({2, 2}).to(at::kHalf);
+  const at::Tensor half =
+      at::tensor({0.5, 1.25, -3.0, 1000.0}, at::kDouble).reshape({2, 2}).to(at::kHalf);
   EXPECT_TRUE(at::equal(ParseCsv(FormatCsv({"p", "q"}, half), "mem").values.to(at::kHalf), half));
   const at::Tensor base = at::arange(6, at::kDouble).reshape({2, 3});
   const at::Tensor transposed = base.t();  // [3, 2], not contiguous
@@ -97,14 +100,17 @@ TEST(Csv, NonFiniteValues) {
   EXPECT_EQ(t.values[0][1].item<double>(), inf);
   EXPECT_EQ(t.values[0][2].item<double>(), -inf);
   EXPECT_TRUE(std::isnan(t.values[0][3].item<double>()));
-  EXPECT_EQ(FormatCsv({"f"}, at::tensor({-std::numeric_limits<float>::infinity()}).reshape({1, 1})), "f\n-inf\n");
+  EXPECT_EQ(FormatCsv({"f"}, at::tensor({-std::numeric_limits<float>::infinity()}).reshape({1, 1})),
+            "f\n-inf\n");
 }
 
 TEST(Csv, TolerantReading) {
   // BOM, CRLF, comments, blanks around cells, '+' signs, blank trailing lines.
-  const CsvTable t = ParseCsv("\xEF\xBB\xBF# made by hand\r\n x , y \r\n1, +2.5\r\n# note\r\n\r\n-3,4e2\r\n\r\n\n", "mem");
+  const CsvTable t = ParseCsv(
+      "\xEF\xBB\xBF# made by hand\r\n x , y \r\n1, +2.5\r\n# note\r\n\r\n-3,4e2\r\n\r\n\n", "mem");
   EXPECT_EQ(t.header, (std::vector<std::string>{"x", "y"}));
-  EXPECT_TRUE(at::equal(t.values, at::tensor({1.0, 2.5, -3.0, 400.0}, at::kDouble).reshape({2, 2})));
+  EXPECT_TRUE(
+      at::equal(t.values, at::tensor({1.0, 2.5, -3.0, 400.0}, at::kDouble).reshape({2, 2})));
   const CsvTable empty = ParseCsv("a,b\n", "mem");
   EXPECT_EQ(empty.values.sizes(), (at::IntArrayRef{0, 2}));
 }
@@ -112,9 +118,11 @@ TEST(Csv, TolerantReading) {
 TEST(Csv, ReadErrorsNameFileAndLine) {
   EXPECT_EQ(ParseError(""), "t.csv:1: empty file; expected a header row of column names");
   EXPECT_EQ(ParseError("\n  \n"), "t.csv:1: empty file; expected a header row of column names");
-  EXPECT_EQ(ParseError("# only\n# comments\n"), "t.csv:1: missing header row: the file holds only comments and blank lines");
-  EXPECT_EQ(ParseError("# c\n1,2\n3,4\n"),
-            "t.csv:2: missing header row: the first row '1,2' holds numbers; expected column names");
+  EXPECT_EQ(ParseError("# only\n# comments\n"),
+            "t.csv:1: missing header row: the file holds only comments and blank lines");
+  EXPECT_EQ(
+      ParseError("# c\n1,2\n3,4\n"),
+      "t.csv:2: missing header row: the first row '1,2' holds numbers; expected column names");
   EXPECT_EQ(ParseError("x,y\n1,2\n3,abc\n"), "t.csv:3: column 'y': expected a number, got 'abc'");
   EXPECT_EQ(ParseError("x,y\n1,\n"), "t.csv:2: column 'y': expected a number, got ''");
   EXPECT_EQ(ParseError("x,y\n1,2\r\n\n3\n"), "t.csv:4: expected 2 cells, got 1");
@@ -144,20 +152,24 @@ TEST_F(CsvFiles, FileErrors) {
     ReadCsv(Path("missing.csv"));
     FAIL() << "no error";
   } catch (const std::runtime_error& e) {
-    EXPECT_EQ(std::string(e.what()), Path("missing.csv") + ": cannot read CSV file: No such file or directory");
+    EXPECT_EQ(std::string(e.what()),
+              Path("missing.csv") + ": cannot read CSV file: No such file or directory");
   }
   std::ofstream(Path("empty.csv")).flush();
   try {
     ReadCsv(Path("empty.csv"));
     FAIL() << "no error";
   } catch (const std::runtime_error& e) {
-    EXPECT_EQ(std::string(e.what()), Path("empty.csv") + ":1: empty file; expected a header row of column names");
+    EXPECT_EQ(std::string(e.what()),
+              Path("empty.csv") + ":1: empty file; expected a header row of column names");
   }
   try {
     WriteCsv(Path("no/such/dir/x.csv"), {"a"}, at::zeros({1, 1}));
     FAIL() << "no error";
   } catch (const std::runtime_error& e) {
-    EXPECT_EQ(std::string(e.what()).rfind(Path("no/such/dir/x.csv") + ": cannot write CSV file: ", 0), 0u) << e.what();
+    EXPECT_EQ(
+        std::string(e.what()).rfind(Path("no/such/dir/x.csv") + ": cannot write CSV file: ", 0), 0u)
+        << e.what();
   }
 }
 

@@ -157,9 +157,8 @@ TEST(EnvRegistry, ReadingAnUndocumentedKeyIsAProgrammingError) {
           return o;
         },
         nullptr, [](const envs::SimulatorSpec&, int64_t) -> int64_t { return 1; },
-        [](const envs::SimulatorSpec&, int64_t, const std::string&) -> std::unique_ptr<inference::Simulator> {
-          return nullptr;
-        }));
+        [](const envs::SimulatorSpec&, int64_t,
+           const std::string&) -> std::unique_ptr<inference::Simulator> { return nullptr; }));
     return true;
   }();
   (void)registered;

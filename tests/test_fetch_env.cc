@@ -1,8 +1,6 @@
 // Fetch tabletop env (ivpost/envs/fetch, docs/fetch.md): observation layout,
 // action mapping, rewards, bit-exact resets, sampling ranges, puck parameters,
 // divergence, and scripted grasp/push checks that the physics can do the tasks.
-#include "ivpost/envs/fetch/fetch_env.h"
-
 #include <gtest/gtest.h>
 #include <mujoco/mujoco.h>
 
@@ -13,6 +11,8 @@
 #include <cstring>
 #include <limits>
 #include <vector>
+
+#include "ivpost/envs/fetch/fetch_env.h"
 
 namespace ivpost::envs::fetch {
 namespace {
@@ -34,13 +34,18 @@ const mjtNum* SitePos(const FetchEnv& env, const char* name) {
   return env.data()->site_xpos + 3 * Id(env.model(), mjOBJ_SITE, name);
 }
 
-int QposOf(const FetchEnv& env, const char* joint) { return env.model()->jnt_qposadr[Id(env.model(), mjOBJ_JOINT, joint)]; }
-int DofOf(const FetchEnv& env, const char* joint) { return env.model()->jnt_dofadr[Id(env.model(), mjOBJ_JOINT, joint)]; }
+int QposOf(const FetchEnv& env, const char* joint) {
+  return env.model()->jnt_qposadr[Id(env.model(), mjOBJ_JOINT, joint)];
+}
+int DofOf(const FetchEnv& env, const char* joint) {
+  return env.model()->jnt_dofadr[Id(env.model(), mjOBJ_JOINT, joint)];
+}
 
 // Deterministic pseudo-random actions for the tests (not the env's RNG).
 Action TestAction(int i) {
   Action a;
-  for (int k = 0; k < kActionDim; ++k) a[k] = static_cast<float>(std::sin(1.7 * i + 2.3 * k + 0.1 * i * k));
+  for (int k = 0; k < kActionDim; ++k)
+    a[k] = static_cast<float>(std::sin(1.7 * i + 2.3 * k + 0.1 * i * k));
   return a;
 }
 
@@ -60,8 +65,10 @@ bool SameState(const FetchEnv& a, const FetchEnv& b) {
   const mjModel* m = a.model();
   return std::memcmp(a.data()->qpos, b.data()->qpos, sizeof(mjtNum) * m->nq) == 0 &&
          std::memcmp(a.data()->qvel, b.data()->qvel, sizeof(mjtNum) * m->nv) == 0 &&
-         std::memcmp(a.data()->qacc_warmstart, b.data()->qacc_warmstart, sizeof(mjtNum) * m->nv) == 0 &&
-         std::memcmp(a.data()->mocap_pos, b.data()->mocap_pos, sizeof(mjtNum) * 3 * m->nmocap) == 0 &&
+         std::memcmp(a.data()->qacc_warmstart, b.data()->qacc_warmstart, sizeof(mjtNum) * m->nv) ==
+             0 &&
+         std::memcmp(a.data()->mocap_pos, b.data()->mocap_pos, sizeof(mjtNum) * 3 * m->nmocap) ==
+             0 &&
          a.data()->time == b.data()->time;
 }
 
@@ -74,7 +81,8 @@ TEST(FetchModel, LoadsAndNamesErrors) {
     FetchModel::Load("/nonexistent/tabletop.xml");
     FAIL() << "expected a throw";
   } catch (const std::runtime_error& e) {
-    EXPECT_NE(std::string(e.what()).find("/nonexistent/tabletop.xml"), std::string::npos) << e.what();
+    EXPECT_NE(std::string(e.what()).find("/nonexistent/tabletop.xml"), std::string::npos)
+        << e.what();
   }
   EXPECT_EQ(ParseTask("reach"), Task::kReach);
   EXPECT_EQ(ParseTask("push"), Task::kPush);
@@ -88,7 +96,8 @@ TEST(FetchModel, MissingNamesAreReported) {
   {
     FILE* f = std::fopen(path.c_str(), "w");
     ASSERT_NE(f, nullptr);
-    std::fputs("<mujoco><worldbody><body name='robot0:mocap' mocap='true'/></worldbody></mujoco>", f);
+    std::fputs("<mujoco><worldbody><body name='robot0:mocap' mocap='true'/></worldbody></mujoco>",
+               f);
     std::fclose(f);
   }
   try {
@@ -133,8 +142,10 @@ TEST(FetchModel, GymStructure) {
 TEST(FetchEnv, SetupMatchesGymInitialState) {
   // gym's values on MuJoCo 2.2.2 (docs/fetch.md "Tasks"): PickAndPlace
   // (1.3420, 0.7491, 0.5347), Push (1.348, 0.7489, 0.4136).
-  FetchEnv pick(Model(), Task::kPickAndPlace), push(Model(), Task::kPush), reach(Model(), Task::kReach);
-  const auto p = pick.initial_gripper_xpos(), q = push.initial_gripper_xpos(), r = reach.initial_gripper_xpos();
+  FetchEnv pick(Model(), Task::kPickAndPlace), push(Model(), Task::kPush),
+      reach(Model(), Task::kReach);
+  const auto p = pick.initial_gripper_xpos(), q = push.initial_gripper_xpos(),
+             r = reach.initial_gripper_xpos();
   EXPECT_NEAR(p[0], 1.342, 1e-3);
   EXPECT_NEAR(p[1], 0.749, 1e-3);
   EXPECT_NEAR(p[2], 0.535, 1.5e-3);
@@ -164,7 +175,8 @@ TEST(FetchEnv, ObservationLayout) {
     EXPECT_EQ(o.achieved_goal[i], static_cast<float>(obj[i]));
     EXPECT_EQ(o.desired_goal[i], static_cast<float>(env.goal()[i]));
   }
-  const int rq = QposOf(env, "robot0:r_gripper_finger_joint"), lq = QposOf(env, "robot0:l_gripper_finger_joint");
+  const int rq = QposOf(env, "robot0:r_gripper_finger_joint"),
+            lq = QposOf(env, "robot0:l_gripper_finger_joint");
   EXPECT_EQ(o.obs[9], static_cast<float>(d->qpos[rq]));
   EXPECT_EQ(o.obs[10], static_cast<float>(d->qpos[lq]));
   EXPECT_GT(o.obs[9], 0.0f);  // TestAction opened the fingers at some point
@@ -202,7 +214,8 @@ TEST(FetchEnv, ObjectRotIsGymMat2Euler) {
   FetchEnv env(Model(), Task::kPush);
   env.Reset(0, 0);
   const int oq = QposOf(env, "object0:joint");
-  const double cases[][3] = {{0.3, 0.0, 0.0}, {0.0, 0.2, 0.0}, {0.0, 0.0, 0.4}, {0.3, -0.2, 0.5}, {-1.0, 0.7, -2.5}};
+  const double cases[][3] = {
+      {0.3, 0.0, 0.0}, {0.0, 0.2, 0.0}, {0.0, 0.0, 0.4}, {0.3, -0.2, 0.5}, {-1.0, 0.7, -2.5}};
   for (const auto& e : cases) {
     mjtNum qx[4] = {std::cos(e[0] / 2), std::sin(e[0] / 2), 0, 0};
     mjtNum qy[4] = {std::cos(e[1] / 2), 0, std::sin(e[1] / 2), 0};
@@ -353,7 +366,8 @@ TEST(FetchEnv, DivergenceIsFlaggedNotThrown) {
 
 // ---------------------------------------------------------------------------
 TEST(FetchEnv, SamplingRanges) {
-  FetchEnv push(Model(), Task::kPush), pick(Model(), Task::kPickAndPlace), reach(Model(), Task::kReach);
+  FetchEnv push(Model(), Task::kPush), pick(Model(), Task::kPickAndPlace),
+      reach(Model(), Task::kReach);
   const auto g0 = pick.initial_gripper_xpos();
   const double hoff = pick.height_offset();
   int in_air = 0, distinct = 0;
@@ -381,7 +395,8 @@ TEST(FetchEnv, SamplingRanges) {
     EXPECT_EQ(gp[2], push.height_offset());
 
     reach.Reset(123, ep);
-    for (int i = 0; i < 3; ++i) EXPECT_LE(std::abs(reach.goal()[i] - reach.initial_gripper_xpos()[i]), 0.15);
+    for (int i = 0; i < 3; ++i)
+      EXPECT_LE(std::abs(reach.goal()[i] - reach.initial_gripper_xpos()[i]), 0.15);
   }
   EXPECT_GT(in_air, kEpisodes * 0.4);
   EXPECT_LT(in_air, kEpisodes * 0.6);
@@ -400,7 +415,8 @@ TEST(FetchEnv, SetPuckReachesModelAndRestsOnTable) {
   const PuckParams def;
   EXPECT_DOUBLE_EQ(env.puck().mass, def.mass);
   EXPECT_DOUBLE_EQ(env.puck().radius, def.radius);
-  EXPECT_NEAR(m->body_inertia[3 * b], def.mass * (3 * 0.025 * 0.025 + 4 * 0.025 * 0.025) / 12, 1e-12);
+  EXPECT_NEAR(m->body_inertia[3 * b], def.mass * (3 * 0.025 * 0.025 + 4 * 0.025 * 0.025) / 12,
+              1e-12);
 
   PuckParams p;
   p.mass = 0.5;
@@ -445,8 +461,10 @@ TEST(FetchEnv, SetPuckReachesModelAndRestsOnTable) {
     PuckParams bad = p;
     if (std::string(field) == "mass") bad.mass = 0.0;
     if (std::string(field) == "radius") bad.radius = -0.01;
-    if (std::string(field) == "half_height") bad.half_height = std::numeric_limits<double>::quiet_NaN();
-    if (std::string(field) == "sliding_friction") bad.sliding_friction = std::numeric_limits<double>::infinity();
+    if (std::string(field) == "half_height")
+      bad.half_height = std::numeric_limits<double>::quiet_NaN();
+    if (std::string(field) == "sliding_friction")
+      bad.sliding_friction = std::numeric_limits<double>::infinity();
     try {
       env.SetPuck(bad);
       ADD_FAILURE() << "no throw for " << field;
@@ -517,17 +535,18 @@ TEST(FetchEnv, ScriptedGraspLiftsThePuck) {
   const auto g0 = env.initial_gripper_xpos();
   Observation o = env.ResetTo({g0[0] + 0.08, g0[1] - 0.06}, {1.3, 0.75, 0.6});
   const double px = o.obs[3], py = o.obs[4], pz = o.obs[5];
-  o = MoveGrip(env, {px, py, pz + 0.08}, 1.0f, 15);   // above, fingers open
-  o = MoveGrip(env, {px, py, pz}, 1.0f, 15);          // descend around it
+  o = MoveGrip(env, {px, py, pz + 0.08}, 1.0f, 15);  // above, fingers open
+  o = MoveGrip(env, {px, py, pz}, 1.0f, 15);         // descend around it
   EXPECT_GT(o.obs[9], 0.045f);
-  o = MoveGrip(env, {px, py, pz}, -1.0f, 8);          // close
-  EXPECT_GT(o.obs[9], 0.015f);                        // stopped by the puck, not closed
-  o = MoveGrip(env, {px, py, pz + 0.2}, -1.0f, 20);   // lift
+  o = MoveGrip(env, {px, py, pz}, -1.0f, 8);         // close
+  EXPECT_GT(o.obs[9], 0.015f);                       // stopped by the puck, not closed
+  o = MoveGrip(env, {px, py, pz + 0.2}, -1.0f, 20);  // lift
   EXPECT_GT(o.obs[5], pz + 0.15) << "puck not lifted";
-  EXPECT_LT(std::abs(o.obs[8]), 0.02f);               // and held at the grip site
+  EXPECT_LT(std::abs(o.obs[8]), 0.02f);  // and held at the grip site
   // carry it to an air goal and check success there
   o = MoveGrip(env, {px - 0.1, py + 0.1, pz + 0.25}, -1.0f, 20);
-  const float goal[3] = {static_cast<float>(px - 0.1), static_cast<float>(py + 0.1), static_cast<float>(pz + 0.25)};
+  const float goal[3] = {static_cast<float>(px - 0.1), static_cast<float>(py + 0.1),
+                         static_cast<float>(pz + 0.25)};
   EXPECT_TRUE(FetchEnv::IsSuccess(o.achieved_goal.data(), goal));
   // opening drops it back to the table
   o = env.Settle(25);
@@ -549,10 +568,11 @@ TEST(FetchEnv, ResetGraspedStartsWithThePuckHeld) {
       SCOPED_TRACE("radius " + std::to_string(puck.radius) + " episode " + std::to_string(episode));
       EXPECT_EQ(env.steps(), 0);
       EXPECT_FALSE(env.diverged());
-      EXPECT_EQ(o.desired_goal, plain.desired_goal);              // the same episode's goal
-      EXPECT_GT(o.obs[5], env.height_offset() + 0.08);            // lifted off the table
-      for (int k = 6; k < 9; ++k) EXPECT_LT(std::abs(o.obs[k]), 0.015f) << "rel pos " << k;  // at the grip site
-      EXPECT_NEAR(o.obs[9] + o.obs[10], 2 * puck.radius, 0.01);  // fingers closed on it
+      EXPECT_EQ(o.desired_goal, plain.desired_goal);    // the same episode's goal
+      EXPECT_GT(o.obs[5], env.height_offset() + 0.08);  // lifted off the table
+      for (int k = 6; k < 9; ++k)
+        EXPECT_LT(std::abs(o.obs[k]), 0.015f) << "rel pos " << k;  // at the grip site
+      EXPECT_NEAR(o.obs[9] + o.obs[10], 2 * puck.radius, 0.01);    // fingers closed on it
       // closed fingers and no motion: still held ten steps later
       Observation held = o;
       for (int i = 0; i < 10; ++i) held = env.Step({0, 0, 0, -1});
@@ -573,10 +593,11 @@ TEST(FetchEnv, ScriptedPushSlidesThePuck) {
   const double px = o.obs[3];
   // straight push in +x at constant grip height
   for (int i = 0; i < 40 && o.obs[3] < px + 0.15; ++i) {
-    o = env.Step({0.4f, static_cast<float>(10.0 * (g0[1] - o.obs[1])), static_cast<float>(10.0 * (g0[2] - o.obs[2])), 0});
+    o = env.Step({0.4f, static_cast<float>(10.0 * (g0[1] - o.obs[1])),
+                  static_cast<float>(10.0 * (g0[2] - o.obs[2])), 0});
   }
   EXPECT_GT(o.obs[3], px + 0.12);
-  EXPECT_NEAR(o.obs[4], g0[1], 0.02);   // it went straight
+  EXPECT_NEAR(o.obs[4], g0[1], 0.02);                // it went straight
   EXPECT_NEAR(o.obs[5], env.height_offset(), 1e-3);  // slid, not lifted or tipped
   EXPECT_LT(std::abs(o.obs[11]) + std::abs(o.obs[12]), 0.1f);
   EXPECT_TRUE(FetchEnv::IsSuccess(o.achieved_goal.data(), o.desired_goal.data()));

@@ -5,13 +5,6 @@
 // resets, determinism over worker counts / wave sizes / batch splits with a
 // TorchScript policy, scripted push and pick-and-place rollouts through the
 // Simulator, refused rows, and the spec keys. No test needs a trained policy.
-#include "ivpost/envs/fetchbox/fetchbox.h"
-#include "ivpost/envs/fetchbox/fetchbox_simulator.h"
-#include "ivpost/envs/registry.h"
-#include "ivpost/experiment/spec.h"
-#include "ivpost/policies/torchscript_policy.h"
-#include "ivpost/envs/fetch/rollout_pool.h"
-
 #include <gtest/gtest.h>
 #include <mujoco/mujoco.h>
 #include <unistd.h>
@@ -25,6 +18,13 @@
 #include <string>
 #include <vector>
 
+#include "ivpost/envs/fetch/rollout_pool.h"
+#include "ivpost/envs/fetchbox/fetchbox.h"
+#include "ivpost/envs/fetchbox/fetchbox_simulator.h"
+#include "ivpost/envs/registry.h"
+#include "ivpost/experiment/spec.h"
+#include "ivpost/policies/torchscript_policy.h"
+
 namespace ivpost::envs {
 namespace {
 
@@ -37,7 +37,8 @@ using fetch::Task;
 using fetchbox::BoxGeometry;
 
 std::shared_ptr<const FetchModel> BoxModel() {
-  static std::shared_ptr<const FetchModel> model = FetchModel::Load(fetchbox::DefaultFetchBoxPath());
+  static std::shared_ptr<const FetchModel> model =
+      FetchModel::Load(fetchbox::DefaultFetchBoxPath());
   return model;
 }
 
@@ -63,7 +64,8 @@ bool SameState(const FetchEnv& a, const FetchEnv& b) {
          std::memcmp(x->qacc_warmstart, y->qacc_warmstart, sizeof(mjtNum) * m->nv) == 0 &&
          std::memcmp(x->ctrl, y->ctrl, sizeof(mjtNum) * m->nu) == 0 &&
          std::memcmp(x->mocap_pos, y->mocap_pos, sizeof(mjtNum) * 3 * m->nmocap) == 0 &&
-         std::memcmp(x->mocap_quat, y->mocap_quat, sizeof(mjtNum) * 4 * m->nmocap) == 0 && x->time == y->time;
+         std::memcmp(x->mocap_quat, y->mocap_quat, sizeof(mjtNum) * 4 * m->nmocap) == 0 &&
+         x->time == y->time;
 }
 
 std::array<float, 4> TestAction(int i) {
@@ -84,7 +86,8 @@ at::Tensor ScriptedPush(const at::Tensor& obs, const at::Tensor& goal) {
   const float* o = obs.data_ptr<float>();
   const float* g = goal.data_ptr<float>();
   float* a = out.data_ptr<float>();
-  constexpr double kLow = 0.415, kHigh = 0.52;  // grip-site heights: pushing, travelling over the puck
+  constexpr double kLow = 0.415,
+                   kHigh = 0.52;  // grip-site heights: pushing, travelling over the puck
   for (int64_t i = 0; i < n; ++i) {
     const float* r = o + i * 25;
     if (r[0] == 0.0f && r[1] == 0.0f && r[2] == 0.0f) continue;  // an empty slot
@@ -94,8 +97,8 @@ at::Tensor ScriptedPush(const at::Tensor& obs, const at::Tensor& goal) {
     if (dist < 0.01) continue;  // arrived: hold still
     dx /= dist;
     dy /= dist;
-    const double s = (gx - px) * dx + (gy - py) * dy;    // along the push line (< 0: behind)
-    const double e = -(gx - px) * dy + (gy - py) * dx;   // across it
+    const double s = (gx - px) * dx + (gy - py) * dy;       // along the push line (< 0: behind)
+    const double e = -(gx - px) * dy + (gy - py) * dx;      // across it
     const double bx = px - 0.07 * dx, by = py - 0.07 * dy;  // the approach point behind the puck
     const double to_behind = std::hypot(gx - bx, gy - by);
     double tx, ty, tz, gain = 10.0;
@@ -104,7 +107,8 @@ at::Tensor ScriptedPush(const at::Tensor& obs, const at::Tensor& goal) {
       ty = py + 0.05 * dy - e * dx;
       tz = kLow;
       gain = 4.0;
-    } else if (to_behind < 0.01 || (gz < kHigh - 0.03 && to_behind < 0.03 && s < 0.0)) {  // descend behind it
+    } else if (to_behind < 0.01 ||
+               (gz < kHigh - 0.03 && to_behind < 0.03 && s < 0.0)) {  // descend behind it
       tx = bx;
       ty = by;
       tz = kLow;
@@ -169,7 +173,8 @@ FetchBoxSpec SmallSpec(int64_t envs_per_worker = 8) {
 }
 
 at::Tensor Theta(const std::vector<std::vector<double>>& rows) {
-  at::Tensor t = at::empty({static_cast<int64_t>(rows.size()), static_cast<int64_t>(rows[0].size())}, at::kFloat);
+  at::Tensor t = at::empty(
+      {static_cast<int64_t>(rows.size()), static_cast<int64_t>(rows[0].size())}, at::kFloat);
   for (size_t i = 0; i < rows.size(); ++i) {
     for (size_t j = 0; j < rows[i].size(); ++j) t[i][j] = static_cast<float>(rows[i][j]);
   }
@@ -200,7 +205,8 @@ std::string WriteTestPolicy(const std::string& name) {
   }
   policies::PolicyMetadata meta;
   meta.task = "push";
-  const std::string path = (fs::temp_directory_path() / (name + "_" + std::to_string(::getpid()) + ".pt")).string();
+  const std::string path =
+      (fs::temp_directory_path() / (name + "_" + std::to_string(::getpid()) + ".pt")).string();
   policies::SavePolicy(a, meta, path);
   return path;
 }
@@ -215,7 +221,8 @@ TEST(FetchBoxModel, GeometryAndGoalsAsDocumented) {
   EXPECT_NEAR(box.floor(), 0.4, 1e-12);
   EXPECT_NEAR(box.wall_top(), 0.48, 1e-12);
   const mjModel* m = BoxModel()->model();
-  // The hole: at table level, 0.055 high (inside the 2h range 0.04 .. 0.06), 0.12 wide (> the widest puck, 0.09).
+  // The hole: at table level, 0.055 high (inside the 2h range 0.04 .. 0.06), 0.12 wide (> the
+  // widest puck, 0.09).
   const int hole = Id(m, mjOBJ_SITE, "fetchbox:hole");
   EXPECT_NEAR(m->site_pos[3 * hole + 2] - m->site_size[3 * hole + 2], 0.4, 1e-12);
   const double hole_height = 2 * m->site_size[3 * hole + 2];
@@ -228,11 +235,12 @@ TEST(FetchBoxModel, GeometryAndGoalsAsDocumented) {
   const int puck = Id(m, mjOBJ_GEOM, "object0");
   const int finger = Id(m, mjOBJ_GEOM, "robot0:r_gripper_finger_link");
   const int palm = Id(m, mjOBJ_GEOM, "robot0:palm");
-  for (const char* wall : {"fetchbox:back", "fetchbox:left", "fetchbox:right", "fetchbox:front_left",
-                           "fetchbox:front_right", "fetchbox:lintel"}) {
+  for (const char* wall : {"fetchbox:back", "fetchbox:left", "fetchbox:right",
+                           "fetchbox:front_left", "fetchbox:front_right", "fetchbox:lintel"}) {
     const int w = Id(m, mjOBJ_GEOM, wall);
     auto collide = [m](int a, int b) {
-      return (m->geom_contype[a] & m->geom_conaffinity[b]) || (m->geom_contype[b] & m->geom_conaffinity[a]);
+      return (m->geom_contype[a] & m->geom_conaffinity[b]) ||
+             (m->geom_contype[b] & m->geom_conaffinity[a]);
     };
     EXPECT_TRUE(collide(w, puck)) << wall;
     EXPECT_FALSE(collide(w, finger)) << wall;
@@ -260,7 +268,8 @@ TEST(FetchBoxModel, GeometryAndGoalsAsDocumented) {
       for (double y : yr) {
         EXPECT_LE(std::fabs(x - g0[0]), 0.15 + 1e-9);
         EXPECT_LE(std::fabs(y - g0[1]), 0.15 + 1e-9);
-        // In front of the hole's wall with room for the widest puck, and clear of the start gripper.
+        // In front of the hole's wall with room for the widest puck, and clear of the start
+        // gripper.
         EXPECT_LT(y + 0.045, box.centre[1] - box.half[1] - 0.01);
       }
     }
@@ -269,7 +278,8 @@ TEST(FetchBoxModel, GeometryAndGoalsAsDocumented) {
 
 TEST(FetchBox, ThetaMapperAndParameterChecks) {
   PuckParams def;
-  const fetchbox::ThetaMapper mapper({"half_height", "x", "mass", "rolling_friction"}, def, {1.3, 0.65});
+  const fetchbox::ThetaMapper mapper({"half_height", "x", "mass", "rolling_friction"}, def,
+                                     {1.3, 0.65});
   const double row[4] = {0.021, 1.25, 7.5, 0.3};
   PuckParams p;
   std::array<double, 2> start;
@@ -286,7 +296,8 @@ TEST(FetchBox, ThetaMapperAndParameterChecks) {
   EXPECT_EQ(fetchbox::CheckParameter("mass", 1, 20), "");
   EXPECT_NE(fetchbox::CheckParameter("mass", 0, 20).find("> 0"), std::string::npos);
   EXPECT_NE(fetchbox::CheckParameter("x", 1.0, 1.4).find("table"), std::string::npos);
-  EXPECT_NE(fetchbox::CheckParameter("w", 0.02, 0.045).find("known: x, y, mass"), std::string::npos);
+  EXPECT_NE(fetchbox::CheckParameter("w", 0.02, 0.045).find("known: x, y, mass"),
+            std::string::npos);
   for (const auto& name : fetchbox::ParameterNames()) {
     const auto r = fetchbox::PaperRange(name);
     EXPECT_EQ(fetchbox::CheckParameter(name, r[0], r[1]), "") << name;
@@ -314,7 +325,8 @@ TEST(FetchBox, ParametersReachThePhysics) {
     double normal = 0.0;
     for (int i = 0; i < d->ncon; ++i) {
       const mjContact& c = d->contact[i];
-      if (!((c.geom1 == puck && c.geom2 == table) || (c.geom1 == table && c.geom2 == puck))) continue;
+      if (!((c.geom1 == puck && c.geom2 == table) || (c.geom1 == table && c.geom2 == puck)))
+        continue;
       mjtNum f[6];
       mj_contactForce(env.model(), d, i, f);
       normal += f[0];
@@ -452,14 +464,16 @@ TEST(FetchBox, SettleStopsOnceThePuckRestsAndNotBefore) {
   const Observation oa = a.Settle(12), ob = b.SettleUntilRest(12, 0);
   EXPECT_TRUE(SameState(a, b));
   EXPECT_EQ(std::memcmp(&oa, &ob, sizeof(oa)), 0);
-  // A puck held still in the air is not "at rest" until the fingers have let it go and it has landed.
+  // A puck held still in the air is not "at rest" until the fingers have let it go and it has
+  // landed.
   FetchEnv env(BoxModel(), Task::kPickAndPlace);
   Observation o = env.ResetTo({1.30, 0.62}, {1.345, 0.85, 0.58});
   const at::Tensor goal = at::tensor({1.30f, 0.62f, 0.55f}).view({1, 3});
   for (int i = 0; i < 45; ++i) {
     const at::Tensor obs = at::from_blob(o.obs.data(), {1, 25}, at::kFloat).clone();
     const at::Tensor act = ScriptedPick(obs, goal, 0.03);
-    o = env.Step({act[0][0].item<float>(), act[0][1].item<float>(), act[0][2].item<float>(), act[0][3].item<float>()});
+    o = env.Step({act[0][0].item<float>(), act[0][1].item<float>(), act[0][2].item<float>(),
+                  act[0][3].item<float>()});
   }
   ASSERT_GT(o.obs[5], 0.5f) << "the scripted pick did not lift the puck";
   const int before = env.steps();
@@ -484,7 +498,9 @@ TEST(FetchBox, SameRewardsForAnyWorkerCountWaveSizeAndBatchSplit) {
     std::vector<double> row;
     for (size_t k = 0; k < names.size(); ++k) {
       const auto r = fetchbox::PaperRange(names[k]);
-      row.push_back(r[0] + (r[1] - r[0]) * (0.5 + 0.5 * std::sin(1.3 * i + 2.1 * static_cast<double>(k) + 0.7)));
+      row.push_back(r[0] +
+                    (r[1] - r[0]) *
+                        (0.5 + 0.5 * std::sin(1.3 * i + 2.1 * static_cast<double>(k) + 0.7)));
     }
     rows.push_back(row);
   }
@@ -494,7 +510,8 @@ TEST(FetchBox, SameRewardsForAnyWorkerCountWaveSizeAndBatchSplit) {
     int64_t workers, envs;
     std::vector<int64_t> split;  // first rows of the batches
   };
-  const std::vector<Config> configs = {{1, 4, {0}}, {2, 5, {0}}, {2, 16, {0, 7, 13}}, {1, 24, {0, 1, 24}}};
+  const std::vector<Config> configs = {
+      {1, 4, {0}}, {2, 5, {0}}, {2, 16, {0, 7, 13}}, {1, 24, {0, 1, 24}}};
   std::vector<std::vector<fetch::FetchRolloutResult>> all;
   std::vector<at::Tensor> rewards;
   for (const Config& c : configs) {
@@ -525,7 +542,8 @@ TEST(FetchBox, SameRewardsForAnyWorkerCountWaveSizeAndBatchSplit) {
   }
   for (size_t i = 0; i < rows.size(); ++i) {
     const auto& r = all[0][i];
-    if (r.ok) moved += std::hypot(r.object_end[0] - rows[i][0], r.object_end[1] - rows[i][1]) > 0.005;
+    if (r.ok)
+      moved += std::hypot(r.object_end[0] - rows[i][0], r.object_end[1] - rows[i][1]) > 0.005;
   }
   EXPECT_GT(moved, 0) << "the test policy never touched a puck: the comparison would be vacuous";
   fs::remove(path);
@@ -548,19 +566,26 @@ TEST(FetchBox, ScriptedStraightPushOfAShortPuckGoesThroughTheHole) {
   for (const auto& r : rows) EXPECT_FALSE(r.diverged);
   // A policy that does nothing leaves the puck where it started: 0.
   FetchBoxSimulator idle(SmallSpec(), 1, {"x", "y"}, Task::kPush,
-                         [](const at::Tensor& o, const at::Tensor&) { return at::zeros({o.size(0), 4}); });
-  EXPECT_EQ(idle.simulate(Theta({{1.345, 0.64}}), inference::BatchInfo{})[0][0].item<float>(), 0.0f);
+                         [](const at::Tensor& o, const at::Tensor&) {
+                           return at::zeros({o.size(0), 4});
+                         });
+  EXPECT_EQ(idle.simulate(Theta({{1.345, 0.64}}), inference::BatchInfo{})[0][0].item<float>(),
+            0.0f);
 }
 
 TEST(FetchBox, ScriptedPickAndPlaceOverTheWall) {
   // The training puck (r 0.025): held once the fingers are closed below 0.03.
-  const fetch::BatchPolicyFn pick = [](const at::Tensor& o, const at::Tensor& g) { return ScriptedPick(o, g, 0.03); };
+  const fetch::BatchPolicyFn pick = [](const at::Tensor& o, const at::Tensor& g) {
+    return ScriptedPick(o, g, 0.03);
+  };
   FetchBoxSimulator sim(SmallSpec(), 1, {"x", "y", "half_height"}, Task::kPickAndPlace, pick);
-  const at::Tensor x = sim.simulate(Theta({{1.345, 0.64, 0.025}, {1.30, 0.62, 0.03}}), inference::BatchInfo{});
+  const at::Tensor x =
+      sim.simulate(Theta({{1.345, 0.64, 0.025}, {1.30, 0.62, 0.03}}), inference::BatchInfo{});
   const auto& rows = sim.last_rows();
   for (int i = 0; i < 2; ++i) {
-    EXPECT_EQ(x[i][0].item<float>(), 1.0f) << "row " << i << " ended at (" << rows[i].puck_end[0] << ", "
-                                           << rows[i].puck_end[1] << ", " << rows[i].puck_end[2] << ")";
+    EXPECT_EQ(x[i][0].item<float>(), 1.0f)
+        << "row " << i << " ended at (" << rows[i].puck_end[0] << ", " << rows[i].puck_end[1]
+        << ", " << rows[i].puck_end[2] << ")";
     // Carried: at the end of the policy steps it was held near the air goal.
     EXPECT_GT(rows[i].puck_policy_end[2], 0.5) << "row " << i;
   }
@@ -568,17 +593,20 @@ TEST(FetchBox, ScriptedPickAndPlaceOverTheWall) {
   FetchBoxSpec no_settle = SmallSpec();
   no_settle.settle_steps = 0;
   FetchBoxSimulator held(no_settle, 1, {"x", "y"}, Task::kPickAndPlace, pick);
-  EXPECT_EQ(held.simulate(Theta({{1.345, 0.64}}), inference::BatchInfo{})[0][0].item<float>(), 0.0f);
+  EXPECT_EQ(held.simulate(Theta({{1.345, 0.64}}), inference::BatchInfo{})[0][0].item<float>(),
+            0.0f);
 }
 
 TEST(FetchBox, RefusedRowsAreNaNAndTheBatchGoesOn) {
   FetchBoxSimulator sim(SmallSpec(), 1, {"x", "mass"}, Task::kPush, ScriptedPush);
   const double nan = std::numeric_limits<double>::quiet_NaN();
-  const at::Tensor x = sim.simulate(Theta({{1.345, 2.0}, {1.345, -1.0}, {nan, 2.0}, {1.345, 0.0}}), inference::BatchInfo{});
+  const at::Tensor x = sim.simulate(Theta({{1.345, 2.0}, {1.345, -1.0}, {nan, 2.0}, {1.345, 0.0}}),
+                                    inference::BatchInfo{});
   EXPECT_FALSE(std::isnan(x[0][0].item<float>()));
   for (int i = 1; i < 4; ++i) EXPECT_TRUE(std::isnan(x[i][0].item<float>())) << i;
   EXPECT_FALSE(sim.last_rows()[1].ok);
-  EXPECT_NE(sim.last_results()[1].error.find("mass"), std::string::npos) << sim.last_results()[1].error;
+  EXPECT_NE(sim.last_results()[1].error.find("mass"), std::string::npos)
+      << sim.last_results()[1].error;
   EXPECT_THROW(sim.simulate(at::zeros({2, 3}), inference::BatchInfo{}), std::invalid_argument);
 }
 
@@ -609,19 +637,19 @@ TEST(FetchBoxSpec, KeysNamesAndChecks) {
       "parameters:\n"
       "  - {name: x, low: 1.245, high: 1.445}\n"
       "  - {name: mass, low: 1.0, high: 20.0}\n";
-  const experiment::ExperimentSpec spec = experiment::ParseSpec(
-      head +
-          "simulator:\n"
-          "  type: fetchbox\n"
-          "  policy: p.pt\n"
-          "  fetchbox:\n"
-          "    task: pickplace\n"
-          "    start: [1.3, 0.65]\n"
-          "    settle_steps: 25\n"
-          "    pickplace_goal_height: 0.2\n"
-          "    envs_per_worker: 8\n"
-          "    puck: {mass: 3, half_height: 0.021}\n",
-      f.path());
+  const experiment::ExperimentSpec spec =
+      experiment::ParseSpec(head +
+                                "simulator:\n"
+                                "  type: fetchbox\n"
+                                "  policy: p.pt\n"
+                                "  fetchbox:\n"
+                                "    task: pickplace\n"
+                                "    start: [1.3, 0.65]\n"
+                                "    settle_steps: 25\n"
+                                "    pickplace_goal_height: 0.2\n"
+                                "    envs_per_worker: 8\n"
+                                "    puck: {mass: 3, half_height: 0.021}\n",
+                            f.path());
   EXPECT_EQ(spec.simulator.parameter_names, (std::vector<std::string>{"x", "mass"}));
   EXPECT_EQ(spec.simulator.options<FetchBoxSpec>().task, "pickplace");
   EXPECT_EQ(spec.simulator.options<FetchBoxSpec>().start, (std::vector<double>{1.3, 0.65}));
@@ -638,30 +666,46 @@ TEST(FetchBoxSpec, KeysNamesAndChecks) {
   EXPECT_EQ(lg.simulator.parameter_names, (std::vector<std::string>{"x", "mass"}));
 
   std::string msg = Message(head + "simulator: {type: fetchbox}\n", f);
-  EXPECT_NE(msg.find("simulator.policy: required key is missing when simulator.type is fetchbox"), std::string::npos)
+  EXPECT_NE(msg.find("simulator.policy: required key is missing when simulator.type is fetchbox"),
+            std::string::npos)
       << msg;
   msg = Message(
-      "name: fb\nparameters:\n  - {name: x, low: 1.245, high: 1.445}\n  - {name: mas, low: 1, high: 20}\n"
+      "name: fb\nparameters:\n  - {name: x, low: 1.245, high: 1.445}\n  - {name: mas, low: 1, "
+      "high: 20}\n"
       "simulator: {type: fetchbox, policy: p.pt}\n",
       f);
-  EXPECT_NE(msg.find("s.yaml:4: parameters[1].name: unknown fetchbox parameter 'mas'"), std::string::npos) << msg;
+  EXPECT_NE(msg.find("s.yaml:4: parameters[1].name: unknown fetchbox parameter 'mas'"),
+            std::string::npos)
+      << msg;
   EXPECT_NE(msg.find("did you mean 'mass'?"), std::string::npos) << msg;
-  msg = Message("name: fb\nparameters:\n  - {name: x, low: 0.9, high: 1.4}\nsimulator: {type: fetchbox, policy: p.pt}\n", f);
+  msg = Message(
+      "name: fb\nparameters:\n  - {name: x, low: 0.9, high: 1.4}\nsimulator: {type: fetchbox, "
+      "policy: p.pt}\n",
+      f);
   EXPECT_NE(msg.find("parameters[0]: x must lie on the table top"), std::string::npos) << msg;
-  msg = Message("name: fb\nparameters:\n  - {name: mass, low: 0, high: 20}\nsimulator: {type: fetchbox, policy: p.pt}\n", f);
+  msg = Message(
+      "name: fb\nparameters:\n  - {name: mass, low: 0, high: 20}\nsimulator: {type: fetchbox, "
+      "policy: p.pt}\n",
+      f);
   EXPECT_NE(msg.find("mass must be > 0"), std::string::npos) << msg;
   msg = Message(head + "simulator: {type: fetchbox, policy: p.pt, fetchbox: {task: reach}}\n", f);
   EXPECT_NE(msg.find("simulator.fetchbox.task: unknown task 'reach'"), std::string::npos) << msg;
-  msg = Message(head + "simulator: {type: fetchbox, policy: p.pt, fetchbox: {puck: {mass: -2}}}\n", f);
-  EXPECT_NE(msg.find("simulator.fetchbox.puck.mass: expected a number > 0"), std::string::npos) << msg;
+  msg = Message(head + "simulator: {type: fetchbox, policy: p.pt, fetchbox: {puck: {mass: -2}}}\n",
+                f);
+  EXPECT_NE(msg.find("simulator.fetchbox.puck.mass: expected a number > 0"), std::string::npos)
+      << msg;
   msg = Message(head + "simulator: {type: fetchbox, policy: p.pt, fetchbox: {colour: red}}\n", f);
   EXPECT_NE(msg.find("simulator.fetchbox"), std::string::npos) << msg;
-  msg = Message(head + "simulator: {type: fetchbox, policy: p.pt, fetchbox: {start: [0.5, 0.6]}}\n", f);
-  EXPECT_NE(msg.find("simulator.fetchbox.start: x must lie on the table top"), std::string::npos) << msg;
-  msg = Message(head + "simulator: {type: fetchbox, policy: p.pt, fetchbox: {model: nope.xml}}\n", f);
+  msg = Message(head + "simulator: {type: fetchbox, policy: p.pt, fetchbox: {start: [0.5, 0.6]}}\n",
+                f);
+  EXPECT_NE(msg.find("simulator.fetchbox.start: x must lie on the table top"), std::string::npos)
+      << msg;
+  msg =
+      Message(head + "simulator: {type: fetchbox, policy: p.pt, fetchbox: {model: nope.xml}}\n", f);
   EXPECT_NE(msg.find("simulator.fetchbox.model: file not found"), std::string::npos) << msg;
   // The experiments parse (their policy files need not exist yet: point them at the dummy).
-  for (const char* name : {"fetchbox_push", "fetchbox_pickplace", "fetchbox_push_small", "fetchbox_pickplace_small"}) {
+  for (const char* name :
+       {"fetchbox_push", "fetchbox_pickplace", "fetchbox_push_small", "fetchbox_pickplace_small"}) {
     const std::string file = std::string(IVPOST_SOURCE_DIR) + "/experiments/" + name + ".yaml";
     const auto e = experiment::LoadSpec(file, {"simulator.policy=" + (f.dir / "p.pt").string()});
     EXPECT_EQ(e.simulator.type, "fetchbox") << name;
@@ -672,7 +716,9 @@ TEST(FetchBoxSpec, KeysNamesAndChecks) {
 TEST(FetchBoxSpec, MakeSimulatorRefusesABadPolicy) {
   const SpecFiles f;
   const auto spec = experiment::ParseSpec(
-      "name: fb\nparameters: [{name: mass, low: 1, high: 20}]\nsimulator: {type: fetchbox, policy: p.pt}\n", f.path());
+      "name: fb\nparameters: [{name: mass, low: 1, high: 20}]\nsimulator: {type: fetchbox, policy: "
+      "p.pt}\n",
+      f.path());
   try {
     MakeSimulator(spec.simulator, 1, f.dir.string());
     ADD_FAILURE() << "no throw";

@@ -1,20 +1,19 @@
 // Oracle tests for the conditional MADE / MAF (style habit 9).
-#include "ivpost/flows/fast_math.h"
-#include "ivpost/flows/fused_flow.h"
-#include "ivpost/flows/maf.h"
-
 #include <ATen/CPUGeneratorImpl.h>
+#include <ATen/Parallel.h>
 #include <gtest/gtest.h>
 #include <torch/autograd.h>
 #include <torch/optim/adam.h>
 #include <torch/serialize.h>
 
-#include <ATen/Parallel.h>
-
 #include <cmath>
 #include <limits>
 #include <sstream>
 #include <tuple>
+
+#include "ivpost/flows/fast_math.h"
+#include "ivpost/flows/fused_flow.h"
+#include "ivpost/flows/maf.h"
 
 namespace ivpost::flows {
 namespace {
@@ -27,8 +26,8 @@ Maf MakeFlow(int64_t d, int64_t c, uint64_t seed = 3, int64_t hidden = 50) {
 TEST(FastTanh, MatchesStdTanhEverywhere) {
   std::vector<float> xs;
   for (float x = -30.0f; x <= 30.0f; x += 0.00137f) xs.push_back(x);
-  for (float x : {0.0f, -0.0f, 1e-30f, -1e-8f, 0.0999999f, 0.1f, 0.1000001f, 43.0f, 44.0f, 1e30f,
-                  -1e30f}) {
+  for (float x :
+       {0.0f, -0.0f, 1e-30f, -1e-8f, 0.0999999f, 0.1f, 0.1000001f, 43.0f, 44.0f, 1e30f, -1e30f}) {
     xs.push_back(x);
   }
   const int64_t n = static_cast<int64_t>(xs.size());
@@ -50,8 +49,8 @@ TEST(FastTanh, MatchesStdTanhEverywhere) {
 TEST(FastTanh, WideKernelMatchesStdTanhEverywhere) {
   std::vector<float> xs;
   for (float x = -30.0f; x <= 30.0f; x += 0.00137f) xs.push_back(x);
-  for (float x : {0.0f, -0.0f, 1e-30f, -1e-8f, 3.99e-4f, 4e-4f, 4.01e-4f, 7.9f, 8.0f, 1e30f,
-                  -1e30f}) {
+  for (float x :
+       {0.0f, -0.0f, 1e-30f, -1e-8f, 3.99e-4f, 4e-4f, 4.01e-4f, 7.9f, 8.0f, 1e30f, -1e30f}) {
     xs.push_back(x);
   }
   const int64_t n = static_cast<int64_t>(xs.size());
@@ -193,13 +192,18 @@ TEST(Maf, SaveLoadRoundTripIsBitIdentical) {
 // Box support (MafOptions::support_low/high): the flow lives on the box.
 Maf MakeBoxFlow(uint64_t seed, int64_t hidden = 50, int64_t transforms = 5) {
   torch::manual_seed(seed);
-  return Maf(MafOptions(2, 1).hidden(hidden).transforms(transforms).seed(seed).support_low({1.245, 0.0}).support_high(
-      {1.445, 20.0}));
+  return Maf(MafOptions(2, 1)
+                 .hidden(hidden)
+                 .transforms(transforms)
+                 .seed(seed)
+                 .support_low({1.245, 0.0})
+                 .support_high({1.445, 20.0}));
 }
 
 at::Tensor UniformOnTheBox(int64_t n, uint64_t seed) {
   at::Generator gen = at::detail::createCPUGenerator(seed);
-  return at::tensor(std::vector<float>{1.245f, 0.0f}) + at::rand({n, 2}, gen) * at::tensor(std::vector<float>{0.2f, 20.0f});
+  return at::tensor(std::vector<float>{1.245f, 0.0f}) +
+         at::rand({n, 2}, gen) * at::tensor(std::vector<float>{0.2f, 20.0f});
 }
 
 TEST(Maf, BoxSupportIsABijectionOntoTheBoxWithItsJacobian) {
@@ -210,12 +214,16 @@ TEST(Maf, BoxSupportIsABijectionOntoTheBoxWithItsJacobian) {
   ASSERT_TRUE(flow->support_low().defined());
   // Inverse(Forward) is the identity, and log|det| is the autograd Jacobian's.
   auto [z, logdet] = flow->Forward(theta, ctx);
-  EXPECT_LT(((flow->Inverse(z, ctx) - theta) / at::tensor(std::vector<float>{0.2f, 20.0f})).abs().max().item<double>(),
+  EXPECT_LT(((flow->Inverse(z, ctx) - theta) / at::tensor(std::vector<float>{0.2f, 20.0f}))
+                .abs()
+                .max()
+                .item<double>(),
             1e-4);
   const at::Tensor row = theta.narrow(0, 7, 1).clone().set_requires_grad(true);
   auto [zr, ldr] = flow->Forward(row, ctx.narrow(0, 7, 1));
   at::Tensor jac = at::zeros({2, 2}, at::kDouble);
-  for (int64_t i = 0; i < 2; ++i) jac[i] = torch::autograd::grad({zr[0][i]}, {row}, {}, true)[0][0].to(at::kDouble);
+  for (int64_t i = 0; i < 2; ++i)
+    jac[i] = torch::autograd::grad({zr[0][i]}, {row}, {}, true)[0][0].to(at::kDouble);
   EXPECT_NEAR(ldr.item<double>(), std::log(std::abs(at::det(jac).item<double>())), 1e-3);
   // The density integrates to 1 over the box. On a grid in logit space
   // (theta = low + width sigmoid(y)), where q(theta) |d theta / d y| is smooth;
@@ -223,16 +231,18 @@ TEST(Maf, BoxSupportIsABijectionOntoTheBoxWithItsJacobian) {
   // faces. z-scored on the middle of the box, so that the untrained flow's
   // mass lies well inside the grid (|y| < 12, where float32 theta resolves y).
   Maf narrow = MakeBoxFlow(4);
-  narrow->FitStandardization(at::tensor(std::vector<float>{1.295f, 5.0f}) +
-                                 0.5f * (UniformOnTheBox(200, 1) - at::tensor(std::vector<float>{1.245f, 0.0f})),
-                             ctx);
+  narrow->FitStandardization(
+      at::tensor(std::vector<float>{1.295f, 5.0f}) +
+          0.5f * (UniformOnTheBox(200, 1) - at::tensor(std::vector<float>{1.245f, 0.0f})),
+      ctx);
   const double step = 0.04;
   const at::Tensor axis = at::arange(-12.0, 12.0, step, at::kDouble);
   auto mesh = at::meshgrid({axis, axis}, "ij");
   const at::Tensor y = at::stack({mesh[0].flatten(), mesh[1].flatten()}, 1);
   const at::Tensor width = at::tensor(std::vector<double>{0.2, 20.0});
   const at::Tensor s = at::sigmoid(y);
-  const at::Tensor on_box = (at::tensor(std::vector<double>{1.245, 0.0}) + width * s).to(at::kFloat);
+  const at::Tensor on_box =
+      (at::tensor(std::vector<double>{1.245, 0.0}) + width * s).to(at::kFloat);
   const at::Tensor log_jacobian = at::log(width * s * (1 - s)).sum(1);
   at::Tensor lp_grid;
   {
@@ -243,22 +253,29 @@ TEST(Maf, BoxSupportIsABijectionOntoTheBoxWithItsJacobian) {
   EXPECT_NEAR(mass, 1.0, 0.01);
   // Samples lie in the box; outside, NaN included, log q = -inf; on a face it is finite.
   const at::Tensor drawn = flow->Sample(5000, at::ones({1}), at::detail::createCPUGenerator(3));
-  EXPECT_TRUE((drawn.select(1, 0) >= 1.245f).logical_and(drawn.select(1, 0) <= 1.445f).all().item<bool>());
-  EXPECT_TRUE((drawn.select(1, 1) >= 0.0f).logical_and(drawn.select(1, 1) <= 20.0f).all().item<bool>());
+  EXPECT_TRUE(
+      (drawn.select(1, 0) >= 1.245f).logical_and(drawn.select(1, 0) <= 1.445f).all().item<bool>());
+  EXPECT_TRUE(
+      (drawn.select(1, 1) >= 0.0f).logical_and(drawn.select(1, 1) <= 20.0f).all().item<bool>());
   const float nan = std::numeric_limits<float>::quiet_NaN();
-  const at::Tensor edge = at::tensor(std::vector<float>{1.245f, 5.0f, 1.445f, 20.0f, 1.2449f, 5.0f, 1.3f, 20.01f, nan, 1.0f})
+  const at::Tensor edge = at::tensor(std::vector<float>{1.245f, 5.0f, 1.445f, 20.0f, 1.2449f, 5.0f,
+                                                        1.3f, 20.01f, nan, 1.0f})
                               .view({5, 2});
   const at::Tensor lp = flow->LogProb(edge, at::ones({1}));
   EXPECT_TRUE(std::isfinite(lp[0].item<float>()));
   EXPECT_TRUE(std::isfinite(lp[1].item<float>()));
-  for (int64_t i = 2; i < 5; ++i) EXPECT_EQ(lp[i].item<float>(), -std::numeric_limits<float>::infinity()) << i;
+  for (int64_t i = 2; i < 5; ++i)
+    EXPECT_EQ(lp[i].item<float>(), -std::numeric_limits<float>::infinity()) << i;
   // The pairs path adds the same Jacobian.
-  const at::Tensor ti = at::randint(0, 200, {300}, at::kLong), ci = at::randint(0, 200, {300}, at::kLong);
+  const at::Tensor ti = at::randint(0, 200, {300}, at::kLong),
+                   ci = at::randint(0, 200, {300}, at::kLong);
   EXPECT_TRUE(at::allclose(flow->LogProbPairs(theta, ctx, ti, ci),
-                           flow->LogProb(theta.index_select(0, ti), ctx.index_select(0, ci)), 1e-5, 1e-5));
+                           flow->LogProb(theta.index_select(0, ti), ctx.index_select(0, ci)), 1e-5,
+                           1e-5));
   // Bad bounds are refused.
   EXPECT_THROW(Maf(MafOptions(2, 1).support_low({0.0}).support_high({1.0})), std::invalid_argument);
-  EXPECT_THROW(Maf(MafOptions(2, 1).support_low({0.0, 1.0}).support_high({1.0, 1.0})), std::invalid_argument);
+  EXPECT_THROW(Maf(MafOptions(2, 1).support_low({0.0, 1.0}).support_high({1.0, 1.0})),
+               std::invalid_argument);
 }
 
 // Why box support exists: fitted to draws that are uniform on the box, an
@@ -298,8 +315,9 @@ TEST(Maf, BoxSupportKeepsTheDensityUpToTheFacesWhereAnUnboundedFlowFallsShort) {
   };
   const double free_near = ratio(free, near), free_mid = ratio(free, middle);
   const double box_near = ratio(box, near), box_mid = ratio(box, middle);
-  std::printf("q/p within 2%% of a face / in the middle: unbounded %.3f / %.3f, box support %.3f / %.3f\n", free_near,
-              free_mid, box_near, box_mid);
+  std::printf(
+      "q/p within 2%% of a face / in the middle: unbounded %.3f / %.3f, box support %.3f / %.3f\n",
+      free_near, free_mid, box_near, box_mid);
   EXPECT_NEAR(box_near, 1.0, 0.15);
   EXPECT_NEAR(box_mid, 1.0, 0.15);
   EXPECT_LT(free_near, 0.8);
@@ -392,7 +410,10 @@ TEST(FusedFlow, MatchesAutogradOfThePlainPath) {
   FusedSettings restore;
   // d = 1 (theta masked out), d = 2 (one degree), 4 (3 blocks), 7 (6 degrees).
   for (auto [d, c, hidden, blocks] : {std::tuple<int64_t, int64_t, int64_t, int64_t>{4, 1, 50, 2},
-                                      {1, 2, 8, 2}, {2, 1, 20, 1}, {7, 3, 30, 3}, {4, 2, 50, 0}}) {
+                                      {1, 2, 8, 2},
+                                      {2, 1, 20, 1},
+                                      {7, 3, 30, 3},
+                                      {4, 2, 50, 0}}) {
     torch::manual_seed(11 + d);
     Maf flow(MafOptions(d, c).hidden(hidden).blocks(blocks).seed(5));
     flow->FitStandardization(at::randn({64, d}) * 2 + 1, at::randn({64, c}));
@@ -441,7 +462,9 @@ TEST(FusedFlow, SmallBackwardKernelsMatchBlasAndThePlainPath) {
   if (!detail::FusedWideKernels()) GTEST_SKIP() << "no AVX-512F";
   FusedSettings restore;
   for (auto [d, c, hidden, rows] : {std::tuple<int64_t, int64_t, int64_t, int64_t>{4, 1, 50, 37},
-                                    {3, 2, 20, 41}, {7, 1, 64, 23}, {2, 1, 9, 13}}) {
+                                    {3, 2, 20, 41},
+                                    {7, 1, 64, 23},
+                                    {2, 1, 9, 13}}) {
     torch::manual_seed(21 + d);
     Maf flow(MafOptions(d, c).hidden(hidden).seed(6));
     flow->FitStandardization(at::randn({64, d}), at::randn({64, c}));
@@ -504,7 +527,7 @@ TEST(FusedFlow, ThreadsScopeKeepsOtherOpsSerialAndTheResultUnchanged) {
   const at::Tensor outside = flow->LogProb(theta, ctx);
   {
     FusedThreadsScope scope;
-    EXPECT_EQ(at::get_num_threads(), 1);  // ATen/BLAS on this thread: serial
+    EXPECT_EQ(at::get_num_threads(), 1);                         // ATen/BLAS on this thread: serial
     EXPECT_TRUE(at::equal(flow->LogProb(theta, ctx), outside));  // the pass: 2 workers
   }
   EXPECT_EQ(at::get_num_threads(), 2);

@@ -1,8 +1,4 @@
 // Priors, the pooled dataset, and the support-aware posterior.
-#include "ivpost/inference/dataset.h"
-#include "ivpost/inference/parameter_space.h"
-#include "ivpost/inference/posterior.h"
-
 #include <ATen/CPUGeneratorImpl.h>
 #include <gtest/gtest.h>
 #include <spdlog/sinks/ringbuffer_sink.h>
@@ -11,6 +7,10 @@
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+
+#include "ivpost/inference/dataset.h"
+#include "ivpost/inference/parameter_space.h"
+#include "ivpost/inference/posterior.h"
 
 namespace ivpost::inference {
 namespace {
@@ -25,8 +25,9 @@ TEST(ParameterSpace, RejectsBadBoxesAndKeepsFloatBoundsInside) {
   ParameterSpace s({"x"}, {1.05}, {1.45});
   // 1.45 rounds up in float32; the float bound itself is inside, the next float is not.
   const float hi = 1.45f;
-  const at::Tensor t = at::tensor(std::vector<float>{hi, std::nextafter(hi, 2.0f), 1.05f,
-                                                     std::nanf("")}).view({4, 1});
+  const at::Tensor t =
+      at::tensor(std::vector<float>{hi, std::nextafter(hi, 2.0f), 1.05f, std::nanf("")})
+          .view({4, 1});
   const at::Tensor inside = s.Contains(t);
   EXPECT_TRUE(inside[0].item<bool>());
   EXPECT_FALSE(inside[1].item<bool>());
@@ -102,9 +103,10 @@ TEST(Posterior, LogProbIsMinusInfOutsideAndTheNormalisedDensityIntegratesToOne) 
   const double step = 1e-4;
   const at::Tensor grid = (at::arange(0.0, 1.0, step) + step / 2).to(at::kFloat).unsqueeze(1);
   const double raw = post.LogProb(grid, at::zeros({1})).exp().sum().item<double>() * step;
-  const double norm = post.LogProb(grid, at::zeros({1}), true, 100000).exp().sum().item<double>() * step;
-  EXPECT_LT(raw, 0.7);                 // the flow's own mass inside the box
-  EXPECT_NEAR(norm, 1.0, 0.03);        // Monte Carlo normaliser from 1e5 draws
+  const double norm =
+      post.LogProb(grid, at::zeros({1}), true, 100000).exp().sum().item<double>() * step;
+  EXPECT_LT(raw, 0.7);           // the flow's own mass inside the box
+  EXPECT_NEAR(norm, 1.0, 0.03);  // Monte Carlo normaliser from 1e5 draws
   EXPECT_NEAR(raw, post.Acceptance(at::zeros({1}), 100000), 0.01);
 }
 
@@ -120,7 +122,8 @@ TEST(Posterior, WarnsAtLowAcceptanceAndGivesUpWithAClearError) {
   const at::Tensor s = post.Sample(20, at::zeros({1}), Gen(5));
   EXPECT_EQ(s.size(0), 20);
   bool warned = false;
-  for (const auto& line : sink->last_formatted()) warned |= line.find("leakage") != std::string::npos;
+  for (const auto& line : sink->last_formatted())
+    warned |= line.find("leakage") != std::string::npos;
   EXPECT_TRUE(warned);
   try {
     post.Sample(1000000, at::zeros({1}), Gen(6));

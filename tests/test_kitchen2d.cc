@@ -3,11 +3,6 @@
 // recorded successes against a clearly bad pour, the Simulator contract
 // (NaN rows, shapes) and determinism across worker counts. Feasible pours cost
 // ~2-4 s each here; each test stays under ~10 s.
-#include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
-#include "ivpost/envs/kitchen2d/pour.h"
-#include "ivpost/envs/kitchen2d/snapshot.h"
-#include "ivpost/envs/registry.h"
-
 #include <ATen/ATen.h>
 #include <gtest/gtest.h>
 
@@ -20,6 +15,11 @@
 #include <limits>
 #include <string>
 #include <vector>
+
+#include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
+#include "ivpost/envs/kitchen2d/pour.h"
+#include "ivpost/envs/kitchen2d/snapshot.h"
+#include "ivpost/envs/registry.h"
 
 namespace ivpost::envs {
 namespace {
@@ -53,16 +53,17 @@ uint64_t HashRewards(const at::Tensor& x) {
   const at::Tensor c = x.contiguous();
   const auto* p = reinterpret_cast<const unsigned char*>(c.data_ptr<float>());
   uint64_t h = 14695981039346656037ull;  // FNV-1a over the float bytes
-  for (int64_t i = 0; i < c.numel() * static_cast<int64_t>(sizeof(float)); ++i) h = (h ^ p[i]) * 1099511628211ull;
+  for (int64_t i = 0; i < c.numel() * static_cast<int64_t>(sizeof(float)); ++i)
+    h = (h ^ p[i]) * 1099511628211ull;
   return h;
 }
 
 TEST(Kitchen2dReward, ValuesAtZeroNinetyFiveAndOne) {
   EXPECT_NEAR(k2d::PourReward(0.0), std::exp(-19.0) - 1.0, 1e-15);  // -0.9999999944
-  EXPECT_GT(k2d::PourReward(0.0), -1.0);                              // never -1: that is reserved for infeasible
+  EXPECT_GT(k2d::PourReward(0.0), -1.0);  // never -1: that is reserved for infeasible
   EXPECT_NEAR(k2d::PourReward(0.95), 0.0, 1e-12);
-  EXPECT_NEAR(k2d::PourReward(1.0), std::exp(1.0) - 1.0, 1e-12);     // 1.71828
-  EXPECT_NEAR(k2d::PourReward(0.9), std::exp(-1.0) - 1.0, 1e-12);    // -0.632
+  EXPECT_NEAR(k2d::PourReward(1.0), std::exp(1.0) - 1.0, 1e-12);   // 1.71828
+  EXPECT_NEAR(k2d::PourReward(0.9), std::exp(-1.0) - 1.0, 1e-12);  // -0.632
 }
 
 TEST(Kitchen2dFeasibility, InfeasiblePosesReturnExactlyMinusOne) {
@@ -87,7 +88,8 @@ TEST(Kitchen2dFeasibility, InfeasiblePosesReturnExactlyMinusOne) {
   }
   // Through the Simulator: exactly -1.0f in the output.
   Kitchen2dPourSimulator sim(Kitchen2dSpec{}, 1, 4);
-  const at::Tensor x = sim.simulate(Theta({kOverlapsTarget, kSweepHitsTarget}), inference::BatchInfo{});
+  const at::Tensor x =
+      sim.simulate(Theta({kOverlapsTarget, kSweepHitsTarget}), inference::BatchInfo{});
   ASSERT_EQ(x.sizes(), (at::IntArrayRef{2, 1}));
   EXPECT_EQ(x[0][0].item<float>(), -1.0f);
   EXPECT_EQ(x[1][0].item<float>(), -1.0f);
@@ -148,7 +150,8 @@ TEST(Kitchen2dPour, ClearlyBadPourMissesTheTarget) {
   ASSERT_TRUE(r.feasible);
   EXPECT_LT(r.fraction, 0.1);
   EXPECT_LT(r.reward, -0.99);
-  EXPECT_GT(r.reward, -1.0);  // feasible: not the infeasible -1 (in double; float32 rounds it to -1)
+  EXPECT_GT(r.reward,
+            -1.0);  // feasible: not the infeasible -1 (in double; float32 rounds it to -1)
   EXPECT_LT(r.final_angle, -1.0);  // rel_x < 0: clockwise
   // Every particle ended on the table outside the target, so the fast path
   // stopped before the rotation's end (docs/kitchen2d.md, "settled stop").
@@ -160,8 +163,9 @@ TEST(Kitchen2dSimulator, SameRewardsWithOneAndTwoWorkers) {
   // Two feasible pours that miss (cheap: their liquid is retired early) among
   // infeasible ones; the hash of the final rewards must not change with the
   // worker count or the batch split.
-  const std::vector<k2d::PourAction> rows = {kOverlapsTarget, kBadPour, kSweepHitsTarget,
-                                             {0.124, -6.63, 4.30, 2.091}, kBelowTable, kOverlapsTarget};
+  const std::vector<k2d::PourAction> rows = {kOverlapsTarget,  kBadPour,
+                                             kSweepHitsTarget, {0.124, -6.63, 4.30, 2.091},
+                                             kBelowTable,      kOverlapsTarget};
   Kitchen2dPourSimulator one(Kitchen2dSpec{}, 1, 4), two(Kitchen2dSpec{}, 2, 4);
   const at::Tensor x1 = one.simulate(Theta(rows), inference::BatchInfo{7, 0, 0});
   const at::Tensor x2 = two.simulate(Theta(rows), inference::BatchInfo{7, 0, 0});
@@ -198,10 +202,12 @@ TEST(Kitchen2dSimulator, RegisteredAndWritesASnapshot) {
   SimulatorSpec spec;
   spec.type = "kitchen2d_pour";
   EXPECT_EQ(SimulatorOutputDim(spec, 4), 1);
-  const std::string png = (std::filesystem::temp_directory_path() / "ivpost_test_kitchen2d.png").string();
+  const std::string png =
+      (std::filesystem::temp_directory_path() / "ivpost_test_kitchen2d.png").string();
   std::filesystem::remove(png);
   spec.mutable_options<Kitchen2dSpec>().snapshot_png = png;
-  spec.mutable_options<Kitchen2dSpec>().snapshot_row = 11;  // global row 11 = local row 1 of a batch starting at row 10
+  spec.mutable_options<Kitchen2dSpec>().snapshot_row =
+      11;  // global row 11 = local row 1 of a batch starting at row 10
   auto sim = MakeSimulator(spec, 4, ".");
   EXPECT_EQ(sim->name(), "kitchen2d_pour");
   sim->simulate(Theta({kOverlapsTarget, kSweepHitsTarget}), inference::BatchInfo{1, 0, 10});

@@ -2,17 +2,12 @@
 // computation (normalise, clip, MLP, tanh), save/load, clear errors for bad
 // files and shapes, metadata, and the Python side (tools/check_policy.py and
 // tools/her_to_torchscript.py run under /usr/bin/python3 when it has torch).
-#include "ivpost/policies/torchscript_policy.h"
-
-#include "tests/test_support.h"
-
-#include <gtest/gtest.h>
-#include <torch/csrc/jit/api/module.h>
-#include <torch/csrc/jit/serialization/import.h>
-
 #include <ATen/CPUGeneratorImpl.h>
 #include <ATen/core/grad_mode.h>
 #include <c10/util/Exception.h>
+#include <gtest/gtest.h>
+#include <torch/csrc/jit/api/module.h>
+#include <torch/csrc/jit/serialization/import.h>
 
 #include <array>
 #include <chrono>
@@ -25,6 +20,9 @@
 #include <sstream>
 #include <thread>
 
+#include "ivpost/policies/torchscript_policy.h"
+#include "tests/test_support.h"
+
 namespace ivpost::policies {
 namespace {
 namespace fs = std::filesystem;
@@ -36,7 +34,9 @@ using Result = testing::ShellResult;
 
 fs::path TempDir(const std::string& name) { return testing::TempDir("policy", name); }
 
-std::string Tool(const std::string& name) { return std::string(IVPOST_SOURCE_DIR) + "/tools/" + name; }
+std::string Tool(const std::string& name) {
+  return std::string(IVPOST_SOURCE_DIR) + "/tools/" + name;
+}
 
 // A random actor in TianhongDai's layout. Stds are spread over [0.01, 3] and
 // means over N(0, 2), so that typical inputs reach the ±clip_range clip.
@@ -63,7 +63,8 @@ ActorWeights MakeActor(uint64_t seed, int64_t obs_dim = 25, int64_t goal_dim = 3
 // z = clip((clip(v, ±clip_obs) - mean) / std, ±clip_range); MLP with ReLU; max_action·tanh.
 at::Tensor Manual(const ActorWeights& a, const at::Tensor& obs, const at::Tensor& goal) {
   const auto norm = [&](const at::Tensor& v, const at::Tensor& mean, const at::Tensor& std) {
-    return at::clamp((at::clamp(v, -a.clip_obs, a.clip_obs) - mean) / std, -a.clip_range, a.clip_range);
+    return at::clamp((at::clamp(v, -a.clip_obs, a.clip_obs) - mean) / std, -a.clip_range,
+                     a.clip_range);
   };
   at::Tensor x = at::cat({norm(obs, a.o_mean, a.o_std), norm(goal, a.g_mean, a.g_std)}, 1);
   for (size_t i = 0; i < a.weights.size(); ++i) {
@@ -180,11 +181,11 @@ TEST(PolicyModule, FormatNamesAndAttributes) {
   const torch::jit::Module m = BuildPolicyModule(a);
   EXPECT_EQ(m.type()->name()->name(), "IvpostHerActor");
   const std::set<std::string> want = {
-      "buffer:o_mean", "buffer:o_std", "buffer:g_mean", "buffer:g_std",
-      "param:fc1_weight", "param:fc1_bias", "param:fc2_weight", "param:fc2_bias",
-      "param:fc3_weight", "param:fc3_bias", "param:action_out_weight", "param:action_out_bias",
-      "float:clip_obs", "float:clip_range", "float:max_action",
-      "int:obs_dim", "int:goal_dim", "int:action_dim", "int:num_hidden", "int:format_version"};
+      "buffer:o_mean",    "buffer:o_std",     "buffer:g_mean",           "buffer:g_std",
+      "param:fc1_weight", "param:fc1_bias",   "param:fc2_weight",        "param:fc2_bias",
+      "param:fc3_weight", "param:fc3_bias",   "param:action_out_weight", "param:action_out_bias",
+      "float:clip_obs",   "float:clip_range", "float:max_action",        "int:obs_dim",
+      "int:goal_dim",     "int:action_dim",   "int:num_hidden",          "int:format_version"};
   EXPECT_EQ(Names(m), want);
   EXPECT_EQ(m.attr("clip_obs").toDouble(), 150.0);
   EXPECT_EQ(m.attr("clip_range").toDouble(), 4.0);
@@ -208,14 +209,16 @@ TEST(PolicyModule, ClipsObservationsThenZScores) {
   a.g_std = at::full({2}, 100.0);
   torch::jit::Module m = BuildPolicyModule(a);
   const at::Tensor goal = at::zeros({4, 2});
-  const at::Tensor obs = at::tensor({200.0f, 300.0f, 1e6f, 150.0f}).unsqueeze(1).expand({4, 5}).contiguous();
+  const at::Tensor obs =
+      at::tensor({200.0f, 300.0f, 1e6f, 150.0f}).unsqueeze(1).expand({4, 5}).contiguous();
   const at::Tensor act = Forward(m, obs, goal);
   EXPECT_TRUE(at::equal(act[0], act[1]));  // 300 -> 200
   EXPECT_TRUE(at::equal(act[0], act[2]));  // 1e6 -> 200
   EXPECT_FALSE(at::equal(act[0], act[3]));
   EXPECT_LT(MaxDiff(act, Manual(a, obs, goal)), 1e-6);
   // Negative side and the goal clip.
-  const at::Tensor g2 = at::tensor({-200.0f, -250.0f, -1e5f, -100.0f}).unsqueeze(1).expand({4, 2}).contiguous();
+  const at::Tensor g2 =
+      at::tensor({-200.0f, -250.0f, -1e5f, -100.0f}).unsqueeze(1).expand({4, 2}).contiguous();
   const at::Tensor act2 = Forward(m, obs, g2);
   EXPECT_TRUE(at::equal(act2[1] - act[1], act2[0] - act[0]));
   EXPECT_LT(MaxDiff(act2, Manual(a, obs, g2)), 1e-6);
@@ -228,7 +231,8 @@ TEST(PolicyModule, ClipsZScoresToClipRange) {
   torch::jit::Module m = BuildPolicyModule(a);
   const at::Tensor goal = at::zeros({4, 2});
   // z = (obs - 1) / 0.5: 5, 7, 100, 4 and then -5, -9.
-  const at::Tensor obs = at::tensor({3.5f, 4.5f, 51.0f, 3.0f}).unsqueeze(1).expand({4, 5}).contiguous();
+  const at::Tensor obs =
+      at::tensor({3.5f, 4.5f, 51.0f, 3.0f}).unsqueeze(1).expand({4, 5}).contiguous();
   const at::Tensor act = Forward(m, obs, goal);
   EXPECT_TRUE(at::equal(act[0], act[1]));
   EXPECT_TRUE(at::equal(act[0], act[2]));
@@ -271,19 +275,35 @@ TEST(PolicyModule, CopiesTheWeights) {
 TEST(PolicyModule, RejectsBadShapesAndValues) {
   using Mutate = std::function<void(ActorWeights&)>;
   const std::vector<std::pair<Mutate, std::vector<std::string>>> cases = {
-      {[](ActorWeights& a) { a.weights[1] = at::zeros({256, 128}); }, {"fc2_weight", "[*, 256]", "[256, 128]"}},
-      {[](ActorWeights& a) { a.weights[0] = at::zeros({256, 27}); }, {"fc1_weight", "[*, 28]", "[256, 27]"}},
+      {[](ActorWeights& a) {
+         a.weights[1] = at::zeros({256, 128});
+       },
+       {"fc2_weight", "[*, 256]", "[256, 128]"}},
+      {[](ActorWeights& a) {
+         a.weights[0] = at::zeros({256, 27});
+       },
+       {"fc1_weight", "[*, 28]", "[256, 27]"}},
       {[](ActorWeights& a) { a.biases[3] = at::zeros({5}); }, {"action_out_bias", "[4]", "[5]"}},
       {[](ActorWeights& a) { a.weights[2] = at::zeros({256}); }, {"fc3_weight", "2-d", "[256]"}},
       {[](ActorWeights& a) { a.o_std = at::ones({24}); }, {"o_std", "[25]", "[24]"}},
-      {[](ActorWeights& a) { a.g_mean = at::zeros({3, 1}); }, {"g_mean", "1-d", "[3, 1]"}},
+      {[](ActorWeights& a) {
+         a.g_mean = at::zeros({3, 1});
+       },
+       {"g_mean", "1-d", "[3, 1]"}},
       {[](ActorWeights& a) { a.o_std[3] = 0.0; }, {"o_std", "> 0"}},
       {[](ActorWeights& a) { a.weights[1][0][0] = NAN; }, {"fc2_weight", "non-finite"}},
       {[](ActorWeights& a) { a.g_mean[0] = INFINITY; }, {"g_mean", "non-finite"}},
       {[](ActorWeights& a) { a.biases.pop_back(); }, {"4 weights but 3 biases"}},
-      {[](ActorWeights& a) { a.weights.clear(); a.biases.clear(); }, {"no layers"}},
+      {[](ActorWeights& a) {
+         a.weights.clear();
+         a.biases.clear();
+       },
+       {"no layers"}},
       {[](ActorWeights& a) { a.o_mean = at::Tensor(); }, {"o_mean", "undefined"}},
-      {[](ActorWeights& a) { a.weights[0] = at::zeros({256, 28}, at::kLong); }, {"fc1_weight", "floating"}},
+      {[](ActorWeights& a) {
+         a.weights[0] = at::zeros({256, 28}, at::kLong);
+       },
+       {"fc1_weight", "floating"}},
       {[](ActorWeights& a) { a.clip_range = 0.0; }, {"clip_range"}},
       {[](ActorWeights& a) { a.max_action = NAN; }, {"max_action"}},
   };
@@ -354,12 +374,12 @@ TEST(PolicyFile, SaveChecksMetadataDims) {
   const fs::path dir = TempDir("dims");
   PolicyMetadata meta;
   meta.obs_dim = 10;  // the actor has 25
-  const std::string err =
-      ErrorOf<std::invalid_argument>([&] { SavePolicy(MakeActor(14), meta, (dir / "p.pt").string()); });
+  const std::string err = ErrorOf<std::invalid_argument>(
+      [&] { SavePolicy(MakeActor(14), meta, (dir / "p.pt").string()); });
   EXPECT_NE(err.find("obs 10"), std::string::npos) << err;
   EXPECT_FALSE(fs::exists(dir / "p.pt"));
-  const std::string err2 =
-      ErrorOf<std::runtime_error>([&] { SavePolicy(MakeActor(14), PolicyMetadata{}, (dir / "no/p.pt").string()); });
+  const std::string err2 = ErrorOf<std::runtime_error>(
+      [&] { SavePolicy(MakeActor(14), PolicyMetadata{}, (dir / "no/p.pt").string()); });
   EXPECT_NE(err2.find((dir / "no/p.pt").string()), std::string::npos) << err2;
   fs::remove_all(dir);
 }
@@ -394,7 +414,8 @@ TEST(PolicyFile, MetadataRoundTrip) {
   EXPECT_EQ(r.eval_episodes, m.eval_episodes);
   EXPECT_EQ(r.train_wall_seconds, m.train_wall_seconds);
   EXPECT_EQ(r.source, m.source);
-  EXPECT_NE(ReadText(MetadataPath(path)).find("measured_success: 0.30000000000000004"), std::string::npos);
+  EXPECT_NE(ReadText(MetadataPath(path)).find("measured_success: 0.30000000000000004"),
+            std::string::npos);
 
   // A missing file gives the defaults with an empty task.
   const PolicyMetadata d = LoadMetadata((dir / "none.pt").string());
@@ -452,27 +473,33 @@ TEST(PolicyFile, LoadErrorsNameThePath) {
   expect_error((dir / "one_arg.pt").string(), "forward takes 1 arguments, expected 2");
 
   torch::jit::Module wide("Wide");
-  wide.define("def forward(self, obs: Tensor, goal: Tensor) -> Tensor:\n    return torch.zeros([obs.size(0), 5])\n");
+  wide.define(
+      "def forward(self, obs: Tensor, goal: Tensor) -> Tensor:\n    return "
+      "torch.zeros([obs.size(0), 5])\n");
   wide.save((dir / "wide.pt").string());
-  expect_error((dir / "wide.pt").string(), "forward returns [2, 5] on a probe batch [2, 25] + [2, 3], expected [2, 4]");
+  expect_error((dir / "wide.pt").string(),
+               "forward returns [2, 5] on a probe batch [2, 25] + [2, 3], expected [2, 4]");
 
   torch::jit::Module fails("Fails");
-  fails.define("def forward(self, obs: Tensor, goal: Tensor) -> Tensor:\n"
-               "    assert False, \"boom\"\n    return obs\n");
+  fails.define(
+      "def forward(self, obs: Tensor, goal: Tensor) -> Tensor:\n"
+      "    assert False, \"boom\"\n    return obs\n");
   fails.save((dir / "fails.pt").string());
   expect_error((dir / "fails.pt").string(), "forward fails on a probe batch [2, 25] + [2, 3]: ");
   expect_error((dir / "fails.pt").string(), "boom");
 
   torch::jit::Module nan("Nan");
-  nan.define("def forward(self, obs: Tensor, goal: Tensor) -> Tensor:\n"
-             "    return torch.full([obs.size(0), 4], float('nan'))\n");
+  nan.define(
+      "def forward(self, obs: Tensor, goal: Tensor) -> Tensor:\n"
+      "    return torch.full([obs.size(0), 4], float('nan'))\n");
   nan.save((dir / "nan.pt").string());
   expect_error((dir / "nan.pt").string(), "non-finite");
 
   // A module without dims attributes takes them from the metadata.
   torch::jit::Module small("Small");
-  small.define("def forward(self, obs: Tensor, goal: Tensor) -> Tensor:\n"
-               "    return torch.cat([obs, goal], 1)[:, :2]\n");
+  small.define(
+      "def forward(self, obs: Tensor, goal: Tensor) -> Tensor:\n"
+      "    return torch.cat([obs, goal], 1)[:, :2]\n");
   const std::string small_path = (dir / "small.pt").string();
   small.save(small_path);
   PolicyMetadata meta;
@@ -495,7 +522,8 @@ TEST(PolicyFile, ActChecksShapes) {
   const std::string path = (dir / "p.pt").string();
   SavePolicy(MakeActor(16), PolicyMetadata{}, path);
   const Policy p = Policy::Load(path);
-  const auto expect_error = [&](const at::Tensor& obs, const at::Tensor& goal, const std::string& needle) {
+  const auto expect_error = [&](const at::Tensor& obs, const at::Tensor& goal,
+                                const std::string& needle) {
     const std::string err = ErrorOf<std::invalid_argument>([&] { p.Act(obs, goal); });
     EXPECT_NE(err.find(needle), std::string::npos) << "got: " << err;
   };
@@ -503,7 +531,8 @@ TEST(PolicyFile, ActChecksShapes) {
   expect_error(at::zeros({25}), at::zeros({3}), "obs: expected [B, 25], got [25]");
   expect_error(at::zeros({3, 25}), at::zeros({2, 3}), "goal: expected [3, 3], got [2, 3]");
   expect_error(at::zeros({3, 25}), at::zeros({3, 4}), "goal: expected [3, 3], got [3, 4]");
-  expect_error(at::zeros({3, 25}, at::kDouble), at::zeros({3, 3}), "obs: expected a float32 CPU tensor, got Double");
+  expect_error(at::zeros({3, 25}, at::kDouble), at::zeros({3, 3}),
+               "obs: expected a float32 CPU tensor, got Double");
   expect_error(at::Tensor(), at::zeros({3, 3}), "obs: undefined");
   EXPECT_EQ(p.Act(at::zeros({0, 25}), at::zeros({0, 3})).sizes(), (std::vector<int64_t>{0, 4}));
   fs::remove_all(dir);
@@ -547,8 +576,11 @@ TEST(PolicyFile, BatchedActCost) {
   const int reps = 20;
   const auto t0 = std::chrono::steady_clock::now();
   for (int i = 0; i < reps; ++i) p.Act(obs, goal);
-  const double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count() / reps;
-  std::printf("Act at B=500 (3x256 actor): %.3f ms per call, %d intra-op threads\n", ms, at::get_num_threads());
+  const double ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count() /
+      reps;
+  std::printf("Act at B=500 (3x256 actor): %.3f ms per call, %d intra-op threads\n", ms,
+              at::get_num_threads());
   // ~2 ms on one thread here; with more OpenMP threads than free cores it can be
   // 50x slower (spinning workers), so the bound only catches pathologies.
   EXPECT_LT(ms, 1000.0);
@@ -568,20 +600,23 @@ TEST(PolicyPython, CheckPolicyMatchesCpp) {
   const fs::path in_csv = dir / "in.csv", out_csv = dir / "out.csv";
   WriteCsv(in_csv, at::cat({obs, goal}, 1));
   const at::Tensor rows = ReadCsv(in_csv).to(at::kFloat);
-  const at::Tensor cpp = Policy::Load(path).Act(rows.slice(1, 0, 25).contiguous(), rows.slice(1, 25).contiguous());
+  const at::Tensor cpp =
+      Policy::Load(path).Act(rows.slice(1, 0, 25).contiguous(), rows.slice(1, 25).contiguous());
 
-  const Result r = Shell(std::string(kPython) + " " + Tool("check_policy.py") + " " + path + " --inputs " +
-                       in_csv.string() + " --out " + out_csv.string());
+  const Result r = Shell(std::string(kPython) + " " + Tool("check_policy.py") + " " + path +
+                         " --inputs " + in_csv.string() + " --out " + out_csv.string());
   ASSERT_EQ(r.code, 0) << r.out;
-  EXPECT_NE(r.out.find("IvpostHerActor obs 25 goal 3 action 4 hidden 3 batch 40"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("IvpostHerActor obs 25 goal 3 action 4 hidden 3 batch 40"),
+            std::string::npos)
+      << r.out;
   const at::Tensor py = ReadCsv(out_csv);
   ASSERT_EQ(py.sizes(), cpp.sizes());
   EXPECT_LT(MaxDiff(py, cpp), 1e-5);
 
   // --expect compares on the Python side, and fails on a wrong expectation.
   WriteCsv(dir / "cpp.csv", cpp);
-  const std::string base = std::string(kPython) + " " + Tool("check_policy.py") + " " + path + " --inputs " +
-                           in_csv.string() + " --expect ";
+  const std::string base = std::string(kPython) + " " + Tool("check_policy.py") + " " + path +
+                           " --inputs " + in_csv.string() + " --expect ";
   EXPECT_EQ(Shell(base + (dir / "cpp.csv").string()).code, 0);
   WriteCsv(dir / "off.csv", cpp + 1e-3);
   EXPECT_EQ(Shell(base + (dir / "off.csv").string()).code, 1);
@@ -595,7 +630,8 @@ TEST(PolicyPython, CheckPolicyMatchesCpp) {
 void WriteFakeTdCheckpoints(const ActorWeights& a, const fs::path& dir) {
   const std::vector<std::string> stats = {"o_mean", "o_std", "g_mean", "g_std"};
   const std::vector<at::Tensor> stat_values = {a.o_mean, a.o_std, a.g_mean, a.g_std};
-  for (size_t i = 0; i < stats.size(); ++i) WriteCsv(dir / (stats[i] + ".csv"), stat_values[i].reshape({1, -1}));
+  for (size_t i = 0; i < stats.size(); ++i)
+    WriteCsv(dir / (stats[i] + ".csv"), stat_values[i].reshape({1, -1}));
   for (size_t i = 0; i < a.weights.size(); ++i) {
     WriteCsv(dir / ("w" + std::to_string(i) + ".csv"), a.weights[i]);
     WriteCsv(dir / ("b" + std::to_string(i) + ".csv"), a.biases[i].reshape({1, -1}));
@@ -604,7 +640,8 @@ void WriteFakeTdCheckpoints(const ActorWeights& a, const fs::path& dir) {
             "import collections, sys\n"
             "import numpy as np, torch\n"
             "d, n = sys.argv[1], int(sys.argv[2])\n"
-            "load = lambda name: np.loadtxt('%s/%s.csv' % (d, name), delimiter=',', ndmin=2).astype(np.float32)\n"
+            "load = lambda name: np.loadtxt('%s/%s.csv' % (d, name), delimiter=',', "
+            "ndmin=2).astype(np.float32)\n"
             "stats = [load(s)[0] for s in ('o_mean', 'o_std', 'g_mean', 'g_std')]\n"
             "sd = collections.OrderedDict()\n"
             "for i in range(n):\n"
@@ -612,11 +649,12 @@ void WriteFakeTdCheckpoints(const ActorWeights& a, const fs::path& dir) {
             "    sd[p + '.weight'] = torch.from_numpy(load('w%d' % i))\n"
             "    sd[p + '.bias'] = torch.from_numpy(load('b%d' % i)[0])\n"
             "torch.save(stats + [sd], '%s/model.pt' % d)\n"
-            "sd['q_out.weight'] = sd.pop('action_out.weight'); sd['q_out.bias'] = sd.pop('action_out.bias')\n"
+            "sd['q_out.weight'] = sd.pop('action_out.weight'); sd['q_out.bias'] = "
+            "sd.pop('action_out.bias')\n"
             "torch.save(stats + [sd], '%s/critic.pt' % d)\n"
             "torch.save(stats[:3], '%s/short.pt' % d)\n");
-  const Result r = Shell(std::string(kPython) + " " + (dir / "make_td.py").string() + " " + dir.string() + " " +
-                       std::to_string(a.weights.size()));
+  const Result r = Shell(std::string(kPython) + " " + (dir / "make_td.py").string() + " " +
+                         dir.string() + " " + std::to_string(a.weights.size()));
   ASSERT_EQ(r.code, 0) << r.out;
 }
 
@@ -627,8 +665,8 @@ TEST(PolicyPython, ConvertsTianhongDaiCheckpoint) {
   // The checkpoint stores the CSV's %.9g values, which are exact for float32.
   WriteFakeTdCheckpoints(a, dir);
   const std::string model = (dir / "model.pt").string(), out = (dir / "push_td.pt").string();
-  const Result r = Shell(std::string(kPython) + " " + Tool("her_to_torchscript.py") + " " + model + " " + out +
-                       " --task push");
+  const Result r = Shell(std::string(kPython) + " " + Tool("her_to_torchscript.py") + " " + model +
+                         " " + out + " --task push");
   ASSERT_EQ(r.code, 0) << r.out;
   EXPECT_NE(r.out.find("self-check"), std::string::npos) << r.out;
 
@@ -653,8 +691,8 @@ TEST(PolicyPython, ConvertsTianhongDaiCheckpoint) {
   EXPECT_EQ(converted.attr("clip_range").toDouble(), 5.0);
 
   // Non-default clips reach the module.
-  const Result r2 = Shell(std::string(kPython) + " " + Tool("her_to_torchscript.py") + " " + model + " " + out +
-                        " --task push --clip-obs 50 --clip-range 3");
+  const Result r2 = Shell(std::string(kPython) + " " + Tool("her_to_torchscript.py") + " " + model +
+                          " " + out + " --task push --clip-obs 50 --clip-range 3");
   ASSERT_EQ(r2.code, 0) << r2.out;
   a.clip_obs = 50.0;
   a.clip_range = 3.0;
@@ -672,14 +710,17 @@ TEST(PolicyPython, ConverterRejectsWrongLayouts) {
   std::string model = (dir / "critic.pt").string();
   Result r = Shell(tool + model + " " + out + " --task push");
   EXPECT_EQ(r.code, 1);
-  EXPECT_NE(r.out.find(model + ": state_dict keys: missing ['action_out.bias', 'action_out.weight']"),
-            std::string::npos) << r.out;
+  EXPECT_NE(
+      r.out.find(model + ": state_dict keys: missing ['action_out.bias', 'action_out.weight']"),
+      std::string::npos)
+      << r.out;
   EXPECT_NE(r.out.find("critic"), std::string::npos) << r.out;
 
   model = (dir / "short.pt").string();
   r = Shell(tool + model + " " + out + " --task push");
   EXPECT_EQ(r.code, 1);
-  EXPECT_NE(r.out.find(model + ": expected [o_mean, o_std, g_mean, g_std, actor_state_dict]"), std::string::npos)
+  EXPECT_NE(r.out.find(model + ": expected [o_mean, o_std, g_mean, g_std, actor_state_dict]"),
+            std::string::npos)
       << r.out;
 
   r = Shell(tool + (dir / "none.pt").string() + " " + out + " --task push");

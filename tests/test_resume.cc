@@ -1,11 +1,7 @@
 // A run killed with SIGKILL at random moments and resumed (as often as it takes)
 // ends with exactly the certificate of an uninterrupted run with the same seed.
-#include "ivpost/inference/certificate.h"
-#include "ivpost/io/csv.h"
-#include "ivpost/io/tfevents.h"
-
-#include <gtest/gtest.h>
 #include <fcntl.h>
+#include <gtest/gtest.h>
 #include <signal.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -16,6 +12,10 @@
 #include <random>
 #include <set>
 #include <thread>
+
+#include "ivpost/inference/certificate.h"
+#include "ivpost/io/csv.h"
+#include "ivpost/io/tfevents.h"
 
 namespace ivpost {
 namespace {
@@ -45,7 +45,8 @@ int WaitOrKill(pid_t pid, double seconds) {
   const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
   int status = 0;
   while (std::chrono::steady_clock::now() < deadline) {
-    if (::waitpid(pid, &status, WNOHANG) == pid) return WIFEXITED(status) ? WEXITSTATUS(status) : -2;
+    if (::waitpid(pid, &status, WNOHANG) == pid)
+      return WIFEXITED(status) ? WEXITSTATUS(status) : -2;
     std::this_thread::sleep_for(std::chrono::milliseconds(5));
   }
   ::kill(pid, SIGKILL);
@@ -78,8 +79,10 @@ TEST(ResumeSlow, SigkillAtRandomPointsThenResumeGivesTheUninterruptedCertificate
                   : std::vector<std::string>{"run", spec.string(), "--out", run.string()};
     const double budget = kills < 4 ? delay(rng) : 300.0;  // then let it finish
     code = WaitOrKill(Start(args), budget);
-    if (code == -1) ++kills;
-    else ASSERT_EQ(code, 0) << "attempt " << attempt;
+    if (code == -1)
+      ++kills;
+    else
+      ASSERT_EQ(code, 0) << "attempt " << attempt;
   }
   ASSERT_EQ(code, 0);
   EXPECT_GE(kills, 1);
@@ -100,7 +103,9 @@ TEST(ResumeSlow, SigkillAtRandomPointsThenResumeGivesTheUninterruptedCertificate
                         mb.values.narrow(1, 0, mb.values.size(1) - timing)));
   for (int k = 0; k < 4; ++k) {
     const std::string f = "round_" + std::to_string(k) + "/posterior_samples.csv";
-    EXPECT_TRUE(at::equal(io::ReadCsv((ref / f).string()).values, io::ReadCsv((run / f).string()).values)) << f;
+    EXPECT_TRUE(
+        at::equal(io::ReadCsv((ref / f).string()).values, io::ReadCsv((run / f).string()).values))
+        << f;
   }
   fs::remove_all(dir);
 }
@@ -109,15 +114,19 @@ TEST(RunDirectory, EventFileHoldsTheDocumentedTagsWithValidCrcs) {
   const fs::path dir = fs::temp_directory_path() / ("ivpost_tb_run_" + std::to_string(::getpid()));
   fs::remove_all(dir);
   fs::create_directories(dir);
-  std::ofstream(dir / "spec.yaml") << "name: tb\nseed: 2\nparameters:\n  - {name: a, low: -3, high: 3}\n"
-                                      "simulator: {type: linear_gaussian}\n"
-                                      "inference:\n  rounds: 2\n  simulations_per_round: 100\n"
-                                      "  condition: {value: [0.5]}\n"
-                                      "  flow: {hidden: 8, transforms: 1}\n  training: {max_epochs: 3}\n";
-  ASSERT_EQ(WaitOrKill(Start({"run", (dir / "spec.yaml").string(), "--out", (dir / "run").string()}), 120), 0);
+  std::ofstream(dir / "spec.yaml")
+      << "name: tb\nseed: 2\nparameters:\n  - {name: a, low: -3, high: 3}\n"
+         "simulator: {type: linear_gaussian}\n"
+         "inference:\n  rounds: 2\n  simulations_per_round: 100\n"
+         "  condition: {value: [0.5]}\n"
+         "  flow: {hidden: 8, transforms: 1}\n  training: {max_epochs: 3}\n";
+  ASSERT_EQ(WaitOrKill(
+                Start({"run", (dir / "spec.yaml").string(), "--out", (dir / "run").string()}), 120),
+            0);
   std::string events;
   for (const auto& e : fs::directory_iterator(dir / "run")) {
-    if (e.path().filename().string().rfind("events.out.tfevents.", 0) == 0) events = e.path().string();
+    if (e.path().filename().string().rfind("events.out.tfevents.", 0) == 0)
+      events = e.path().string();
   }
   ASSERT_FALSE(events.empty());
   std::set<std::string> tags;
@@ -128,9 +137,9 @@ TEST(RunDirectory, EventFileHoldsTheDocumentedTagsWithValidCrcs) {
       epochs += v.tag == "training/train_loss";
     }
   }
-  for (const char* t : {"spec", "training/train_loss", "training/validation_loss", "round/reward_mean",
-                        "round/success_rate", "round/proposal_acceptance", "time/train_seconds",
-                        "posterior/a"}) {
+  for (const char* t :
+       {"spec", "training/train_loss", "training/validation_loss", "round/reward_mean",
+        "round/success_rate", "round/proposal_acceptance", "time/train_seconds", "posterior/a"}) {
     EXPECT_TRUE(tags.count(t)) << t;
   }
   EXPECT_EQ(epochs, 6);  // 2 rounds x 3 epochs
@@ -141,13 +150,15 @@ TEST(RunDirectory, MissingPlotToolsAreAWarningNotAFailure) {
   const fs::path dir = fs::temp_directory_path() / ("ivpost_noplot_" + std::to_string(::getpid()));
   fs::remove_all(dir);
   fs::create_directories(dir / "no_tools");
-  std::ofstream(dir / "spec.yaml") << "name: np\nseed: 2\nparameters:\n  - {name: a, low: -3, high: 3}\n"
-                                      "simulator: {type: linear_gaussian}\n"
-                                      "inference:\n  rounds: 1\n  simulations_per_round: 50\n"
-                                      "  condition: {value: [0.5]}\n"
-                                      "  flow: {hidden: 8, transforms: 1}\n  training: {max_epochs: 2}\n";
+  std::ofstream(dir / "spec.yaml")
+      << "name: np\nseed: 2\nparameters:\n  - {name: a, low: -3, high: 3}\n"
+         "simulator: {type: linear_gaussian}\n"
+         "inference:\n  rounds: 1\n  simulations_per_round: 50\n"
+         "  condition: {value: [0.5]}\n"
+         "  flow: {hidden: 8, transforms: 1}\n  training: {max_epochs: 2}\n";
   ::setenv("IVPOST_TOOLS_DIR", (dir / "no_tools").c_str(), 1);
-  const int code = WaitOrKill(Start({"run", (dir / "spec.yaml").string(), "--out", (dir / "run").string()}), 120);
+  const int code = WaitOrKill(
+      Start({"run", (dir / "spec.yaml").string(), "--out", (dir / "run").string()}), 120);
   ::unsetenv("IVPOST_TOOLS_DIR");
   EXPECT_EQ(code, 0);
   EXPECT_TRUE(fs::exists(dir / "run" / "certificate.pt"));

@@ -2,6 +2,16 @@
 // and checkpoints, lockstep episodes (worker-count determinism), the HER spec,
 // the exported TorchScript actor against the C++ actor, and a short Reach
 // training run that must learn (a learner that cannot learn Reach is broken).
+#include <ATen/Parallel.h>
+#include <gtest/gtest.h>
+#include <torch/serialize/input-archive.h>
+#include <torch/serialize/output-archive.h>
+#include <unistd.h>
+
+#include <cmath>
+#include <filesystem>
+#include <set>
+
 #include "ivpost/experiment/her_spec.h"
 #include "ivpost/policies/torchscript_policy.h"
 #include "ivpost/rl/ddpg.h"
@@ -10,18 +20,7 @@
 #include "ivpost/rl/her_trainer.h"
 #include "ivpost/rl/normalizer.h"
 #include "ivpost/rl/replay_buffer.h"
-
-#include <ATen/Parallel.h>
 #include "tests/test_support.h"
-
-#include <gtest/gtest.h>
-#include <torch/serialize/input-archive.h>
-#include <torch/serialize/output-archive.h>
-
-#include <cmath>
-#include <filesystem>
-#include <set>
-#include <unistd.h>
 
 namespace ivpost::rl {
 namespace {
@@ -264,7 +263,8 @@ TEST(EpisodeRunner, SameEpisodesWithOneOrTwoWorkers) {
   EpisodeBatch shifted;
   r2.Run(1, 77, 12, act, &shifted);
   const size_t per = (fetch::kEpisodeSteps + 1) * fetch::kObsDim;
-  EXPECT_TRUE(std::equal(shifted.obs.begin(), shifted.obs.begin() + per, one.obs.begin() + 2 * per));
+  EXPECT_TRUE(
+      std::equal(shifted.obs.begin(), shifted.obs.begin() + per, one.obs.begin() + 2 * per));
 }
 
 TEST(EpisodeRunner, GraspedStartsAreAKeyedFractionOfTheEpisodes) {
@@ -293,7 +293,8 @@ TEST(EpisodeRunner, GraspedStartsAreAKeyedFractionOfTheEpisodes) {
   r1.set_grasped_start(0.0);
   r1.Run(40, 5, 0, still, &one);
   for (int64_t i = 0; i < 40; ++i) {
-    EXPECT_LT(one.obs[i * (fetch::kEpisodeSteps + 1) * fetch::kObsDim + 5], probe.height_offset() + 0.01);
+    EXPECT_LT(one.obs[i * (fetch::kEpisodeSteps + 1) * fetch::kObsDim + 5],
+              probe.height_offset() + 0.01);
   }
   EXPECT_THROW(r1.set_grasped_start(1.5), std::invalid_argument);
   EpisodeRunner push(Model(), fetch::Task::kPush, 2, 1);
@@ -301,7 +302,8 @@ TEST(EpisodeRunner, GraspedStartsAreAKeyedFractionOfTheEpisodes) {
 }
 
 TEST(HerSpec, ParsesAndRejectsBadKeys) {
-  const std::string ok = "name: t\ntask: push\nher: {epochs: 3, batch_size: 64}\noutput: {training_dir: /tmp/x}\n";
+  const std::string ok =
+      "name: t\ntask: push\nher: {epochs: 3, batch_size: 64}\noutput: {training_dir: /tmp/x}\n";
   const HerConfig c = experiment::ParseHerSpec(ok, "s.yaml");
   EXPECT_EQ(c.task, fetch::Task::kPush);
   EXPECT_EQ(c.her.epochs, 3);
@@ -317,12 +319,16 @@ TEST(HerSpec, ParsesAndRejectsBadKeys) {
     return std::string("no error");
   };
   EXPECT_EQ(message("name: t\ntask: pushh\noutput: {training_dir: x}\n"),
-            "s.yaml:2: task: unknown task 'pushh'; did you mean 'push'? (known tasks: reach, push, pickplace)");
-  EXPECT_NE(message("name: t\ntask: push\nher: {epochz: 3}\noutput: {training_dir: x}\n").find("s.yaml:3: her.epochz: unknown key"),
+            "s.yaml:2: task: unknown task 'pushh'; did you mean 'push'? (known tasks: reach, push, "
+            "pickplace)");
+  EXPECT_NE(message("name: t\ntask: push\nher: {epochz: 3}\noutput: {training_dir: x}\n")
+                .find("s.yaml:3: her.epochz: unknown key"),
             std::string::npos);
-  EXPECT_NE(message("name: t\ntask: push\nddpg: {gamma: 1.5}\noutput: {training_dir: x}\n").find("ddpg.gamma: expected a number in (0, 1)"),
+  EXPECT_NE(message("name: t\ntask: push\nddpg: {gamma: 1.5}\noutput: {training_dir: x}\n")
+                .find("ddpg.gamma: expected a number in (0, 1)"),
             std::string::npos);
-  EXPECT_NE(message("name: t\ntask: push\n").find("output: required key is missing"), std::string::npos);
+  EXPECT_NE(message("name: t\ntask: push\n").find("output: required key is missing"),
+            std::string::npos);
   EXPECT_NE(message("name: t\ntask: push\nher: {grasped_start: 0.5}\noutput: {training_dir: x}\n")
                 .find("her.grasped_start: needs task pickplace"),
             std::string::npos);
@@ -344,16 +350,15 @@ TEST(HerMetrics, HeaderTagsAndRoundTripArePinned) {
   }
   EXPECT_EQ(tags, (std::vector<std::string>{"her/env_steps", "her/success_rate",
                                             "her/exploration_success", "her/actor_loss",
-                                            "her/critic_loss", "her/q_mean",
-                                            "time/collect_seconds", "time/update_seconds",
-                                            "time/eval_seconds"}));
+                                            "her/critic_loss", "her/q_mean", "time/collect_seconds",
+                                            "time/update_seconds", "time/eval_seconds"}));
   // Every field is read and written by exactly its own column.
   EpochRecord r;
   r.epoch = 3, r.env_steps = 15000, r.episodes = 300, r.updates = 1200;
   r.success_rate = 0.25, r.train_success = 0.125, r.actor_loss = -1.5, r.critic_loss = 0.0625;
   r.q_mean = -2.75, r.collect_s = 10.5, r.update_s = 20.25, r.eval_s = 1.75, r.wall_s = 99.5;
-  const std::vector<double> expected = {3,    15000, 300,   1200, 0.25, 0.125, -1.5,
-                                        0.0625, -2.75, 10.5, 20.25, 1.75,  99.5};
+  const std::vector<double> expected = {3,      15000, 300,  1200,  0.25, 0.125, -1.5,
+                                        0.0625, -2.75, 10.5, 20.25, 1.75, 99.5};
   ASSERT_EQ(kEpochColumns.size(), expected.size());
   EpochRecord back;
   for (size_t k = 0; k < kEpochColumns.size(); ++k) {

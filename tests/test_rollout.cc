@@ -3,15 +3,7 @@
 // exceptions (lowest failing item), nested calls, many tiny batches, and
 // concurrent callers. Then the lockstep batcher built on it
 // (envs/fetch/lockstep.h, rollout_pool.h; see below).
-#include "ivpost/util/worker_pool.h"
-
-#include "ivpost/envs/fetch/lockstep.h"
-#include "ivpost/envs/fetch/rollout_pool.h"
-#include "ivpost/rl/evaluate.h"
-#include "ivpost/util/random.h"
-
 #include <ATen/ATen.h>
-
 #include <gtest/gtest.h>
 
 #include <atomic>
@@ -21,6 +13,12 @@
 #include <string>
 #include <thread>
 #include <vector>
+
+#include "ivpost/envs/fetch/lockstep.h"
+#include "ivpost/envs/fetch/rollout_pool.h"
+#include "ivpost/rl/evaluate.h"
+#include "ivpost/util/random.h"
+#include "ivpost/util/worker_pool.h"
 
 namespace ivpost::util {
 namespace {
@@ -60,7 +58,8 @@ TEST(WorkerPool, EveryItemExactlyOnceWithValidWorkerIds) {
         hits[static_cast<size_t>(item)].fetch_add(1);
         if (worker < 0 || worker >= workers) bad_worker = true;
       });
-      for (int64_t i = 0; i < n; ++i) ASSERT_EQ(hits[static_cast<size_t>(i)].load(), 1) << "item " << i;
+      for (int64_t i = 0; i < n; ++i)
+        ASSERT_EQ(hits[static_cast<size_t>(i)].load(), 1) << "item " << i;
       EXPECT_FALSE(bad_worker.load());
     }
   }
@@ -77,10 +76,13 @@ TEST(WorkerPool, ResultsDoNotDependOnTheWorkerCount) {
     // show that the batch split does not matter either.
     const int64_t first_row = 1000;
     pool.ParallelFor(100, [&](int64_t i, int64_t) { out[i] = FakeRollout(kSeed, first_row + i); });
-    pool.ParallelFor(kRows - 100, [&](int64_t i, int64_t) { out[100 + i] = FakeRollout(kSeed, first_row + 100 + i); });
+    pool.ParallelFor(kRows - 100, [&](int64_t i, int64_t) {
+      out[100 + i] = FakeRollout(kSeed, first_row + 100 + i);
+    });
     hashes.push_back(HashDoubles(out));
   }
-  for (size_t k = 1; k < hashes.size(); ++k) EXPECT_EQ(hashes[k], hashes[0]) << "worker configuration " << k;
+  for (size_t k = 1; k < hashes.size(); ++k)
+    EXPECT_EQ(hashes[k], hashes[0]) << "worker configuration " << k;
 }
 
 TEST(WorkerPool, UsesSeveralThreadsWhenItemsBlock) {
@@ -104,7 +106,8 @@ TEST(WorkerPool, RethrowsTheLowestFailingItemAfterRunningAll) {
     try {
       pool.ParallelFor(50, [&](int64_t item, int64_t) {
         ++ran;
-        if (item == 31 || item == 7 || item == 44) throw std::runtime_error("item " + std::to_string(item));
+        if (item == 31 || item == 7 || item == 44)
+          throw std::runtime_error("item " + std::to_string(item));
       });
       FAIL() << "expected an exception";
     } catch (const std::runtime_error& e) {
@@ -120,8 +123,9 @@ TEST(WorkerPool, RethrowsTheLowestFailingItemAfterRunningAll) {
 
 TEST(WorkerPool, NestedCallThrowsInsteadOfDeadlocking) {
   WorkerPool pool(2);
-  EXPECT_THROW(pool.ParallelFor(4, [&](int64_t, int64_t) { pool.ParallelFor(2, [](int64_t, int64_t) {}); }),
-               std::logic_error);
+  EXPECT_THROW(
+      pool.ParallelFor(4, [&](int64_t, int64_t) { pool.ParallelFor(2, [](int64_t, int64_t) {}); }),
+      std::logic_error);
 }
 
 TEST(WorkerPool, StressManyTinyBatchesAndConcurrentCallers) {

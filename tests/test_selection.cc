@@ -2,6 +2,16 @@
 // and the calibrated expected-success criterion on certificates trained on
 // known distributions, the law-of-total-probability check of the calibration,
 // and the `ivpost select` command.
+#include <gtest/gtest.h>
+#include <torch/optim/adam.h>
+#include <unistd.h>
+
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <map>
+
 #include "ivpost/experiment/spec.h"
 #include "ivpost/experiment/task_selection.h"
 #include "ivpost/inference/apt_trainer.h"
@@ -10,18 +20,7 @@
 #include "ivpost/selection/explain.h"
 #include "ivpost/selection/selection.h"
 #include "ivpost/selection/trials.h"
-
 #include "tests/test_support.h"
-
-#include <gtest/gtest.h>
-#include <torch/optim/adam.h>
-
-#include <cmath>
-#include <cstdio>
-#include <filesystem>
-#include <fstream>
-#include <map>
-#include <unistd.h>
 
 namespace ivpost::selection {
 namespace {
@@ -33,14 +32,17 @@ fs::path TempDir(const std::string& name) { return testing::TempDir("sel", name)
 // A certificate whose q(theta | r*) is fitted by maximum likelihood to
 // N(mean, sd^2 I) samples inside the unit box: a stand-in for a policy that
 // succeeds around `mean`.
-inference::Certificate TrainedCertificate(double mx, double my, double sd, double prior_success, uint64_t seed) {
+inference::Certificate TrainedCertificate(double mx, double my, double sd, double prior_success,
+                                          uint64_t seed) {
   inference::Certificate c;
   c.space = inference::ParameterSpace({"x", "mass"}, {0.0, 0.0}, {1.0, 1.0});
   c.flow_options = flows::MafOptions(2, 1).hidden(16).transforms(2).seed(seed);
   c.flow = flows::Maf(c.flow_options);
-  inference::InitializeFlowParameters(*c.flow, inference::MakeGenerator(seed, 0, inference::Stream::kInit));
+  inference::InitializeFlowParameters(*c.flow,
+                                      inference::MakeGenerator(seed, 0, inference::Stream::kInit));
   at::Generator gen = inference::MakeGenerator(seed, 0, inference::Stream::kSampling);
-  at::Tensor theta = at::randn({3000, 2}, gen) * sd + at::tensor(std::vector<float>{float(mx), float(my)});
+  at::Tensor theta =
+      at::randn({3000, 2}, gen) * sd + at::tensor(std::vector<float>{float(mx), float(my)});
   theta = theta.index({(theta >= 0).all(1).logical_and((theta <= 1).all(1))});
   const at::Tensor ctx = at::ones({theta.size(0), 1});
   c.flow->FitStandardization(theta, ctx);
@@ -89,14 +91,16 @@ TEST(Belief, FileErrorsNameTheFileAndLine) {
     return (d / "b.yaml").string();
   };
   int64_t n = 0;
-  const Belief ok = LoadBelief(write("parameters:\n  - {name: x, mean: 0.3, std: 0.1}\nsamples: 50\n"), &n);
+  const Belief ok =
+      LoadBelief(write("parameters:\n  - {name: x, mean: 0.3, std: 0.1}\nsamples: 50\n"), &n);
   EXPECT_EQ(ok.names, std::vector<std::string>{"x"});
   EXPECT_EQ(n, 50);
   try {
     LoadBelief(write("parameters:\n  - {name: x, mean: 0.3, std: -1}\n"));
     FAIL();
   } catch (const std::runtime_error& e) {
-    EXPECT_EQ(std::string(e.what()), (d / "b.yaml").string() + ":2: x: need a finite mean and a std >= 0");
+    EXPECT_EQ(std::string(e.what()),
+              (d / "b.yaml").string() + ":2: x: need a finite mean and a std >= 0");
   }
   EXPECT_THROW(LoadBelief(write("parameters: []\n")), std::runtime_error);
   EXPECT_THROW(LoadBelief(write("params: []\n")), std::runtime_error);
@@ -106,8 +110,10 @@ TEST(Belief, FileErrorsNameTheFileAndLine) {
 TEST(Select, PicksThePolicyWhoseCertificateCoversTheBelief) {
   const std::vector<std::string> names = {"x", "mass"};
   for (Criterion c : {Criterion::kLogProb, Criterion::kExpectedSuccess}) {
-    const at::Tensor near_left = Belief{names, {0.25, 0.5}, {0.05, 0.1}}.Sample(500, {0, 0}, {1, 1}, 1);
-    const at::Tensor near_right = Belief{names, {0.8, 0.5}, {0.05, 0.1}}.Sample(500, {0, 0}, {1, 1}, 2);
+    const at::Tensor near_left =
+        Belief{names, {0.25, 0.5}, {0.05, 0.1}}.Sample(500, {0, 0}, {1, 1}, 1);
+    const at::Tensor near_right =
+        Belief{names, {0.8, 0.5}, {0.05, 0.1}}.Sample(500, {0, 0}, {1, 1}, 2);
     const Selection a = Select(Candidates(), near_left, names, c);
     const Selection b = Select(Candidates(), near_right, names, c);
     EXPECT_EQ(a.chosen, 0) << CriterionName(c);
@@ -115,9 +121,11 @@ TEST(Select, PicksThePolicyWhoseCertificateCoversTheBelief) {
     EXPECT_GT(a.scores[0].expected_success, a.scores[1].expected_success);
   }
   // Columns are matched by name, not position.
-  const at::Tensor swapped = Belief{{"mass", "x"}, {0.5, 0.25}, {0.1, 0.05}}.Sample(500, {0, 0}, {1, 1}, 1);
+  const at::Tensor swapped =
+      Belief{{"mass", "x"}, {0.5, 0.25}, {0.1, 0.05}}.Sample(500, {0, 0}, {1, 1}, 1);
   EXPECT_EQ(Select(Candidates(), swapped, {"mass", "x"}, Criterion::kLogProb).chosen, 0);
-  EXPECT_THROW(Select(Candidates(), swapped.narrow(1, 0, 1), {"mass"}, Criterion::kLogProb), std::invalid_argument);
+  EXPECT_THROW(Select(Candidates(), swapped.narrow(1, 0, 1), {"mass"}, Criterion::kLogProb),
+               std::invalid_argument);
 }
 
 // Law of total probability: under the prior, E[P(success | theta)] = P(success).
@@ -125,7 +133,8 @@ TEST(Select, PicksThePolicyWhoseCertificateCoversTheBelief) {
 // prior success rate (no clamping at these values: 0.2 q vol stays below 1).
 TEST(Select, CalibratedSuccessAveragesToThePriorRateUnderThePrior) {
   const Candidate wide{"wide", TrainedCertificate(0.5, 0.5, 0.25, 0.2, 5)};
-  const at::Tensor uniform = at::rand({40000, 2}, inference::MakeGenerator(9, 0, inference::Stream::kSampling));
+  const at::Tensor uniform =
+      at::rand({40000, 2}, inference::MakeGenerator(9, 0, inference::Stream::kSampling));
   const at::Tensor p = SuccessProbability(wide, uniform, {"x", "mass"});
   EXPECT_LE(p.max().item<double>(), 1.0);
   EXPECT_NEAR(p.mean().item<double>(), 0.2, 0.01);
@@ -149,9 +158,9 @@ TEST(Select, CommandPrintsTheChoiceAsTableAndJson) {
   std::ofstream(d / "belief.yaml") << "parameters:\n  - {name: x, mean: 0.8, std: 0.05}\n"
                                       "  - {name: mass, mean: 0.5, std: 0.1}\nsamples: 300\n";
   auto run = [&](const std::string& extra) {
-    const std::string cmd = std::string(IVPOST_BINARY) + " select " + (d / "left.pt").string() + " " +
-                            (d / "right.pt").string() + " --belief " + (d / "belief.yaml").string() + extra +
-                            " 2>/dev/null";
+    const std::string cmd = std::string(IVPOST_BINARY) + " select " + (d / "left.pt").string() +
+                            " " + (d / "right.pt").string() + " --belief " +
+                            (d / "belief.yaml").string() + extra + " 2>/dev/null";
     std::string out;
     FILE* f = popen(cmd.c_str(), "r");
     char buf[512];
@@ -164,17 +173,19 @@ TEST(Select, CommandPrintsTheChoiceAsTableAndJson) {
   EXPECT_NE(table.find("chosen by logprob: right"), std::string::npos) << table;
   auto [rc2, json] = run(" --json --criterion success");
   EXPECT_EQ(rc2, 0);
-  EXPECT_NE(json.find("\"criterion\": \"success\", \"chosen\": \"right\""), std::string::npos) << json;
+  EXPECT_NE(json.find("\"criterion\": \"success\", \"chosen\": \"right\""), std::string::npos)
+      << json;
   auto [rc3, bad] = run(" --criterion best");
   EXPECT_EQ(WEXITSTATUS(rc3), 2);
 }
 
 TEST(Explain, FindsWhereTheCertificateConcentrates) {
-  const Candidate& left = Candidates()[0];  // q concentrated at x = 0.25 (sd 0.08), flat-ish in mass around 0.5
+  const Candidate& left =
+      Candidates()[0];  // q concentrated at x = 0.25 (sd 0.08), flat-ish in mass around 0.5
   const auto regions = ExplainCertificate(left.certificate, 4000, 10, 1);
   ASSERT_EQ(regions.size(), 2u);
   EXPECT_EQ(regions[0].name, "x");
-  EXPECT_EQ(regions[0].most, 2);  // [0.2, 0.3)
+  EXPECT_EQ(regions[0].most, 2);   // [0.2, 0.3)
   EXPECT_GE(regions[0].least, 6);  // far right
   double mass = 0, mean_ratio = 0;
   for (size_t b = 0; b < regions[0].ratio.size(); ++b) {
@@ -188,7 +199,8 @@ TEST(Explain, FindsWhereTheCertificateConcentrates) {
   EXPECT_NEAR(regions[0].success[9], std::min(1.0, regions[0].ratio[9] * 0.2), 1e-12);
   const std::string text = FormatRegions(regions, 0.2);
   EXPECT_NE(text.find("most favourable [0.2, 0.3]"), std::string::npos) << text;
-  EXPECT_NE(RegionsCsv(regions).find("parameter,bin,low,high,posterior_mass,ratio,success\nx,0,"), std::string::npos);
+  EXPECT_NE(RegionsCsv(regions).find("parameter,bin,low,high,posterior_mass,ratio,success\nx,0,"),
+            std::string::npos);
 }
 
 // A policy that succeeds exactly where x is on its side of 0.5: the
@@ -211,7 +223,8 @@ TEST(SelectionTrials, SelectorsBeatTheBaselinesAndTheOracleBoundsThem) {
   SideSimulator left(true), right(false);
   BeliefProtocol protocol;
   protocol.samples = 200;
-  const TrialsResult r = RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, protocol, 7);
+  const TrialsResult r =
+      RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, protocol, 7);
   std::map<std::string, MethodResult> m;
   for (const auto& x : r.methods) m[x.method] = x;
   ASSERT_EQ(m.size(), 6u);  // logprob, success, random, always_left, always_right, oracle
@@ -219,7 +232,8 @@ TEST(SelectionTrials, SelectorsBeatTheBaselinesAndTheOracleBoundsThem) {
   EXPECT_NEAR(m["always_left"].mean + m["always_right"].mean, 1.0, 1e-9);
   for (const char* selector : {"logprob", "success"}) {
     EXPECT_GT(m[selector].mean, m["random"].mean + 2 * m["random"].se) << selector;
-    EXPECT_GT(m[selector].mean, std::max(m["always_left"].mean, m["always_right"].mean)) << selector;
+    EXPECT_GT(m[selector].mean, std::max(m["always_left"].mean, m["always_right"].mean))
+        << selector;
     EXPECT_LE(m[selector].mean, m["oracle"].mean) << selector;
     EXPECT_GT(m[selector].mean, 0.8) << selector;
   }
@@ -228,7 +242,8 @@ TEST(SelectionTrials, SelectorsBeatTheBaselinesAndTheOracleBoundsThem) {
   // the differences equal the differences of the means.
   ASSERT_EQ(r.comparisons.size(), 6u);
   for (const Comparison& c : r.comparisons) {
-    EXPECT_NEAR(c.difference, m[c.method].mean - m[c.baseline].mean, 1e-12) << c.method << " - " << c.baseline;
+    EXPECT_NEAR(c.difference, m[c.method].mean - m[c.baseline].mean, 1e-12)
+        << c.method << " - " << c.baseline;
     EXPECT_GT(c.z(), 2.0) << c.method << " - " << c.baseline;
     EXPECT_GT(c.se, 0.0);
   }
@@ -240,7 +255,8 @@ TEST(SelectionTrials, SelectorsBeatTheBaselinesAndTheOracleBoundsThem) {
     EXPECT_GT(share, 0.5) << method;
   }
   // Deterministic given the seed.
-  const TrialsResult again = RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, protocol, 7);
+  const TrialsResult again =
+      RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, protocol, 7);
   EXPECT_TRUE(at::equal(r.truths, again.truths));
   EXPECT_EQ(r.chosen_logprob, again.chosen_logprob);
 }
@@ -254,21 +270,23 @@ TEST(SelectionTrials, BeliefRolloutsIsTheBayesChoiceFromTheBelief) {
   BeliefProtocol protocol;
   protocol.samples = 200;
   protocol.rollouts = 32;
-  const TrialsResult r = RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, protocol, 7);
+  const TrialsResult r =
+      RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, protocol, 7);
   std::map<std::string, MethodResult> m;
   std::vector<std::string> order;
   for (const auto& x : r.methods) {
     m[x.method] = x;
     order.push_back(x.method);
   }
-  ASSERT_EQ(order, (std::vector<std::string>{"logprob", "success", "random", "always_left", "always_right",
-                                             "belief_rollouts", "oracle"}));
+  ASSERT_EQ(order, (std::vector<std::string>{"logprob", "success", "random", "always_left",
+                                             "always_right", "belief_rollouts", "oracle"}));
   const double best = std::max(m["always_left"].mean, m["always_right"].mean);
   EXPECT_GT(m["belief_rollouts"].mean, best + 0.3);
   EXPECT_LE(m["belief_rollouts"].mean, m["oracle"].mean);
   ASSERT_EQ(r.chosen_rollouts.size(), 300u);
   int agree = 0;
-  for (size_t i = 0; i < r.chosen_rollouts.size(); ++i) agree += r.chosen_rollouts[i] == r.chosen_success[i];
+  for (size_t i = 0; i < r.chosen_rollouts.size(); ++i)
+    agree += r.chosen_rollouts[i] == r.chosen_success[i];
   EXPECT_GT(agree, 270) << "belief_rollouts and the calibrated selector should mostly agree";
   // Each selector is also compared with belief_rollouts, and the share of the
   // attainable gap uses it as the ceiling.
@@ -277,13 +295,16 @@ TEST(SelectionTrials, BeliefRolloutsIsTheBayesChoiceFromTheBelief) {
   ASSERT_EQ(r.comparisons.size(), 11u);
   EXPECT_EQ(r.comparisons.back().method, "belief_rollouts");
   EXPECT_EQ(r.comparisons.back().baseline, "always_right");
-  EXPECT_NEAR(r.comparisons.back().difference, m["belief_rollouts"].mean - m["always_right"].mean, 1e-12);
+  EXPECT_NEAR(r.comparisons.back().difference, m["belief_rollouts"].mean - m["always_right"].mean,
+              1e-12);
   ASSERT_EQ(r.gap_closed.size(), 3u);
   EXPECT_EQ(r.gap_closed.back().first, "belief_rollouts");
-  EXPECT_NEAR(r.gap_closed.back().second, (m["belief_rollouts"].mean - best) / (m["oracle"].mean - best), 1e-12);
+  EXPECT_NEAR(r.gap_closed.back().second,
+              (m["belief_rollouts"].mean - best) / (m["oracle"].mean - best), 1e-12);
   ASSERT_EQ(r.attainable_gap_closed.size(), 2u);
   for (const auto& [method, share] : r.attainable_gap_closed) {
-    EXPECT_NEAR(share, (m[method].mean - best) / (m["belief_rollouts"].mean - best), 1e-12) << method;
+    EXPECT_NEAR(share, (m[method].mean - best) / (m["belief_rollouts"].mean - best), 1e-12)
+        << method;
   }
   // Its convergence check on half the draws, and the per-trial estimates:
   // the true objects come from the same beliefs as the draws, so averaged over
@@ -298,7 +319,8 @@ TEST(SelectionTrials, BeliefRolloutsIsTheBayesChoiceFromTheBelief) {
   // The truths and the selectors do not change when the reference runs.
   BeliefProtocol off = protocol;
   off.rollouts = 0;
-  const TrialsResult without = RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, off, 7);
+  const TrialsResult without =
+      RunSelectionTrials(Candidates(), {&left, &right}, {"x", "mass"}, 300, off, 7);
   EXPECT_TRUE(at::equal(r.truths, without.truths));
   EXPECT_EQ(r.chosen_success, without.chosen_success);
   EXPECT_TRUE(without.chosen_rollouts.empty());
@@ -315,16 +337,20 @@ namespace {
 
 // <d>/ts.yaml: a task-selection spec at toy size, two push certificates (the
 // same policy, two seeds) of one round of 30 simulations over one subset.
-void WriteToySpec(const std::filesystem::path& d, int trials, int samples, const std::string& subset,
-                  const std::filesystem::path& out) {
+void WriteToySpec(const std::filesystem::path& d, int trials, int samples,
+                  const std::string& subset, const std::filesystem::path& out) {
   const std::string fetchbox = std::string(IVPOST_SOURCE_DIR) + "/experiments/fetchbox_push.yaml";
-  const std::string small = "inference.rounds=1, inference.simulations_per_round=30, "
-                            "\"inference.training={max_epochs: 20, combined_loss: true}\"";
-  std::ofstream(d / "ts.yaml") << "name: ts\nseed: 3\ntrials: " << trials << "\nbelief: {samples: " << samples
-                               << "}\npolicies:\n"
-                               << "  - {name: a, spec: " << fetchbox << ", set: [" << small << "]}\n"
-                               << "  - {name: b, spec: " << fetchbox << ", set: [seed=5, " << small << "]}\n"
-                               << "subsets:\n  - " << subset << "\noutput: {dir: " << out.string() << "}\n";
+  const std::string small =
+      "inference.rounds=1, inference.simulations_per_round=30, "
+      "\"inference.training={max_epochs: 20, combined_loss: true}\"";
+  std::ofstream(d / "ts.yaml") << "name: ts\nseed: 3\ntrials: " << trials
+                               << "\nbelief: {samples: " << samples << "}\npolicies:\n"
+                               << "  - {name: a, spec: " << fetchbox << ", set: [" << small
+                               << "]}\n"
+                               << "  - {name: b, spec: " << fetchbox << ", set: [seed=5, " << small
+                               << "]}\n"
+                               << "subsets:\n  - " << subset << "\noutput: {dir: " << out.string()
+                               << "}\n";
 }
 
 // The experiment command end to end at toy size: two push certificates (the
@@ -345,35 +371,41 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
   const auto stamp = std::filesystem::last_write_time(cert);
   const TaskSelectionOutcome second = RunTaskSelection(spec);
   EXPECT_EQ(std::filesystem::last_write_time(cert), stamp);  // reused, not rerun
-  EXPECT_EQ(first.table, second.table);                        // same seed, same numbers
+  EXPECT_EQ(first.table, second.table);                      // same seed, same numbers
   std::ifstream csv(first.csv_path);
   std::string header;
   std::getline(csv, header);
   EXPECT_EQ(header, "subset,dimension,method,mean_reward,standard_error,trials,failed_rollouts");
   std::ifstream comparisons(first.comparisons_path);
   std::getline(comparisons, header);
-  EXPECT_EQ(header, "subset,dimension,method,baseline,difference,paired_standard_error,z,gap_closed,"
-                    "attainable_gap_closed");
+  EXPECT_EQ(header,
+            "subset,dimension,method,baseline,difference,paired_standard_error,z,gap_closed,"
+            "attainable_gap_closed");
   EXPECT_NE(first.table.find("| selector | baseline |"), std::string::npos) << first.table;
-  EXPECT_EQ(first.table.find("belief_rollouts"), std::string::npos) << "off unless belief.rollouts is set";
+  EXPECT_EQ(first.table.find("belief_rollouts"), std::string::npos)
+      << "off unless belief.rollouts is set";
 
   // Another output dir that points at the same certificates reuses them; with
   // belief.rollouts the reference and the attainable share appear.
   const TaskSelectionSpec sweep = LoadTaskSelectionSpec(
-      (d / "ts.yaml").string(), {"belief.width=0.05", "belief.rollouts=2", "output.dir=" + (d / "narrow").string(),
-                                 "output.certificates=" + (d / "out" / "certificates").string()});
+      (d / "ts.yaml").string(),
+      {"belief.width=0.05", "belief.rollouts=2", "output.dir=" + (d / "narrow").string(),
+       "output.certificates=" + (d / "out" / "certificates").string()});
   const TaskSelectionOutcome narrow = RunTaskSelection(sweep);
   EXPECT_EQ(std::filesystem::last_write_time(cert), stamp);
   EXPECT_FALSE(std::filesystem::exists(d / "narrow" / "certificates"));
   EXPECT_NE(narrow.table.find("| belief_rollouts |"), std::string::npos) << narrow.table;
-  EXPECT_NE(narrow.table.find("| success | attainable gap closed |"), std::string::npos) << narrow.table;
+  EXPECT_NE(narrow.table.find("| success | attainable gap closed |"), std::string::npos)
+      << narrow.table;
   EXPECT_NE(narrow.table.find("| belief_rollouts_half |"), std::string::npos) << narrow.table;
-  EXPECT_NE(narrow.table.find("| a | mean abs(certificate - belief_rollouts) |"), std::string::npos) << narrow.table;
+  EXPECT_NE(narrow.table.find("| a | mean abs(certificate - belief_rollouts) |"), std::string::npos)
+      << narrow.table;
   // The per-trial CSV: one row per trial, the columns named after the parameters and policies.
   std::ifstream trials_csv(d / "narrow" / "trials_s0_h.csv");
   std::getline(trials_csv, header);
-  EXPECT_EQ(header, "trial,x,y,half_height,reward_a,reward_b,predicted_success_a,predicted_success_b,"
-                    "rollout_estimate_a,rollout_estimate_b,chosen_logprob,chosen_success,chosen_rollouts");
+  EXPECT_EQ(header,
+            "trial,x,y,half_height,reward_a,reward_b,predicted_success_a,predicted_success_b,"
+            "rollout_estimate_a,rollout_estimate_b,chosen_logprob,chosen_success,chosen_rollouts");
   int rows = 0;
   for (std::string line; std::getline(trials_csv, line);) ++rows;
   EXPECT_EQ(rows, 12);
@@ -383,15 +415,19 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
   const std::string fetchbox = std::string(IVPOST_SOURCE_DIR) + "/experiments/fetchbox_push.yaml";
   const TaskSelectionSpec boxed = LoadTaskSelectionSpec(
       (d / "ts.yaml").string(),
-      {"policies=[{name: a, spec: " + fetchbox + ", set: [inference.rounds=1, inference.flow.support=box]}, {name: b, "
-       "spec: " + fetchbox + ", set: [seed=5, inference.rounds=1, inference.flow.support=box]}]",
-       "output.dir=" + (d / "boxed").string(), "output.certificates=" + (d / "out" / "certificates").string()});
+      {"policies=[{name: a, spec: " + fetchbox +
+           ", set: [inference.rounds=1, inference.flow.support=box]}, {name: b, "
+           "spec: " +
+           fetchbox + ", set: [seed=5, inference.rounds=1, inference.flow.support=box]}]",
+       "output.dir=" + (d / "boxed").string(),
+       "output.certificates=" + (d / "out" / "certificates").string()});
   try {
     RunTaskSelection(boxed);
     ADD_FAILURE() << "reused certificates of another model";
   } catch (const std::runtime_error& e) {
-    EXPECT_NE(std::string(e.what()).find("s0_h/a/certificate.pt: not the certificate this experiment asks for s0_h / a: "
-                                          "its flow is unbounded, the spec's on the box"),
+    EXPECT_NE(std::string(e.what()).find(
+                  "s0_h/a/certificate.pt: not the certificate this experiment asks for s0_h / a: "
+                  "its flow is unbounded, the spec's on the box"),
               std::string::npos)
         << e.what();
   }
@@ -402,19 +438,23 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
     const std::string tool = std::string(testing::kPython) + " " + IVPOST_SOURCE_DIR +
                              "/tools/certificate_calibration.py --ivpost " + IVPOST_BINARY + " ";
     const auto run_a = d / "out" / "certificates" / "s0_h" / "a";
-    const testing::ShellResult ok = testing::Shell(tool + run_a.string() + " --out " + (d / "cal.csv").string());
+    const testing::ShellResult ok =
+        testing::Shell(tool + run_a.string() + " --out " + (d / "cal.csv").string());
     ASSERT_EQ(ok.code, 0) << ok.out;
     EXPECT_NE(ok.out.find("| " + run_a.string() + " | 3 | "), std::string::npos) << ok.out;
     std::ifstream cal(d / "cal.csv");
     std::getline(cal, header);
-    EXPECT_EQ(header, "run,dimension,prior_success_rate,prior_mean_claim,prior_mean_claim_capped,prior_share_above_1,"
-                      "band,mean_claim,success_rate,simulations");
+    EXPECT_EQ(header,
+              "run,dimension,prior_success_rate,prior_mean_claim,prior_mean_claim_capped,prior_"
+              "share_above_1,"
+              "band,mean_claim,success_rate,simulations");
     int lines = 0;
     for (std::string line; std::getline(cal, line);) ++lines;
     EXPECT_EQ(lines, 5);  // all, then 0, 1, 2, 3+ coordinates at a face
     const testing::ShellResult bad = testing::Shell(tool + (d / "out").string());
     EXPECT_NE(bad.code, 0);
-    EXPECT_NE(bad.out.find((d / "out" / "spec.yaml").string() + ": missing"), std::string::npos) << bad.out;
+    EXPECT_NE(bad.out.find((d / "out" / "spec.yaml").string() + ": missing"), std::string::npos)
+        << bad.out;
   }
 
   // tools/selection_reference_join.py: the first run (no reference) against a
@@ -425,10 +465,12 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
                                    "output.certificates=" + (d / "out" / "certificates").string()});
     RunTaskSelection(with_ref);
     const std::string join = std::string(testing::kPython) + " " + IVPOST_SOURCE_DIR +
-                             "/tools/selection_reference_join.py " + (d / "out").string() + " --reference ";
+                             "/tools/selection_reference_join.py " + (d / "out").string() +
+                             " --reference ";
     const testing::ShellResult joined = testing::Shell(join + (d / "ref").string());
     ASSERT_EQ(joined.code, 0) << joined.out;
-    EXPECT_NE(joined.out.find("| belief_rollouts (from the reference) | "), std::string::npos) << joined.out;
+    EXPECT_NE(joined.out.find("| belief_rollouts (from the reference) | "), std::string::npos)
+        << joined.out;
     EXPECT_NE(joined.out.find("| success - belief_rollouts | "), std::string::npos) << joined.out;
     const testing::ShellResult other = testing::Shell(join + (d / "narrow").string());
     EXPECT_NE(other.code, 0);
@@ -454,7 +496,8 @@ TEST(TaskSelectionExperiment, WidthSweepToolRunsEachWidthOnTheSameCertificates) 
   ASSERT_EQ(first.code, 0) << first.out;
   EXPECT_TRUE(std::filesystem::exists(d / "main" / "certificates" / "s0" / "a" / "certificate.pt"));
   EXPECT_FALSE(std::filesystem::exists(d / "sweep" / "width_0.05" / "certificates"));
-  for (const char* f : {"width_0.05/results.md", "width_0.2/results.md", "sweep.csv", "sweep.md", "sweep.png"}) {
+  for (const char* f :
+       {"width_0.05/results.md", "width_0.2/results.md", "sweep.csv", "sweep.md", "sweep.png"}) {
     EXPECT_TRUE(std::filesystem::exists(d / "sweep" / f)) << f;
   }
   std::ifstream md(d / "sweep" / "sweep.md");
@@ -463,23 +506,27 @@ TEST(TaskSelectionExperiment, WidthSweepToolRunsEachWidthOnTheSameCertificates) 
   EXPECT_NE(table.find("| logprob | 0.2 |"), std::string::npos) << table;
   const testing::ShellResult second = testing::Shell(cmd);
   ASSERT_EQ(second.code, 0) << second.out;
-  EXPECT_EQ(second.out.find("select-experiment"), std::string::npos) << "every width should be reused";
-  const testing::ShellResult bad = testing::Shell(std::string(testing::kPython) + " " + IVPOST_SOURCE_DIR +
-                                                  "/tools/selection_width_sweep.py " + (d / "ts.yaml").string() +
-                                                  " --widths 0.1,-1 --out " + (d / "bad").string());
+  EXPECT_EQ(second.out.find("select-experiment"), std::string::npos)
+      << "every width should be reused";
+  const testing::ShellResult bad = testing::Shell(
+      std::string(testing::kPython) + " " + IVPOST_SOURCE_DIR + "/tools/selection_width_sweep.py " +
+      (d / "ts.yaml").string() + " --widths 0.1,-1 --out " + (d / "bad").string());
   EXPECT_EQ(bad.code, 2);
   EXPECT_NE(bad.out.find("--widths: expected numbers > 0"), std::string::npos) << bad.out;
 }
 
 TEST(TaskSelectionExperiment, SpecErrorsNameTheKey) {
   const std::filesystem::path d = testing::TempDir("sel", "spec");
-  std::ofstream(d / "bad.yaml") << "name: ts\npolicies:\n  - {name: a, spec: missing.yaml}\n  - {name: b, spec: missing.yaml}\n"
+  std::ofstream(d / "bad.yaml") << "name: ts\npolicies:\n  - {name: a, spec: missing.yaml}\n  - "
+                                   "{name: b, spec: missing.yaml}\n"
                                    "subsets: [{name: s, parameters: [x]}]\n";
   try {
     LoadTaskSelectionSpec((d / "bad.yaml").string());
     FAIL();
   } catch (const SpecError& e) {
-    EXPECT_NE(std::string(e.what()).find("bad.yaml:3: policies[0].spec: file not found"), std::string::npos) << e.what();
+    EXPECT_NE(std::string(e.what()).find("bad.yaml:3: policies[0].spec: file not found"),
+              std::string::npos)
+        << e.what();
   }
 }
 

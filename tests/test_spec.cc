@@ -1,20 +1,19 @@
 // Spec parser: values, defaults, every error class with its file:line and key
 // path, base: merging with per-file attribution, --set overrides, and the
 // resolved document round trip.
-#include "ivpost/envs/analytic/linear_gaussian_options.h"
-#include "ivpost/envs/command/command_options.h"
-#include "ivpost/envs/kitchen2d/kitchen2d_options.h"
-#include "ivpost/experiment/her_spec.h"
-#include "ivpost/experiment/spec.h"
-
 #include <gtest/gtest.h>
-
 #include <stdlib.h>
 
 #include <filesystem>
 #include <fstream>
 #include <string>
 #include <vector>
+
+#include "ivpost/envs/analytic/linear_gaussian_options.h"
+#include "ivpost/envs/command/command_options.h"
+#include "ivpost/envs/kitchen2d/kitchen2d_options.h"
+#include "ivpost/experiment/her_spec.h"
+#include "ivpost/experiment/spec.h"
 
 namespace ivpost::experiment {
 namespace {
@@ -96,12 +95,18 @@ void ExpectSameSpec(const ExperimentSpec& a, const ExperimentSpec& b) {
   EXPECT_EQ(a.simulator.type, b.simulator.type);
   EXPECT_EQ(a.simulator.workers, b.simulator.workers);
   EXPECT_EQ(a.simulator.policy, b.simulator.policy);
-  EXPECT_EQ(a.simulator.options<envs::CommandSimulatorSpec>().argv, b.simulator.options<envs::CommandSimulatorSpec>().argv);
-  EXPECT_EQ(a.simulator.options<envs::CommandSimulatorSpec>().timeout_s, b.simulator.options<envs::CommandSimulatorSpec>().timeout_s);
-  EXPECT_EQ(a.simulator.options<envs::CommandSimulatorSpec>().outputs, b.simulator.options<envs::CommandSimulatorSpec>().outputs);
-  EXPECT_EQ(a.simulator.options<envs::LinearGaussianSpec>().matrix, b.simulator.options<envs::LinearGaussianSpec>().matrix);
-  EXPECT_EQ(a.simulator.options<envs::LinearGaussianSpec>().offset, b.simulator.options<envs::LinearGaussianSpec>().offset);
-  EXPECT_EQ(a.simulator.options<envs::LinearGaussianSpec>().noise_std, b.simulator.options<envs::LinearGaussianSpec>().noise_std);
+  EXPECT_EQ(a.simulator.options<envs::CommandSimulatorSpec>().argv,
+            b.simulator.options<envs::CommandSimulatorSpec>().argv);
+  EXPECT_EQ(a.simulator.options<envs::CommandSimulatorSpec>().timeout_s,
+            b.simulator.options<envs::CommandSimulatorSpec>().timeout_s);
+  EXPECT_EQ(a.simulator.options<envs::CommandSimulatorSpec>().outputs,
+            b.simulator.options<envs::CommandSimulatorSpec>().outputs);
+  EXPECT_EQ(a.simulator.options<envs::LinearGaussianSpec>().matrix,
+            b.simulator.options<envs::LinearGaussianSpec>().matrix);
+  EXPECT_EQ(a.simulator.options<envs::LinearGaussianSpec>().offset,
+            b.simulator.options<envs::LinearGaussianSpec>().offset);
+  EXPECT_EQ(a.simulator.options<envs::LinearGaussianSpec>().noise_std,
+            b.simulator.options<envs::LinearGaussianSpec>().noise_std);
   EXPECT_EQ(a.flow.features(), b.flow.features());
   EXPECT_EQ(a.flow.context_features(), b.flow.context_features());
   EXPECT_EQ(a.flow.hidden(), b.flow.hidden());
@@ -178,9 +183,11 @@ TEST(Spec, FullSpecParsesEveryKey) {
   EXPECT_EQ(s.simulator.policy, "");
   const std::vector<std::vector<double>> matrix = {{1, 0}, {0, 2}, {1, 1}};
   EXPECT_EQ(s.simulator.options<envs::LinearGaussianSpec>().matrix, matrix);
-  EXPECT_EQ(s.simulator.options<envs::LinearGaussianSpec>().offset, (std::vector<double>{0, 0.5, -1}));
+  EXPECT_EQ(s.simulator.options<envs::LinearGaussianSpec>().offset,
+            (std::vector<double>{0, 0.5, -1}));
   EXPECT_EQ(s.simulator.options<envs::LinearGaussianSpec>().noise_std, 0.2);
-  EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().argv, (std::vector<std::string>{"python3", "sim.py"}));
+  EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().argv,
+            (std::vector<std::string>{"python3", "sim.py"}));
   EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().timeout_s, 30.0);
   EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().outputs, 2);
 
@@ -229,8 +236,10 @@ TEST(Spec, OmittedKeysTakeTheStructDefaults) {
   EXPECT_EQ(s.threads, 1);
   EXPECT_EQ(s.simulator.workers, 1);
   EXPECT_TRUE(s.simulator.options<envs::LinearGaussianSpec>().matrix.empty());
-  EXPECT_EQ(s.simulator.options<envs::LinearGaussianSpec>().noise_std, d.simulator.options<envs::LinearGaussianSpec>().noise_std);
-  EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().timeout_s, d.simulator.options<envs::CommandSimulatorSpec>().timeout_s);
+  EXPECT_EQ(s.simulator.options<envs::LinearGaussianSpec>().noise_std,
+            d.simulator.options<envs::LinearGaussianSpec>().noise_std);
+  EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().timeout_s,
+            d.simulator.options<envs::CommandSimulatorSpec>().timeout_s);
   EXPECT_EQ(s.output.dir, "runs");
   const inference::SequentialOptions o;
   EXPECT_EQ(s.inference.rounds, o.rounds);
@@ -253,7 +262,8 @@ TEST(Spec, OmittedKeysTakeTheStructDefaults) {
 
 TEST(Spec, ConditionRuleForms) {
   auto condition = [](const std::string& c) {
-    return ParseSpec(std::string(kMin) + "inference: {condition: " + c + "}\n", "x.yaml").inference.condition;
+    return ParseSpec(std::string(kMin) + "inference: {condition: " + c + "}\n", "x.yaml")
+        .inference.condition;
   };
   EXPECT_EQ(condition("{rule: max_reward}").kind, inference::ConditionRule::Kind::kMaxReward);
   inference::ConditionRule q = condition("{rule: quantile, quantile: 0.75}");
@@ -268,8 +278,9 @@ TEST(Spec, ConditionRuleForms) {
 }
 
 TEST(Spec, CommandSimulatorOutputsSetTheContextDimension) {
-  const std::string text = Replace(kMin, "type: linear_gaussian",
-                                   "type: command\n  command: {argv: [python3, sim.py], outputs: 4}");
+  const std::string text =
+      Replace(kMin, "type: linear_gaussian",
+              "type: command\n  command: {argv: [python3, sim.py], outputs: 4}");
   const ExperimentSpec s = ParseSpec(text, "x.yaml");
   EXPECT_EQ(s.simulator.options<envs::CommandSimulatorSpec>().outputs, 4);
   EXPECT_EQ(s.flow.context_features(), 4);
@@ -300,7 +311,8 @@ TEST(Spec, Kitchen2dSectionParsesEveryKeyAndDefaults) {
   EXPECT_EQ(k.snapshot_row, 3);
   EXPECT_EQ(s.flow.context_features(), 1);  // x = [reward]
   // Without the section: Kitchen2D's stored context, the fast path, no snapshot.
-  const std::string text = std::string(kKitchen2d).substr(0, std::string(kKitchen2d).find("  kitchen2d:"));
+  const std::string text =
+      std::string(kKitchen2d).substr(0, std::string(kKitchen2d).find("  kitchen2d:"));
   const envs::Kitchen2dSpec d = ParseSpec(text, "k.yaml").simulator.options<envs::Kitchen2dSpec>();
   EXPECT_EQ(d.target_width, 4.174);
   EXPECT_EQ(d.target_height, 4.060);
@@ -317,17 +329,25 @@ TEST(SpecErrors, Kitchen2dKeysNameFileLineAndKeyPath) {
             "x.yaml:10: simulator.kitchen2d.literal: expected true or false, got '1'");
   EXPECT_EQ(ErrorOf(Replace(kKitchen2d, "snapshot_row: 3", "snapshot_row: -1")),
             "x.yaml:10: simulator.kitchen2d.snapshot_row: expected an integer >= 0, got '-1'");
-  EXPECT_EQ(ErrorOf(Replace(kKitchen2d, "literal: true", "literall: true")),
-            "x.yaml:10: simulator.kitchen2d.literall: unknown key 'literall'; did you mean 'literal'?");
+  EXPECT_EQ(
+      ErrorOf(Replace(kKitchen2d, "literal: true", "literall: true")),
+      "x.yaml:10: simulator.kitchen2d.literall: unknown key 'literall'; did you mean 'literal'?");
   // Kitchen2D's liquid fit check refuses a 3 m source cup.
   const std::string narrow = ErrorOf(Replace(kKitchen2d, "source_width: 3.9", "source_width: 3"));
-  EXPECT_EQ(narrow.rfind("x.yaml:10: simulator.kitchen2d: the source cup cannot hold 500 particles", 0), 0u) << narrow;
+  EXPECT_EQ(
+      narrow.rfind("x.yaml:10: simulator.kitchen2d: the source cup cannot hold 500 particles", 0),
+      0u)
+      << narrow;
   const std::string wide = ErrorOf(Replace(kKitchen2d, "source_width: 3.9", "source_width: 5.5"));
-  EXPECT_NE(wide.find("simulator.kitchen2d: the source cup must fit the open gripper"), std::string::npos) << wide;
+  EXPECT_NE(wide.find("simulator.kitchen2d: the source cup must fit the open gripper"),
+            std::string::npos)
+      << wide;
   // kitchen2d_pour needs exactly the four action parameters.
-  EXPECT_EQ(ErrorOf(Replace(kKitchen2d, "  - {name: dangle, low: 1.5707963, high: 3.1415926}\n", "")),
-            "x.yaml:7: simulator.type: kitchen2d_pour takes 4 parameters (grasp_ratio, rel_x, rel_y, dangle), "
-            "the spec has 3");
+  EXPECT_EQ(
+      ErrorOf(Replace(kKitchen2d, "  - {name: dangle, low: 1.5707963, high: 3.1415926}\n", "")),
+      "x.yaml:7: simulator.type: kitchen2d_pour takes 4 parameters (grasp_ratio, rel_x, rel_y, "
+      "dangle), "
+      "the spec has 3");
 }
 
 TEST(Spec, Kitchen2dExperimentFilesValidate) {
@@ -352,7 +372,8 @@ TEST(Spec, Kitchen2dExperimentFilesValidate) {
 
 TEST(SpecErrors, WholeMessages) {
   EXPECT_EQ(ErrorOf(Replace(kFull, "support: box", "support: boxed")),
-            "x.yaml:19: inference.flow.support: unknown support 'boxed' (expected one of: unbounded, box)");
+            "x.yaml:19: inference.flow.support: unknown support 'boxed' (expected one of: "
+            "unbounded, box)");
   EXPECT_EQ(ErrorOf(Replace(kFull, "batch_size: 32", "batch_size: abc")),
             "x.yaml:21: inference.training.batch_size: expected an integer >= 2, got 'abc'");
   EXPECT_EQ(ErrorOf(Replace(kFull, "low: 1\n    high: 20", "low: 3\n    high: 2")),
@@ -360,19 +381,24 @@ TEST(SpecErrors, WholeMessages) {
   EXPECT_EQ(ErrorOf(Replace(kFull, "  rounds: 4", "  rouds: 4")),
             "x.yaml:16: inference.rouds: unknown key 'rouds'; did you mean 'rounds'?");
   EXPECT_EQ(ErrorOf(Replace(kFull, "batch_size: 32", "batchsize: 32")),
-            "x.yaml:21: inference.training.batchsize: unknown key 'batchsize'; did you mean 'batch_size'?");
+            "x.yaml:21: inference.training.batchsize: unknown key 'batchsize'; did you mean "
+            "'batch_size'?");
   EXPECT_EQ(ErrorOf(std::string(kFull) + "colour: red\n"),
-            "x.yaml:33: colour: unknown key 'colour' (known keys: name, seed, device, threads, parameters, "
+            "x.yaml:33: colour: unknown key 'colour' (known keys: name, seed, device, threads, "
+            "parameters, "
             "simulator, inference, output)");
   // A missing key is reported at its parent map: here the root, which starts at `seed`.
-  EXPECT_EQ(ErrorOf(Replace(kFull, "name: demo", "# unnamed")),
-            "x.yaml:2: name: required key is missing; expected a run name matching [A-Za-z0-9_.-]+");
+  EXPECT_EQ(
+      ErrorOf(Replace(kFull, "name: demo", "# unnamed")),
+      "x.yaml:2: name: required key is missing; expected a run name matching [A-Za-z0-9_.-]+");
   EXPECT_EQ(ErrorOf(Replace(kFull, "atoms: 8", "atoms: 64")),
             "x.yaml:27: inference.training.atoms: atoms (64) must be <= batch_size (32)");
-  EXPECT_EQ(ErrorOf(Replace(kFull, "value: [1.0, 2.0, 3.0]", "value: [1.0]")),
-            "x.yaml:18: inference.condition.value: expected 3 numbers (one per simulator output), got 1");
+  EXPECT_EQ(
+      ErrorOf(Replace(kFull, "value: [1.0, 2.0, 3.0]", "value: [1.0]")),
+      "x.yaml:18: inference.condition.value: expected 3 numbers (one per simulator output), got 1");
   EXPECT_EQ(ErrorOf(Replace(kFull, "patience: 5", "patience: \"5\"")),
-            "x.yaml:24: inference.training.patience: expected an integer >= 1, got the quoted string '5'");
+            "x.yaml:24: inference.training.patience: expected an integer >= 1, got the quoted "
+            "string '5'");
   EXPECT_EQ(ErrorOf(Replace(kFull, "seed: 7", "seed: 7\nseed: 8")),
             "x.yaml:3: seed: duplicate key (first given at line 2)");
 }
@@ -393,88 +419,113 @@ TEST(SpecErrors, EveryClassNamesFileLineAndKeyPath) {
   const std::vector<ErrorCase> cases = {
       {kFull, "name: demo", "name: my run", "x.yaml:1: name: ", "expected a run name matching"},
       {kFull, "name: demo", "name: ..", "x.yaml:1: name: ", "not . or .."},
-      {kFull, "seed: 7", "seed: -1", "x.yaml:2: seed: ", "expected an unsigned 64-bit integer, got '-1'"},
+      {kFull, "seed: 7", "seed: -1",
+       "x.yaml:2: seed: ", "expected an unsigned 64-bit integer, got '-1'"},
       {kFull, "seed: 7", "seed: 99999999999999999999", "x.yaml:2: seed: ", "unsigned 64-bit"},
-      {kFull, "device: cuda:1", "device: gpu", "x.yaml:3: device: ", "expected a torch device: cpu, cuda or cuda:N, got 'gpu'"},
-      {kFull, "threads: 3", "threads: 0", "x.yaml:4: threads: ", "expected an integer >= 1, got '0'"},
-      {kFull, "threads: 3", "threads: {a: 1}", "x.yaml:4: threads: ", "expected an integer >= 1, got a map"},
+      {kFull, "device: cuda:1", "device: gpu",
+       "x.yaml:3: device: ", "expected a torch device: cpu, cuda or cuda:N, got 'gpu'"},
+      {kFull, "threads: 3", "threads: 0",
+       "x.yaml:4: threads: ", "expected an integer >= 1, got '0'"},
+      {kFull, "threads: 3", "threads: {a: 1}",
+       "x.yaml:4: threads: ", "expected an integer >= 1, got a map"},
       {kFull, "threads: 3", "threads: 2.5", "x.yaml:4: threads: ", "got '2.5'"},
-      {kFull, "{name: x,", "{name: 1x,", "x.yaml:6: parameters[0].name: ", "expected an identifier"},
-      {kFull, "- name: mass", "- name: x", "x.yaml:7: parameters[1].name: ",
-       "duplicate parameter name 'x' (also parameters[0])"},
-      {kFull, "low: 1.05", "low: .inf", "x.yaml:6: parameters[0].low: ", "expected a finite number, got '.inf'"},
-      {kFull, "low: 1.05", "low: abc", "x.yaml:6: parameters[0].low: ", "expected a finite number, got 'abc'"},
+      {kFull, "{name: x,", "{name: 1x,",
+       "x.yaml:6: parameters[0].name: ", "expected an identifier"},
+      {kFull, "- name: mass", "- name: x",
+       "x.yaml:7: parameters[1].name: ", "duplicate parameter name 'x' (also parameters[0])"},
+      {kFull, "low: 1.05", "low: .inf",
+       "x.yaml:6: parameters[0].low: ", "expected a finite number, got '.inf'"},
+      {kFull, "low: 1.05", "low: abc",
+       "x.yaml:6: parameters[0].low: ", "expected a finite number, got 'abc'"},
       {kFull, "low: 1.05", "lo: 1.05", "x.yaml:6: parameters[0].lo: ", "did you mean 'low'?"},
-      {kMin, "parameters:\n  - {name: x, low: 0, high: 1}", "parameters: {name: x}", "x.yaml:2: parameters: ",
+      {kMin, "parameters:\n  - {name: x, low: 0, high: 1}", "parameters: {name: x}",
+       "x.yaml:2: parameters: ",
        "expected a non-empty sequence of {name, low, high} maps, got a map"},
-      {kMin, "parameters:\n  - {name: x, low: 0, high: 1}", "parameters: []", "x.yaml:2: parameters: ",
-       "got an empty sequence"},
-      {kMin, "{name: x, low: 0, high: 1}", "{name: x, low: 0}", "x.yaml:3: parameters[0].high: ",
-       "required key is missing"},
-      {kMin, "  - {name: x, low: 0, high: 1}", "  - 5", "x.yaml:3: parameters[0]: ", "expected a map"},
-      {kMin, "simulator:\n  type: linear_gaussian", "output: {dir: r}", "x.yaml:1: simulator: ",
-       "required key is missing"},
-      {kMin, "  type: linear_gaussian", "  workers: 2", "x.yaml:4: simulator.type: ", "required key is missing"},
+      {kMin, "parameters:\n  - {name: x, low: 0, high: 1}", "parameters: []",
+       "x.yaml:2: parameters: ", "got an empty sequence"},
+      {kMin, "{name: x, low: 0, high: 1}", "{name: x, low: 0}",
+       "x.yaml:3: parameters[0].high: ", "required key is missing"},
+      {kMin, "  - {name: x, low: 0, high: 1}", "  - 5",
+       "x.yaml:3: parameters[0]: ", "expected a map"},
+      {kMin, "simulator:\n  type: linear_gaussian", "output: {dir: r}",
+       "x.yaml:1: simulator: ", "required key is missing"},
+      {kMin, "  type: linear_gaussian", "  workers: 2",
+       "x.yaml:4: simulator.type: ", "required key is missing"},
       {kMin, "type: linear_gaussian", "type: linear_gausian", "x.yaml:5: simulator.type: ",
        "unknown simulator type 'linear_gausian'; did you mean 'linear_gaussian'?"},
       {kMin, "type: linear_gaussian", "type: command", "x.yaml:4: simulator.command.argv: ",
        "required key is missing when simulator.type is command"},
-      {kMin, "type: linear_gaussian", "type: command\n  command: {argv: []}", "x.yaml:6: simulator.command.argv: ",
-       "got an empty sequence"},
-      {kMin, "type: linear_gaussian", "type: linear_gaussian\n  workers: 0", "x.yaml:6: simulator.workers: ",
-       "expected an integer >= 1"},
-      {kMin, "type: linear_gaussian", "type: linear_gaussian\n  policy: nope.pt", "x.yaml:6: simulator.policy: ",
-       "file not found: 'nope.pt'"},
-      {kFull, "noise_std: 0.2", "noise_std: 0", "x.yaml:13: simulator.linear_gaussian.noise_std: ",
-       "expected a number > 0, got '0'"},
+      {kMin, "type: linear_gaussian", "type: command\n  command: {argv: []}",
+       "x.yaml:6: simulator.command.argv: ", "got an empty sequence"},
+      {kMin, "type: linear_gaussian", "type: linear_gaussian\n  workers: 0",
+       "x.yaml:6: simulator.workers: ", "expected an integer >= 1"},
+      {kMin, "type: linear_gaussian", "type: linear_gaussian\n  policy: nope.pt",
+       "x.yaml:6: simulator.policy: ", "file not found: 'nope.pt'"},
+      {kFull, "noise_std: 0.2", "noise_std: 0",
+       "x.yaml:13: simulator.linear_gaussian.noise_std: ", "expected a number > 0, got '0'"},
       {kFull, "[0, 2]", "[0, 2, 5]", "x.yaml:13: simulator.linear_gaussian.matrix[1]: ",
        "expected a row of 2 numbers (one per parameter), got 3"},
       {kFull, "[0, 2]", "[0, x]", "x.yaml:13: simulator.linear_gaussian.matrix[1][1]: ", "got 'x'"},
-      {kFull, "offset: [0, 0.5, -1]", "offset: [0, 0.5]", "x.yaml:13: simulator.linear_gaussian.offset: ",
+      {kFull, "offset: [0, 0.5, -1]", "offset: [0, 0.5]",
+       "x.yaml:13: simulator.linear_gaussian.offset: ",
        "expected 3 numbers (one per matrix row), got 2"},
-      {kFull, "timeout_s: 30", "timeout_s: 0", "x.yaml:14: simulator.command.timeout_s: ", "expected a number > 0"},
-      {kFull, "outputs: 2", "outputs: 0", "x.yaml:14: simulator.command.outputs: ", "expected an integer >= 1"},
-      {kFull, "  rounds: 4", "  rounds: 0", "x.yaml:16: inference.rounds: ", "expected an integer >= 1, got '0'"},
-      {kFull, "simulations_per_round: 50", "simulations_per_round: 1", "x.yaml:17: inference.simulations_per_round: ",
-       "expected an integer >= 2"},
+      {kFull, "timeout_s: 30", "timeout_s: 0",
+       "x.yaml:14: simulator.command.timeout_s: ", "expected a number > 0"},
+      {kFull, "outputs: 2", "outputs: 0",
+       "x.yaml:14: simulator.command.outputs: ", "expected an integer >= 1"},
+      {kFull, "  rounds: 4", "  rounds: 0",
+       "x.yaml:16: inference.rounds: ", "expected an integer >= 1, got '0'"},
+      {kFull, "simulations_per_round: 50", "simulations_per_round: 1",
+       "x.yaml:17: inference.simulations_per_round: ", "expected an integer >= 2"},
       {kFull, "{rule: fixed, value: [1.0, 2.0, 3.0]}", "{rule: quantile, quantile: 1.5}",
        "x.yaml:18: inference.condition.quantile: ", "expected a number in (0, 1], got '1.5'"},
       {kFull, "rule: fixed", "rule: max_rewards", "x.yaml:18: inference.condition.rule: ",
        "unknown rule 'max_rewards'; did you mean 'max_reward'?"},
-      {kFull, "rule: fixed", "rule: max_reward", "x.yaml:18: inference.condition.value: ", "only used with rule: fixed"},
-      {kFull, "{rule: fixed, value: [1.0, 2.0, 3.0]}", "{rule: fixed}", "x.yaml:18: inference.condition.value: ",
-       "required key is missing for rule: fixed"},
+      {kFull, "rule: fixed", "rule: max_reward",
+       "x.yaml:18: inference.condition.value: ", "only used with rule: fixed"},
+      {kFull, "{rule: fixed, value: [1.0, 2.0, 3.0]}", "{rule: fixed}",
+       "x.yaml:18: inference.condition.value: ", "required key is missing for rule: fixed"},
       {kFull, "{rule: fixed, value: [1.0, 2.0, 3.0]}", "[1]", "x.yaml:18: inference.condition: ",
        "expected a map with keys rule, quantile, value, got a sequence"},
-      {kFull, "value: [1.0, 2.0, 3.0]", "value: 1.0", "x.yaml:18: inference.condition.value: ",
-       "expected a sequence of 3 numbers"},
-      {kFull, "transforms: 3", "transforms: 0", "x.yaml:19: inference.flow.transforms: ", "expected an integer >= 1"},
-      {kFull, "hidden: 20", "hidden: 0", "x.yaml:19: inference.flow.hidden: ", "expected an integer >= 1"},
-      {kFull, "blocks: 1", "blocks: -1", "x.yaml:19: inference.flow.blocks: ", "expected an integer >= 0"},
-      {kFull, "batch_norm: true", "batch_norm: maybe", "x.yaml:19: inference.flow.batch_norm: ",
-       "expected true or false, got 'maybe'"},
-      {kFull, "learning_rate: 1.0e-3", "learning_rate: -1", "x.yaml:22: inference.training.learning_rate: ",
-       "expected a number > 0"},
-      {kFull, "validation_fraction: 0.2", "validation_fraction: 1", "x.yaml:23: inference.training.validation_fraction: ",
+      {kFull, "value: [1.0, 2.0, 3.0]", "value: 1.0",
+       "x.yaml:18: inference.condition.value: ", "expected a sequence of 3 numbers"},
+      {kFull, "transforms: 3", "transforms: 0",
+       "x.yaml:19: inference.flow.transforms: ", "expected an integer >= 1"},
+      {kFull, "hidden: 20", "hidden: 0",
+       "x.yaml:19: inference.flow.hidden: ", "expected an integer >= 1"},
+      {kFull, "blocks: 1", "blocks: -1",
+       "x.yaml:19: inference.flow.blocks: ", "expected an integer >= 0"},
+      {kFull, "batch_norm: true", "batch_norm: maybe",
+       "x.yaml:19: inference.flow.batch_norm: ", "expected true or false, got 'maybe'"},
+      {kFull, "learning_rate: 1.0e-3", "learning_rate: -1",
+       "x.yaml:22: inference.training.learning_rate: ", "expected a number > 0"},
+      {kFull, "validation_fraction: 0.2", "validation_fraction: 1",
+       "x.yaml:23: inference.training.validation_fraction: ",
        "expected a number in (0, 1), got '1'"},
-      {kFull, "max_epochs: 100", "max_epochs: 1.5", "x.yaml:25: inference.training.max_epochs: ",
-       "expected an integer >= 1"},
-      {kFull, "clip_norm: 0", "clip_norm: -1", "x.yaml:26: inference.training.clip_norm: ", "expected a number >= 0"},
-      {kFull, "atoms: 8", "atoms: 1", "x.yaml:27: inference.training.atoms: ", "expected an integer >= 2"},
-      {kFull, "combined_loss: true", "combined_loss: 1", "x.yaml:28: inference.training.combined_loss: ",
-       "expected true or false"},
-      {kFull, "batch_size: 32\n", "batch_size: 4\n", "x.yaml:27: inference.training.atoms: ",
-       "atoms (8) must be <= batch_size (4)"},
-      {kFull, "warn_acceptance: 0.05", "warn_acceptance: 2", "x.yaml:31: inference.sampling.warn_acceptance: ",
-       "expected a number in [0, 1]"},
-      {kFull, "max_batch: 500", "max_batch: 0", "x.yaml:31: inference.sampling.max_batch: ", "expected an integer >= 1"},
-      {kFull, "max_proposals: 1e6", "max_proposals: lots", "x.yaml:31: inference.sampling.max_proposals: ",
-       "got 'lots'"},
-      {kFull, "max_seconds: 30.5", "max_seconds: .nan", "x.yaml:31: inference.sampling.max_seconds: ",
-       "expected a finite number"},
-      {kFull, "{dir: out/runs}", "{dir: [a]}", "x.yaml:32: output.dir: ", "expected a directory path, got a sequence"},
-      {kFull, "{dir: out/runs}", "{dri: out/runs}", "x.yaml:32: output.dri: ", "did you mean 'dir'?"},
-      {kFull, "output: {dir: out/runs}", "output: runs", "x.yaml:32: output: ", "expected a map with keys dir"},
+      {kFull, "max_epochs: 100", "max_epochs: 1.5",
+       "x.yaml:25: inference.training.max_epochs: ", "expected an integer >= 1"},
+      {kFull, "clip_norm: 0", "clip_norm: -1",
+       "x.yaml:26: inference.training.clip_norm: ", "expected a number >= 0"},
+      {kFull, "atoms: 8", "atoms: 1",
+       "x.yaml:27: inference.training.atoms: ", "expected an integer >= 2"},
+      {kFull, "combined_loss: true", "combined_loss: 1",
+       "x.yaml:28: inference.training.combined_loss: ", "expected true or false"},
+      {kFull, "batch_size: 32\n", "batch_size: 4\n",
+       "x.yaml:27: inference.training.atoms: ", "atoms (8) must be <= batch_size (4)"},
+      {kFull, "warn_acceptance: 0.05", "warn_acceptance: 2",
+       "x.yaml:31: inference.sampling.warn_acceptance: ", "expected a number in [0, 1]"},
+      {kFull, "max_batch: 500", "max_batch: 0",
+       "x.yaml:31: inference.sampling.max_batch: ", "expected an integer >= 1"},
+      {kFull, "max_proposals: 1e6", "max_proposals: lots",
+       "x.yaml:31: inference.sampling.max_proposals: ", "got 'lots'"},
+      {kFull, "max_seconds: 30.5", "max_seconds: .nan",
+       "x.yaml:31: inference.sampling.max_seconds: ", "expected a finite number"},
+      {kFull, "{dir: out/runs}", "{dir: [a]}",
+       "x.yaml:32: output.dir: ", "expected a directory path, got a sequence"},
+      {kFull, "{dir: out/runs}", "{dri: out/runs}",
+       "x.yaml:32: output.dri: ", "did you mean 'dir'?"},
+      {kFull, "output: {dir: out/runs}", "output: runs",
+       "x.yaml:32: output: ", "expected a map with keys dir"},
   };
   for (const ErrorCase& c : cases) {
     const std::string message = ErrorOf(Replace(c.text, c.from, c.to));
@@ -486,12 +537,17 @@ TEST(SpecErrors, EveryClassNamesFileLineAndKeyPath) {
 
 TEST(SpecErrors, DefaultAtomsAgainstASmallBatchBlamesBatchSize) {
   const std::string text = std::string(kMin) + "inference:\n  training: {batch_size: 4}\n";
-  EXPECT_EQ(ErrorOf(text), "x.yaml:7: inference.training.atoms: atoms (10, the default) must be <= batch_size (4)");
+  EXPECT_EQ(
+      ErrorOf(text),
+      "x.yaml:7: inference.training.atoms: atoms (10, the default) must be <= batch_size (4)");
 }
 
 TEST(SpecErrors, DocumentLevelProblems) {
-  EXPECT_EQ(ErrorOf(""), "x.yaml:1: the spec is empty; expected a map with at least name, parameters and simulator");
-  EXPECT_EQ(ErrorOf("- a\n- b\n"), "x.yaml:1: expected a map of keys at the top level, got a sequence");
+  EXPECT_EQ(
+      ErrorOf(""),
+      "x.yaml:1: the spec is empty; expected a map with at least name, parameters and simulator");
+  EXPECT_EQ(ErrorOf("- a\n- b\n"),
+            "x.yaml:1: expected a map of keys at the top level, got a sequence");
   EXPECT_EQ(ErrorOf("name: a\n---\nname: b\n"), "x.yaml:3: expected one YAML document, found 2");
   const std::string syntax = ErrorOf("name: demo\nparameters: [1, 2\nseed: 3\n");
   EXPECT_EQ(syntax.rfind("x.yaml:", 0), 0u) << syntax;
@@ -504,7 +560,8 @@ TEST(SpecErrors, UnreadableFile) {
     LoadSpec("/nonexistent/dir/spec.yaml");
     FAIL() << "no error";
   } catch (const SpecError& e) {
-    EXPECT_STREQ(e.what(), "/nonexistent/dir/spec.yaml: cannot read spec file: No such file or directory");
+    EXPECT_STREQ(e.what(),
+                 "/nonexistent/dir/spec.yaml: cannot read spec file: No such file or directory");
   }
 }
 
@@ -539,8 +596,8 @@ inference:
 )");
   const ExperimentSpec s = LoadSpec(path);
   EXPECT_EQ(s.name, "child");
-  EXPECT_EQ(s.seed, 3u);                    // from the base
-  ASSERT_EQ(s.parameters.size(), 1u);       // sequences replace
+  EXPECT_EQ(s.seed, 3u);               // from the base
+  ASSERT_EQ(s.parameters.size(), 1u);  // sequences replace
   EXPECT_EQ(s.parameters[0].name, "z");
   EXPECT_EQ(s.simulator.workers, 4);
   EXPECT_EQ(s.inference.rounds, 2);
@@ -550,11 +607,13 @@ inference:
 }
 
 TEST_F(SpecFiles, BasesChainAndNullRemovesAKey) {
-  Write("a.yaml", "name: a\nparameters: [{name: x, low: 0, high: 1}]\nsimulator: {type: linear_gaussian}\n"
-                  "inference: {condition: {rule: quantile, quantile: 0.5}}\n");
+  Write("a.yaml",
+        "name: a\nparameters: [{name: x, low: 0, high: 1}]\nsimulator: {type: linear_gaussian}\n"
+        "inference: {condition: {rule: quantile, quantile: 0.5}}\n");
   Write("b.yaml", "base: a.yaml\nseed: 11\n");
   // Without the null the base's quantile would clash with the fixed value.
-  const std::string path = Write("c.yaml", "base: b.yaml\ninference: {condition: {rule: ~, quantile: ~, value: [2]}}\n");
+  const std::string path =
+      Write("c.yaml", "base: b.yaml\ninference: {condition: {rule: ~, quantile: ~, value: [2]}}\n");
   const ExperimentSpec s = LoadSpec(path);
   EXPECT_EQ(s.name, "a");
   EXPECT_EQ(s.seed, 11u);
@@ -574,10 +633,12 @@ TEST_F(SpecFiles, ErrorsPointAtTheFileThatWroteTheValue) {
     LoadSpec(child);
     FAIL() << "no error";
   } catch (const SpecError& e) {
-    EXPECT_EQ(std::string(e.what()), common + ":3: inference.rounds: expected an integer >= 1, got '0'");
+    EXPECT_EQ(std::string(e.what()),
+              common + ":3: inference.rounds: expected an integer >= 1, got '0'");
   }
   // A value the child overrides is reported in the child.
-  const std::string fixed = Write("child.yaml", std::string("base: common.yaml\ninference: {rounds: -2}\n") + kMin);
+  const std::string fixed =
+      Write("child.yaml", std::string("base: common.yaml\ninference: {rounds: -2}\n") + kMin);
   EXPECT_EQ(ErrorOf(std::string("base: common.yaml\ninference: {rounds: -2}\n") + kMin, {}, fixed),
             fixed + ":2: inference.rounds: expected an integer >= 1, got '-2'");
 }
@@ -589,40 +650,48 @@ TEST_F(SpecFiles, BaseCycleAndMissingBase) {
     LoadSpec(a);
     FAIL() << "no error";
   } catch (const SpecError& e) {
-    EXPECT_EQ(std::string(e.what()), b + ":2: base: cycle in base files: " + a + " -> " + b + " -> " + a);
+    EXPECT_EQ(std::string(e.what()),
+              b + ":2: base: cycle in base files: " + a + " -> " + b + " -> " + a);
   }
   const std::string self = Write("self.yaml", "base: ./self.yaml\n");
-  EXPECT_NE(ErrorOf("base: ./self.yaml\n", {}, self).find(":1: base: cycle in base files: "), std::string::npos);
+  EXPECT_NE(ErrorOf("base: ./self.yaml\n", {}, self).find(":1: base: cycle in base files: "),
+            std::string::npos);
 
   const std::string lonely = Write("lonely.yaml", "name: x\nbase: missing.yaml\n");
   try {
     LoadSpec(lonely);
     FAIL() << "no error";
   } catch (const SpecError& e) {
-    EXPECT_EQ(std::string(e.what()),
-              lonely + ":2: base: cannot read spec file '" + Path("missing.yaml") + "': No such file or directory");
+    EXPECT_EQ(std::string(e.what()), lonely + ":2: base: cannot read spec file '" +
+                                         Path("missing.yaml") + "': No such file or directory");
   }
-  EXPECT_EQ(ErrorOf("base: [a]\n"), "x.yaml:1: base: expected the path of a base spec file, got a sequence");
+  EXPECT_EQ(ErrorOf("base: [a]\n"),
+            "x.yaml:1: base: expected the path of a base spec file, got a sequence");
 }
 
 TEST_F(SpecFiles, PolicyResolvesAgainstTheSpecFolder) {
   Write("policies/p.pt", "not really torchscript");
-  const std::string text = Replace(kMin, "type: linear_gaussian", "type: linear_gaussian\n  policy: policies/p.pt");
+  const std::string text =
+      Replace(kMin, "type: linear_gaussian", "type: linear_gaussian\n  policy: policies/p.pt");
   const std::string path = Write("s.yaml", text);
   const ExperimentSpec s = LoadSpec(path);
   EXPECT_EQ(fs::path(s.simulator.policy), fs::absolute(Path("policies/p.pt")).lexically_normal());
   // The resolved document keeps what the user wrote.
   EXPECT_NE(s.resolved_yaml.find("policy: policies/p.pt"), std::string::npos) << s.resolved_yaml;
   const std::string message = ErrorOf(text, {}, "elsewhere/s.yaml");
-  EXPECT_EQ(message.rfind("elsewhere/s.yaml:6: simulator.policy: file not found: 'policies/p.pt' (looked for ", 0), 0u)
+  EXPECT_EQ(
+      message.rfind(
+          "elsewhere/s.yaml:6: simulator.policy: file not found: 'policies/p.pt' (looked for ", 0),
+      0u)
       << message;
 }
 
 TEST_F(SpecFiles, ResolvedYamlRoundTripsToAnEqualSpec) {
   Write("common.yaml", kFull);
   const std::string path = Write("child.yaml", "base: common.yaml\nname: \"123\"\nthreads: 2\n");
-  const ExperimentSpec first =
-      LoadSpec(path, {"parameters[0].high=1.5", "inference.condition.value=[4, 5, 6]", "output.dir=\"a, b\""});
+  const ExperimentSpec first = LoadSpec(
+      path,
+      {"parameters[0].high=1.5", "inference.condition.value=[4, 5, 6]", "output.dir=\"a, b\""});
   EXPECT_EQ(first.name, "123");
   EXPECT_EQ(first.output.dir, "a, b");
   const std::string resolved = Write("resolved.yaml", first.resolved_yaml);
@@ -637,13 +706,13 @@ TEST_F(SpecFiles, ResolvedYamlRoundTripsToAnEqualSpec) {
 // ---------------------------------------------------------------------------
 
 TEST(SpecOverrides, ScalarsItemsAndNewValueTypes) {
-  const ExperimentSpec s = ParseSpec(kFull, "x.yaml",
-                                     {"inference.rounds=9", "parameters[0].high=2", "seed=42",
-                                      "inference.condition={rule: quantile, quantile: 0.5}",
-                                      "inference.condition.value=~", "inference.condition.rule=quantile",
-                                      "parameters[2]={name: extra, low: 0, high: 1}",
-                                      "simulator.linear_gaussian.matrix=[[1, 1, 1]]",
-                                      "simulator.linear_gaussian.offset=[0]", "inference.training.atoms=3"});
+  const ExperimentSpec s = ParseSpec(
+      kFull, "x.yaml",
+      {"inference.rounds=9", "parameters[0].high=2", "seed=42",
+       "inference.condition={rule: quantile, quantile: 0.5}", "inference.condition.value=~",
+       "inference.condition.rule=quantile", "parameters[2]={name: extra, low: 0, high: 1}",
+       "simulator.linear_gaussian.matrix=[[1, 1, 1]]", "simulator.linear_gaussian.offset=[0]",
+       "inference.training.atoms=3"});
   EXPECT_EQ(s.inference.rounds, 9);
   EXPECT_EQ(s.parameters[0].high, 2.0);
   EXPECT_EQ(s.seed, 42u);
@@ -658,45 +727,57 @@ TEST(SpecOverrides, ScalarsItemsAndNewValueTypes) {
 }
 
 TEST(SpecOverrides, CreateMissingSectionsAndSetSequences) {
-  const ExperimentSpec s = ParseSpec(kMin, "x.yaml", {"inference.training.batch_size=50",
-                                                      "inference.condition.value=[1.0]"});
+  const ExperimentSpec s = ParseSpec(
+      kMin, "x.yaml", {"inference.training.batch_size=50", "inference.condition.value=[1.0]"});
   EXPECT_EQ(s.inference.training.batch_size, 50);
   EXPECT_EQ(s.inference.condition.kind, inference::ConditionRule::Kind::kFixed);
   EXPECT_EQ(s.inference.condition.value, std::vector<double>{1.0});
   // Overrides can supply everything an empty file lacks.
-  const ExperimentSpec t = ParseSpec("", "x.yaml", {"name=n", "parameters=[{name: a, low: 0, high: 1}]",
-                                                    "simulator.type=linear_gaussian"});
+  const ExperimentSpec t = ParseSpec(
+      "", "x.yaml",
+      {"name=n", "parameters=[{name: a, low: 0, high: 1}]", "simulator.type=linear_gaussian"});
   EXPECT_EQ(t.name, "n");
 }
 
 TEST(SpecOverrides, Errors) {
   EXPECT_EQ(ErrorOf(kMin, {"inference.rounds=abc"}),
             "--set inference.rounds=abc: inference.rounds: expected an integer >= 1, got 'abc'");
-  EXPECT_EQ(ErrorOf(kMin, {"inference.rouds=3"}),
-            "--set inference.rouds=3: inference.rouds: unknown key 'rouds'; did you mean 'rounds'?");
-  EXPECT_EQ(ErrorOf(kMin, {"rounds"}), "--set rounds: expected key.path=value (e.g. inference.rounds=5)");
-  EXPECT_EQ(ErrorOf(kMin, {"parameters[3].low=0"}),
-            "--set parameters[3].low=0: parameters[3]: index out of range: the sequence has 1 items "
-            "(use [1] to append one)");
+  EXPECT_EQ(
+      ErrorOf(kMin, {"inference.rouds=3"}),
+      "--set inference.rouds=3: inference.rouds: unknown key 'rouds'; did you mean 'rounds'?");
+  EXPECT_EQ(ErrorOf(kMin, {"rounds"}),
+            "--set rounds: expected key.path=value (e.g. inference.rounds=5)");
+  EXPECT_EQ(
+      ErrorOf(kMin, {"parameters[3].low=0"}),
+      "--set parameters[3].low=0: parameters[3]: index out of range: the sequence has 1 items "
+      "(use [1] to append one)");
   EXPECT_EQ(ErrorOf(kMin, {"name.first=a"}),
             "--set name.first=a: name: cannot set key 'first' inside 'demo'; expected a map");
   EXPECT_EQ(ErrorOf(kMin, {"simulator[0]=a"}),
             "--set simulator[0]=a: simulator: cannot index [0] into a map; expected a sequence");
-  EXPECT_EQ(ErrorOf(kMin, {"inference..rounds=1"}).rfind("--set inference..rounds=1: inference..rounds: bad key path", 0),
+  EXPECT_EQ(ErrorOf(kMin, {"inference..rounds=1"})
+                .rfind("--set inference..rounds=1: inference..rounds: bad key path", 0),
             0u);
-  EXPECT_EQ(ErrorOf(kMin, {"parameters[x].low=1"}).rfind("--set parameters[x].low=1: parameters[x].low: bad key path", 0),
+  EXPECT_EQ(ErrorOf(kMin, {"parameters[x].low=1"})
+                .rfind("--set parameters[x].low=1: parameters[x].low: bad key path", 0),
             0u);
   EXPECT_EQ(ErrorOf(kMin, {"inference.condition.value=[1.0"})
-                .rfind("--set inference.condition.value=[1.0: inference.condition.value: value is not valid YAML: ", 0),
+                .rfind("--set inference.condition.value=[1.0: inference.condition.value: value is "
+                       "not valid YAML: ",
+                       0),
             0u);
-  EXPECT_EQ(ErrorOf(kMin, {"base=other.yaml"}),
-            "--set base=other.yaml: base: base: cannot be overridden with --set; edit the spec file");
+  EXPECT_EQ(
+      ErrorOf(kMin, {"base=other.yaml"}),
+      "--set base=other.yaml: base: base: cannot be overridden with --set; edit the spec file");
   // An override of a key in a map the schema lacks is an unknown key like any other.
-  EXPECT_EQ(ErrorOf(kMin, {"simulator.fetch.mass=2"}).rfind("--set simulator.fetch.mass=2: simulator.fetch: unknown key 'fetch'", 0),
+  EXPECT_EQ(ErrorOf(kMin, {"simulator.fetch.mass=2"})
+                .rfind("--set simulator.fetch.mass=2: simulator.fetch: unknown key 'fetch'", 0),
             0u);
   // Removing a required key reports it missing at the map that lost it.
   const std::string missing = ErrorOf(kMin, {"simulator.type=~"});
-  EXPECT_EQ(missing.rfind("x.yaml:4: simulator.type: required key is missing; expected one of: ", 0), 0u) << missing;
+  EXPECT_EQ(
+      missing.rfind("x.yaml:4: simulator.type: required key is missing; expected one of: ", 0), 0u)
+      << missing;
   EXPECT_NE(missing.find("linear_gaussian"), std::string::npos) << missing;
 }
 
@@ -735,7 +816,8 @@ TEST(SpecKindTest, ShippedSpecsAreToldApart) {
   EXPECT_EQ(DetectSpecKind(dir + "fetchbox_push.yaml"), SpecKind::kExperiment);
   EXPECT_EQ(DetectSpecKind(dir + "kitchen2d_pour.yaml"), SpecKind::kExperiment);
   EXPECT_EQ(DetectSpecKind(dir + "no_such_spec.yaml"), SpecKind::kExperiment);
-  const std::filesystem::path bad = std::filesystem::temp_directory_path() / "ivpost_speckind_bad.yaml";
+  const std::filesystem::path bad =
+      std::filesystem::temp_directory_path() / "ivpost_speckind_bad.yaml";
   std::ofstream(bad) << "name: [unclosed\n";
   EXPECT_EQ(DetectSpecKind(bad.string()), SpecKind::kExperiment);
   std::filesystem::remove(bad);
@@ -763,7 +845,8 @@ TEST(PuckKeys, OneReaderBothWordings) {
   }
   EXPECT_DOUBLE_EQ(ParseHerSpec(Replace(her, "mass: 0", "mass: 3"), "h.yaml").puck.radius, 0.03);
   const std::string box = std::string(kMin) + "  fetchbox: {puck: {radius: -1}}\n";
-  EXPECT_EQ(ErrorOf(box), "x.yaml:6: simulator.fetchbox.puck.radius: expected a number > 0, got '-1'");
+  EXPECT_EQ(ErrorOf(box),
+            "x.yaml:6: simulator.fetchbox.puck.radius: expected a number > 0, got '-1'");
 }
 
 }  // namespace

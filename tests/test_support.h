@@ -18,7 +18,8 @@ inline constexpr const char* kPython = "/usr/bin/python3";
 /// A fresh, empty /tmp/ivpost_<prefix>_<name>_<pid>.
 inline std::filesystem::path TempDir(const std::string& prefix, const std::string& name) {
   namespace fs = std::filesystem;
-  const fs::path d = fs::temp_directory_path() / ("ivpost_" + prefix + "_" + name + "_" + std::to_string(::getpid()));
+  const fs::path d = fs::temp_directory_path() /
+                     ("ivpost_" + prefix + "_" + name + "_" + std::to_string(::getpid()));
   fs::remove_all(d);
   fs::create_directories(d);
   return d;

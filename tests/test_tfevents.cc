@@ -1,15 +1,15 @@
 // The TensorBoard writer against the documented test vectors and the golden
 // first record (TensorBoard tensorboard/data/server/masked_crc.rs and tf_record.rs),
 // and a reader that checks every CRC.
-#include "ivpost/io/progress.h"
-#include "ivpost/io/tfevents.h"
-
 #include <gtest/gtest.h>
 
 #include <cmath>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+
+#include "ivpost/io/progress.h"
+#include "ivpost/io/tfevents.h"
 
 namespace ivpost::io {
 namespace {
@@ -29,14 +29,21 @@ TEST(TfEvents, Crc32cTestVectors) {
   EXPECT_EQ(Crc32c("123456789", 9), 0xE3069283u);
   const std::string zeros(32, '\0');
   EXPECT_EQ(Crc32c(zeros.data(), zeros.size()), 0x8a9136aau);
-  const std::string msg = "\x1a\x11" "CRC test, one two";
+  const std::string msg =
+      "\x1a\x11"
+      "CRC test, one two";
   EXPECT_EQ(MaskCrc(Crc32c(msg.data(), msg.size())), 0x5794d08au);
 }
 
 TEST(TfEvents, GoldenFirstRecordIsByteExact) {
   // Rustboard's tf_record.rs doc test: wall_time 1599759586.0, file_version "brain.Event:2".
   const std::string data = FileVersionEvent(1599759586.0);
-  EXPECT_EQ(Hex(data), "09000080" "3899d6d7" "41" "1a0d" + Hex("brain.Event:2"));
+  EXPECT_EQ(Hex(data),
+            "09000080"
+            "3899d6d7"
+            "41"
+            "1a0d" +
+                Hex("brain.Event:2"));
   const std::string record = FrameRecord(data);
   ASSERT_EQ(record.size(), 40u);
   EXPECT_EQ(Hex(record.substr(0, 12)), "1800000000000000a37f4b22");
@@ -49,8 +56,9 @@ fs::path TempDir() {
   return d;
 }
 
-const std::string kTinyPng = std::string("\x89PNG\r\n\x1a\n", 8) + std::string("\0\0\0\x0dIHDR", 8) +
-                             std::string("\0\0\0\x03\0\0\0\x02\x08\x06\0\0\0", 13) + std::string(4, '\0');
+const std::string kTinyPng =
+    std::string("\x89PNG\r\n\x1a\n", 8) + std::string("\0\0\0\x0dIHDR", 8) +
+    std::string("\0\0\0\x03\0\0\0\x02\x08\x06\0\0\0", 13) + std::string(4, '\0');
 
 TEST(TfEvents, WriterOutputReadsBackWithEveryCrcChecked) {
   const fs::path dir = TempDir();

@@ -1,20 +1,10 @@
 // `ivpost bench apt`: seconds per epoch of round-0 (NLL) and atomic APT
 // training, samples/s, and memory over a 10-round run. Figures are printed,
 // never asserted (the machines are shared and noisy).
-#include "ivpost/cli/commands.h"
-#include "ivpost/util/timer.h"
-
-#include "ivpost/flows/fast_math.h"
-#include "ivpost/flows/fused_flow.h"
-#include "ivpost/inference/apt_trainer.h"
-#include "ivpost/inference/random_streams.h"
-#include "ivpost/util/subprocess.h"
-
 #include <ATen/Parallel.h>
-#include <CLI/CLI.hpp>
-
 #include <unistd.h>
 
+#include <CLI/CLI.hpp>
 #include <array>
 #include <cstdio>
 #include <fstream>
@@ -24,6 +14,14 @@
 #include <numeric>
 #include <sstream>
 #include <string>
+
+#include "ivpost/cli/commands.h"
+#include "ivpost/flows/fast_math.h"
+#include "ivpost/flows/fused_flow.h"
+#include "ivpost/inference/apt_trainer.h"
+#include "ivpost/inference/random_streams.h"
+#include "ivpost/util/subprocess.h"
+#include "ivpost/util/timer.h"
 
 namespace ivpost::cli {
 namespace {
@@ -77,9 +75,10 @@ std::map<int, ReferenceFigures> RunReference(const AptBenchConfig& cfg) {
   run.stderr_mode = util::Stream::kStdout;  // one stream: figures and any error, in order
   util::ProcessResult result;
   try {
-    result = util::RunProcess({python, script, "--threads", threads, "--rows", std::to_string(cfg.rows), "--epochs",
-                               std::to_string(cfg.epochs), "--dim", std::to_string(cfg.theta_dim)},
-                              run);
+    result = util::RunProcess(
+        {python, script, "--threads", threads, "--rows", std::to_string(cfg.rows), "--epochs",
+         std::to_string(cfg.epochs), "--dim", std::to_string(cfg.theta_dim)},
+        run);
   } catch (const util::SpawnError& e) {
     std::fprintf(stderr, "%s\n", e.what());
     return out;
@@ -88,8 +87,8 @@ std::map<int, ReferenceFigures> RunReference(const AptBenchConfig& cfg) {
   for (std::string line; std::getline(lines, line);) {
     int t = 0;
     double nll = 0.0, atomic = 0.0;
-    if (std::sscanf(line.c_str(), "REFERENCE threads=%d nll_epoch_s=%lf atomic_epoch_s=%lf", &t, &nll, &atomic) ==
-        3) {
+    if (std::sscanf(line.c_str(), "REFERENCE threads=%d nll_epoch_s=%lf atomic_epoch_s=%lf", &t,
+                    &nll, &atomic) == 3) {
       out[t] = {nll, atomic};
     } else {
       std::fprintf(stderr, "%s\n", line.c_str());
@@ -118,26 +117,27 @@ double MeanEpochSeconds(const inference::TrainResult& r) {
 int BenchApt(const AptBenchConfig& cfg) {
   std::vector<std::string> names;
   for (int64_t i = 0; i < cfg.theta_dim; ++i) names.push_back("p" + std::to_string(i));
-  inference::BoxUniform prior(inference::ParameterSpace(names, std::vector<double>(cfg.theta_dim, 0.0),
-                                  std::vector<double>(cfg.theta_dim, 1.0)));
+  inference::BoxUniform prior(inference::ParameterSpace(
+      names, std::vector<double>(cfg.theta_dim, 0.0), std::vector<double>(cfg.theta_dim, 1.0)));
   const inference::Dataset round0 = MakeBenchData(prior, cfg.rows, 0);
   inference::Dataset pooled = round0;
   // Atomic epochs are timed on N rows too: the data is marked as round 1.
   const inference::Dataset round1 = MakeBenchData(prior, cfg.rows, 1);
 
-  std::printf("ivpost bench apt: N = %lld, theta dim %lld, context dim 1, batch 200, M = 10, "
-              "MAF 5 x 50 hidden, AVX2 kernels: %s, fused pass: %s (AVX-512 hidden layers: %s)\n",
-              static_cast<long long>(cfg.rows), static_cast<long long>(cfg.theta_dim),
-              flows::FastMathUsesAvx2() ? "yes" : "no",
-              flows::detail::FusedFlowEnabled() ? "yes" : "no",
-              flows::detail::FusedWideKernels() ? "yes" : "no");
+  std::printf(
+      "ivpost bench apt: N = %lld, theta dim %lld, context dim 1, batch 200, M = 10, "
+      "MAF 5 x 50 hidden, AVX2 kernels: %s, fused pass: %s (AVX-512 hidden layers: %s)\n",
+      static_cast<long long>(cfg.rows), static_cast<long long>(cfg.theta_dim),
+      flows::FastMathUsesAvx2() ? "yes" : "no", flows::detail::FusedFlowEnabled() ? "yes" : "no",
+      flows::detail::FusedWideKernels() ? "yes" : "no");
   std::map<int, ReferenceFigures> reference;
   if (cfg.reference) {
     std::printf("  running the Python reference (tools/bench_apt_reference.py) ...\n");
     std::fflush(stdout);
     reference = RunReference(cfg);
     if (reference.empty()) {
-      std::printf("  the Python reference could not run here (needs /usr/bin/python3 with torch)\n");
+      std::printf(
+          "  the Python reference could not run here (needs /usr/bin/python3 with torch)\n");
     }
   }
   for (const int64_t thread_count : cfg.threads) {
@@ -173,23 +173,30 @@ int BenchApt(const AptBenchConfig& cfg) {
                 nll_s, atomic_s, n_samples / ss);
     // The same with box support (inference.flow.support: box): what the logit
     // in front of the flow costs, as ratios measured in this run.
-    const auto [boxed_nll_s, boxed_atomic_s, boxed_ss] = measure(
-        flows::MafOptions(cfg.theta_dim, 1).seed(1).support_low(prior.space().low()).support_high(prior.space().high()));
-    std::printf("    box support: NLL epoch %.4f s (%.2fx) | atomic epoch %.4f s (%.2fx) | sample %.0f /s (%.2fx "
-                "the time)\n",
-                boxed_nll_s, boxed_nll_s / nll_s, boxed_atomic_s, boxed_atomic_s / atomic_s, n_samples / boxed_ss,
-                boxed_ss / ss);
+    const auto [boxed_nll_s, boxed_atomic_s, boxed_ss] =
+        measure(flows::MafOptions(cfg.theta_dim, 1)
+                    .seed(1)
+                    .support_low(prior.space().low())
+                    .support_high(prior.space().high()));
+    std::printf(
+        "    box support: NLL epoch %.4f s (%.2fx) | atomic epoch %.4f s (%.2fx) | sample %.0f /s "
+        "(%.2fx "
+        "the time)\n",
+        boxed_nll_s, boxed_nll_s / nll_s, boxed_atomic_s, boxed_atomic_s / atomic_s,
+        n_samples / boxed_ss, boxed_ss / ss);
     const auto ref = reference.find(threads);
     if (ref != reference.end()) {
-      std::printf("    Python nflows+sbi reference, measured here, %d thread(s): NLL %.4f s, atomic "
-                  "%.4f s -> ivpost is %.2fx (NLL) and %.2fx (atomic) faster\n",
-                  threads, ref->second.nll, ref->second.atomic, ref->second.nll / nll_s,
-                  ref->second.atomic / atomic_s);
+      std::printf(
+          "    Python nflows+sbi reference, measured here, %d thread(s): NLL %.4f s, atomic "
+          "%.4f s -> ivpost is %.2fx (NLL) and %.2fx (atomic) faster\n",
+          threads, ref->second.nll, ref->second.atomic, ref->second.nll / nll_s,
+          ref->second.atomic / atomic_s);
     }
-    std::printf("    vs the issue's reference figures (nflows, 1 thread, NOT measured here: NLL %.3f s, "
-                "atomic %.3f s): %.2fx (NLL), %.2fx (atomic)\n",
-                kIssueNllSeconds, kIssueAtomicSeconds, kIssueNllSeconds / nll_s,
-                kIssueAtomicSeconds / atomic_s);
+    std::printf(
+        "    vs the issue's reference figures (nflows, 1 thread, NOT measured here: NLL %.3f s, "
+        "atomic %.3f s): %.2fx (NLL), %.2fx (atomic)\n",
+        kIssueNllSeconds, kIssueAtomicSeconds, kIssueNllSeconds / nll_s,
+        kIssueAtomicSeconds / atomic_s);
   }
   return 0;
 }
@@ -205,9 +212,13 @@ void AddBenchApt(CLI::App* bench, Action* action) {
   CLI::App* cmd = bench->add_subcommand(
       "apt", "seconds per NLL and atomic APT epoch, samples/s, and memory over a 10-round run");
   AddIntList(cmd, "--threads", &o->config.threads, "torch thread counts to time");
-  cmd->add_option("--rows", o->config.rows, "training rows N")->check(AtLeast(1))->capture_default_str();
+  cmd->add_option("--rows", o->config.rows, "training rows N")
+      ->check(AtLeast(1))
+      ->capture_default_str();
   // The first epoch is dropped as warm-up, so at least one more is timed.
-  cmd->add_option("--epochs", o->config.epochs, "epochs per training")->check(AtLeast(2))->capture_default_str();
+  cmd->add_option("--epochs", o->config.epochs, "epochs per training")
+      ->check(AtLeast(2))
+      ->capture_default_str();
   cmd->add_flag("--reference", o->config.reference,
                 "also time the Python reference (tools/bench_apt_reference.py: nflows + sbi)");
   cmd->add_flag("--no-memory", o->no_memory, "skip the 10-round memory run");

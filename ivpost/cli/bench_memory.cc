@@ -3,14 +3,13 @@
 // Here the flow is trained in place, the dataset grows by B rows per round and
 // nothing else accumulates; this prints the resident set after every round so
 // that growth is visible.
-#include "ivpost/cli/commands.h"
-
-#include "ivpost/envs/analytic/linear_gaussian.h"
-#include "ivpost/inference/sequential.h"
-
 #include <cstdio>
 #include <fstream>
 #include <string>
+
+#include "ivpost/cli/commands.h"
+#include "ivpost/envs/analytic/linear_gaussian.h"
+#include "ivpost/inference/sequential.h"
 
 namespace ivpost::cli {
 namespace {
@@ -26,7 +25,8 @@ long StatusKb(const std::string& field) {
 
 class RssObserver : public inference::SequentialObserver {
  public:
-  void OnRoundEnd(const inference::RoundSummary& s, const inference::SequentialInference& state) override {
+  void OnRoundEnd(const inference::RoundSummary& s,
+                  const inference::SequentialInference& state) override {
     const long rss = StatusKb("VmRSS");
     rss_mb.push_back(rss / 1024.0);
     std::printf("    round %2lld: %5lld pooled rows, %3lld epochs, RSS %.1f MB\n",
@@ -52,20 +52,23 @@ int BenchAptMemory(int64_t rounds, int64_t simulations, int64_t max_epochs) {
   opt.condition.kind = inference::ConditionRule::Kind::kFixed;
   opt.condition.value = {2.0};
   opt.training.max_epochs = max_epochs;
-  inference::SequentialInference inference(inference::ParameterSpace({"p0", "p1", "p2", "p3"}, {0, 0, 0, 0}, {1, 1, 1, 1}),
-                                sim, flows::MafOptions(4, 1).seed(1), opt);
-  std::printf("  memory over a %lld-round run (%lld simulations per round, <= %lld epochs per round):\n",
-              static_cast<long long>(rounds), static_cast<long long>(simulations),
-              static_cast<long long>(max_epochs));
+  inference::SequentialInference inference(
+      inference::ParameterSpace({"p0", "p1", "p2", "p3"}, {0, 0, 0, 0}, {1, 1, 1, 1}), sim,
+      flows::MafOptions(4, 1).seed(1), opt);
+  std::printf(
+      "  memory over a %lld-round run (%lld simulations per round, <= %lld epochs per round):\n",
+      static_cast<long long>(rounds), static_cast<long long>(simulations),
+      static_cast<long long>(max_epochs));
   RssObserver obs;
   inference.Run(&obs);
-  const double growth = obs.rss_mb.size() > 1
-                            ? (obs.rss_mb.back() - obs.rss_mb[1]) / static_cast<double>(obs.rss_mb.size() - 2)
-                            : 0.0;
-  std::printf("  peak RSS %.1f MB; RSS after round 2 %.1f MB, after round %lld %.1f MB "
-              "(%.2f MB per round)\n",
-              StatusKb("VmHWM") / 1024.0, obs.rss_mb.size() > 1 ? obs.rss_mb[1] : 0.0,
-              static_cast<long long>(rounds), obs.rss_mb.back(), growth);
+  const double growth = obs.rss_mb.size() > 1 ? (obs.rss_mb.back() - obs.rss_mb[1]) /
+                                                    static_cast<double>(obs.rss_mb.size() - 2)
+                                              : 0.0;
+  std::printf(
+      "  peak RSS %.1f MB; RSS after round 2 %.1f MB, after round %lld %.1f MB "
+      "(%.2f MB per round)\n",
+      StatusKb("VmHWM") / 1024.0, obs.rss_mb.size() > 1 ? obs.rss_mb[1] : 0.0,
+      static_cast<long long>(rounds), obs.rss_mb.back(), growth);
   return 0;
 }
 

@@ -4,15 +4,9 @@
 // the prior that the fast path's x stays within 0.02 of the literal path's.
 // Costs are per-thread CPU seconds, so they mean "on one core" even when other
 // work shares the machine or --workers runs pours side by side.
-#include "ivpost/cli/commands.h"
-
-#include "ivpost/envs/kitchen2d/pour.h"
-#include "ivpost/util/worker_pool.h"
-#include "ivpost/util/random.h"
-
-#include <CLI/CLI.hpp>
 #include <time.h>
 
+#include <CLI/CLI.hpp>
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
@@ -20,6 +14,11 @@
 #include <memory>
 #include <string>
 #include <vector>
+
+#include "ivpost/cli/commands.h"
+#include "ivpost/envs/kitchen2d/pour.h"
+#include "ivpost/util/random.h"
+#include "ivpost/util/worker_pool.h"
 
 namespace ivpost::cli {
 namespace {
@@ -42,7 +41,8 @@ double ThreadCpuSeconds() {
 k2d::PourAction PriorDraw(uint64_t seed, int64_t i) {
   double v[4];
   for (int j = 0; j < 4; ++j) {
-    v[j] = kLow[j] + (kHigh[j] - kLow[j]) * util::CounterUniform(seed, static_cast<uint64_t>(4 * i + j));
+    v[j] = kLow[j] +
+           (kHigh[j] - kLow[j]) * util::CounterUniform(seed, static_cast<uint64_t>(4 * i + j));
   }
   return {v[0], v[1], v[2], v[3]};
 }
@@ -82,9 +82,11 @@ struct Tally {
 int Cost(int64_t n, uint64_t seed, int64_t workers) {
   std::vector<k2d::PourAction> actions;
   for (int64_t i = 0; i < n; ++i) actions.push_back(PriorDraw(seed, i));
-  std::printf("ivpost bench pour: %lld prior draws (seed %llu), default cups (4.174, 4.060, 3.614, 4.511), "
-              "%lld worker(s); CPU s per pour on one core\n",
-              static_cast<long long>(n), static_cast<unsigned long long>(seed), static_cast<long long>(workers));
+  std::printf(
+      "ivpost bench pour: %lld prior draws (seed %llu), default cups (4.174, 4.060, 3.614, 4.511), "
+      "%lld worker(s); CPU s per pour on one core\n",
+      static_cast<long long>(n), static_cast<unsigned long long>(seed),
+      static_cast<long long>(workers));
   std::fflush(stdout);
   const std::vector<Timed> runs = RunBoth(actions, workers);
   std::printf("%-8s %22s %22s %14s %12s\n", "path", "feasible: n, mean s", "infeasible: n, mean s",
@@ -99,11 +101,13 @@ int Cost(int64_t n, uint64_t seed, int64_t workers) {
     }
     prior_mean[path] = all.Mean();
     std::printf("%-8s %10lld %11.3f %10lld %11.4f %14.3f %12.0f\n", path == 0 ? "fast" : "literal",
-                static_cast<long long>(feasible.n), feasible.Mean(), static_cast<long long>(infeasible.n),
-                infeasible.Mean(), all.Mean(), all.seconds > 0 ? double(all.steps) / all.seconds : 0.0);
+                static_cast<long long>(feasible.n), feasible.Mean(),
+                static_cast<long long>(infeasible.n), infeasible.Mean(), all.Mean(),
+                all.seconds > 0 ? double(all.steps) / all.seconds : 0.0);
   }
-  std::printf("prior mean: fast %.3f s vs literal %.3f s per pour (%.2fx; target <= 1.5 s)\n", prior_mean[0],
-              prior_mean[1], prior_mean[0] > 0 ? prior_mean[1] / prior_mean[0] : 0.0);
+  std::printf("prior mean: fast %.3f s vs literal %.3f s per pour (%.2fx; target <= 1.5 s)\n",
+              prior_mean[0], prior_mean[1],
+              prior_mean[0] > 0 ? prior_mean[1] / prior_mean[0] : 0.0);
   return 0;
 }
 
@@ -115,14 +119,15 @@ int Compare(int64_t k, uint64_t seed, int64_t workers, double tolerance) {
     const k2d::PourAction a = PriorDraw(seed, i);
     if (k2d::PourFeasible(a, cups)) actions.push_back(a);
   }
-  std::printf("ivpost bench pour --compare %lld: fast vs literal x on the first %lld feasible prior draws "
-              "(seed %llu), %lld worker(s)\n",
-              static_cast<long long>(k), static_cast<long long>(k), static_cast<unsigned long long>(seed),
-              static_cast<long long>(workers));
+  std::printf(
+      "ivpost bench pour --compare %lld: fast vs literal x on the first %lld feasible prior draws "
+      "(seed %llu), %lld worker(s)\n",
+      static_cast<long long>(k), static_cast<long long>(k), static_cast<unsigned long long>(seed),
+      static_cast<long long>(workers));
   std::fflush(stdout);
   const std::vector<Timed> runs = RunBoth(actions, workers);
-  std::printf("%3s %6s %7s %6s %6s | %7s %7s %7s | %6s %6s %8s\n", "#", "grasp", "rel_x", "rel_y", "dangle",
-              "x_fast", "x_lit", "dx", "fast_s", "lit_s", "retired");
+  std::printf("%3s %6s %7s %6s %6s | %7s %7s %7s | %6s %6s %8s\n", "#", "grasp", "rel_x", "rel_y",
+              "dangle", "x_fast", "x_lit", "dx", "fast_s", "lit_s", "retired");
   double max_dx = 0, fast_s = 0, lit_s = 0;
   int64_t within = 0;
   for (size_t i = 0; i < actions.size(); ++i) {
@@ -134,15 +139,17 @@ int Compare(int64_t k, uint64_t seed, int64_t workers, double tolerance) {
     fast_s += f.cpu_s;
     lit_s += l.cpu_s;
     const auto& a = actions[i];
-    std::printf("%3zu %6.3f %7.3f %6.3f %6.3f | %7.3f %7.3f %+7.3f | %6.2f %6.2f %8lld\n", i, a.grasp_ratio,
-                a.rel_x, a.rel_y, a.dangle, f.result.fraction, l.result.fraction, dx, f.cpu_s, l.cpu_s,
-                static_cast<long long>(f.result.retired));
+    std::printf("%3zu %6.3f %7.3f %6.3f %6.3f | %7.3f %7.3f %+7.3f | %6.2f %6.2f %8lld\n", i,
+                a.grasp_ratio, a.rel_x, a.rel_y, a.dangle, f.result.fraction, l.result.fraction, dx,
+                f.cpu_s, l.cpu_s, static_cast<long long>(f.result.retired));
   }
   const double nk = double(actions.size());
-  std::printf("within %.3f: %lld / %lld; max |dx| = %.4f; mean CPU s per feasible pour: fast %.3f, literal %.3f "
-              "(%.2fx)\n",
-              tolerance, static_cast<long long>(within), static_cast<long long>(actions.size()), max_dx,
-              fast_s / nk, lit_s / nk, fast_s > 0 ? lit_s / fast_s : 0.0);
+  std::printf(
+      "within %.3f: %lld / %lld; max |dx| = %.4f; mean CPU s per feasible pour: fast %.3f, literal "
+      "%.3f "
+      "(%.2fx)\n",
+      tolerance, static_cast<long long>(within), static_cast<long long>(actions.size()), max_dx,
+      fast_s / nk, lit_s / nk, fast_s > 0 ? lit_s / fast_s : 0.0);
   return within == static_cast<int64_t>(actions.size()) ? 0 : 1;
 }
 
@@ -156,13 +163,16 @@ void AddBenchPour(CLI::App* bench, Action* action) {
   };
   auto o = std::make_shared<Options>();
   CLI::App* cmd = bench->add_subcommand(
-      "pour", "Kitchen2D pour cost, fast vs literal path (--compare K: their x on K feasible pours)");
+      "pour",
+      "Kitchen2D pour cost, fast vs literal path (--compare K: their x on K feasible pours)");
   cmd->add_option("--n", o->n, "prior draws to time")->check(AtLeast(1))->capture_default_str();
   cmd->add_option("--compare", o->compare, "instead: compare x on the first K feasible prior draws")
       ->type_name("K")
       ->check(AtLeast(0));
   cmd->add_option("--seed", o->seed, "prior draw stream")->capture_default_str();
-  cmd->add_option("--workers", o->workers, "pours run side by side")->check(AtLeast(1))->capture_default_str();
+  cmd->add_option("--workers", o->workers, "pours run side by side")
+      ->check(AtLeast(1))
+      ->capture_default_str();
   cmd->add_option("--tolerance", o->tolerance, "--compare: largest |x_fast - x_literal| accepted")
       ->check(CLI::Validator(
           [](std::string& text) -> std::string {

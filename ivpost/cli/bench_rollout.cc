@@ -11,21 +11,11 @@
 // on 1 and 2 workers (or --workers). Targets (issue 5): (b) >= 80 % of (a), and
 // 2 workers >= 1.7x one. Figures are printed, never asserted; the load
 // average is printed with them because the project machines are shared.
-#include "ivpost/cli/commands.h"
-#include "ivpost/util/timer.h"
-
-#include "ivpost/envs/fetchbox/fetchbox.h"
-#include "ivpost/policies/torchscript_policy.h"
-#include "ivpost/envs/fetch/rollout_pool.h"
-#include "ivpost/util/worker_pool.h"
-#include "ivpost/util/random.h"
-
 #include <ATen/Parallel.h>
-#include <CLI/CLI.hpp>
-
 #include <time.h>
 #include <unistd.h>
 
+#include <CLI/CLI.hpp>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -33,6 +23,14 @@
 #include <string>
 #include <thread>
 #include <vector>
+
+#include "ivpost/cli/commands.h"
+#include "ivpost/envs/fetch/rollout_pool.h"
+#include "ivpost/envs/fetchbox/fetchbox.h"
+#include "ivpost/policies/torchscript_policy.h"
+#include "ivpost/util/random.h"
+#include "ivpost/util/timer.h"
+#include "ivpost/util/worker_pool.h"
 
 namespace ivpost::cli {
 namespace {
@@ -57,7 +55,6 @@ std::string Autogroup() {
   enabled >> on;
   return on ? "on" : "off";
 }
-
 
 std::string LoadAverage() {
   std::ifstream in("/proc/loadavg");
@@ -86,7 +83,8 @@ std::string WriteRandomPolicy(fetch::Task task) {
   meta.task = fetch::TaskName(task);
   meta.source = "ivpost bench rollout (random weights)";
   const std::string path = (std::filesystem::temp_directory_path() /
-                            ("ivpost_bench_rollout_" + std::to_string(getpid()) + ".pt")).string();
+                            ("ivpost_bench_rollout_" + std::to_string(getpid()) + ".pt"))
+                               .string();
   policies::SavePolicy(a, meta, path);
   return path;
 }
@@ -111,10 +109,11 @@ fetch::PuckParams BenchPuck(int64_t row, std::array<double, 2>* start) {
 }
 
 // (a): every worker steps its envs independently; returns env steps/s.
-double RawPhysics(const std::shared_ptr<const fetch::FetchModel>& model, fetch::Task task, int64_t workers,
-                  int64_t envs_per_worker, int64_t steps_per_env) {
+double RawPhysics(const std::shared_ptr<const fetch::FetchModel>& model, fetch::Task task,
+                  int64_t workers, int64_t envs_per_worker, int64_t steps_per_env) {
   std::vector<std::unique_ptr<fetch::FetchEnv>> envs;
-  for (int64_t i = 0; i < workers * envs_per_worker; ++i) envs.push_back(std::make_unique<fetch::FetchEnv>(model, task));
+  for (int64_t i = 0; i < workers * envs_per_worker; ++i)
+    envs.push_back(std::make_unique<fetch::FetchEnv>(model, task));
   util::WorkerPool pool(workers);
   const auto start = Clock::now();
   pool.ParallelFor(workers, [&](int64_t w, int64_t) {
@@ -129,7 +128,8 @@ double RawPhysics(const std::shared_ptr<const fetch::FetchModel>& model, fetch::
         }
         std::array<float, fetch::kActionDim> a;
         for (int k = 0; k < fetch::kActionDim; ++k) {
-          a[k] = static_cast<float>(2.0 * util::CounterUniform(key, static_cast<uint64_t>(k)) - 1.0);
+          a[k] =
+              static_cast<float>(2.0 * util::CounterUniform(key, static_cast<uint64_t>(k)) - 1.0);
         }
         env.Step(a);
       }
@@ -156,27 +156,33 @@ int BenchRollout(const RolloutBenchConfig& cfg) {
   } catch (const std::invalid_argument& e) {
     throw UsageError(std::string("--task: ") + e.what());
   }
-  at::set_num_threads(1);  // the rollout's policy calls run on one thread (docs/policies.md, "Cost")
+  at::set_num_threads(
+      1);  // the rollout's policy calls run on one thread (docs/policies.md, "Cost")
   const std::string model_path = fetchbox::DefaultFetchBoxPath();
   auto model = fetch::FetchModel::Load(model_path);
   const fetchbox::BoxGeometry box = fetchbox::ReadBox(model->model(), model_path);
   const bool random_policy = policy_path.empty();
   if (random_policy) policy_path = WriteRandomPolicy(task);
   const policies::Policy policy = policies::Policy::Load(policy_path);
-  const fetch::BatchPolicyFn act = [&policy](const at::Tensor& o, const at::Tensor& g) { return policy.Act(o, g); };
+  const fetch::BatchPolicyFn act = [&policy](const at::Tensor& o, const at::Tensor& g) {
+    return policy.Act(o, g);
+  };
   const int64_t steps_per_rollout = fetch::kEpisodeSteps + settle;
 
-  std::printf("ivpost bench rollout: FetchBox %s, %lld rollouts x (%d policy + <= %lld settle, early stop after %lld "
-              "at rest) env steps, %lld envs per worker, policy %s\n",
-              task_name.c_str(), static_cast<long long>(rollouts), fetch::kEpisodeSteps, static_cast<long long>(settle),
-              static_cast<long long>(settle_rest), static_cast<long long>(envs_per_worker),
-              random_policy ? "3 x 256 random weights" : policy_path.c_str());
+  std::printf(
+      "ivpost bench rollout: FetchBox %s, %lld rollouts x (%d policy + <= %lld settle, early stop "
+      "after %lld "
+      "at rest) env steps, %lld envs per worker, policy %s\n",
+      task_name.c_str(), static_cast<long long>(rollouts), fetch::kEpisodeSteps,
+      static_cast<long long>(settle), static_cast<long long>(settle_rest),
+      static_cast<long long>(envs_per_worker),
+      random_policy ? "3 x 256 random weights" : policy_path.c_str());
   std::printf("  machine: %u hardware threads, load average %s (other jobs included)\n",
               std::thread::hardware_concurrency(), LoadAverage().c_str());
   std::printf("  sched_autogroup: %s\n", Autogroup().c_str());
-  std::printf("  %7s %13s %13s %8s %13s %8s | %8s %8s %8s %8s | %7s %7s | %s\n", "workers", "(a) raw st/s",
-              "(b) full st/s", "(b)/(a)", "(c) rand st/s", "(c)/(a)", "setup s", "policy s", "step s", "settle s",
-              "SetPuck", "settle", "cores used (a) (b) (c)");
+  std::printf("  %7s %13s %13s %8s %13s %8s | %8s %8s %8s %8s | %7s %7s | %s\n", "workers",
+              "(a) raw st/s", "(b) full st/s", "(b)/(a)", "(c) rand st/s", "(c)/(a)", "setup s",
+              "policy s", "step s", "settle s", "SetPuck", "settle", "cores used (a) (b) (c)");
   double a1 = 0, b1 = 0, c1 = 0;
   at::Generator gen = at::detail::createCPUGenerator(5);
   const fetch::BatchPolicyFn random_actions = [&gen](const at::Tensor& o, const at::Tensor&) {
@@ -185,8 +191,9 @@ int BenchRollout(const RolloutBenchConfig& cfg) {
   for (int64_t w : workers) {
     double cpu0 = CpuSeconds();
     auto wall0 = Clock::now();
-    const double raw = RawPhysics(model, task, w, envs_per_worker,
-                                  std::max<int64_t>(steps_per_rollout, rollouts * steps_per_rollout / (w * envs_per_worker)));
+    const double raw = RawPhysics(
+        model, task, w, envs_per_worker,
+        std::max<int64_t>(steps_per_rollout, rollouts * steps_per_rollout / (w * envs_per_worker)));
     const double cores_a = (CpuSeconds() - cpu0) / SecondsSince(wall0);
     fetch::FetchRolloutOptions opt;
     opt.workers = w;
@@ -204,7 +211,8 @@ int BenchRollout(const RolloutBenchConfig& cfg) {
     std::vector<fetch::FetchRolloutResult> results;
     cpu0 = CpuSeconds();
     pool.Run(jobs, random_actions, &results);
-    const double rand = static_cast<double>(pool.last_stats().env_steps) / pool.last_stats().total_seconds;
+    const double rand =
+        static_cast<double>(pool.last_stats().env_steps) / pool.last_stats().total_seconds;
     const double cores_c = (CpuSeconds() - cpu0) / pool.last_stats().total_seconds;
     cpu0 = CpuSeconds();
     pool.Run(jobs, act, &results);
@@ -212,25 +220,33 @@ int BenchRollout(const RolloutBenchConfig& cfg) {
     const fetch::FetchRolloutStats& s = pool.last_stats();
     const double full = static_cast<double>(s.env_steps) / s.total_seconds;
     double settle_mean = 0;
-    for (const auto& r : results) settle_mean += static_cast<double>(r.settle_steps) / static_cast<double>(rollouts);
+    for (const auto& r : results)
+      settle_mean += static_cast<double>(r.settle_steps) / static_cast<double>(rollouts);
     if (w == workers.front()) {
       a1 = raw;
       b1 = full;
       c1 = rand;
     }
-    std::printf("  %7lld %13.0f %13.0f %7.0f%% %13.0f %7.0f%% | %8.2f %8.2f %8.2f %8.2f | %7lld %7.1f | %.2f %.2f %.2f\n",
-                static_cast<long long>(w), raw, full, 100.0 * full / raw, rand, 100.0 * rand / raw, s.setup_seconds,
-                s.policy_seconds, s.step_seconds, s.settle_seconds, static_cast<long long>(s.puck_changes), settle_mean,
-                cores_a, cores_b, cores_c);
+    std::printf(
+        "  %7lld %13.0f %13.0f %7.0f%% %13.0f %7.0f%% | %8.2f %8.2f %8.2f %8.2f | %7lld %7.1f | "
+        "%.2f %.2f %.2f\n",
+        static_cast<long long>(w), raw, full, 100.0 * full / raw, rand, 100.0 * rand / raw,
+        s.setup_seconds, s.policy_seconds, s.step_seconds, s.settle_seconds,
+        static_cast<long long>(s.puck_changes), settle_mean, cores_a, cores_b, cores_c);
     if (w != workers.front()) {
       std::printf("          speed-up over %lld worker(s): (a) %.2fx, (b) %.2fx, (c) %.2fx\n",
                   static_cast<long long>(workers.front()), raw / a1, full / b1, rand / c1);
     }
   }
-  std::printf("  st/s = env steps (20 mj_step) per second; (b), (c) count policy and settle steps, not SetPuck's setup.\n"
-              "  setup = SetPuck (a 200-substep settle of the new puck, ~2 ms) + ResetTo per rollout; times are (b)'s;\n"
-              "  settle = mean settle steps run (early stop at rest); cores used = process CPU s / wall s: with\n"
-              "  other busy processes on the machine, 2 workers can only be faster if the scheduler gives them 2 cores\n");
+  std::printf(
+      "  st/s = env steps (20 mj_step) per second; (b), (c) count policy and settle steps, not "
+      "SetPuck's setup.\n"
+      "  setup = SetPuck (a 200-substep settle of the new puck, ~2 ms) + ResetTo per rollout; "
+      "times are (b)'s;\n"
+      "  settle = mean settle steps run (early stop at rest); cores used = process CPU s / wall s: "
+      "with\n"
+      "  other busy processes on the machine, 2 workers can only be faster if the scheduler gives "
+      "them 2 cores\n");
   std::printf("  load average after: %s\n", LoadAverage().c_str());
   if (random_policy) {
     std::error_code ec;
@@ -244,15 +260,23 @@ int BenchRollout(const RolloutBenchConfig& cfg) {
 
 void AddBenchRollout(CLI::App* bench, Action* action) {
   auto o = std::make_shared<RolloutBenchConfig>();
-  CLI::App* cmd = bench->add_subcommand("rollout", "FetchBox env steps/s, raw physics vs full rollouts");
+  CLI::App* cmd =
+      bench->add_subcommand("rollout", "FetchBox env steps/s, raw physics vs full rollouts");
   AddIntList(cmd, "--workers", &o->workers, "worker counts");
-  cmd->add_option("--envs", o->envs_per_worker, "envs per worker")->check(AtLeast(1))->capture_default_str();
-  cmd->add_option("--rollouts", o->rollouts, "rollouts per run")->check(AtLeast(1))->capture_default_str();
-  cmd->add_option("--settle", o->settle, "settle steps after the policy's 50")->check(AtLeast(0))->capture_default_str();
+  cmd->add_option("--envs", o->envs_per_worker, "envs per worker")
+      ->check(AtLeast(1))
+      ->capture_default_str();
+  cmd->add_option("--rollouts", o->rollouts, "rollouts per run")
+      ->check(AtLeast(1))
+      ->capture_default_str();
+  cmd->add_option("--settle", o->settle, "settle steps after the policy's 50")
+      ->check(AtLeast(0))
+      ->capture_default_str();
   cmd->add_option("--settle-rest", o->settle_rest, "early stop after this many steps at rest")
       ->check(AtLeast(0))
       ->capture_default_str();
-  cmd->add_option("--policy", o->policy_path, "TorchScript policy (default: random 3 x 256 weights)")
+  cmd->add_option("--policy", o->policy_path,
+                  "TorchScript policy (default: random 3 x 256 weights)")
       ->type_name("P.pt");
   cmd->add_option("--task", o->task_name, "push | pickplace")->capture_default_str();
   cmd->callback([o, action] { *action = [o] { return BenchRollout(*o); }; });

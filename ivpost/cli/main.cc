@@ -16,7 +16,6 @@
 #include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
 #include "ivpost/experiment/her_spec.h"
 #include "ivpost/experiment/report.h"
-#include "ivpost/util/paths.h"
 #include "ivpost/experiment/run.h"
 #include "ivpost/experiment/simulate.h"
 #include "ivpost/experiment/spec.h"
@@ -32,6 +31,7 @@
 #include "ivpost/selection/explain.h"
 #include "ivpost/selection/selection.h"
 #include "ivpost/util/atomic_file.h"
+#include "ivpost/util/paths.h"
 #include "ivpost/util/stats.h"
 #include "ivpost/util/subprocess.h"
 
@@ -194,9 +194,10 @@ void AddSample(CLI::App* app, Action* action) {
   cmd->callback([o, action] {
     *action = [o] {
       const inference::Certificate cert = inference::LoadCertificate(o->cert);
-      const at::Tensor samples = cert.MakePosterior().Sample(
-          o->n, ContextFor(cert, o->context),
-          inference::MakeGenerator(static_cast<uint64_t>(o->seed), 0, inference::Stream::kSampling));
+      const at::Tensor samples =
+          cert.MakePosterior().Sample(o->n, ContextFor(cert, o->context),
+                                      inference::MakeGenerator(static_cast<uint64_t>(o->seed), 0,
+                                                               inference::Stream::kSampling));
       Emit(o->out, cert.space.names(), samples);
       return 0;
     };
@@ -327,7 +328,8 @@ void AddSelect(CLI::App* app, Action* action) {
       }
       std::vector<selection::Candidate> candidates;
       for (const std::string& path : o->certs) {
-        candidates.push_back({std::filesystem::path(path).stem().string(), inference::LoadCertificate(path)});
+        candidates.push_back(
+            {std::filesystem::path(path).stem().string(), inference::LoadCertificate(path)});
       }
       // The belief is truncated to the box of the first certificate, per name.
       at::Tensor theta;

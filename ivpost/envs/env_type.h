@@ -118,8 +118,8 @@ struct EnvType {
   /// C, the output columns, given D.
   std::function<int64_t(const SimulatorSpec& spec, int64_t parameter_dim)> output_dim;
   /// Builds the simulator; `spec_dir` resolves relative paths.
-  std::function<std::unique_ptr<inference::Simulator>(const SimulatorSpec& spec, int64_t parameter_dim,
-                                           const std::string& spec_dir)>
+  std::function<std::unique_ptr<inference::Simulator>(
+      const SimulatorSpec& spec, int64_t parameter_dim, const std::string& spec_dir)>
       make;
 };
 
@@ -133,7 +133,8 @@ EnvType MakeEnvType(
     std::function<void(const SimulatorSpec&, const Options&, const SpecSection&, const EnvContext&)>
         check,
     std::function<int64_t(const SimulatorSpec&, int64_t)> output_dim,
-    std::function<std::unique_ptr<inference::Simulator>(const SimulatorSpec&, int64_t, const std::string&)>
+    std::function<std::unique_ptr<inference::Simulator>(const SimulatorSpec&, int64_t,
+                                                        const std::string&)>
         make) {
   EnvType e;
   e.type = std::move(type);

@@ -71,8 +71,9 @@ int64_t SimulatorOutputDim(const SimulatorSpec& spec, int64_t parameter_dim) {
   return FindEnvType(spec.type).output_dim(spec, parameter_dim);
 }
 
-std::unique_ptr<inference::Simulator> MakeSimulator(const SimulatorSpec& spec, int64_t parameter_dim,
-                                         const std::string& spec_dir) {
+std::unique_ptr<inference::Simulator> MakeSimulator(const SimulatorSpec& spec,
+                                                    int64_t parameter_dim,
+                                                    const std::string& spec_dir) {
   return FindEnvType(spec.type).make(spec, parameter_dim, spec_dir);
 }
 

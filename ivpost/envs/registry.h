@@ -22,7 +22,8 @@ int64_t SimulatorOutputDim(const SimulatorSpec& spec, int64_t parameter_dim);
 
 /// Builds the simulator. `spec_dir` resolves relative paths (command argv, policy).
 /// Throws std::invalid_argument for an unknown type, SimulatorError if it cannot start.
-std::unique_ptr<inference::Simulator> MakeSimulator(const SimulatorSpec& spec, int64_t parameter_dim,
-                                         const std::string& spec_dir);
+std::unique_ptr<inference::Simulator> MakeSimulator(const SimulatorSpec& spec,
+                                                    int64_t parameter_dim,
+                                                    const std::string& spec_dir);
 
 }  // namespace ivpost::envs

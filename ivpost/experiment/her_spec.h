@@ -4,11 +4,11 @@
 // every key; defaults are TianhongDai's (rl/her_config.h).
 #pragma once
 
-#include "ivpost/experiment/spec.h"
-#include "ivpost/rl/her_config.h"
-
 #include <string>
 #include <vector>
+
+#include "ivpost/experiment/spec.h"
+#include "ivpost/rl/her_config.h"
 
 namespace ivpost::experiment {
 

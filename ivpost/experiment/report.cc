@@ -1,12 +1,5 @@
 #include "ivpost/experiment/report.h"
 
-#include "ivpost/experiment/run.h"
-#include "ivpost/experiment/spec.h"
-#include "ivpost/io/csv.h"
-#include "ivpost/util/atomic_file.h"
-#include "ivpost/util/paths.h"
-#include "ivpost/util/subprocess.h"
-
 #include <spdlog/spdlog.h>
 #include <yaml-cpp/yaml.h>
 
@@ -17,6 +10,12 @@
 #include <sstream>
 #include <stdexcept>
 
+#include "ivpost/experiment/run.h"
+#include "ivpost/experiment/spec.h"
+#include "ivpost/io/csv.h"
+#include "ivpost/util/atomic_file.h"
+#include "ivpost/util/paths.h"
+#include "ivpost/util/subprocess.h"
 
 namespace ivpost::experiment {
 namespace fs = std::filesystem;
@@ -31,12 +30,12 @@ std::string Fmt(double v) {
 }  // namespace
 
 std::vector<std::string> MetricsHeader(int64_t c) {
-  std::vector<std::string> h = {"round", "simulations", "invalid", "reward_mean", "reward_std",
-                                "reward_min", "reward_max"};
+  std::vector<std::string> h = {"round",      "simulations", "invalid",   "reward_mean",
+                                "reward_std", "reward_min",  "reward_max"};
   for (const auto& n : ContextNames(c)) h.push_back("r_star_" + n);
-  for (const char* n : {"success_rate", "acceptance", "epochs", "best_epoch",
-                        "best_validation_loss", "final_train_loss", "simulate_seconds",
-                        "train_seconds", "round_seconds"}) {
+  for (const char* n :
+       {"success_rate", "acceptance", "epochs", "best_epoch", "best_validation_loss",
+        "final_train_loss", "simulate_seconds", "train_seconds", "round_seconds"}) {
     h.emplace_back(n);
   }
   return h;
@@ -88,7 +87,8 @@ void WriteSummary(const std::string& run_dir, const SummaryInfo& info,
      << "- `certificate.pt`: the certificate q(theta | r*); `ivpost sample " << run_dir
      << "/certificate.pt -n 1000 --out samples.csv`\n"
      << "- `metrics.csv`: the table above, all columns\n"
-     << "- `round_<k>/simulations.csv`, `round_<k>/posterior_samples.csv`, `round_<k>/training.csv`\n"
+     << "- `round_<k>/simulations.csv`, `round_<k>/posterior_samples.csv`, "
+        "`round_<k>/training.csv`\n"
      << "- `events.out.tfevents.*`: `tensorboard --logdir " << run_dir << "`\n"
      << "- `log.txt`; `checkpoint/state.pt` (resume: `ivpost run --resume " << run_dir << "`)\n";
   util::AtomicWriteText((fs::path(run_dir) / "summary.md").string(), md.str());
@@ -98,7 +98,8 @@ ReportResult WriteReport(const std::string& run_dir) {
   const fs::path spec_path = fs::path(run_dir) / "spec.yaml";
   const fs::path metrics_path = fs::path(run_dir) / "metrics.csv";
   if (!fs::exists(spec_path) || !fs::exists(metrics_path)) {
-    throw std::runtime_error(run_dir + ": not a run directory with a completed round (no spec.yaml or metrics.csv)");
+    throw std::runtime_error(
+        run_dir + ": not a run directory with a completed round (no spec.yaml or metrics.csv)");
   }
   std::ifstream in(spec_path);
   std::stringstream text;
@@ -111,7 +112,9 @@ ReportResult WriteReport(const std::string& run_dir) {
     const YAML::Node spec = YAML::Load(text.str());
     info.name = spec["name"] ? spec["name"].as<std::string>() : "";
     info.seed = spec["seed"] ? spec["seed"].as<uint64_t>() : 0;
-    info.simulator = spec["simulator"] && spec["simulator"]["type"] ? spec["simulator"]["type"].as<std::string>() : "";
+    info.simulator = spec["simulator"] && spec["simulator"]["type"]
+                         ? spec["simulator"]["type"].as<std::string>()
+                         : "";
   } catch (const YAML::Exception& e) {
     throw std::runtime_error(spec_path.string() + ": " + e.what());
   }
@@ -137,8 +140,7 @@ ReportResult WriteReport(const std::string& run_dir) {
     options.stderr_mode = util::Stream::kStdout;
     std::string output;
     try {
-      const util::ProcessResult run =
-          util::RunProcess({python, script.string(), run_dir}, options);
+      const util::ProcessResult run = util::RunProcess({python, script.string(), run_dir}, options);
       output = run.stdout_text;
       if (!run.ok()) result.warning = "tools/plot_run.py failed, plots skipped: " + output;
     } catch (const util::SpawnError& e) {

@@ -33,7 +33,7 @@ void WriteSummary(const std::string& run_dir, const SummaryInfo& info,
 struct ReportResult {
   std::vector<std::string> images;  ///< absolute paths of the PNGs drawn
   bool plotted = false;
-  std::string warning;              ///< why nothing was plotted, if so
+  std::string warning;  ///< why nothing was plotted, if so
 };
 
 /// `ivpost report RUN_DIR`: draws plots/*.png (marginals per round, pair plot of

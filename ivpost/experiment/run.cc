@@ -1,15 +1,5 @@
 #include "ivpost/experiment/run.h"
 
-#include "ivpost/envs/registry.h"
-#include "ivpost/inference/certificate.h"
-#include "ivpost/inference/random_streams.h"
-#include "ivpost/io/csv.h"
-#include "ivpost/io/log.h"
-#include "ivpost/io/progress.h"
-#include "ivpost/io/tfevents.h"
-#include "ivpost/experiment/report.h"
-#include "ivpost/util/atomic_file.h"
-
 #include <ATen/Parallel.h>
 #include <spdlog/spdlog.h>
 #include <yaml-cpp/yaml.h>
@@ -20,6 +10,16 @@
 #include <fstream>
 #include <iomanip>
 #include <sstream>
+
+#include "ivpost/envs/registry.h"
+#include "ivpost/experiment/report.h"
+#include "ivpost/inference/certificate.h"
+#include "ivpost/inference/random_streams.h"
+#include "ivpost/io/csv.h"
+#include "ivpost/io/log.h"
+#include "ivpost/io/progress.h"
+#include "ivpost/io/tfevents.h"
+#include "ivpost/util/atomic_file.h"
 
 #ifndef IVPOST_VERSION
 #define IVPOST_VERSION "0.1.0"
@@ -98,8 +98,8 @@ class RunWriter : public inference::SequentialObserver {
       sim_progress_->Update(theta.size(0));
       sim_progress_->Finish();
     }
-    epoch_progress_ = std::make_unique<io::Progress>("round " + std::to_string(round + 1) + " training",
-                                                     -1, "epochs");
+    epoch_progress_ = std::make_unique<io::Progress>(
+        "round " + std::to_string(round + 1) + " training", -1, "epochs");
   }
   void OnEpoch(int64_t round, const inference::EpochRecord& r) override {
     ++global_epoch_;
@@ -108,11 +108,13 @@ class RunWriter : public inference::SequentialObserver {
     events_.AddScalar("training/round", global_epoch_, static_cast<double>(round + 1));
     if (epoch_progress_) {
       char note[96];
-      std::snprintf(note, sizeof note, "train %.4f | validation %.4f", r.train_loss, r.validation_loss);
+      std::snprintf(note, sizeof note, "train %.4f | validation %.4f", r.train_loss,
+                    r.validation_loss);
       epoch_progress_->Update(r.epoch, note);
     }
   }
-  void OnRoundEnd(const inference::RoundSummary& s, const inference::SequentialInference& state) override;
+  void OnRoundEnd(const inference::RoundSummary& s,
+                  const inference::SequentialInference& state) override;
 
   std::string certificate_path() const { return (fs::path(run_dir_) / "certificate.pt").string(); }
   io::EventWriter& events() { return events_; }
@@ -130,7 +132,8 @@ class RunWriter : public inference::SequentialObserver {
   std::unique_ptr<io::Progress> sim_progress_, epoch_progress_;
 };
 
-void RunWriter::OnRoundEnd(const inference::RoundSummary& s, const inference::SequentialInference& state) {
+void RunWriter::OnRoundEnd(const inference::RoundSummary& s,
+                           const inference::SequentialInference& state) {
   const fs::path round_dir = fs::path(run_dir_) / ("round_" + std::to_string(s.round));
   fs::create_directories(round_dir);
   const int64_t c = state.data().x_dim();
@@ -138,14 +141,15 @@ void RunWriter::OnRoundEnd(const inference::RoundSummary& s, const inference::Se
   for (const auto& n : ContextNames(c)) header.push_back(n);
   const int64_t end = state.data().size();
   const int64_t begin = end - s.simulations;
-  const at::Tensor rows = at::cat({state.data().theta().slice(0, begin, end),
-                                   state.data().x().slice(0, begin, end)}, 1);
+  const at::Tensor rows = at::cat(
+      {state.data().theta().slice(0, begin, end), state.data().x().slice(0, begin, end)}, 1);
   io::WriteCsv((round_dir / "simulations.csv").string(), header, rows);
 
   const inference::Posterior post = state.posterior();
   const at::Tensor r = at::tensor(s.condition, at::kDouble).to(at::kFloat);
-  const at::Tensor samples = post.Sample(kPosteriorSamplesPerRound, r,
-                                         inference::MakeGenerator(spec_.seed, s.round, inference::Stream::kSampling));
+  const at::Tensor samples =
+      post.Sample(kPosteriorSamplesPerRound, r,
+                  inference::MakeGenerator(spec_.seed, s.round, inference::Stream::kSampling));
   io::WriteCsv((round_dir / "posterior_samples.csv").string(), state.space().names(), samples);
   if (epoch_progress_) {
     epoch_progress_->Finish("best epoch " + std::to_string(s.training.best_epoch));
@@ -165,16 +169,20 @@ void RunWriter::OnRoundEnd(const inference::RoundSummary& s, const inference::Se
   // Success: a simulation of this round whose reward reaches r* (for
   // success/failure tasks with r* = 1 this is the success rate).
   const at::Tensor xr = state.data().x().slice(0, begin, end).select(1, 0).to(at::kDouble);
-  const double success_rate =
-      xr.ge(s.condition[0] - 1e-9).to(at::kDouble).mean().item<double>();
+  const double success_rate = xr.ge(s.condition[0] - 1e-9).to(at::kDouble).mean().item<double>();
   LogTensorBoard(s, state, samples, success_rate);
 
-  std::vector<double> m = {static_cast<double>(s.round), static_cast<double>(s.simulations),
-                           static_cast<double>(s.invalid), s.reward_mean, s.reward_std,
-                           s.reward_min, s.reward_max};
+  std::vector<double> m = {static_cast<double>(s.round),
+                           static_cast<double>(s.simulations),
+                           static_cast<double>(s.invalid),
+                           s.reward_mean,
+                           s.reward_std,
+                           s.reward_min,
+                           s.reward_max};
   m.insert(m.end(), s.condition.begin(), s.condition.end());
   m.push_back(success_rate);
-  const double final_train = s.training.history.empty() ? std::nan("") : s.training.history.back().train_loss;
+  const double final_train =
+      s.training.history.empty() ? std::nan("") : s.training.history.back().train_loss;
   for (double v : {s.acceptance, static_cast<double>(s.training.epochs),
                    static_cast<double>(s.training.best_epoch), s.training.best_validation_loss,
                    final_train, s.simulate_seconds, s.train_seconds, s.round_seconds}) {
@@ -219,13 +227,15 @@ void RunWriter::OnRoundEnd(const inference::RoundSummary& s, const inference::Se
 
   fs::create_directories(fs::path(run_dir_) / "checkpoint");
   state.SaveCheckpoint((fs::path(run_dir_) / "checkpoint" / "state.pt").string());
-  spdlog::info("round {}/{} done: reward mean {} max {} | r* = [{}] | {} epochs ({:.1f} s) | "
-               "proposal acceptance {:.3f} | {:.1f} s", s.round + 1, spec_.inference.rounds,
-               Fmt(s.reward_mean), Fmt(s.reward_max), Join(s.condition), s.training.epochs,
-               s.train_seconds, s.acceptance, s.round_seconds);
+  spdlog::info(
+      "round {}/{} done: reward mean {} max {} | r* = [{}] | {} epochs ({:.1f} s) | "
+      "proposal acceptance {:.3f} | {:.1f} s",
+      s.round + 1, spec_.inference.rounds, Fmt(s.reward_mean), Fmt(s.reward_max), Join(s.condition),
+      s.training.epochs, s.train_seconds, s.acceptance, s.round_seconds);
 }
 
-void RunWriter::LogTensorBoard(const inference::RoundSummary& s, const inference::SequentialInference& state,
+void RunWriter::LogTensorBoard(const inference::RoundSummary& s,
+                               const inference::SequentialInference& state,
                                const at::Tensor& samples, double success_rate) {
   const int64_t step = s.round + 1;
   events_.AddScalar("round/reward_mean", step, s.reward_mean);
@@ -247,8 +257,9 @@ void RunWriter::LogTensorBoard(const inference::RoundSummary& s, const inference
   const at::Tensor sd = samples.to(at::kDouble).contiguous();
   for (int64_t j = 0; j < sd.size(1); ++j) {
     const at::Tensor col = sd.select(1, j).contiguous();
-    events_.AddHistogram("posterior/" + state.space().names()[j], step,
-                         std::vector<double>(col.data_ptr<double>(), col.data_ptr<double>() + col.numel()));
+    events_.AddHistogram(
+        "posterior/" + state.space().names()[j], step,
+        std::vector<double>(col.data_ptr<double>(), col.data_ptr<double>() + col.numel()));
   }
   events_.Flush();
 }
@@ -284,7 +295,8 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
     if (fs::exists(metrics)) {
       const io::CsvTable t = io::ReadCsv(metrics);
       for (int64_t i = 0; i < t.values.size(0); ++i) {
-        if (t.values[i][0].item<double>() >= inference.next_round()) continue;  // after the checkpoint
+        if (t.values[i][0].item<double>() >= inference.next_round())
+          continue;  // after the checkpoint
         const at::Tensor row = t.values[i].contiguous();
         previous_rows.emplace_back(row.data_ptr<double>(), row.data_ptr<double>() + row.numel());
       }
@@ -297,7 +309,8 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
                  spec.simulator.type, spec.seed);
   }
   int64_t epoch_offset = 0;
-  for (const auto& row : previous_rows) epoch_offset += static_cast<int64_t>(row[MetricsColumn(row, "epochs")]);
+  for (const auto& row : previous_rows)
+    epoch_offset += static_cast<int64_t>(row[MetricsColumn(row, "epochs")]);
   RunWriter writer(spec, run_dir, previous_rows, epoch_offset);
   RunOutcome out;
   out.run_dir = run_dir;
@@ -316,7 +329,8 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
     std::ifstream in(png, std::ios::binary);
     const std::string bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
     try {
-      writer.events().AddImagePng("plots/" + fs::path(png).stem().string(), spec.inference.rounds, bytes);
+      writer.events().AddImagePng("plots/" + fs::path(png).stem().string(), spec.inference.rounds,
+                                  bytes);
     } catch (const std::invalid_argument& e) {
       spdlog::warn("{}: {}", png, e.what());
     }
@@ -355,7 +369,8 @@ RunOutcome RunExperiment(const ExperimentSpec& spec, const std::string& run_dir_
        << fs::absolute(spec.source_path).string() << YAML::Key << "created" << YAML::Value
        << UtcNow("%Y-%m-%dT%H:%M:%SZ") << YAML::Key << "ivpost_version" << YAML::Value
        << IVPOST_VERSION << YAML::EndMap;
-  util::AtomicWriteText((fs::path(run_dir) / "run.yaml").string(), std::string(info.c_str()) + "\n");
+  util::AtomicWriteText((fs::path(run_dir) / "run.yaml").string(),
+                        std::string(info.c_str()) + "\n");
   return Execute(spec, run_dir, /*resume=*/false);
 }
 
@@ -364,10 +379,12 @@ RunOutcome ResumeExperiment(const std::string& run_dir) {
   const fs::path spec_path = fs::path(run_dir) / "spec.yaml";
   const fs::path checkpoint = fs::path(run_dir) / "checkpoint" / "state.pt";
   for (const fs::path& p : {info_path, spec_path}) {
-    if (!fs::exists(p)) throw std::runtime_error(p.string() + ": missing; is " + run_dir + " a run directory?");
+    if (!fs::exists(p))
+      throw std::runtime_error(p.string() + ": missing; is " + run_dir + " a run directory?");
   }
   if (!fs::exists(checkpoint)) {
-    throw std::runtime_error(checkpoint.string() + ": no checkpoint yet (the run stopped before its "
+    throw std::runtime_error(checkpoint.string() +
+                             ": no checkpoint yet (the run stopped before its "
                              "first round completed); start it again with ivpost run");
   }
   const YAML::Node info = YAML::LoadFile(info_path.string());
@@ -376,7 +393,8 @@ RunOutcome ResumeExperiment(const std::string& run_dir) {
   text << in.rdbuf();
   // Parse as if from the original spec's location, so relative paths (command
   // argv, policy files) resolve exactly as in the first run.
-  const std::string original = info["spec_path"] ? info["spec_path"].as<std::string>() : spec_path.string();
+  const std::string original =
+      info["spec_path"] ? info["spec_path"].as<std::string>() : spec_path.string();
   ExperimentSpec spec = ParseSpec(text.str(), original);
   return Execute(spec, run_dir, /*resume=*/true);
 }

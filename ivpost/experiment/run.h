@@ -3,11 +3,11 @@
 // leaves on disk (metrics, samples, checkpoint, certificate, summary).
 #pragma once
 
-#include "ivpost/experiment/spec.h"
-#include "ivpost/inference/sequential.h"
-
 #include <string>
 #include <vector>
+
+#include "ivpost/experiment/spec.h"
+#include "ivpost/inference/sequential.h"
 
 namespace ivpost::experiment {
 

@@ -106,7 +106,8 @@ void ParseSimulator(const Doc& root, const std::vector<ParameterSpec>& parameter
   }
 }
 
-void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim, inference::ConditionRule* rule) {
+void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim,
+                    inference::ConditionRule* rule) {
   CheckMap(c, p, {"rule", "quantile", "value"});
   const std::vector<std::string> rules = {"max_reward", "quantile", "fixed"};
   const Doc* rule_doc = c.Find("rule");

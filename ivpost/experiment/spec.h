@@ -2,14 +2,14 @@
 // once by ParseSpec before anything runs (docs/specs.md lists every key).
 #pragma once
 
-#include "ivpost/envs/env_options.h"
-#include "ivpost/flows/maf_options.h"
-#include "ivpost/inference/options.h"
-
 #include <cstdint>
 #include <stdexcept>
 #include <string>
 #include <vector>
+
+#include "ivpost/envs/env_options.h"
+#include "ivpost/flows/maf_options.h"
+#include "ivpost/inference/options.h"
 
 namespace ivpost::experiment {
 
@@ -21,21 +21,21 @@ struct ParameterSpec {
 };
 
 struct OutputSpec {
-  std::string dir = "runs";        ///< run directories go to <dir>/<name>/<timestamp>/
+  std::string dir = "runs";  ///< run directories go to <dir>/<name>/<timestamp>/
 };
 
 struct ExperimentSpec {
   std::string name;
   uint64_t seed = 1;
-  std::string device = "cpu";      ///< torch::Device string
-  int64_t threads = 1;             ///< torch intra-op threads
+  std::string device = "cpu";  ///< torch::Device string
+  int64_t threads = 1;         ///< torch intra-op threads
   std::vector<ParameterSpec> parameters;
   envs::SimulatorSpec simulator;
-  flows::MafOptions flow;          ///< features/context_features are filled from parameters/simulator
-  inference::SequentialOptions inference;     ///< inference.seed mirrors the top-level seed
+  flows::MafOptions flow;  ///< features/context_features are filled from parameters/simulator
+  inference::SequentialOptions inference;  ///< inference.seed mirrors the top-level seed
   OutputSpec output;
-  std::string source_path;         ///< the file it was read from (for messages)
-  std::string resolved_yaml;       ///< the spec after base: merging and --set overrides, re-emitted
+  std::string source_path;    ///< the file it was read from (for messages)
+  std::string resolved_yaml;  ///< the spec after base: merging and --set overrides, re-emitted
 };
 
 /// A spec that cannot be used. what() is one line: "<file>:<line>: <key.path>: <problem>".

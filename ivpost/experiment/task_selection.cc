@@ -1,14 +1,5 @@
 #include "ivpost/experiment/task_selection.h"
 
-#include "ivpost/envs/fetchbox/fetchbox.h"
-#include "ivpost/envs/registry.h"
-#include "ivpost/experiment/report.h"
-#include "ivpost/util/paths.h"
-#include "ivpost/experiment/run.h"
-#include "ivpost/inference/certificate.h"
-#include "ivpost/util/atomic_file.h"
-#include "ivpost/util/subprocess.h"
-
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
@@ -19,6 +10,15 @@
 #include <map>
 #include <memory>
 #include <sstream>
+
+#include "ivpost/envs/fetchbox/fetchbox.h"
+#include "ivpost/envs/registry.h"
+#include "ivpost/experiment/report.h"
+#include "ivpost/experiment/run.h"
+#include "ivpost/inference/certificate.h"
+#include "ivpost/util/atomic_file.h"
+#include "ivpost/util/paths.h"
+#include "ivpost/util/subprocess.h"
 
 namespace ivpost::experiment {
 namespace {
@@ -47,7 +47,8 @@ std::string ParametersOverride(const ExperimentSpec& base, const std::vector<std
       low = r[0];
       high = r[1];
     }
-    out += (i ? ", " : "") + std::string("{name: ") + names[i] + ", low: " + Num(low) + ", high: " + Num(high) + "}";
+    out += (i ? ", " : "") + std::string("{name: ") + names[i] + ", low: " + Num(low) +
+           ", high: " + Num(high) + "}";
   }
   return out + "]";
 }
@@ -90,7 +91,8 @@ std::vector<PolicyCalibration> Calibrate(const std::vector<SelectionPolicySpec>&
     if (!at::isnan(pred).any().item<bool>()) {
       k.predicted = pred.mean().item<double>();
       if (r.rollout_estimates.defined()) {
-        const at::Tensor est = r.rollout_estimates.select(1, static_cast<int64_t>(c)).to(at::kDouble);
+        const at::Tensor est =
+            r.rollout_estimates.select(1, static_cast<int64_t>(c)).to(at::kDouble);
         k.rollouts = est.mean().item<double>();
         k.mean_abs_error = (pred - est).abs().mean().item<double>();
       }
@@ -104,7 +106,8 @@ std::vector<PolicyCalibration> Calibrate(const std::vector<SelectionPolicySpec>&
 /// certificate's P(success | belief), belief_rollouts' estimates (when it
 /// ran), and each method's choice by policy name.
 void WriteTrialsCsv(const std::string& path, const std::vector<std::string>& names,
-                    const std::vector<SelectionPolicySpec>& policies, const selection::TrialsResult& r) {
+                    const std::vector<SelectionPolicySpec>& policies,
+                    const selection::TrialsResult& r) {
   const bool reference = r.rollout_estimates.defined();
   std::string text = "trial";
   for (const auto& n : names) text += "," + n;
@@ -130,7 +133,8 @@ void WriteTrialsCsv(const std::string& path, const std::vector<std::string>& nam
     for (size_t c = 0; c < policies.size(); ++c) text += "," + Num(reward[i][c]);
     for (size_t c = 0; c < policies.size(); ++c) text += "," + Num(predicted[i][c]);
     if (reference) {
-      for (size_t c = 0; c < policies.size(); ++c) text += "," + Num(estimate[i * policies.size() + c]);
+      for (size_t c = 0; c < policies.size(); ++c)
+        text += "," + Num(estimate[i * policies.size() + c]);
     }
     text += "," + name_of(r.chosen_logprob, i) + "," + name_of(r.chosen_success, i);
     if (reference) text += "," + name_of(r.chosen_rollouts, i);
@@ -147,7 +151,8 @@ void WriteTrialsCsv(const std::string& path, const std::vector<std::string>& nam
 std::string CertificateMismatch(const inference::Certificate& c, const ExperimentSpec& spec) {
   std::vector<std::string> diffs;
   const inference::ParameterSpace space = SpaceOf(spec);
-  if (c.space.names() != space.names() || c.space.low() != space.low() || c.space.high() != space.high()) {
+  if (c.space.names() != space.names() || c.space.low() != space.low() ||
+      c.space.high() != space.high()) {
     diffs.push_back("its parameters or their ranges differ");
   }
   const flows::MafOptions& a = c.flow_options;
@@ -157,13 +162,15 @@ std::string CertificateMismatch(const inference::Certificate& c, const Experimen
     diffs.push_back("its flow's shape differs");
   }
   if (a.bounded() != b.bounded()) {
-    diffs.push_back(std::string("its flow is ") + (a.bounded() ? "on the box" : "unbounded") + ", the spec's " +
+    diffs.push_back(std::string("its flow is ") + (a.bounded() ? "on the box" : "unbounded") +
+                    ", the spec's " +
                     (b.bounded() ? "on the box (inference.flow.support: box)" : "unbounded"));
   }
   if (c.provenance.seed != spec.seed) diffs.push_back("its seed differs");
   if (c.provenance.rounds != spec.inference.rounds) diffs.push_back("its number of rounds differs");
   if (c.provenance.simulator != spec.simulator.type) diffs.push_back("its simulator differs");
-  if (spec.inference.condition.kind == inference::ConditionRule::Kind::kFixed && c.condition != spec.inference.condition.value) {
+  if (spec.inference.condition.kind == inference::ConditionRule::Kind::kFixed &&
+      c.condition != spec.inference.condition.value) {
     diffs.push_back("its r* differs");
   }
   std::string out;
@@ -175,17 +182,23 @@ std::string CertificateMismatch(const inference::Certificate& c, const Experimen
 
 TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   const fs::path out_dir = fs::path(t.output_dir);
-  const fs::path cert_root = t.certificates_dir.empty() ? out_dir / "certificates" : fs::path(t.certificates_dir);
+  const fs::path cert_root =
+      t.certificates_dir.empty() ? out_dir / "certificates" : fs::path(t.certificates_dir);
   fs::create_directories(out_dir);
-  std::vector<std::string> csv_lines = {"subset,dimension,method,mean_reward,standard_error,trials,failed_rollouts"};
+  std::vector<std::string> csv_lines = {
+      "subset,dimension,method,mean_reward,standard_error,trials,failed_rollouts"};
   std::vector<std::string> methods_order;
-  std::map<std::string, std::map<std::string, selection::MethodResult>> results;  // subset -> method
+  std::map<std::string, std::map<std::string, selection::MethodResult>>
+      results;  // subset -> method
   std::vector<std::string> comparison_lines = {
-      "subset,dimension,method,baseline,difference,paired_standard_error,z,gap_closed,attainable_gap_closed"};
+      "subset,dimension,method,baseline,difference,paired_standard_error,z,gap_closed,attainable_"
+      "gap_closed"};
   std::vector<std::pair<std::string, std::string>> comparison_order;  // (selector, baseline)
-  std::map<std::string, std::map<std::pair<std::string, std::string>, selection::Comparison>> comparisons;
+  std::map<std::string, std::map<std::pair<std::string, std::string>, selection::Comparison>>
+      comparisons;
   std::map<std::string, std::map<std::string, double>> gap_closed;  // subset -> selector -> share
-  std::map<std::string, std::map<std::string, double>> attainable;  // the same, of the belief_rollouts gap
+  std::map<std::string, std::map<std::string, double>>
+      attainable;  // the same, of the belief_rollouts gap
   std::map<std::string, std::vector<PolicyCalibration>> calibration;  // subset -> per policy
 
   for (const auto& subset : t.subsets) {
@@ -199,10 +212,11 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
       const fs::path run_dir = cert_root / subset.name / policy.name;
       const fs::path cert_path = run_dir / "certificate.pt";
       if (fs::exists(cert_path) && fs::exists(run_dir / "checkpoint" / "state.pt")) {
-        spdlog::info("task selection: {} / {}: reusing {}", subset.name, policy.name, cert_path.string());
+        spdlog::info("task selection: {} / {}: reusing {}", subset.name, policy.name,
+                     cert_path.string());
       } else {
-        spdlog::info("task selection: {} / {}: running {} over {} parameters", subset.name, policy.name,
-                     policy.spec, subset.parameters.size());
+        spdlog::info("task selection: {} / {}: running {} over {} parameters", subset.name,
+                     policy.name, policy.spec, subset.parameters.size());
         RunExperiment(spec, run_dir.string());
       }
       inference::Certificate cert = inference::LoadCertificate(cert_path.string());
@@ -210,7 +224,8 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
       // by other settings (say, an unbounded flow when the policy's set now
       // asks for box support) would silently answer for the wrong model.
       if (const std::string why = CertificateMismatch(cert, spec); !why.empty()) {
-        throw std::runtime_error(cert_path.string() + ": not the certificate this experiment asks for " + subset.name +
+        throw std::runtime_error(cert_path.string() +
+                                 ": not the certificate this experiment asks for " + subset.name +
                                  " / " + policy.name + ": " + why + "; delete " + run_dir.string() +
                                  " to train it again, or point output.certificates elsewhere");
       }
@@ -222,40 +237,46 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
     }
     std::vector<inference::Simulator*> raw;
     for (auto& s : sims) raw.push_back(s.get());
-    spdlog::info("task selection: {}: {} trials, {} rollouts per policy (true objects{})", subset.name, t.trials,
-                 t.trials * (1 + t.belief.rollouts),
-                 t.belief.rollouts > 0 ? " and " + std::to_string(t.belief.rollouts) + " belief draws each" : "");
-    const selection::TrialsResult r =
-        selection::RunSelectionTrials(candidates, raw, subset.parameters, t.trials, t.belief, t.seed);
+    spdlog::info("task selection: {}: {} trials, {} rollouts per policy (true objects{})",
+                 subset.name, t.trials, t.trials * (1 + t.belief.rollouts),
+                 t.belief.rollouts > 0
+                     ? " and " + std::to_string(t.belief.rollouts) + " belief draws each"
+                     : "");
+    const selection::TrialsResult r = selection::RunSelectionTrials(
+        candidates, raw, subset.parameters, t.trials, t.belief, t.seed);
     const auto record = [&](const selection::MethodResult& m) {
       if (std::find(methods_order.begin(), methods_order.end(), m.method) == methods_order.end()) {
         methods_order.push_back(m.method);
       }
       results[subset.name][m.method] = m;
-      csv_lines.push_back(subset.name + "," + std::to_string(subset.parameters.size()) + "," + m.method + "," +
-                          Num(m.mean) + "," + Num(m.se) + "," + std::to_string(t.trials) + "," +
-                          std::to_string(r.failed_rollouts));
+      csv_lines.push_back(subset.name + "," + std::to_string(subset.parameters.size()) + "," +
+                          m.method + "," + Num(m.mean) + "," + Num(m.se) + "," +
+                          std::to_string(t.trials) + "," + std::to_string(r.failed_rollouts));
       spdlog::info("task selection: {}: {} {:.3f} +- {:.3f}", subset.name, m.method, m.mean, m.se);
     };
     for (const auto& m : r.methods) record(m);
     // belief_rollouts on half its draws: a convergence check, listed last.
     if (!r.rollouts_half.method.empty()) record(r.rollouts_half);
-    WriteTrialsCsv((out_dir / ("trials_" + subset.name + ".csv")).string(), subset.parameters, t.policies, r);
+    WriteTrialsCsv((out_dir / ("trials_" + subset.name + ".csv")).string(), subset.parameters,
+                   t.policies, r);
     calibration[subset.name] = Calibrate(t.policies, r);
     for (const auto& [selector, share] : r.gap_closed) gap_closed[subset.name][selector] = share;
-    for (const auto& [selector, share] : r.attainable_gap_closed) attainable[subset.name][selector] = share;
+    for (const auto& [selector, share] : r.attainable_gap_closed)
+      attainable[subset.name][selector] = share;
     for (const auto& c : r.comparisons) {
       const auto key = std::make_pair(c.method, c.baseline);
-      if (std::find(comparison_order.begin(), comparison_order.end(), key) == comparison_order.end()) {
+      if (std::find(comparison_order.begin(), comparison_order.end(), key) ==
+          comparison_order.end()) {
         comparison_order.push_back(key);
       }
       comparisons[subset.name][key] = c;
-      comparison_lines.push_back(subset.name + "," + std::to_string(subset.parameters.size()) + "," + c.method + "," +
-                                 c.baseline + "," + Num(c.difference) + "," + Num(c.se) + "," + Num(c.z()) + "," +
-                                 Num(gap_closed[subset.name][c.method]) + "," +
-                                 (attainable[subset.name].count(c.method) ? Num(attainable[subset.name][c.method]) : ""));
-      spdlog::info("task selection: {}: {} - {} = {:+.3f} +- {:.3f} (paired, z {:.1f})", subset.name, c.method,
-                   c.baseline, c.difference, c.se, c.z());
+      comparison_lines.push_back(
+          subset.name + "," + std::to_string(subset.parameters.size()) + "," + c.method + "," +
+          c.baseline + "," + Num(c.difference) + "," + Num(c.se) + "," + Num(c.z()) + "," +
+          Num(gap_closed[subset.name][c.method]) + "," +
+          (attainable[subset.name].count(c.method) ? Num(attainable[subset.name][c.method]) : ""));
+      spdlog::info("task selection: {}: {} - {} = {:+.3f} +- {:.3f} (paired, z {:.1f})",
+                   subset.name, c.method, c.baseline, c.difference, c.se, c.z());
     }
   }
 
@@ -296,7 +317,8 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   }
   std::vector<std::string> selectors;
   for (const auto& key : comparison_order) {
-    if (std::find(selectors.begin(), selectors.end(), key.first) == selectors.end()) selectors.push_back(key.first);
+    if (std::find(selectors.begin(), selectors.end(), key.first) == selectors.end())
+      selectors.push_back(key.first);
   }
   for (const auto& sel : selectors) {
     md << "| " << sel << " | gap closed |";
@@ -316,18 +338,22 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
     md << "| " << sel << " | attainable gap closed |";
     for (const auto& s : t.subsets) {
       char cell[32];
-      std::snprintf(cell, sizeof(cell), " %.2f |", attainable[s.name].count(sel) ? attainable[s.name][sel] : std::nan(""));
+      std::snprintf(cell, sizeof(cell), " %.2f |",
+                    attainable[s.name].count(sel) ? attainable[s.name][sel] : std::nan(""));
       md << cell;
     }
     md << "\n";
   }
-  md << "\nDifferences of mean reward on the same trials, ± the paired standard error; gap closed = "
+  md << "\nDifferences of mean reward on the same trials, ± the paired standard error; gap closed "
+        "= "
         "(selector - best always_*) / (oracle - best always_*).";
   if (any_attainable) {
-    md << " Attainable gap closed = (selector - best always_*) / (belief_rollouts - best always_*): belief_rollouts "
+    md << " Attainable gap closed = (selector - best always_*) / (belief_rollouts - best "
+          "always_*): belief_rollouts "
           "rolls each policy out on "
        << t.belief.rollouts
-       << " draws of the belief per trial and picks the better, the Bayes choice from the belief alone.";
+       << " draws of the belief per trial and picks the better, the Bayes choice from the belief "
+          "alone.";
   }
   md << "\n";
   // Calibration: each certificate's P(success | belief) against what the
@@ -355,9 +381,12 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
       md << "\n";
     }
   }
-  md << "\nEach certificate's estimate of P(success | belief) (the success criterion's score) against the "
+  md << "\nEach certificate's estimate of P(success | belief) (the success criterion's score) "
+        "against the "
         "policy's reward on the true objects"
-     << (any_rollouts ? " and against belief_rollouts' unbiased estimate of the same number, trial by trial" : "")
+     << (any_rollouts
+             ? " and against belief_rollouts' unbiased estimate of the same number, trial by trial"
+             : "")
      << ". Per-trial values: `trials_<subset>.csv`.\n";
   out.comparisons_path = (out_dir / "comparisons.csv").string();
   std::string comparisons_csv;
@@ -383,7 +412,8 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   if (fs::exists(script) && fs::exists("/usr/bin/python3") && plot()) {
     out.plot_path = png;
   } else {
-    spdlog::warn("task selection: no bar chart ({} or /usr/bin/python3 with matplotlib missing)", script);
+    spdlog::warn("task selection: no bar chart ({} or /usr/bin/python3 with matplotlib missing)",
+                 script);
   }
   return out;
 }

@@ -5,10 +5,10 @@
 // of selection/trials.h; a CSV, a markdown table and a grouped bar chart.
 #pragma once
 
-#include "ivpost/selection/trials.h"
-
 #include <string>
 #include <vector>
+
+#include "ivpost/selection/trials.h"
 
 namespace ivpost::experiment {
 
@@ -39,12 +39,13 @@ struct TaskSelectionSpec {
 };
 
 /// Parsed like experiment specs; throws SpecError "<file>:<line>: <key>: <problem>".
-TaskSelectionSpec LoadTaskSelectionSpec(const std::string& path, const std::vector<std::string>& overrides = {});
+TaskSelectionSpec LoadTaskSelectionSpec(const std::string& path,
+                                        const std::vector<std::string>& overrides = {});
 
 struct TaskSelectionOutcome {
   std::string csv_path, table_path, plot_path;  ///< plot_path empty if the plot could not be drawn
-  std::string comparisons_path;                 ///< paired selector - baseline differences, gap closed
-  std::string table;                            ///< the markdown table
+  std::string comparisons_path;  ///< paired selector - baseline differences, gap closed
+  std::string table;             ///< the markdown table
 };
 
 /// Runs (or reuses) the certificates and the trials of every subset. The

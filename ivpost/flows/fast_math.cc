@@ -1,12 +1,12 @@
 #include "ivpost/flows/fast_math.h"
 
-#include "ivpost/flows/simd_kernels.h"
-
 #include <ATen/Parallel.h>
 #include <torch/csrc/autograd/custom_function.h>
 
 #include <cmath>
 #include <cstring>
+
+#include "ivpost/flows/simd_kernels.h"
 
 namespace ivpost::flows {
 namespace {

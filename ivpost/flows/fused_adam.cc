@@ -89,8 +89,8 @@ double FusedAdam::FusedStep(double max_norm) {
         for (int j = 0; j < 8; ++j) part[j] += static_cast<double>(g[k + j]) * g[k + j];
       }
       for (; k < n; ++k) part[0] += static_cast<double>(g[k]) * g[k];
-      const double s = ((part[0] + part[1]) + (part[2] + part[3])) +
-                       ((part[4] + part[5]) + (part[6] + part[7]));
+      const double s =
+          ((part[0] + part[1]) + (part[2] + part[3])) + ((part[4] + part[5]) + (part[6] + part[7]));
       const float norm_p = static_cast<float>(std::sqrt(s));  // torch: a float tensor
       sum += static_cast<double>(norm_p) * norm_p;
     }

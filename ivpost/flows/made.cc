@@ -1,9 +1,9 @@
 #include "ivpost/flows/made.h"
 
-#include "ivpost/flows/fast_math.h"
-
 #include <algorithm>
 #include <string>
+
+#include "ivpost/flows/fast_math.h"
 
 namespace ivpost::flows {
 namespace {
@@ -45,8 +45,9 @@ void MadeImpl::reset() {
     hidden_layers_.push_back(register_module("hidden_" + index, torch::nn::Linear(h, h)));
     if (options_.batch_norm()) {
       // nflows: BatchNorm1d(H, eps=1e-3) at the input of each feed-forward block.
-      batch_norms_.push_back(register_module(
-          "batch_norm_" + index, torch::nn::BatchNorm1d(torch::nn::BatchNorm1dOptions(h).eps(1e-3))));
+      batch_norms_.push_back(
+          register_module("batch_norm_" + index,
+                          torch::nn::BatchNorm1d(torch::nn::BatchNorm1dOptions(h).eps(1e-3))));
     }
   }
   output_layer_ = register_module("output", torch::nn::Linear(h, 2 * d));

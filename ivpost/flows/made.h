@@ -10,9 +10,6 @@
 // first, then all shifts (nflows interleaves them; the function is the same).
 #pragma once
 
-#include "ivpost/flows/fused_flow.h"
-#include "ivpost/flows/maf_options.h"
-
 #include <torch/nn/cloneable.h>
 #include <torch/nn/modules/batchnorm.h>
 #include <torch/nn/modules/linear.h>
@@ -20,6 +17,9 @@
 
 #include <utility>
 #include <vector>
+
+#include "ivpost/flows/fused_flow.h"
+#include "ivpost/flows/maf_options.h"
 
 namespace ivpost::flows {
 

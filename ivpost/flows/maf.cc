@@ -1,7 +1,5 @@
 #include "ivpost/flows/maf.h"
 
-#include "ivpost/util/shape_string.h"
-
 #include <ATen/CPUGeneratorImpl.h>
 #include <c10/util/irange.h>
 #include <spdlog/spdlog.h>
@@ -13,6 +11,8 @@
 #include <sstream>
 #include <stdexcept>
 #include <string>
+
+#include "ivpost/util/shape_string.h"
 
 namespace ivpost::flows {
 namespace {
@@ -31,8 +31,8 @@ std::pair<at::Tensor, at::Tensor> MeanStd(const at::Tensor& x, double min_std) {
 }  // namespace
 
 void CheckShape2d(const at::Tensor& t, int64_t rows, int64_t cols, const char* what) {
-  const bool ok = t.defined() && t.dim() == 2 && (rows < 0 || t.size(0) == rows) &&
-                  t.size(1) == cols;
+  const bool ok =
+      t.defined() && t.dim() == 2 && (rows < 0 || t.size(0) == rows) && t.size(1) == cols;
   if (!ok) {
     std::ostringstream os;
     os << what << ": expected shape [" << (rows < 0 ? std::string("N") : std::to_string(rows))
@@ -73,8 +73,9 @@ void MafImpl::reset() {
     const auto& lo = options_.support_low();
     const auto& hi = options_.support_high();
     if (static_cast<int64_t>(lo.size()) != d || static_cast<int64_t>(hi.size()) != d) {
-      throw std::invalid_argument("MAF: box support needs " + std::to_string(d) + " low and high values, got " +
-                                  std::to_string(lo.size()) + " and " + std::to_string(hi.size()));
+      throw std::invalid_argument("MAF: box support needs " + std::to_string(d) +
+                                  " low and high values, got " + std::to_string(lo.size()) +
+                                  " and " + std::to_string(hi.size()));
     }
     for (int64_t i = 0; i < d; ++i) {
       if (!(std::isfinite(lo[i]) && std::isfinite(hi[i]) && lo[i] < hi[i])) {
@@ -104,7 +105,8 @@ void MafImpl::FitStandardization(const at::Tensor& theta, const at::Tensor& cont
   if (theta.size(0) < 1) throw std::invalid_argument("MAF standardization: no rows");
   torch::NoGradGuard no_grad;
   // With box support the statistics are those of theta', which the MADEs see.
-  auto [tm, ts] = MeanStd(ToUnbounded(CheckTheta(theta, "MAF standardization theta")).first, kThetaMinStd);
+  auto [tm, ts] =
+      MeanStd(ToUnbounded(CheckTheta(theta, "MAF standardization theta")).first, kThetaMinStd);
   auto [cm, cs] = MeanStd(context, kContextMinStd);
   theta_mean_.copy_(tm);
   theta_std_.copy_(ts);
@@ -208,9 +210,11 @@ at::Tensor MafImpl::LogProbPairs(const at::Tensor& theta, const at::Tensor& cont
   const at::Tensor c = CheckContext(context, "MAF log_prob_pairs context");
   if (theta_index.dim() != 1 || context_index.dim() != 1 ||
       theta_index.size(0) != context_index.size(0)) {
-    throw std::invalid_argument("MAF log_prob_pairs: expected two 1-D index tensors of equal "
-                                "length, got " + util::ShapeString(theta_index.sizes()) + " and " +
-                                util::ShapeString(context_index.sizes()));
+    throw std::invalid_argument(
+        "MAF log_prob_pairs: expected two 1-D index tensors of equal "
+        "length, got " +
+        util::ShapeString(theta_index.sizes()) + " and " +
+        util::ShapeString(context_index.sizes()));
   }
   const at::Tensor ti = theta_index.to(th.device(), at::kLong);
   const at::Tensor ci = context_index.to(th.device(), at::kLong);
@@ -241,8 +245,8 @@ at::Tensor MafImpl::Inverse(const at::Tensor& z, const at::Tensor& context) cons
     // i + 1 coordinates are final; D passes invert the layer exactly.
     at::Tensor x = at::zeros_like(target);
     for (int64_t i = 0; i < d; ++i) {
-      auto [a, t] = fused ? FusedMadeScaleShift(x, terms[k], tensors[k])
-                          : mades_[k]->ScaleShift(x, terms[k]);
+      auto [a, t] =
+          fused ? FusedMadeScaleShift(x, terms[k], tensors[k]) : mades_[k]->ScaleShift(x, terms[k]);
       x = (target - t) / (at::softplus(a) + kScaleEpsilon);
     }
     y = x;
@@ -250,15 +254,16 @@ at::Tensor MafImpl::Inverse(const at::Tensor& z, const at::Tensor& context) cons
   y = y * theta_std_ + theta_mean_;
   if (!options_.bounded()) return y;
   const at::Tensor lo = support_low_.to(at::kDouble);
-  return (lo + (support_high_.to(at::kDouble) - lo) * at::sigmoid(y.to(at::kDouble))).to(at::kFloat);
+  return (lo + (support_high_.to(at::kDouble) - lo) * at::sigmoid(y.to(at::kDouble)))
+      .to(at::kFloat);
 }
 
 at::Tensor MafImpl::Sample(int64_t n, const at::Tensor& context, at::Generator generator) const {
   if (n < 0) throw std::invalid_argument("MAF sample: n must be >= 0, got " + std::to_string(n));
   const at::Tensor c = CheckContext(context, "MAF sample context");
   if (c.size(0) != 1) CheckShape2d(c, 1, options_.context_features(), "MAF sample context");
-  at::Tensor z = at::randn({n, options_.features()}, generator,
-                           at::TensorOptions().dtype(at::kFloat));
+  at::Tensor z =
+      at::randn({n, options_.features()}, generator, at::TensorOptions().dtype(at::kFloat));
   return Inverse(z.to(theta_mean_.device()), c);
 }
 

@@ -14,15 +14,15 @@
 // log q = -inf; samples always lie inside.
 #pragma once
 
-#include "ivpost/flows/made.h"
-#include "ivpost/flows/maf_options.h"
-
 #include <ATen/core/Generator.h>
 #include <torch/nn/cloneable.h>
 #include <torch/nn/modules/container/modulelist.h>
 #include <torch/nn/pimpl.h>
 
 #include <utility>
+
+#include "ivpost/flows/made.h"
+#include "ivpost/flows/maf_options.h"
 
 namespace ivpost::flows {
 
@@ -82,7 +82,8 @@ class MafImpl : public torch::nn::Cloneable<MafImpl> {
   /// Box support: low and high [D] (float32); undefined for an unbounded flow.
   const at::Tensor& support_low() const { return support_low_; }
   const at::Tensor& support_high() const { return support_high_; }
-  /// The fixed permutation after transform k (column j of the output is column perm[j] of the input).
+  /// The fixed permutation after transform k (column j of the output is column perm[j] of the
+  /// input).
   const at::Tensor& permutation(int64_t k) const { return permutations_[k]; }
   const Made& made(int64_t k) const { return mades_[k]; }
 

@@ -17,9 +17,9 @@ struct MafOptions {
   TORCH_ARG(int64_t, context_features) = 1;  ///< D_x >= 1
   TORCH_ARG(int64_t, hidden) = 50;
   TORCH_ARG(int64_t, transforms) = 5;
-  TORCH_ARG(int64_t, blocks) = 2;            ///< masked hidden layers after the first (3 in all)
-  TORCH_ARG(bool, batch_norm) = false;       ///< sbi HEAD: off; sbi <= 0.17: on
-  TORCH_ARG(uint64_t, seed) = 0;             ///< draws the fixed random permutations
+  TORCH_ARG(int64_t, blocks) = 2;       ///< masked hidden layers after the first (3 in all)
+  TORCH_ARG(bool, batch_norm) = false;  ///< sbi HEAD: off; sbi <= 0.17: on
+  TORCH_ARG(uint64_t, seed) = 0;        ///< draws the fixed random permutations
   /// Empty (the default, sbi's MAF): the flow lives on R^D and can leak mass
   /// out of a bounded prior. Both given (D values each, low < high): the flow
   /// lives on the box [low, high]^D, through an elementwise logit before the

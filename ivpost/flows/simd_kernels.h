@@ -76,7 +76,7 @@ __attribute__((target("avx2,fma"))) inline void TanhAvx2(const float* x, float* 
 }
 
 __attribute__((target("avx2,fma"))) inline void TanhBackwardAvx2(const float* g, const float* y,
-                                                          float* gx, int64_t n) {
+                                                                 float* gx, int64_t n) {
   for (int64_t i = 0; i < n; ++i) gx[i] = g[i] * (1.0f - y[i] * y[i]);
 }
 
@@ -86,6 +86,5 @@ inline bool DetectAvx2() { return false; }
 #endif
 
 inline const bool kUseAvx2 = DetectAvx2();
-
 
 }  // namespace ivpost::flows::simd

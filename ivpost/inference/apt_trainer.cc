@@ -1,9 +1,5 @@
 #include "ivpost/inference/apt_trainer.h"
 
-#include "ivpost/flows/fused_adam.h"
-#include "ivpost/inference/random_streams.h"
-#include "ivpost/util/timer.h"
-
 #include <ATen/CPUGeneratorImpl.h>
 #include <spdlog/spdlog.h>
 #include <torch/autograd.h>
@@ -15,6 +11,10 @@
 #include <limits>
 #include <mutex>
 #include <stdexcept>
+
+#include "ivpost/flows/fused_adam.h"
+#include "ivpost/inference/random_streams.h"
+#include "ivpost/util/timer.h"
 
 namespace ivpost::inference {
 namespace {
@@ -66,7 +66,8 @@ void InitializeFlowParameters(flows::MafImpl& flow, at::Generator generator) {
       ++layers;
     }
   }
-  if (layers == 0) throw std::logic_error("InitializeFlowParameters: the flow has no Linear layers");
+  if (layers == 0)
+    throw std::logic_error("InitializeFlowParameters: the flow has no Linear layers");
 }
 
 at::Tensor DrawAtoms(int64_t batch, int64_t atoms, at::Generator generator) {
@@ -123,7 +124,8 @@ at::Tensor AtomicLoss(const flows::Maf& flow, const BoxUniform& prior, const at:
   at::Tensor log_proposal_posterior = logits.select(1, 0) - at::logsumexp(logits, 1);
   if (combined_loss && prior_row.defined()) {
     // sbi use_combined_loss: plain MLE on rows simulated from the prior.
-    log_proposal_posterior = log_proposal_posterior + prior_row.to(log_q.dtype()) * log_q.select(1, 0);
+    log_proposal_posterior =
+        log_proposal_posterior + prior_row.to(log_q.dtype()) * log_q.select(1, 0);
   }
   return -log_proposal_posterior.mean();
 }
@@ -165,7 +167,8 @@ double AptTrainer::RunEpoch(const at::Tensor& theta, const at::Tensor& x,
     } else if (optimizer != nullptr) {
       optimizer->zero_grad();
       loss.backward();
-      if (options_.clip_norm > 0) torch::nn::utils::clip_grad_norm_(flow_->parameters(), options_.clip_norm);
+      if (options_.clip_norm > 0)
+        torch::nn::utils::clip_grad_norm_(flow_->parameters(), options_.clip_norm);
       optimizer->step();
     }
     total += value;
@@ -197,11 +200,13 @@ TrainResult AptTrainer::Train(const Dataset& data, int64_t round, uint64_t seed,
   const int64_t n_val = n - n_train;
   const int64_t min_val = result.atomic ? 2 : 1;
   if (n_train < 2 || n_val < min_val) {
-    throw std::runtime_error("APT: " + std::to_string(n) + " valid simulations are too few to train (" +
-                             std::to_string(n_train) + " train, " + std::to_string(n_val) +
+    throw std::runtime_error("APT: " + std::to_string(n) +
+                             " valid simulations are too few to train (" + std::to_string(n_train) +
+                             " train, " + std::to_string(n_val) +
                              " validation rows); simulate more or lower validation_fraction");
   }
-  const at::Tensor split = valid.index_select(0, at::randperm(n, MakeGenerator(seed, round, Stream::kSplit), at::kLong));
+  const at::Tensor split =
+      valid.index_select(0, at::randperm(n, MakeGenerator(seed, round, Stream::kSplit), at::kLong));
   const at::Tensor train_rows = split.slice(0, 0, n_train).to(device_);
   const at::Tensor val_rows = split.slice(0, n_train, n).to(device_);
   result.train_rows = n_train;

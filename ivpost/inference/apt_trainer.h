@@ -14,15 +14,15 @@
 // together. Constant terms of log q (the z-score Jacobian) cancel in the softmax.
 #pragma once
 
-#include "ivpost/flows/maf.h"
-#include "ivpost/inference/dataset.h"
-#include "ivpost/inference/options.h"
-#include "ivpost/inference/parameter_space.h"
-
 #include <c10/core/Device.h>
 
 #include <functional>
 #include <vector>
+
+#include "ivpost/flows/maf.h"
+#include "ivpost/inference/dataset.h"
+#include "ivpost/inference/options.h"
+#include "ivpost/inference/parameter_space.h"
 
 namespace ivpost::inference {
 
@@ -35,11 +35,11 @@ struct EpochRecord {
 
 struct TrainResult {
   int64_t round = 0;
-  bool atomic = false;            ///< atomic APT loss (round > 0) or plain NLL
-  int64_t atoms = 0;              ///< M actually used
+  bool atomic = false;  ///< atomic APT loss (round > 0) or plain NLL
+  int64_t atoms = 0;    ///< M actually used
   int64_t train_rows = 0;
   int64_t validation_rows = 0;
-  int64_t invalid_rows = 0;       ///< pooled rows excluded for non-finite x
+  int64_t invalid_rows = 0;  ///< pooled rows excluded for non-finite x
   int64_t epochs = 0;
   int64_t best_epoch = 0;
   double best_validation_loss = 0.0;

@@ -1,12 +1,12 @@
 #include "ivpost/inference/certificate.h"
 
-#include "ivpost/util/atomic_file.h"
-
 #include <torch/serialize.h>
 #include <yaml-cpp/yaml.h>
 
 #include <filesystem>
 #include <stdexcept>
+
+#include "ivpost/util/atomic_file.h"
 
 namespace ivpost::inference {
 namespace {
@@ -66,7 +66,8 @@ std::string MetadataYaml(const Certificate& c) {
 template <typename T>
 T Get(const YAML::Node& node, const char* key, const std::string& path) {
   const YAML::Node v = node[key];
-  if (!v) throw std::runtime_error(path + ": certificate metadata lacks '" + std::string(key) + "'");
+  if (!v)
+    throw std::runtime_error(path + ": certificate metadata lacks '" + std::string(key) + "'");
   try {
     return v.as<T>();
   } catch (const YAML::Exception&) {
@@ -81,23 +82,28 @@ T Get(const YAML::Node& node, const char* key, const std::string& path) {
 void CheckSupport(const Certificate& c) {
   const flows::MafOptions& f = c.flow->options();
   if (f.bounded() != c.flow_options.bounded()) {
-    throw std::invalid_argument("SaveCertificate: flow_options and the flow disagree on box support");
+    throw std::invalid_argument(
+        "SaveCertificate: flow_options and the flow disagree on box support");
   }
   if (f.bounded() && (f.support_low() != c.space.low() || f.support_high() != c.space.high())) {
-    throw std::invalid_argument("SaveCertificate: the flow's box support is not the certificate's parameter box");
+    throw std::invalid_argument(
+        "SaveCertificate: the flow's box support is not the certificate's parameter box");
   }
 }
 
 }  // namespace
 
-Posterior Certificate::MakePosterior() const { return Posterior(flow, BoxUniform(space), sampling); }
+Posterior Certificate::MakePosterior() const {
+  return Posterior(flow, BoxUniform(space), sampling);
+}
 
 at::Tensor Certificate::condition_tensor() const {
   return at::tensor(condition, at::kDouble).to(at::kFloat);
 }
 
 void SaveCertificate(const Certificate& certificate, const std::string& path) {
-  if (!certificate.flow) throw std::invalid_argument("SaveCertificate: the certificate has no flow");
+  if (!certificate.flow)
+    throw std::invalid_argument("SaveCertificate: the certificate has no flow");
   CheckSupport(certificate);
   torch::serialize::OutputArchive archive;
   archive.write("format", c10::IValue(std::string(kFormatTag)));
@@ -111,7 +117,8 @@ void SaveCertificate(const Certificate& certificate, const std::string& path) {
 }
 
 Certificate LoadCertificate(const std::string& path) {
-  if (!std::filesystem::exists(path)) throw std::runtime_error(path + ": certificate file not found");
+  if (!std::filesystem::exists(path))
+    throw std::runtime_error(path + ": certificate file not found");
   torch::serialize::InputArchive archive;
   c10::IValue format, version, metadata;
   try {
@@ -120,7 +127,8 @@ Certificate LoadCertificate(const std::string& path) {
     archive.read("format_version", version);
     archive.read("metadata", metadata);
   } catch (const std::exception&) {  // c10::Error, or jit errors for missing attributes
-    throw std::runtime_error(path + ": not an ivpost certificate (unreadable archive or missing keys)");
+    throw std::runtime_error(path +
+                             ": not an ivpost certificate (unreadable archive or missing keys)");
   }
   if (!format.isString() || format.toStringRef() != kFormatTag) {
     throw std::runtime_error(path + ": not an ivpost certificate (format tag missing)");
@@ -154,7 +162,8 @@ Certificate LoadCertificate(const std::string& path) {
   c.context_names = Get<std::vector<std::string>>(meta, "context_names", path);
   const YAML::Node f = meta["flow"];
   if (!f) throw std::runtime_error(path + ": certificate metadata lacks 'flow'");
-  c.flow_options = flows::MafOptions(Get<int64_t>(f, "features", path), Get<int64_t>(f, "context_features", path))
+  c.flow_options = flows::MafOptions(Get<int64_t>(f, "features", path),
+                                     Get<int64_t>(f, "context_features", path))
                        .hidden(Get<int64_t>(f, "hidden", path))
                        .transforms(Get<int64_t>(f, "transforms", path))
                        .blocks(Get<int64_t>(f, "blocks", path))
@@ -170,7 +179,8 @@ Certificate LoadCertificate(const std::string& path) {
   }
   if (c.flow_options.features() != c.space.dim() ||
       c.flow_options.context_features() != static_cast<int64_t>(c.condition.size())) {
-    throw std::runtime_error(path + ": certificate flow dimensions do not match its parameters / r*");
+    throw std::runtime_error(path +
+                             ": certificate flow dimensions do not match its parameters / r*");
   }
   if (const YAML::Node s = meta["sampling"]) {
     c.sampling.max_batch = Get<int64_t>(s, "max_batch", path);
@@ -202,7 +212,8 @@ Certificate LoadCertificate(const std::string& path) {
     throw std::runtime_error(path + ": certificate flow weights do not match its options: " +
                              e.what_without_backtrace());
   } catch (const std::exception& e) {
-    throw std::runtime_error(path + ": certificate flow weights do not match its options: " + e.what());
+    throw std::runtime_error(path +
+                             ": certificate flow weights do not match its options: " + e.what());
   }
   c.flow->eval();
   return c;

@@ -5,13 +5,13 @@
 // the flow's parameters and buffers.
 #pragma once
 
+#include <string>
+#include <vector>
+
 #include "ivpost/flows/maf.h"
 #include "ivpost/inference/options.h"
 #include "ivpost/inference/parameter_space.h"
 #include "ivpost/inference/posterior.h"
-
-#include <string>
-#include <vector>
 
 namespace ivpost::inference {
 
@@ -23,13 +23,13 @@ namespace ivpost::inference {
 constexpr int64_t kCertificateFormatVersion = 2;
 
 struct CertificateProvenance {
-  std::string name;              ///< experiment name
-  std::string spec_hash;         ///< hash of the resolved spec
+  std::string name;       ///< experiment name
+  std::string spec_hash;  ///< hash of the resolved spec
   uint64_t seed = 0;
-  int64_t rounds = 0;            ///< rounds of training behind it
-  int64_t simulations = 0;       ///< pooled simulations
-  std::string simulator;         ///< simulator type
-  std::string created;           ///< UTC time, ISO 8601
+  int64_t rounds = 0;       ///< rounds of training behind it
+  int64_t simulations = 0;  ///< pooled simulations
+  std::string simulator;    ///< simulator type
+  std::string created;      ///< UTC time, ISO 8601
   std::string ivpost_version;
 };
 
@@ -37,16 +37,17 @@ struct CertificateProvenance {
 /// success rate under the prior. APT targets the posterior under the prior, so
 /// q(theta | r*) / p(theta) * P(success) = P(success | theta) (Bayes' rule).
 struct CertificateCalibration {
-  double prior_success_rate = -1.0;  ///< fraction of round-0 (prior) simulations with x >= r*; < 0: unknown
-  int64_t prior_simulations = 0;     ///< how many valid round-0 simulations it is measured on
+  double prior_success_rate =
+      -1.0;  ///< fraction of round-0 (prior) simulations with x >= r*; < 0: unknown
+  int64_t prior_simulations = 0;  ///< how many valid round-0 simulations it is measured on
 };
 
 struct Certificate {
   ParameterSpace space;
   flows::MafOptions flow_options;
   flows::Maf flow{nullptr};
-  std::vector<double> condition;             ///< r*, one entry per context column
-  std::vector<std::string> context_names;    ///< e.g. {"reward"}
+  std::vector<double> condition;           ///< r*, one entry per context column
+  std::vector<std::string> context_names;  ///< e.g. {"reward"}
   PosteriorSamplingOptions sampling;
   CertificateProvenance provenance;
   CertificateCalibration calibration;

@@ -1,8 +1,5 @@
 #include "ivpost/inference/certificate_export.h"
 
-#include "ivpost/util/atomic_file.h"
-#include "ivpost/util/shape_string.h"
-
 #include <c10/util/Exception.h>
 #include <torch/nn/modules/batchnorm.h>
 
@@ -12,6 +9,9 @@
 #include <sstream>
 #include <stdexcept>
 #include <vector>
+
+#include "ivpost/util/atomic_file.h"
+#include "ivpost/util/shape_string.h"
 
 namespace ivpost::inference {
 namespace {
@@ -41,16 +41,17 @@ std::string FloatLiteral(double v) {
 
 // What the module stores from the flow, per MADE; weights already masked.
 struct MadeBuffers {
-  at::Tensor input_weight, input_bias;     // [H, D], [H]
-  at::Tensor context_weight, context_bias; // [H, C], [H]
+  at::Tensor input_weight, input_bias;                    // [H, D], [H]
+  at::Tensor context_weight, context_bias;                // [H, C], [H]
   std::vector<at::Tensor> hidden_weights, hidden_biases;  // blocks x [H, H], [H]
   std::vector<at::Tensor> bn_scales, bn_shifts;           // blocks x [H] (batch norm only)
-  at::Tensor output_weight, output_bias;   // [2D, H], [2D]
+  at::Tensor output_weight, output_bias;                  // [2D, H], [2D]
 };
 
 // A detached, contiguous float32 CPU copy, checked finite.
 at::Tensor FloatCopy(const at::Tensor& t, const std::string& name) {
-  if (!t.defined()) throw std::invalid_argument("ExportCertificateModule: " + name + " is undefined");
+  if (!t.defined())
+    throw std::invalid_argument("ExportCertificateModule: " + name + " is undefined");
   at::Tensor copy = t.detach().to(at::kCPU, at::kFloat).contiguous().clone();
   if (!at::isfinite(copy).all().item<bool>()) {
     throw std::invalid_argument("ExportCertificateModule: " + name + " has non-finite values");
@@ -61,7 +62,9 @@ at::Tensor FloatCopy(const at::Tensor& t, const std::string& name) {
 at::Tensor Named(const torch::OrderedDict<std::string, at::Tensor>& dict, const std::string& key,
                  const std::string& owner) {
   const at::Tensor* t = dict.find(key);
-  if (!t) throw std::invalid_argument("ExportCertificateModule: " + owner + " has no tensor '" + key + "'");
+  if (!t)
+    throw std::invalid_argument("ExportCertificateModule: " + owner + " has no tensor '" + key +
+                                "'");
   return *t;
 }
 
@@ -83,15 +86,16 @@ std::pair<at::Tensor, at::Tensor> BatchNormAffine(const flows::MadeImpl& made, i
     }
     const at::Tensor mean = bn->running_mean.detach().to(at::kCPU, at::kDouble);
     const at::Tensor var = bn->running_var.detach().to(at::kCPU, at::kDouble);
-    const at::Tensor gamma = bn->weight.defined() ? bn->weight.detach().to(at::kCPU, at::kDouble)
-                                                  : at::ones_like(mean);
-    const at::Tensor beta = bn->bias.defined() ? bn->bias.detach().to(at::kCPU, at::kDouble)
-                                               : at::zeros_like(mean);
+    const at::Tensor gamma =
+        bn->weight.defined() ? bn->weight.detach().to(at::kCPU, at::kDouble) : at::ones_like(mean);
+    const at::Tensor beta =
+        bn->bias.defined() ? bn->bias.detach().to(at::kCPU, at::kDouble) : at::zeros_like(mean);
     const at::Tensor scale = gamma / at::sqrt(var + bn->options.eps());
     return {FloatCopy(scale, owner + "." + name + " scale"),
             FloatCopy(beta - mean * scale, owner + "." + name + " shift")};
   }
-  throw std::invalid_argument("ExportCertificateModule: " + owner + " has no BatchNorm1d '" + name + "'");
+  throw std::invalid_argument("ExportCertificateModule: " + owner + " has no BatchNorm1d '" + name +
+                              "'");
 }
 
 MadeBuffers ExtractMade(const flows::MadeImpl& made, int64_t blocks, bool batch_norm, int64_t k) {
@@ -105,12 +109,13 @@ MadeBuffers ExtractMade(const flows::MadeImpl& made, int64_t blocks, bool batch_
   b.context_bias = FloatCopy(Named(params, "context.bias", owner), owner + " context bias");
   if (static_cast<int64_t>(t.hidden_weights.size()) != blocks) {
     throw std::invalid_argument("ExportCertificateModule: " + owner + " has " +
-                                std::to_string(t.hidden_weights.size()) + " hidden layers, the options say " +
-                                std::to_string(blocks));
+                                std::to_string(t.hidden_weights.size()) +
+                                " hidden layers, the options say " + std::to_string(blocks));
   }
   for (int64_t j = 0; j < blocks; ++j) {
     const std::string layer = owner + " hidden_" + std::to_string(j);
-    b.hidden_weights.push_back(FloatCopy(t.hidden_weights[j] * t.hidden_masks[j], layer + " weight"));
+    b.hidden_weights.push_back(
+        FloatCopy(t.hidden_weights[j] * t.hidden_masks[j], layer + " weight"));
     b.hidden_biases.push_back(FloatCopy(t.hidden_biases[j], layer + " bias"));
     if (batch_norm) {
       auto [scale, shift] = BatchNormAffine(made, j, owner);
@@ -125,13 +130,14 @@ MadeBuffers ExtractMade(const flows::MadeImpl& made, int64_t blocks, bool batch_
 
 at::Tensor CheckedPermutation(const at::Tensor& p, int64_t d, const std::string& name) {
   if (!p.defined() || p.dim() != 1 || p.size(0) != d) {
-    throw std::invalid_argument("ExportCertificateModule: " + name + ": expected [" + std::to_string(d) +
-                                "], got " + (p.defined() ? ShapeString(p.sizes()) : "undefined"));
+    throw std::invalid_argument("ExportCertificateModule: " + name + ": expected [" +
+                                std::to_string(d) + "], got " +
+                                (p.defined() ? ShapeString(p.sizes()) : "undefined"));
   }
   const at::Tensor copy = p.detach().to(at::kCPU, at::kLong).contiguous().clone();
   if (!at::equal(std::get<0>(copy.sort()), at::arange(d, at::kLong))) {
-    throw std::invalid_argument("ExportCertificateModule: " + name + " is not a permutation of 0.." +
-                                std::to_string(d - 1));
+    throw std::invalid_argument("ExportCertificateModule: " + name +
+                                " is not a permutation of 0.." + std::to_string(d - 1));
   }
   return copy;
 }
@@ -156,7 +162,8 @@ struct Layout {
 void EmitMade(std::ostringstream& s, const Layout& l, int64_t k) {
   const std::string m = "self.made_" + std::to_string(k) + "_";
   s << "def _made_" << k << "(self, y: Tensor, context_term: Tensor) -> Tuple[Tensor, Tensor]:\n"
-    << "    h = torch.tanh(torch.addmm(" << m << "input_bias, y, " << m << "input_weight.t()) + context_term)\n";
+    << "    h = torch.tanh(torch.addmm(" << m << "input_bias, y, " << m
+    << "input_weight.t()) + context_term)\n";
   for (int64_t j = 0; j < l.blocks; ++j) {
     const std::string hj = m + "hidden_" + std::to_string(j) + "_";
     if (l.batch_norm) {
@@ -166,7 +173,8 @@ void EmitMade(std::ostringstream& s, const Layout& l, int64_t k) {
     s << "    h = torch.tanh(torch.addmm(" << hj << "bias, h, " << hj << "weight.t()))\n";
   }
   s << "    out = torch.addmm(" << m << "output_bias, h, " << m << "output_weight.t())\n"
-    << "    return out.narrow(1, 0, " << l.d << "), out.narrow(1, " << l.d << ", " << l.d << ")\n\n";
+    << "    return out.narrow(1, 0, " << l.d << "), out.narrow(1, " << l.d << ", " << l.d
+    << ")\n\n";
 }
 
 std::string ModuleSource(const Layout& l) {
@@ -179,18 +187,28 @@ std::string ModuleSource(const Layout& l) {
        "    t = theta\n"
        "    if t.dim() == 1:\n"
        "        t = t.unsqueeze(0)\n"
-       "    assert t.dim() == 2 and t.size(1) == " << d << ", "
-       "\"theta: expected [N, " << d << "] or [" << d << "], got {}\".format(theta.shape)\n"
+       "    assert t.dim() == 2 and t.size(1) == "
+    << d
+    << ", "
+       "\"theta: expected [N, "
+    << d << "] or [" << d
+    << "], got {}\".format(theta.shape)\n"
        "    return t.to(self.theta_mean.device).float()\n\n";
   s << "def _context(self, r: Tensor, rows: int) -> Tensor:\n"
        "    c = r\n"
        "    if c.dim() == 1:\n"
        "        c = c.unsqueeze(0)\n"
-       "    ok = c.dim() == 2 and c.size(1) == " << c << " and (c.size(0) == 1 or c.size(0) == rows)\n"
+       "    ok = c.dim() == 2 and c.size(1) == "
+    << c
+    << " and (c.size(0) == 1 or c.size(0) == rows)\n"
        "    if rows == 1:\n"
-       "        assert ok, \"r: expected [" << c << "] or [1, " << c << "] (one context), got {}\".format(r.shape)\n"
+       "        assert ok, \"r: expected ["
+    << c << "] or [1, " << c
+    << "] (one context), got {}\".format(r.shape)\n"
        "    else:\n"
-       "        assert ok, \"r: expected [" << c << "], [1, " << c << "] or [{}, " << c << "] "
+       "        assert ok, \"r: expected ["
+    << c << "], [1, " << c << "] or [{}, " << c
+    << "] "
        "(one row per theta row), got {}\".format(rows, r.shape)\n"
        "    return c.to(self.theta_mean.device).float()\n\n";
   s << "def _inside(self, theta: Tensor) -> Tensor:\n"
@@ -207,7 +225,8 @@ std::string ModuleSource(const Layout& l) {
          "    u = (th.double() - lo) / width\n"
          "    inside = ((u >= 0.0) & (u <= 1.0)).all(1)\n"
          "    u = torch.where(inside.unsqueeze(1), u, torch.full_like(u, 0.5)).clamp("
-      << FloatLiteral(flows::kSupportEpsilon) << ", " << FloatLiteral(1.0 - flows::kSupportEpsilon) << ")\n"
+      << FloatLiteral(flows::kSupportEpsilon) << ", " << FloatLiteral(1.0 - flows::kSupportEpsilon)
+      << ")\n"
          "    log_u = torch.log(u)\n"
          "    log_1mu = torch.log1p(-u)\n"
          "    logdet = (-torch.log(width) - log_u - log_1mu).sum(1)\n"
@@ -227,11 +246,15 @@ std::string ModuleSource(const Layout& l) {
   s << "def _forward(self, y: Tensor, terms: List[Tensor]) -> Tuple[Tensor, Tensor]:\n"
        "    logdet = torch.zeros([y.size(0)], dtype=y.dtype, device=y.device)\n";
   for (int64_t k = 0; k < l.k; ++k) {
-    s << "    a, t = self._made_" << k << "(y, terms[" << k << "])\n"
-         "    s = torch.softplus(a) + " << FloatLiteral(flows::kScaleEpsilon) << "\n"
+    s << "    a, t = self._made_" << k << "(y, terms[" << k
+      << "])\n"
+         "    s = torch.softplus(a) + "
+      << FloatLiteral(flows::kScaleEpsilon)
+      << "\n"
          "    y = s * y + t\n"
          "    logdet = logdet + torch.log(s).sum(1)\n"
-         "    y = y.index_select(1, self.permutation_" << k << ")\n";
+         "    y = y.index_select(1, self.permutation_"
+      << k << ")\n";
   }
   s << "    return y, logdet\n\n";
 
@@ -240,11 +263,18 @@ std::string ModuleSource(const Layout& l) {
   s << "def _inverse(self, z: Tensor, terms: List[Tensor]) -> Tensor:\n"
        "    y = z\n";
   for (int64_t k = l.k - 1; k >= 0; --k) {
-    s << "    target = y.index_select(1, self.inverse_permutation_" << k << ")\n"
+    s << "    target = y.index_select(1, self.inverse_permutation_" << k
+      << ")\n"
          "    x = torch.zeros_like(target)\n"
-         "    for i in range(" << d << "):\n"
-         "        a, t = self._made_" << k << "(x, terms[" << k << "])\n"
-         "        x = (target - t) / (torch.softplus(a) + " << FloatLiteral(flows::kScaleEpsilon) << ")\n"
+         "    for i in range("
+      << d
+      << "):\n"
+         "        a, t = self._made_"
+      << k << "(x, terms[" << k
+      << "])\n"
+         "        x = (target - t) / (torch.softplus(a) + "
+      << FloatLiteral(flows::kScaleEpsilon)
+      << ")\n"
          "    y = x\n";
   }
   s << "    y = y * self.theta_std + self.theta_mean\n";
@@ -260,7 +290,8 @@ std::string ModuleSource(const Layout& l) {
        "    th = self._theta(theta)\n"
        "    c = self._context(r, th.size(0))\n"
     << (l.box_support ? "    y, support_logdet = self._to_unbounded(th)\n" : "    y = th\n")
-    << "    z, logdet = self._forward((y - self.theta_mean) / self.theta_std, self._context_terms(c))\n"
+    << "    z, logdet = self._forward((y - self.theta_mean) / self.theta_std, "
+       "self._context_terms(c))\n"
        "    logdet = logdet - torch.log(self.theta_std).sum()\n"
     << (l.box_support ? "    logdet = logdet + support_logdet\n" : "")
     << "    lp = -0.5 * z.pow(2).sum(1) - " << FloatLiteral(static_cast<double>(l.d) * kHalfLog2Pi)
@@ -278,15 +309,26 @@ std::string ModuleSource(const Layout& l) {
        "    p1 = (b & 65535) * a\n"
        "    p2 = (b >> 16) * a\n"
        "    s = ((p2 & 65535) << 16) + p1\n"
-       "    return (p2 >> 16) + (s >> 32), s & " << kMask32 << "\n\n";
+       "    return (p2 >> 16) + (s >> 32), s & "
+    << kMask32 << "\n\n";
   s << "def _philox(self, c0: Tensor, c1: Tensor, c2: Tensor, c3: Tensor, k0: int, k1: int) -> "
        "Tuple[Tensor, Tensor, Tensor, Tensor]:\n"
-       "    for i in range(" << kPhiloxRounds << "):\n"
+       "    for i in range("
+    << kPhiloxRounds
+    << "):\n"
        "        if i > 0:\n"
-       "            k0 = (k0 + " << kPhiloxW0 << ") & " << kMask32 << "\n"
-       "            k1 = (k1 + " << kPhiloxW1 << ") & " << kMask32 << "\n"
-       "        hi0, lo0 = self._mulhilo(" << kPhiloxM0 << ", c0)\n"
-       "        hi1, lo1 = self._mulhilo(" << kPhiloxM1 << ", c2)\n"
+       "            k0 = (k0 + "
+    << kPhiloxW0 << ") & " << kMask32
+    << "\n"
+       "            k1 = (k1 + "
+    << kPhiloxW1 << ") & " << kMask32
+    << "\n"
+       "        hi0, lo0 = self._mulhilo("
+    << kPhiloxM0
+    << ", c0)\n"
+       "        hi1, lo1 = self._mulhilo("
+    << kPhiloxM1
+    << ", c2)\n"
        "        c0, c1, c2, c3 = hi1 ^ c1 ^ k0, lo1, hi0 ^ c3 ^ k1, lo0\n"
        "    return c0, c1, c2, c3\n\n";
   // rows x D standard normals. seed >= 0: Philox block b (counter words
@@ -295,18 +337,29 @@ std::string ModuleSource(const Layout& l) {
   // normal 2b and 2b + 1 (row-major over [rows, D]). Returns the next block.
   s << "def _normal(self, rows: int, seed: int, block: int, stream: int) -> Tuple[Tensor, int]:\n"
        "    if seed < 0:\n"
-       "        return torch.randn([rows, " << d << "], device=self.theta_mean.device), block\n"
-       "    count = rows * " << d << "\n"
+       "        return torch.randn([rows, "
+    << d
+    << "], device=self.theta_mean.device), block\n"
+       "    count = rows * "
+    << d
+    << "\n"
        "    blocks = (count + 1) // 2\n"
        "    b = torch.arange(block, block + blocks)\n"  // int arguments: int64
-       "    x0, x1, x2, x3 = self._philox(b & " << kMask32 << ", b >> 32, torch.full_like(b, stream), "
-       "torch.zeros_like(b), seed & " << kMask32 << ", (seed >> 32) & " << kMask32 << ")\n"
+       "    x0, x1, x2, x3 = self._philox(b & "
+    << kMask32
+    << ", b >> 32, torch.full_like(b, stream), "
+       "torch.zeros_like(b), seed & "
+    << kMask32 << ", (seed >> 32) & " << kMask32
+    << ")\n"
        "    u1 = 1.0 - ((x0 >> 5) * 67108864 + (x1 >> 6)).double() * 1.1102230246251565e-16\n"
        "    u2 = ((x2 >> 5) * 67108864 + (x3 >> 6)).double() * 1.1102230246251565e-16\n"
        "    radius = torch.sqrt(-2.0 * torch.log(u1))\n"
        "    angle = 6.283185307179586 * u2\n"
-       "    normals = torch.stack([radius * torch.cos(angle), radius * torch.sin(angle)], 1).reshape([-1])\n"
-       "    z = normals.narrow(0, 0, count).reshape([rows, " << d << "]).float()\n"
+       "    normals = torch.stack([radius * torch.cos(angle), radius * torch.sin(angle)], "
+       "1).reshape([-1])\n"
+       "    z = normals.narrow(0, 0, count).reshape([rows, "
+    << d
+    << "]).float()\n"
        "    return z.to(self.theta_mean.device), block + blocks\n\n";
 
   // --- sampling -------------------------------------------------------------
@@ -339,26 +392,32 @@ std::string ModuleSource(const Layout& l) {
        "            have += take\n"
        "        acceptance = float(kept) / float(proposed)\n"
        "        if not warned and acceptance < self.warn_acceptance and proposed >= 1000:\n"
-       "            torch.warn(\"IvpostCertificate.sample: only {} of {} flow samples lie inside the prior "
+       "            torch.warn(\"IvpostCertificate.sample: only {} of {} flow samples lie inside "
+       "the prior "
        "box (leakage); sampling may be slow\".format(kept, proposed))\n"
        "            warned = True\n"
        "        if have < n:\n"
        "            if proposed >= limit:\n"
        "                values: List[float] = c.flatten().tolist()\n"
-       "                assert False, \"sample: gave up for r = {}: {} of {} samples after {} flow draws "
+       "                assert False, \"sample: gave up for r = {}: {} of {} samples after {} flow "
+       "draws "
        "({} inside the prior box); the posterior has leaked out of the prior support\""
        ".format(values, have, n, proposed, kept)\n"
        "            remaining = float(n - have)\n"
-       "            batch = int(min(float(self.max_batch), max(1.5 * remaining / max(acceptance, 1e-12), 100.0)))\n"
+       "            batch = int(min(float(self.max_batch), max(1.5 * remaining / max(acceptance, "
+       "1e-12), 100.0)))\n"
        "    if have == 0:\n"
-       "        return torch.empty([0, " << d << "], device=self.theta_mean.device)\n"
+       "        return torch.empty([0, "
+    << d
+    << "], device=self.theta_mean.device)\n"
        "    return torch.cat(accepted)\n\n";
 
   // Fraction of flow draws inside the box (the leakage normaliser Z of
   // Posterior::Acceptance), from num_samples draws of stream 1.
   s << "def acceptance(self, r: Tensor, num_samples: int = " << kAcceptanceSamples
     << ", seed: int = 0) -> float:\n"
-       "    assert num_samples > 0, \"acceptance: num_samples must be > 0, got {}\".format(num_samples)\n"
+       "    assert num_samples > 0, \"acceptance: num_samples must be > 0, got "
+       "{}\".format(num_samples)\n"
        "    terms = self._context_terms(self._context(r.detach(), 1))\n"
        "    inside = 0\n"
        "    done = 0\n"
@@ -369,11 +428,13 @@ std::string ModuleSource(const Layout& l) {
        "        inside += int(self._inside(self._inverse(z, terms)).sum())\n"
        "        done += rows\n"
        "    return float(inside) / float(num_samples)\n\n";
-  s << "def log_prob_normalized(self, theta: Tensor, r: Tensor, num_samples: int = " << kAcceptanceSamples
+  s << "def log_prob_normalized(self, theta: Tensor, r: Tensor, num_samples: int = "
+    << kAcceptanceSamples
     << ", seed: int = 0) -> Tensor:\n"
        "    acc = self.acceptance(r, num_samples, seed)\n"
        "    values: List[float] = r.detach().float().flatten().tolist()\n"
-       "    assert acc > 0.0, \"log_prob_normalized: no flow sample of {} lies inside the prior box for r = {}; "
+       "    assert acc > 0.0, \"log_prob_normalized: no flow sample of {} lies inside the prior "
+       "box for r = {}; "
        "the normaliser is undefined\".format(num_samples, values)\n"
        "    return self.log_prob(theta, r) - float(torch.log(torch.zeros([1]).double() + acc))\n\n";
 
@@ -400,35 +461,44 @@ std::string OneLine(const std::exception& e) {
 
 c10::List<double> DoubleList(const std::vector<double>& v) { return c10::List<double>(v); }
 
-c10::List<std::string> StringList(const std::vector<std::string>& v) { return c10::List<std::string>(v); }
+c10::List<std::string> StringList(const std::vector<std::string>& v) {
+  return c10::List<std::string>(v);
+}
 
 }  // namespace
 
 torch::jit::Module ExportCertificateModule(const Certificate& cert) {
-  if (!cert.flow) throw std::invalid_argument("ExportCertificateModule: the certificate has no flow");
+  if (!cert.flow)
+    throw std::invalid_argument("ExportCertificateModule: the certificate has no flow");
   const flows::MafImpl& flow = *cert.flow;
   const flows::MafOptions& o = flow.options();
-  const Layout l{o.features(), o.context_features(), o.transforms(), o.blocks(), o.batch_norm(), o.bounded()};
+  const Layout l{o.features(), o.context_features(), o.transforms(),
+                 o.blocks(),   o.batch_norm(),       o.bounded()};
   if (l.d != cert.space.dim()) {
     throw std::invalid_argument("ExportCertificateModule: the flow has " + std::to_string(l.d) +
-                                " features but the certificate " + std::to_string(cert.space.dim()) +
-                                " parameters");
+                                " features but the certificate " +
+                                std::to_string(cert.space.dim()) + " parameters");
   }
   if (l.c != static_cast<int64_t>(cert.condition.size())) {
     throw std::invalid_argument("ExportCertificateModule: the flow takes " + std::to_string(l.c) +
-                                " context values but r* has " + std::to_string(cert.condition.size()));
+                                " context values but r* has " +
+                                std::to_string(cert.condition.size()));
   }
   if (!cert.context_names.empty() && static_cast<int64_t>(cert.context_names.size()) != l.c) {
-    throw std::invalid_argument("ExportCertificateModule: " + std::to_string(cert.context_names.size()) +
-                                " context names for " + std::to_string(l.c) + " context values");
+    throw std::invalid_argument(
+        "ExportCertificateModule: " + std::to_string(cert.context_names.size()) +
+        " context names for " + std::to_string(l.c) + " context values");
   }
   if (l.k < 1) throw std::invalid_argument("ExportCertificateModule: the flow has no transforms");
-  if (l.box_support && (o.support_low() != cert.space.low() || o.support_high() != cert.space.high())) {
+  if (l.box_support &&
+      (o.support_low() != cert.space.low() || o.support_high() != cert.space.high())) {
     // The module's logit uses box_low / box_high, the certificate's parameter box.
-    throw std::invalid_argument("ExportCertificateModule: the flow's box support is not the certificate's parameter box");
+    throw std::invalid_argument(
+        "ExportCertificateModule: the flow's box support is not the certificate's parameter box");
   }
   for (double v : cert.condition) {
-    if (!std::isfinite(v)) throw std::invalid_argument("ExportCertificateModule: r* has non-finite values");
+    if (!std::isfinite(v))
+      throw std::invalid_argument("ExportCertificateModule: r* has non-finite values");
   }
 
   torch::jit::Module m(kClassName);
@@ -503,7 +573,8 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
   // A Posterior puts the flow in eval mode; a flow in training is put back.
   flows::Maf shared = cert.flow;
   const bool was_training = shared->is_training();
-  const double acceptance = cert.MakePosterior().Acceptance(cert.condition_tensor(), kAcceptanceSamples);
+  const double acceptance =
+      cert.MakePosterior().Acceptance(cert.condition_tensor(), kAcceptanceSamples);
   shared->train(was_training);
   m.register_attribute("r_star_acceptance", real, acceptance);
 

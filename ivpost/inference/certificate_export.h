@@ -21,11 +21,11 @@
 // from torch's global generator (torch.manual_seed decides).
 #pragma once
 
-#include "ivpost/inference/certificate.h"
-
 #include <torch/csrc/jit/api/module.h>
 
 #include <string>
+
+#include "ivpost/inference/certificate.h"
 
 namespace ivpost::inference {
 

@@ -15,12 +15,11 @@ Dataset::Dataset(int64_t theta_dim, int64_t x_dim)
 int64_t Dataset::Append(const at::Tensor& theta, const at::Tensor& x, int64_t round) {
   if (theta.dim() != 2 || theta.size(1) != theta_dim() || x.dim() != 2 || x.size(1) != x_dim() ||
       x.size(0) != theta.size(0)) {
-    throw std::invalid_argument("dataset: expected theta [B, " + std::to_string(theta_dim()) +
-                                "] and x [B, " + std::to_string(x_dim()) + "], got [" +
-                                std::to_string(theta.size(0)) + ", " +
-                                std::to_string(theta.dim() > 1 ? theta.size(1) : -1) + "] and [" +
-                                std::to_string(x.size(0)) + ", " +
-                                std::to_string(x.dim() > 1 ? x.size(1) : -1) + "]");
+    throw std::invalid_argument(
+        "dataset: expected theta [B, " + std::to_string(theta_dim()) + "] and x [B, " +
+        std::to_string(x_dim()) + "], got [" + std::to_string(theta.size(0)) + ", " +
+        std::to_string(theta.dim() > 1 ? theta.size(1) : -1) + "] and [" +
+        std::to_string(x.size(0)) + ", " + std::to_string(x.dim() > 1 ? x.size(1) : -1) + "]");
   }
   const at::Tensor t = theta.detach().to(at::kCPU, at::kFloat);
   const at::Tensor xx = x.detach().to(at::kCPU, at::kFloat);

@@ -20,8 +20,9 @@ ParameterSpace::ParameterSpace(std::vector<std::string> names, std::vector<doubl
       throw std::invalid_argument("parameter space: duplicate parameter '" + names_[i] + "'");
     }
     if (!(std::isfinite(low_[i]) && std::isfinite(high_[i]) && low_[i] < high_[i])) {
-      throw std::invalid_argument("parameter space: '" + names_[i] + "' needs finite low < high, got [" +
-                                  std::to_string(low_[i]) + ", " + std::to_string(high_[i]) + "]");
+      throw std::invalid_argument("parameter space: '" + names_[i] +
+                                  "' needs finite low < high, got [" + std::to_string(low_[i]) +
+                                  ", " + std::to_string(high_[i]) + "]");
     }
   }
 }
@@ -46,20 +47,22 @@ at::Tensor ParameterSpace::Contains(const at::Tensor& theta) const {
 }
 
 BoxUniform::BoxUniform(ParameterSpace space) : space_(std::move(space)) {
-  for (int64_t i = 0; i < space_.dim(); ++i) log_volume_ += std::log(space_.high()[i] - space_.low()[i]);
+  for (int64_t i = 0; i < space_.dim(); ++i)
+    log_volume_ += std::log(space_.high()[i] - space_.low()[i]);
 }
 
 at::Tensor BoxUniform::LogProb(const at::Tensor& theta) const {
   const at::Tensor inside = space_.Contains(theta);
-  return at::where(inside, at::full({}, -log_volume_, theta.options().dtype(at::kFloat)),
-                   at::full({}, -std::numeric_limits<float>::infinity(),
-                            theta.options().dtype(at::kFloat)));
+  return at::where(
+      inside, at::full({}, -log_volume_, theta.options().dtype(at::kFloat)),
+      at::full({}, -std::numeric_limits<float>::infinity(), theta.options().dtype(at::kFloat)));
 }
 
 at::Tensor BoxUniform::Sample(int64_t n, at::Generator generator) const {
   const at::Tensor lo = at::tensor(space_.low(), at::kDouble);
   const at::Tensor hi = at::tensor(space_.high(), at::kDouble);
-  const at::Tensor u = at::rand({n, space_.dim()}, generator, at::TensorOptions().dtype(at::kDouble));
+  const at::Tensor u =
+      at::rand({n, space_.dim()}, generator, at::TensorOptions().dtype(at::kDouble));
   const at::Tensor draw = (lo + u * (hi - lo)).to(at::kFloat);
   return at::max(at::min(draw, space_.high_tensor()), space_.low_tensor());
 }

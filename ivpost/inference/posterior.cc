@@ -1,7 +1,4 @@
 #include "ivpost/inference/posterior.h"
-#include "ivpost/util/timer.h"
-
-#include "ivpost/util/random.h"
 
 #include <ATen/CPUGeneratorImpl.h>
 #include <spdlog/spdlog.h>
@@ -11,6 +8,9 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+
+#include "ivpost/util/random.h"
+#include "ivpost/util/timer.h"
 
 namespace ivpost::inference {
 namespace {
@@ -31,7 +31,8 @@ std::string ContextString(const at::Tensor& context) {
 Posterior::Posterior(flows::Maf flow, BoxUniform prior, PosteriorSamplingOptions options)
     : flow_(std::move(flow)), prior_(std::move(prior)), options_(options) {
   if (flow_->options().features() != prior_.space().dim()) {
-    throw std::invalid_argument("posterior: flow has " + std::to_string(flow_->options().features()) +
+    throw std::invalid_argument("posterior: flow has " +
+                                std::to_string(flow_->options().features()) +
                                 " features but the prior " + std::to_string(prior_.space().dim()));
   }
   flow_->eval();
@@ -56,9 +57,10 @@ at::Tensor Posterior::Sample(int64_t n, const at::Tensor& context, at::Generator
     }
     const double acceptance = static_cast<double>(kept) / static_cast<double>(proposed);
     if (!warned && acceptance < options_.warn_acceptance && proposed >= 1000) {
-      spdlog::warn("posterior sampling: only {:.3g}% of flow samples for x = {} lie inside the "
-                   "prior (leakage); sampling may be slow",
-                   100.0 * acceptance, ContextString(context));
+      spdlog::warn(
+          "posterior sampling: only {:.3g}% of flow samples for x = {} lie inside the "
+          "prior (leakage); sampling may be slow",
+          100.0 * acceptance, ContextString(context));
       warned = true;
     }
     if (have >= n) break;
@@ -68,8 +70,8 @@ at::Tensor Posterior::Sample(int64_t n, const at::Tensor& context, at::Generator
       throw SamplingError("posterior sampling gave up for x = " + ContextString(context) + ": " +
                           std::to_string(have) + " of " + std::to_string(n) +
                           " samples inside the prior after " + std::to_string(proposed) +
-                          " flow draws (acceptance " + std::to_string(acceptance) +
-                          ") and " + std::to_string(seconds) +
+                          " flow draws (acceptance " + std::to_string(acceptance) + ") and " +
+                          std::to_string(seconds) +
                           " s; the posterior has leaked out of the prior support");
     }
     const double remaining = static_cast<double>(n - have);
@@ -113,9 +115,9 @@ at::Tensor Posterior::LogProb(const at::Tensor& theta, const at::Tensor& context
     }
     const double acc = Acceptance(c, normalizer_samples);
     if (acc <= 0) {
-      throw SamplingError("posterior log_prob: no flow sample of " +
-                          std::to_string(normalizer_samples) + " lies inside the prior for x = " +
-                          ContextString(c) + "; the normaliser is undefined");
+      throw SamplingError(
+          "posterior log_prob: no flow sample of " + std::to_string(normalizer_samples) +
+          " lies inside the prior for x = " + ContextString(c) + "; the normaliser is undefined");
     }
     lp = lp - std::log(acc);
   }

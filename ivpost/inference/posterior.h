@@ -6,14 +6,14 @@
 // correction) so that it integrates to 1 over the box.
 #pragma once
 
-#include "ivpost/flows/maf.h"
-#include "ivpost/inference/options.h"
-#include "ivpost/inference/parameter_space.h"
-
 #include <map>
 #include <mutex>
 #include <stdexcept>
 #include <vector>
+
+#include "ivpost/flows/maf.h"
+#include "ivpost/inference/options.h"
+#include "ivpost/inference/parameter_space.h"
 
 namespace ivpost::inference {
 

@@ -1,15 +1,15 @@
 #include "ivpost/inference/sequential.h"
 
-#include "ivpost/inference/random_streams.h"
-#include "ivpost/util/atomic_file.h"
-#include "ivpost/util/timer.h"
-
 #include <fmt/ranges.h>
 #include <spdlog/spdlog.h>
 #include <torch/serialize.h>
 
 #include <cmath>
 #include <stdexcept>
+
+#include "ivpost/inference/random_streams.h"
+#include "ivpost/util/atomic_file.h"
+#include "ivpost/util/timer.h"
 
 namespace ivpost::inference {
 namespace {
@@ -95,11 +95,14 @@ std::vector<RoundSummary> SequentialInference::Run(SequentialObserver* observer)
     batch.first_row = data_.size();
     if (observer) {
       const int64_t rows = theta.size(0);
-      batch.progress = [observer, k, rows](int64_t done) { observer->OnSimulationProgress(k, done, rows); };
+      batch.progress = [observer, k, rows](int64_t done) {
+        observer->OnSimulationProgress(k, done, rows);
+      };
     }
     const at::Tensor x = simulator_.simulate(theta, batch);
     if (x.dim() != 2 || x.size(0) != theta.size(0) || x.size(1) != simulator_.output_dim()) {
-      throw SimulatorError(simulator_.name() + " simulator returned x of the wrong shape in round " +
+      throw SimulatorError(simulator_.name() +
+                           " simulator returned x of the wrong shape in round " +
                            std::to_string(k));
     }
     s.simulate_seconds = SecondsSince(t_sim);
@@ -119,8 +122,10 @@ std::vector<RoundSummary> SequentialInference::Run(SequentialObserver* observer)
       s.reward_mean = s.reward_min = s.reward_max = s.reward_std = std::nan("");
     }
     if (s.invalid > 0) {
-      spdlog::warn("round {}: {} of {} simulations failed (NaN/inf); kept on disk, excluded from "
-                   "training", k, s.invalid, s.simulations);
+      spdlog::warn(
+          "round {}: {} of {} simulations failed (NaN/inf); kept on disk, excluded from "
+          "training",
+          k, s.invalid, s.simulations);
     }
 
     const auto t_train = Clock::now();
@@ -139,9 +144,10 @@ std::vector<RoundSummary> SequentialInference::Run(SequentialObserver* observer)
       const at::Tensor r = at::tensor(condition_, at::kDouble).to(at::kFloat);
       const int64_t reached = valid.numel() == 0 ? 0 : x.ge(r).all(1).sum().item<int64_t>();
       if (reached == 0) {
-        spdlog::warn("round {}: none of the {} simulations so far reached r* = {}; q(theta | r*) is an "
-                     "extrapolation of the flow, not a posterior (is the policy able to succeed at all?)",
-                     k + 1, data_.size(), fmt::format("[{}]", fmt::join(condition_, ", ")));
+        spdlog::warn(
+            "round {}: none of the {} simulations so far reached r* = {}; q(theta | r*) is an "
+            "extrapolation of the flow, not a posterior (is the policy able to succeed at all?)",
+            k + 1, data_.size(), fmt::format("[{}]", fmt::join(condition_, ", ")));
       }
     }
     next_round_ = k + 1;

@@ -9,6 +9,11 @@
 // resumed from any round's checkpoint continues exactly as an uninterrupted one.
 #pragma once
 
+#include <c10/core/Device.h>
+
+#include <string>
+#include <vector>
+
 #include "ivpost/flows/maf.h"
 #include "ivpost/inference/apt_trainer.h"
 #include "ivpost/inference/dataset.h"
@@ -17,23 +22,18 @@
 #include "ivpost/inference/posterior.h"
 #include "ivpost/inference/simulator.h"
 
-#include <c10/core/Device.h>
-
-#include <string>
-#include <vector>
-
 namespace ivpost::inference {
 
 struct RoundSummary {
   int64_t round = 0;
-  int64_t simulations = 0;       ///< rows simulated this round
-  int64_t invalid = 0;           ///< of which NaN/inf
-  double reward_mean = 0.0;      ///< x column 0 over this round's valid rows
+  int64_t simulations = 0;   ///< rows simulated this round
+  int64_t invalid = 0;       ///< of which NaN/inf
+  double reward_mean = 0.0;  ///< x column 0 over this round's valid rows
   double reward_min = 0.0;
   double reward_max = 0.0;
   double reward_std = 0.0;
-  std::vector<double> condition; ///< r* chosen after this round
-  double acceptance = 1.0;       ///< fraction of q(. | r*) inside the prior (next proposal)
+  std::vector<double> condition;  ///< r* chosen after this round
+  double acceptance = 1.0;        ///< fraction of q(. | r*) inside the prior (next proposal)
   TrainResult training;
   double simulate_seconds = 0.0;
   double train_seconds = 0.0;

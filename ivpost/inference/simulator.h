@@ -14,9 +14,9 @@ namespace ivpost::inference {
 /// from (seed, global row index) so that results do not depend on how rows are
 /// split over workers or batches.
 struct BatchInfo {
-  uint64_t seed = 0;       ///< experiment seed
-  int64_t round = 0;       ///< sequential round index (0 = prior)
-  int64_t first_row = 0;   ///< global index of row 0 of this batch in the pooled dataset
+  uint64_t seed = 0;      ///< experiment seed
+  int64_t round = 0;      ///< sequential round index (0 = prior)
+  int64_t first_row = 0;  ///< global index of row 0 of this batch in the pooled dataset
   /// Optional: simulators that finish rows one by one may report how many of
   /// this batch are done (from any thread; the callee is thread-safe).
   std::function<void(int64_t rows_done)> progress;

@@ -1,7 +1,6 @@
 #include "ivpost/io/csv.h"
 
 #include <ATen/ATen.h>
-
 #include <fcntl.h>
 #include <sys/stat.h>
 #include <unistd.h>
@@ -36,7 +35,8 @@ std::vector<std::string> SplitCells(const std::string& line) {
   size_t start = 0;
   while (true) {
     const size_t comma = line.find(',', start);
-    cells.push_back(Trim(line.substr(start, comma == std::string::npos ? std::string::npos : comma - start)));
+    cells.push_back(
+        Trim(line.substr(start, comma == std::string::npos ? std::string::npos : comma - start)));
     if (comma == std::string::npos) break;
     start = comma + 1;
   }
@@ -97,9 +97,10 @@ void CheckHeaderForWriting(const std::vector<std::string>& header) {
     const bool bad = name.empty() || name.find_first_of(",\"\r\n") != std::string::npos ||
                      Trim(name) != name || (i == 0 && name[0] == '#');
     if (bad) {
-      throw std::invalid_argument("CSV header name " + Quoted(name) + " (column " + std::to_string(i + 1) +
-                                  ") would not read back: names must be non-empty, without ',', '\"', "
-                                  "line breaks, surrounding blanks or a leading '#'");
+      throw std::invalid_argument(
+          "CSV header name " + Quoted(name) + " (column " + std::to_string(i + 1) +
+          ") would not read back: names must be non-empty, without ',', '\"', "
+          "line breaks, surrounding blanks or a leading '#'");
     }
     for (size_t k = 0; k < i; ++k) {
       if (header[k] == name) {
@@ -142,16 +143,20 @@ CsvTable ParseCsv(const std::string& text, const std::string& name_for_errors) {
     std::vector<std::string> cells = SplitCells(line);
     if (!have_header) {
       double unused = 0;
-      if (std::all_of(cells.begin(), cells.end(), [&](const std::string& c) { return ParseNumber(c, &unused); })) {
-        Fail(file, line_number, "missing header row: the first row " + Quoted(trimmed) +
-                                    " holds numbers; expected column names");
+      if (std::all_of(cells.begin(), cells.end(),
+                      [&](const std::string& c) { return ParseNumber(c, &unused); })) {
+        Fail(file, line_number,
+             "missing header row: the first row " + Quoted(trimmed) +
+                 " holds numbers; expected column names");
       }
       for (size_t i = 0; i < cells.size(); ++i) {
-        if (cells[i].empty()) Fail(file, line_number, "empty column name in column " + std::to_string(i + 1));
+        if (cells[i].empty())
+          Fail(file, line_number, "empty column name in column " + std::to_string(i + 1));
         for (size_t k = 0; k < i; ++k) {
           if (cells[k] == cells[i]) {
-            Fail(file, line_number, "duplicate column name " + Quoted(cells[i]) + " (columns " +
-                                        std::to_string(k + 1) + " and " + std::to_string(i + 1) + ")");
+            Fail(file, line_number,
+                 "duplicate column name " + Quoted(cells[i]) + " (columns " +
+                     std::to_string(k + 1) + " and " + std::to_string(i + 1) + ")");
           }
         }
       }
@@ -161,19 +166,23 @@ CsvTable ParseCsv(const std::string& text, const std::string& name_for_errors) {
       continue;
     }
     if (cells.size() != columns) {
-      Fail(file, line_number, "expected " + std::to_string(columns) + " cells, got " + std::to_string(cells.size()));
+      Fail(file, line_number,
+           "expected " + std::to_string(columns) + " cells, got " + std::to_string(cells.size()));
     }
     for (size_t i = 0; i < columns; ++i) {
       double v = 0;
       if (!ParseNumber(cells[i], &v)) {
-        Fail(file, line_number, "column " + Quoted(table.header[i]) + ": expected a number, got " + Quoted(cells[i]));
+        Fail(file, line_number,
+             "column " + Quoted(table.header[i]) + ": expected a number, got " + Quoted(cells[i]));
       }
       values.push_back(v);
     }
     ++rows;
   }
-  if (!have_header) Fail(file, 1, "missing header row: the file holds only comments and blank lines");
-  table.values = at::empty({static_cast<int64_t>(rows), static_cast<int64_t>(columns)}, at::kDouble);
+  if (!have_header)
+    Fail(file, 1, "missing header row: the file holds only comments and blank lines");
+  table.values =
+      at::empty({static_cast<int64_t>(rows), static_cast<int64_t>(columns)}, at::kDouble);
   std::copy(values.begin(), values.end(), table.values.data_ptr<double>());
   return table;
 }
@@ -194,13 +203,15 @@ CsvTable ReadCsv(const std::string& path) {
 std::string FormatCsv(const std::vector<std::string>& header, const at::Tensor& values) {
   if (!values.defined() || values.dim() != 2 || !at::isFloatingType(values.scalar_type())) {
     throw std::invalid_argument("CSV values must be a 2-D floating-point tensor, got " +
-                                (values.defined() ? std::to_string(values.dim()) + "-D " +
-                                                        std::string(c10::toString(values.scalar_type()))
-                                                  : std::string("an undefined tensor")));
+                                (values.defined()
+                                     ? std::to_string(values.dim()) + "-D " +
+                                           std::string(c10::toString(values.scalar_type()))
+                                     : std::string("an undefined tensor")));
   }
   if (static_cast<int64_t>(header.size()) != values.size(1)) {
-    throw std::invalid_argument("CSV header has " + std::to_string(header.size()) + " names but the values have " +
-                                std::to_string(values.size(1)) + " columns");
+    throw std::invalid_argument("CSV header has " + std::to_string(header.size()) +
+                                " names but the values have " + std::to_string(values.size(1)) +
+                                " columns");
   }
   CheckHeaderForWriting(header);
   std::string out;
@@ -229,7 +240,8 @@ std::string FormatCsv(const std::vector<std::string>& header, const at::Tensor& 
   return out;
 }
 
-void WriteCsv(const std::string& path, const std::vector<std::string>& header, const at::Tensor& values) {
+void WriteCsv(const std::string& path, const std::vector<std::string>& header,
+              const at::Tensor& values) {
   const std::string text = FormatCsv(header, values);
   const std::string tmp = path + ".tmp";
   const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
@@ -270,12 +282,14 @@ void WriteCsv(const std::string& path, const std::vector<std::string>& header, c
   }
 }
 
-at::Tensor SelectColumns(const CsvTable& table, const std::vector<std::string>& names, const std::string& path) {
+at::Tensor SelectColumns(const CsvTable& table, const std::vector<std::string>& names,
+                         const std::string& path) {
   std::vector<int64_t> index;
   for (const auto& name : names) {
     auto it = std::find(table.header.begin(), table.header.end(), name);
     if (it == table.header.end()) {
-      throw std::runtime_error(path + ": no column " + Quoted(name) + " (columns: " + JoinNames(table.header) + ")");
+      throw std::runtime_error(path + ": no column " + Quoted(name) +
+                               " (columns: " + JoinNames(table.header) + ")");
     }
     index.push_back(it - table.header.begin());
   }

@@ -37,11 +37,13 @@ std::string FormatCsv(const std::vector<std::string>& header, const at::Tensor& 
 /// Writes FormatCsv(header, values) to `path` atomically: to path + ".tmp", fsync,
 /// then rename, so a crash never leaves a half-written file. Throws
 /// std::runtime_error "<path>: cannot write CSV file: <reason>" on I/O failure.
-void WriteCsv(const std::string& path, const std::vector<std::string>& header, const at::Tensor& values);
+void WriteCsv(const std::string& path, const std::vector<std::string>& header,
+              const at::Tensor& values);
 
 /// The columns `names`, in that order, as float64 [N, names.size()]. Throws
 /// std::runtime_error "<path>: no column 'x' (columns: a, b, ...)" for a name the
 /// table lacks; `path` names the table's file in that message.
-at::Tensor SelectColumns(const CsvTable& table, const std::vector<std::string>& names, const std::string& path);
+at::Tensor SelectColumns(const CsvTable& table, const std::vector<std::string>& names,
+                         const std::string& path);
 
 }  // namespace ivpost::io

@@ -1,11 +1,11 @@
 #include "ivpost/io/progress.h"
 
-#include "ivpost/io/log.h"
-
 #include <spdlog/spdlog.h>
 
 #include <cmath>
 #include <cstdio>
+
+#include "ivpost/io/log.h"
 
 namespace ivpost::io {
 namespace {
@@ -14,8 +14,10 @@ std::string Duration(double s) {
   if (!std::isfinite(s) || s < 0) return "?";
   const long long t = static_cast<long long>(s + 0.5);
   char buf[32];
-  if (t >= 3600) std::snprintf(buf, sizeof buf, "%lld:%02lld:%02lld", t / 3600, (t / 60) % 60, t % 60);
-  else std::snprintf(buf, sizeof buf, "%lld:%02lld", t / 60, t % 60);
+  if (t >= 3600)
+    std::snprintf(buf, sizeof buf, "%lld:%02lld:%02lld", t / 3600, (t / 60) % 60, t % 60);
+  else
+    std::snprintf(buf, sizeof buf, "%lld:%02lld", t / 60, t % 60);
   return buf;
 }
 
@@ -77,7 +79,8 @@ void Progress::Finish(const std::string& note) {
   finished_ = true;
   if (tty_) {
     const double elapsed = std::chrono::duration<double>(Clock::now() - start_).count();
-    std::fprintf(stderr, "\r\033[K%s\n", Format(label_, done_, total_, unit_, elapsed, note).c_str());
+    std::fprintf(stderr, "\r\033[K%s\n",
+                 Format(label_, done_, total_, unit_, elapsed, note).c_str());
     std::fflush(stderr);
   }
 }

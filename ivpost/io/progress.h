@@ -20,7 +20,8 @@ class Progress {
   void Update(int64_t done, const std::string& note = "");
   void Finish(const std::string& note = "");
 
-  /// The text of a progress line, for tests: "label 30/100 epochs | 12.5 epochs/s | ETA 0:05 | note".
+  /// The text of a progress line, for tests: "label 30/100 epochs | 12.5 epochs/s | ETA 0:05 |
+  /// note".
   static std::string Format(const std::string& label, int64_t done, int64_t total,
                             const std::string& unit, double elapsed_s, const std::string& note);
 

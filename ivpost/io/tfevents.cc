@@ -109,7 +109,8 @@ struct Reader {
   uint64_t LE(int bytes) {
     if (pos + bytes > s.size()) throw std::runtime_error("truncated fixed field");
     uint64_t v = 0;
-    for (int i = 0; i < bytes; ++i) v |= static_cast<uint64_t>(static_cast<uint8_t>(s[pos + i])) << (8 * i);
+    for (int i = 0; i < bytes; ++i)
+      v |= static_cast<uint64_t>(static_cast<uint8_t>(s[pos + i])) << (8 * i);
     pos += bytes;
     return v;
   }
@@ -122,11 +123,20 @@ struct Reader {
   }
   void Skip(uint32_t wire) {
     switch (wire) {
-      case kVarint: Varint(); break;
-      case kFixed64: LE(8); break;
-      case kBytes: Bytes(); break;
-      case kFixed32: LE(4); break;
-      default: throw std::runtime_error("unknown wire type " + std::to_string(wire));
+      case kVarint:
+        Varint();
+        break;
+      case kFixed64:
+        LE(8);
+        break;
+      case kBytes:
+        Bytes();
+        break;
+      case kFixed32:
+        LE(4);
+        break;
+      default:
+        throw std::runtime_error("unknown wire type " + std::to_string(wire));
     }
   }
 };
@@ -206,8 +216,10 @@ EventValue DecodeValue(const std::string& bytes) {
       Reader ir{img};
       while (!ir.done()) {
         const uint64_t k = ir.Varint();
-        if ((k >> 3) == 4 && (k & 7) == kBytes) v.text = ir.Bytes();
-        else ir.Skip(k & 7);
+        if ((k >> 3) == 4 && (k & 7) == kBytes)
+          v.text = ir.Bytes();
+        else
+          ir.Skip(k & 7);
       }
     } else if (field == 8 && wire == kBytes) {
       v.kind = EventValue::Kind::kText;
@@ -215,8 +227,10 @@ EventValue DecodeValue(const std::string& bytes) {
       Reader tr{t};
       while (!tr.done()) {
         const uint64_t k = tr.Varint();
-        if ((k >> 3) == 8 && (k & 7) == kBytes) v.text = tr.Bytes();
-        else tr.Skip(k & 7);
+        if ((k >> 3) == 8 && (k & 7) == kBytes)
+          v.text = tr.Bytes();
+        else
+          tr.Skip(k & 7);
       }
     } else {
       r.Skip(wire);
@@ -275,7 +289,7 @@ void EventWriter::Write(int64_t step, const std::string& summary_value) {
   PutBytes(summary, 1, summary_value);  // Summary.value
   PutDouble(event, 1, Now());
   PutInt(event, 2, static_cast<uint64_t>(step));
-  PutBytes(event, 5, summary);          // Event.summary
+  PutBytes(event, 5, summary);  // Event.summary
   out_ << FrameRecord(event);
 }
 
@@ -291,7 +305,8 @@ void EventWriter::AddScalar(const std::string& tag, int64_t step, double value) 
 void EventWriter::AddHistogram(const std::string& tag, int64_t step,
                                const std::vector<double>& values, int bins) {
   std::vector<double> finite;
-  for (double x : values) if (std::isfinite(x)) finite.push_back(x);
+  for (double x : values)
+    if (std::isfinite(x)) finite.push_back(x);
   if (finite.empty() || bins < 1) return;
   double lo = finite[0], hi = finite[0], sum = 0, sum_sq = 0;
   for (double x : finite) {
@@ -327,10 +342,10 @@ void EventWriter::AddHistogram(const std::string& tag, int64_t step,
 void EventWriter::AddText(const std::string& tag, int64_t step, const std::string& text) {
   std::string dim, shape, tensor;
   PutInt(dim, 1, 1);
-  PutBytes(shape, 2, dim);               // TensorShapeProto.dim = [1]
-  PutInt(tensor, 1, 7);                  // DT_STRING
+  PutBytes(shape, 2, dim);  // TensorShapeProto.dim = [1]
+  PutInt(tensor, 1, 7);     // DT_STRING
   PutBytes(tensor, 2, shape);
-  PutBytes(tensor, 8, text);             // string_val
+  PutBytes(tensor, 8, text);  // string_val
   std::string v;
   PutBytes(v, 1, tag);
   if (tags_with_metadata_.insert(tag).second) PutBytes(v, 9, PluginMetadata("text"));
@@ -340,7 +355,8 @@ void EventWriter::AddText(const std::string& tag, int64_t step, const std::strin
 
 void EventWriter::AddImagePng(const std::string& tag, int64_t step, const std::string& png) {
   static const char kSignature[8] = {'\x89', 'P', 'N', 'G', '\r', '\n', '\x1a', '\n'};
-  if (png.size() < 26 || std::memcmp(png.data(), kSignature, 8) != 0 || png.compare(12, 4, "IHDR") != 0) {
+  if (png.size() < 26 || std::memcmp(png.data(), kSignature, 8) != 0 ||
+      png.compare(12, 4, "IHDR") != 0) {
     throw std::invalid_argument("AddImagePng(" + tag + "): not a PNG");
   }
   auto be32 = [&](size_t at) {
@@ -373,17 +389,20 @@ std::vector<std::string> ReadRecords(const std::string& path) {
   std::vector<std::string> out;
   size_t pos = 0;
   while (pos < all.size()) {
-    const std::string where = path + ": record " + std::to_string(out.size()) + " at byte " + std::to_string(pos);
+    const std::string where =
+        path + ": record " + std::to_string(out.size()) + " at byte " + std::to_string(pos);
     if (pos + 12 > all.size()) throw std::runtime_error(where + ": truncated header");
     Reader r{all, pos};
     const uint64_t n = r.LE(8);
     const uint32_t len_crc = static_cast<uint32_t>(r.LE(4));
-    if (MaskCrc(Crc32c(all.data() + pos, 8)) != len_crc) throw std::runtime_error(where + ": bad length CRC");
+    if (MaskCrc(Crc32c(all.data() + pos, 8)) != len_crc)
+      throw std::runtime_error(where + ": bad length CRC");
     if (pos + 12 + n + 4 > all.size()) throw std::runtime_error(where + ": truncated data");
     const std::string data = all.substr(pos + 12, n);
     Reader f{all, pos + 12 + n};
     const uint32_t data_crc = static_cast<uint32_t>(f.LE(4));
-    if (MaskCrc(Crc32c(data.data(), data.size())) != data_crc) throw std::runtime_error(where + ": bad data CRC");
+    if (MaskCrc(Crc32c(data.data(), data.size())) != data_crc)
+      throw std::runtime_error(where + ": bad data CRC");
     out.push_back(data);
     pos += 12 + n + 4;
   }
@@ -407,8 +426,10 @@ Event DecodeEvent(const std::string& bytes) {
       Reader s{summary};
       while (!s.done()) {
         const uint64_t k = s.Varint();
-        if ((k >> 3) == 1 && (k & 7) == kBytes) e.values.push_back(DecodeValue(s.Bytes()));
-        else s.Skip(k & 7);
+        if ((k >> 3) == 1 && (k & 7) == kBytes)
+          e.values.push_back(DecodeValue(s.Bytes()));
+        else
+          s.Skip(k & 7);
       }
     } else {
       r.Skip(wire);

@@ -35,7 +35,8 @@ class EventWriter {
 
   /// simple_value float32 (the form both TensorBoard loaders accept).
   void AddScalar(const std::string& tag, int64_t step, double value);
-  /// `bins` equal-width buckets over [min, max] of the finite values; non-finite values are skipped.
+  /// `bins` equal-width buckets over [min, max] of the finite values; non-finite values are
+  /// skipped.
   void AddHistogram(const std::string& tag, int64_t step, const std::vector<double>& values,
                     int bins = 30);
   /// Markdown text (plugin "text", DT_STRING tensor of shape [1]).
@@ -59,7 +60,7 @@ struct EventValue {
   std::string tag;
   enum class Kind { kScalar, kHistogram, kText, kImage, kOther } kind = Kind::kOther;
   double scalar = 0.0;
-  std::string text;               ///< text payload, or the image bytes
+  std::string text;  ///< text payload, or the image bytes
   std::string plugin_name;
   std::vector<double> bucket_limit, bucket;
   double min = 0, max = 0, num = 0;

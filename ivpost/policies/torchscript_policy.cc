@@ -1,8 +1,5 @@
 #include "ivpost/policies/torchscript_policy.h"
 
-#include "ivpost/util/atomic_file.h"
-#include "ivpost/util/shape_string.h"
-
 #include <ATen/core/grad_mode.h>
 #include <c10/util/Exception.h>
 #include <torch/csrc/jit/api/module.h>
@@ -15,6 +12,9 @@
 #include <filesystem>
 #include <sstream>
 #include <stdexcept>
+
+#include "ivpost/util/atomic_file.h"
+#include "ivpost/util/shape_string.h"
 
 namespace ivpost::policies {
 namespace {
@@ -39,8 +39,8 @@ at::Tensor CheckedCopy(const at::Tensor& t, const std::string& name, int64_t dim
                                 std::string(c10::toString(t.scalar_type())));
   }
   if (t.dim() != dim) {
-    throw std::invalid_argument("BuildPolicyModule: " + name + ": expected a " + std::to_string(dim) +
-                                "-d tensor, got " + ShapeString(t.sizes()));
+    throw std::invalid_argument("BuildPolicyModule: " + name + ": expected a " +
+                                std::to_string(dim) + "-d tensor, got " + ShapeString(t.sizes()));
   }
   at::Tensor copy = t.detach().to(at::kCPU, at::kFloat).contiguous().clone();
   if (!at::isfinite(copy).all().item<bool>()) {
@@ -75,7 +75,8 @@ std::string ForwardSource(size_t num_layers) {
   s << "def forward(self, obs: Tensor, goal: Tensor) -> Tensor:\n"
        "    assert obs.dim() == 2 and obs.size(1) == self.obs_dim, "
        "\"obs: expected [B, {}], got {}\".format(self.obs_dim, obs.shape)\n"
-       "    assert goal.dim() == 2 and goal.size(1) == self.goal_dim and goal.size(0) == obs.size(0), "
+       "    assert goal.dim() == 2 and goal.size(1) == self.goal_dim and goal.size(0) == "
+       "obs.size(0), "
        "\"goal: expected [{}, {}], got {}\".format(obs.size(0), self.goal_dim, goal.shape)\n"
        "    o = torch.clamp(obs, -self.clip_obs, self.clip_obs)\n"
        "    o = torch.clamp((o - self.o_mean) / self.o_std, -self.clip_range, self.clip_range)\n"
@@ -162,8 +163,10 @@ torch::jit::Module BuildPolicyModule(const ActorWeights& actor) {
   if (obs_dim == 0 || goal_dim == 0) {
     throw std::invalid_argument("BuildPolicyModule: o_mean and g_mean must not be empty");
   }
-  if (!(o_std > 0).all().item<bool>()) throw std::invalid_argument("BuildPolicyModule: o_std must be > 0");
-  if (!(g_std > 0).all().item<bool>()) throw std::invalid_argument("BuildPolicyModule: g_std must be > 0");
+  if (!(o_std > 0).all().item<bool>())
+    throw std::invalid_argument("BuildPolicyModule: o_std must be > 0");
+  if (!(g_std > 0).all().item<bool>())
+    throw std::invalid_argument("BuildPolicyModule: g_std must be > 0");
   CheckPositive(actor.clip_obs, "clip_obs");
   CheckPositive(actor.clip_range, "clip_range");
   CheckPositive(actor.max_action, "max_action");
@@ -181,7 +184,8 @@ torch::jit::Module BuildPolicyModule(const ActorWeights& actor) {
     at::Tensor w = CheckedCopy(actor.weights[i], name + "_weight", 2);
     CheckSize(w, name + "_weight", 1, in, "[*, " + std::to_string(in) + "]");
     const int64_t out = w.size(0);
-    if (out == 0) throw std::invalid_argument("BuildPolicyModule: " + name + "_weight has 0 outputs");
+    if (out == 0)
+      throw std::invalid_argument("BuildPolicyModule: " + name + "_weight has 0 outputs");
     at::Tensor b = CheckedCopy(actor.biases[i], name + "_bias", 1);
     CheckSize(b, name + "_bias", 0, out, "[" + std::to_string(out) + "]");
     weights.push_back(std::move(w));
@@ -250,19 +254,32 @@ PolicyMetadata LoadMetadata(const std::string& policy_path) {
   for (const auto& kv : root) {
     const std::string key = kv.first.as<std::string>();
     const YAML::Node& v = kv.second;
-    if (key == "task") Read(v, key, file, m.task);
-    else if (key == "obs_layout") Read(v, key, file, m.obs_layout);
-    else if (key == "obs_dim") Read(v, key, file, m.obs_dim);
-    else if (key == "goal_dim") Read(v, key, file, m.goal_dim);
-    else if (key == "action_dim") Read(v, key, file, m.action_dim);
-    else if (key == "training_env_steps") Read(v, key, file, m.training_env_steps);
-    else if (key == "training_epochs") Read(v, key, file, m.training_epochs);
-    else if (key == "seed") Read(v, key, file, m.seed);
-    else if (key == "measured_success") Read(v, key, file, m.measured_success);
-    else if (key == "eval_episodes") Read(v, key, file, m.eval_episodes);
-    else if (key == "train_wall_seconds") Read(v, key, file, m.train_wall_seconds);
-    else if (key == "source") Read(v, key, file, m.source);
-    else throw std::runtime_error(file + ": unknown key '" + key + "'");
+    if (key == "task")
+      Read(v, key, file, m.task);
+    else if (key == "obs_layout")
+      Read(v, key, file, m.obs_layout);
+    else if (key == "obs_dim")
+      Read(v, key, file, m.obs_dim);
+    else if (key == "goal_dim")
+      Read(v, key, file, m.goal_dim);
+    else if (key == "action_dim")
+      Read(v, key, file, m.action_dim);
+    else if (key == "training_env_steps")
+      Read(v, key, file, m.training_env_steps);
+    else if (key == "training_epochs")
+      Read(v, key, file, m.training_epochs);
+    else if (key == "seed")
+      Read(v, key, file, m.seed);
+    else if (key == "measured_success")
+      Read(v, key, file, m.measured_success);
+    else if (key == "eval_episodes")
+      Read(v, key, file, m.eval_episodes);
+    else if (key == "train_wall_seconds")
+      Read(v, key, file, m.train_wall_seconds);
+    else if (key == "source")
+      Read(v, key, file, m.source);
+    else
+      throw std::runtime_error(file + ": unknown key '" + key + "'");
   }
   if (m.obs_dim <= 0 || m.goal_dim <= 0 || m.action_dim <= 0) {
     throw std::runtime_error(file + ": obs_dim, goal_dim and action_dim must be > 0");
@@ -285,9 +302,11 @@ Policy Policy::Load(const std::string& path) {
   } catch (const std::exception& e) {
     const std::string detail = OneLine(e);
     std::string hint;
-    if (detail.find("constants.pkl") != std::string::npos || detail.find("code/") != std::string::npos) {
-      hint = " (a Python torch.save checkpoint? convert TianhongDai model.pt files with "
-             "tools/her_to_torchscript.py)";
+    if (detail.find("constants.pkl") != std::string::npos ||
+        detail.find("code/") != std::string::npos) {
+      hint =
+          " (a Python torch.save checkpoint? convert TianhongDai model.pt files with "
+          "tools/her_to_torchscript.py)";
     }
     throw std::runtime_error(path + ": not a TorchScript archive: " + detail + hint);
   }
@@ -317,26 +336,29 @@ Policy Policy::Load(const std::string& path) {
   }
 
   const std::string probe = "[" + std::to_string(kProbeBatch) + ", " + std::to_string(p.obs_dim()) +
-                            "] + [" + std::to_string(kProbeBatch) + ", " + std::to_string(p.goal_dim()) + "]";
+                            "] + [" + std::to_string(kProbeBatch) + ", " +
+                            std::to_string(p.goal_dim()) + "]";
   c10::IValue out;
   try {
     at::NoGradGuard no_grad;
-    out = p.module_->forward({at::zeros({kProbeBatch, p.obs_dim()}), at::zeros({kProbeBatch, p.goal_dim()})});
+    out = p.module_->forward(
+        {at::zeros({kProbeBatch, p.obs_dim()}), at::zeros({kProbeBatch, p.goal_dim()})});
   } catch (const std::exception& e) {
-    throw std::runtime_error(path + ": forward fails on a probe batch " + probe + ": " + OneLine(e));
+    throw std::runtime_error(path + ": forward fails on a probe batch " + probe + ": " +
+                             OneLine(e));
   }
   if (!out.isTensor()) {
     throw std::runtime_error(path + ": forward returns " + out.tagKind() + ", expected a Tensor");
   }
   const at::Tensor a = out.toTensor();
   if (a.dim() != 2 || a.size(0) != kProbeBatch || a.size(1) != p.action_dim()) {
-    throw std::runtime_error(path + ": forward returns " + ShapeString(a.sizes()) + " on a probe batch " +
-                             probe + ", expected [" + std::to_string(kProbeBatch) + ", " +
-                             std::to_string(p.action_dim()) + "]");
+    throw std::runtime_error(
+        path + ": forward returns " + ShapeString(a.sizes()) + " on a probe batch " + probe +
+        ", expected [" + std::to_string(kProbeBatch) + ", " + std::to_string(p.action_dim()) + "]");
   }
   if (a.scalar_type() != at::kFloat) {
-    throw std::runtime_error(path + ": forward returns " + std::string(c10::toString(a.scalar_type())) +
-                             ", expected Float");
+    throw std::runtime_error(path + ": forward returns " +
+                             std::string(c10::toString(a.scalar_type())) + ", expected Float");
   }
   if (!at::isfinite(a).all().item<bool>()) {
     throw std::runtime_error(path + ": forward returns non-finite values on a zero probe batch");
@@ -354,7 +376,8 @@ at::Tensor Policy::Act(const at::Tensor& obs, const at::Tensor& goal) const {
     }
     if (t.scalar_type() != at::kFloat || !t.device().is_cpu()) {
       throw std::invalid_argument(std::string(name) + ": expected a float32 CPU tensor, got " +
-                                  std::string(c10::toString(t.scalar_type())) + " on " + t.device().str());
+                                  std::string(c10::toString(t.scalar_type())) + " on " +
+                                  t.device().str());
     }
   };
   if (!module_) throw std::logic_error("Policy::Act on a policy that was not loaded");

@@ -15,7 +15,9 @@
 #include <string>
 #include <vector>
 
-namespace torch::jit { struct Module; }
+namespace torch::jit {
+struct Module;
+}
 
 namespace ivpost::policies {
 
@@ -29,27 +31,29 @@ inline constexpr int64_t kPolicyFormatVersion = 1;
 /// Everything that defines a HER actor, in TianhongDai's layout
 /// (TD rl_modules/models.py, mpi_utils/normalizer.py): weights[i] is [out, in] like torch Linear.
 struct ActorWeights {
-  at::Tensor o_mean, o_std;   ///< [obs_dim] float32
-  at::Tensor g_mean, g_std;   ///< [goal_dim]
+  at::Tensor o_mean, o_std;         ///< [obs_dim] float32
+  at::Tensor g_mean, g_std;         ///< [goal_dim]
   std::vector<at::Tensor> weights;  ///< fc1, fc2, fc3, action_out
   std::vector<at::Tensor> biases;
-  double clip_obs = 200.0;    ///< TD arguments.py clip_obs
-  double clip_range = 5.0;    ///< TD arguments.py clip_range
-  double max_action = 1.0;    ///< action_space.high[0]
+  double clip_obs = 200.0;  ///< TD arguments.py clip_obs
+  double clip_range = 5.0;  ///< TD arguments.py clip_range
+  double max_action = 1.0;  ///< action_space.high[0]
 };
 
 /// The small metadata file written beside a policy (`<policy>.yaml`).
 struct PolicyMetadata {
-  std::string task;           ///< reach | push | pickplace
-  std::string obs_layout = "grip_pos3,object_pos3,object_rel_pos3,gripper_state2,object_rot3,object_velp3,object_velr3,grip_velp3,gripper_vel2";
+  std::string task;  ///< reach | push | pickplace
+  std::string obs_layout =
+      "grip_pos3,object_pos3,object_rel_pos3,gripper_state2,object_rot3,object_velp3,object_velr3,"
+      "grip_velp3,gripper_vel2";
   int64_t obs_dim = 25, goal_dim = 3, action_dim = 4;
   int64_t training_env_steps = 0;
   int64_t training_epochs = 0;
   uint64_t seed = 0;
-  double measured_success = -1.0;   ///< fraction over `eval_episodes`; < 0 = not measured
+  double measured_success = -1.0;  ///< fraction over `eval_episodes`; < 0 = not measured
   int64_t eval_episodes = 0;
   double train_wall_seconds = 0.0;
-  std::string source;        ///< e.g. "ivpost her train experiments/her_push.yaml" or the converted file
+  std::string source;  ///< e.g. "ivpost her train experiments/her_push.yaml" or the converted file
 };
 
 /// Builds the scripted module. Throws std::invalid_argument naming the bad tensor

@@ -23,8 +23,8 @@ void CopyParameters(Mlp& from, Mlp& to) {
 
 }  // namespace
 
-DdpgAgent::DdpgAgent(int64_t obs_dim, int64_t goal_dim, int64_t action_dim, const DdpgOptions& options,
-                     uint64_t seed, at::Device device)
+DdpgAgent::DdpgAgent(int64_t obs_dim, int64_t goal_dim, int64_t action_dim,
+                     const DdpgOptions& options, uint64_t seed, at::Device device)
     : obs_dim_(obs_dim),
       goal_dim_(goal_dim),
       action_dim_(action_dim),
@@ -50,8 +50,8 @@ DdpgAgent::DdpgAgent(int64_t obs_dim, int64_t goal_dim, int64_t action_dim, cons
   critic_target_->to(device_);
   actor_optim_ = std::make_unique<torch::optim::Adam>(actor_->parameters(),
                                                       torch::optim::AdamOptions(options.lr_actor));
-  critic_optim_ = std::make_unique<torch::optim::Adam>(critic_->parameters(),
-                                                       torch::optim::AdamOptions(options.lr_critic));
+  critic_optim_ = std::make_unique<torch::optim::Adam>(
+      critic_->parameters(), torch::optim::AdamOptions(options.lr_critic));
 }
 
 at::Tensor DdpgAgent::Inputs(const at::Tensor& obs, const at::Tensor& goal) const {
@@ -77,7 +77,8 @@ void DdpgAgent::UpdateNormalizers(const Transitions& t) {
 UpdateStats DdpgAgent::Update(const Transitions& t) {
   const double max_a = options_.max_action;
   const at::Tensor x = Inputs(t.obs, t.g);
-  const at::Tensor x_next = Inputs(t.obs_next, t.g);  // TD: the next state keeps the relabelled goal
+  const at::Tensor x_next =
+      Inputs(t.obs_next, t.g);  // TD: the next state keeps the relabelled goal
   const at::Tensor a = t.actions.to(device_);
   const at::Tensor r = t.reward.to(device_);
 
@@ -176,7 +177,8 @@ void DdpgAgent::Load(torch::serialize::InputArchive& archive) {
       load(a);
     } catch (const c10::Error& e) {
       throw std::runtime_error("'" + key + "' does not match the configured networks (hidden " +
-                               std::to_string(options_.hidden) + ", layers " + std::to_string(options_.layers) +
+                               std::to_string(options_.hidden) + ", layers " +
+                               std::to_string(options_.layers) +
                                "): " + e.what_without_backtrace());
     }
   };
@@ -186,9 +188,11 @@ void DdpgAgent::Load(torch::serialize::InputArchive& archive) {
   sub("critic_target", [&](auto& a) { critic_target_->load(a); });
   sub("actor_optim", [&](auto& a) { actor_optim_->load(a); });
   sub("critic_optim", [&](auto& a) { critic_optim_->load(a); });
-  const std::string expected = " does not match the configured networks (hidden " + std::to_string(options_.hidden) +
-                               ", layers " + std::to_string(options_.layers) + ")";
-  if (shapes(actor_) != actor_shapes || shapes(actor_target_) != actor_shapes) throw std::runtime_error("the actor" + expected);
+  const std::string expected = " does not match the configured networks (hidden " +
+                               std::to_string(options_.hidden) + ", layers " +
+                               std::to_string(options_.layers) + ")";
+  if (shapes(actor_) != actor_shapes || shapes(actor_target_) != actor_shapes)
+    throw std::runtime_error("the actor" + expected);
   if (shapes(critic_) != critic_shapes || shapes(critic_target_) != critic_shapes) {
     throw std::runtime_error("the critic" + expected);
   }

@@ -5,17 +5,17 @@
 // step then the critic step from the same batch; polyak target updates.
 #pragma once
 
-#include "ivpost/policies/torchscript_policy.h"
-#include "ivpost/rl/her_config.h"
-#include "ivpost/rl/networks.h"
-#include "ivpost/rl/normalizer.h"
-#include "ivpost/rl/replay_buffer.h"
-
 #include <ATen/ATen.h>
 #include <torch/optim/adam.h>
 
 #include <memory>
 #include <string>
+
+#include "ivpost/policies/torchscript_policy.h"
+#include "ivpost/rl/her_config.h"
+#include "ivpost/rl/networks.h"
+#include "ivpost/rl/normalizer.h"
+#include "ivpost/rl/replay_buffer.h"
 
 namespace ivpost::rl {
 
@@ -25,8 +25,8 @@ struct UpdateStats {
 
 class DdpgAgent {
  public:
-  DdpgAgent(int64_t obs_dim, int64_t goal_dim, int64_t action_dim, const DdpgOptions& options, uint64_t seed,
-            at::Device device = at::kCPU);
+  DdpgAgent(int64_t obs_dim, int64_t goal_dim, int64_t action_dim, const DdpgOptions& options,
+            uint64_t seed, at::Device device = at::kCPU);
 
   /// clip(o, +-clip_obs) and clip(g, ...) z-scored by the normalisers and joined: [B, od + gd].
   at::Tensor Inputs(const at::Tensor& obs, const at::Tensor& goal) const;

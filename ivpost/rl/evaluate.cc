@@ -43,10 +43,11 @@ void EpisodeRunner::set_grasped_start(double fraction) {
 void EpisodeRunner::Run(int64_t n, uint64_t seed, uint64_t first_episode, const BatchActFn& act,
                         EpisodeBatch* out) {
   if (n < 1 || n > envs()) {
-    throw std::invalid_argument("EpisodeRunner::Run: n must be in [1, " + std::to_string(envs()) + "], got " +
-                                std::to_string(n));
+    throw std::invalid_argument("EpisodeRunner::Run: n must be in [1, " + std::to_string(envs()) +
+                                "], got " + std::to_string(n));
   }
-  constexpr int64_t T = fetch::kEpisodeSteps, od = fetch::kObsDim, gd = fetch::kGoalDim, ad = fetch::kActionDim;
+  constexpr int64_t T = fetch::kEpisodeSteps, od = fetch::kObsDim, gd = fetch::kGoalDim,
+                    ad = fetch::kActionDim;
   out->Resize(n, T, od, gd, ad);
   // The actor sees the whole call as one [n, .] batch, episode i in row i.
   lockstep_.Place(fetch::LockstepPlacement::OneChunk(n));
@@ -62,7 +63,8 @@ void EpisodeRunner::Run(int64_t n, uint64_t seed, uint64_t first_episode, const 
   const uint64_t coin_key = util::Mix64(seed ^ kGraspCoinSalt);
   lockstep_.ForEach([&](int64_t i) {
     const uint64_t episode = first_episode + static_cast<uint64_t>(i);
-    const bool grasped = grasped_fraction_ > 0.0 && util::CounterUniform(coin_key, episode) < grasped_fraction_;
+    const bool grasped =
+        grasped_fraction_ > 0.0 && util::CounterUniform(coin_key, episode) < grasped_fraction_;
     fetch::FetchEnv& env = lockstep_.env(i);
     const fetch::Observation o =
         grasped ? env.ResetGrasped(seed, episode) : env.Reset(seed, episode);
@@ -92,9 +94,10 @@ void EpisodeRunner::Run(int64_t n, uint64_t seed, uint64_t first_episode, const 
   }
 }
 
-double EpisodeRunner::SuccessRate(int64_t episodes, uint64_t seed, uint64_t first_episode, const BatchActFn& act,
-                                  LiftedGoals* lifted) {
-  if (episodes < 1) throw std::invalid_argument("EpisodeRunner::SuccessRate: episodes must be >= 1");
+double EpisodeRunner::SuccessRate(int64_t episodes, uint64_t seed, uint64_t first_episode,
+                                  const BatchActFn& act, LiftedGoals* lifted) {
+  if (episodes < 1)
+    throw std::invalid_argument("EpisodeRunner::SuccessRate: episodes must be >= 1");
   EpisodeBatch batch;
   int64_t successes = 0, total_diverged = 0;
   if (lifted) *lifted = {};
@@ -117,13 +120,14 @@ double EpisodeRunner::SuccessRate(int64_t episodes, uint64_t seed, uint64_t firs
   return static_cast<double>(successes) / static_cast<double>(episodes);
 }
 
-
-PolicyEvalResult EvaluatePolicyFile(const std::string& policy_path, envs::fetch::Task task, int64_t episodes,
-                                    uint64_t seed, int64_t workers, const std::string& model_path,
+PolicyEvalResult EvaluatePolicyFile(const std::string& policy_path, envs::fetch::Task task,
+                                    int64_t episodes, uint64_t seed, int64_t workers,
+                                    const std::string& model_path,
                                     const envs::fetch::PuckParams& puck, int64_t envs_per_batch) {
   const auto start = util::Clock::now();
   const policies::Policy policy = policies::Policy::Load(policy_path);
-  auto model = envs::fetch::FetchModel::Load(model_path.empty() ? envs::fetch::DefaultTabletopPath() : model_path);
+  auto model = envs::fetch::FetchModel::Load(model_path.empty() ? envs::fetch::DefaultTabletopPath()
+                                                                : model_path);
   EpisodeRunner runner(model, task, std::min(episodes, envs_per_batch), workers, puck);
   const BatchActFn act = [&](const at::Tensor& obs, const at::Tensor& goal, int64_t) {
     return policy.Act(obs, goal);

@@ -29,8 +29,8 @@ class EpisodeRunner {
  public:
   /// `envs` env copies of `task` with puck `puck`, stepped by min(workers, envs)
   /// threads (at least one).
-  EpisodeRunner(std::shared_ptr<const envs::fetch::FetchModel> model, envs::fetch::Task task, int64_t envs,
-                int64_t workers, const envs::fetch::PuckParams& puck = {});
+  EpisodeRunner(std::shared_ptr<const envs::fetch::FetchModel> model, envs::fetch::Task task,
+                int64_t envs, int64_t workers, const envs::fetch::PuckParams& puck = {});
 
   int64_t envs() const { return lockstep_.size(); }
 
@@ -41,7 +41,8 @@ class EpisodeRunner {
 
   /// Runs n <= envs() episodes of kEpisodeSteps steps; fills `out` (resized to n).
   /// std::runtime_error for actions that are not [n, 4].
-  void Run(int64_t n, uint64_t seed, uint64_t first_episode, const BatchActFn& act, EpisodeBatch* out);
+  void Run(int64_t n, uint64_t seed, uint64_t first_episode, const BatchActFn& act,
+           EpisodeBatch* out);
 
   /// Episodes whose goal lies more than the success threshold above the
   /// puck's resting height: no push along the table can reach it, so their
@@ -81,8 +82,10 @@ struct PolicyEvalResult {
   int64_t lifted_episodes = 0, lifted_successes = 0;  ///< EpisodeRunner::LiftedGoals
   double seconds = 0;
 };
-PolicyEvalResult EvaluatePolicyFile(const std::string& policy_path, envs::fetch::Task task, int64_t episodes,
-                                    uint64_t seed, int64_t workers, const std::string& model_path = "",
-                                    const envs::fetch::PuckParams& puck = {}, int64_t envs_per_batch = 100);
+PolicyEvalResult EvaluatePolicyFile(const std::string& policy_path, envs::fetch::Task task,
+                                    int64_t episodes, uint64_t seed, int64_t workers,
+                                    const std::string& model_path = "",
+                                    const envs::fetch::PuckParams& puck = {},
+                                    int64_t envs_per_batch = 100);
 
 }  // namespace ivpost::rl

@@ -4,40 +4,40 @@
 // rl/ does not depend on experiment/.
 #pragma once
 
-#include "ivpost/envs/fetch/fetch_env.h"
-
 #include <cstdint>
 #include <string>
+
+#include "ivpost/envs/fetch/fetch_env.h"
 
 namespace ivpost::rl {
 
 struct DdpgOptions {
-  int64_t hidden = 256;          ///< TD models.py: 3 x 256 ReLU layers, actor and critic
+  int64_t hidden = 256;  ///< TD models.py: 3 x 256 ReLU layers, actor and critic
   int64_t layers = 3;
-  double lr_actor = 1e-3;        ///< Adam
+  double lr_actor = 1e-3;  ///< Adam
   double lr_critic = 1e-3;
-  double polyak = 0.95;          ///< target <- polyak * target + (1 - polyak) * online
+  double polyak = 0.95;  ///< target <- polyak * target + (1 - polyak) * online
   double gamma = 0.98;
   double action_l2 = 1.0;
   double max_action = 1.0;
-  double clip_obs = 200.0;       ///< o, g clipped before normalising
-  double clip_range = 5.0;       ///< normalised values clipped to +-5
-  double norm_eps = 0.01;        ///< normaliser std floor
+  double clip_obs = 200.0;  ///< o, g clipped before normalising
+  double clip_range = 5.0;  ///< normalised values clipped to +-5
+  double norm_eps = 0.01;   ///< normaliser std floor
 };
 
 struct HerOptions {
   int64_t epochs = 50;
-  int64_t cycles = 50;               ///< per epoch
-  int64_t batches = 40;              ///< gradient steps per cycle
+  int64_t cycles = 50;   ///< per epoch
+  int64_t batches = 40;  ///< gradient steps per cycle
   /// Episodes collected per cycle. TD: 2 per MPI worker; one process with 2N
   /// rollouts and batch 256N reproduces an N-worker run (docs/her.md, TD issue #19).
   int64_t rollouts_per_cycle = 2;
   int64_t batch_size = 256;
-  int64_t buffer_episodes = 20000;   ///< 1e6 transitions / 50 steps
-  double replay_k = 4.0;             ///< future_p = 1 - 1 / (1 + k) = 0.8
-  double noise_eps = 0.2;            ///< Gaussian exploration noise * max_action
-  double random_eps = 0.3;           ///< probability of a uniform random action
-  int64_t test_rollouts = 10;        ///< evaluation episodes per epoch
+  int64_t buffer_episodes = 20000;  ///< 1e6 transitions / 50 steps
+  double replay_k = 4.0;            ///< future_p = 1 - 1 / (1 + k) = 0.8
+  double noise_eps = 0.2;           ///< Gaussian exploration noise * max_action
+  double random_eps = 0.3;          ///< probability of a uniform random action
+  int64_t test_rollouts = 10;       ///< evaluation episodes per epoch
   /// Normaliser transitions per cycle, drawn by the HER sampler from the new
   /// episodes. TD: T = 50 per worker; baselines: T * rollouts (our default: -1).
   int64_t normalizer_samples = -1;
@@ -61,10 +61,10 @@ struct HerConfig {
   std::string name = "her";
   uint64_t seed = 1;
   std::string device = "cpu";
-  int64_t threads = 1;               ///< torch intra-op threads for the updates
-  int64_t workers = 1;               ///< env-stepping threads
+  int64_t threads = 1;  ///< torch intra-op threads for the updates
+  int64_t workers = 1;  ///< env-stepping threads
   envs::fetch::Task task = envs::fetch::Task::kPush;
-  std::string model_path;            ///< MJCF; empty = DefaultTabletopPath()
+  std::string model_path;  ///< MJCF; empty = DefaultTabletopPath()
   envs::fetch::PuckParams puck;
   DdpgOptions ddpg;
   HerOptions her;

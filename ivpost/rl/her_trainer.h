@@ -11,12 +11,12 @@
 // saved (it would be ~100 MB) and is refilled with the current policy first.
 #pragma once
 
-#include "ivpost/rl/her_config.h"
-#include "ivpost/rl/her_metrics.h"
-
 #include <cstdint>
 #include <string>
 #include <vector>
+
+#include "ivpost/rl/her_config.h"
+#include "ivpost/rl/her_metrics.h"
 
 namespace ivpost::rl {
 
@@ -24,8 +24,8 @@ struct TrainResult {
   std::vector<EpochRecord> history;
   bool resumed = false;
   bool stopped_early = false;
-  std::string policy_path;   ///< exported policy (empty if policy_out is empty)
-  double final_success = -1; ///< over final_eval_episodes, if run
+  std::string policy_path;    ///< exported policy (empty if policy_out is empty)
+  double final_success = -1;  ///< over final_eval_episodes, if run
 };
 
 class HerTrainer {

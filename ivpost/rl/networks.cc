@@ -8,13 +8,15 @@
 
 namespace ivpost::rl {
 
-MlpImpl::MlpImpl(int64_t in, int64_t hidden, int64_t layers, int64_t out, const std::string& out_name) {
+MlpImpl::MlpImpl(int64_t in, int64_t hidden, int64_t layers, int64_t out,
+                 const std::string& out_name) {
   if (in < 1 || hidden < 1 || layers < 1 || out < 1) {
     throw std::invalid_argument("Mlp: sizes must be >= 1");
   }
   int64_t width = in;
   for (int64_t i = 0; i < layers; ++i) {
-    linears_.push_back(register_module("fc" + std::to_string(i + 1), torch::nn::Linear(width, hidden)));
+    linears_.push_back(
+        register_module("fc" + std::to_string(i + 1), torch::nn::Linear(width, hidden)));
     width = hidden;
   }
   linears_.push_back(register_module(out_name, torch::nn::Linear(width, out)));

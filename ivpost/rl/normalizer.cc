@@ -10,7 +10,8 @@ namespace ivpost::rl {
 
 Normalizer::Normalizer(int64_t size, double eps, double clip_range)
     : size_(size), eps_(eps), clip_range_(clip_range), sum_(size, 0.0), sumsq_(size, 0.0) {
-  if (size < 1) throw std::invalid_argument("Normalizer: size must be >= 1, got " + std::to_string(size));
+  if (size < 1)
+    throw std::invalid_argument("Normalizer: size must be >= 1, got " + std::to_string(size));
   Recompute();
 }
 
@@ -56,8 +57,8 @@ void Normalizer::Load(torch::serialize::InputArchive& archive, const std::string
   archive.read(prefix + ".sumsq", sumsq);
   archive.read(prefix + ".count", count);
   if (sum.numel() != size_ || sumsq.numel() != size_ || count.numel() != 1) {
-    throw std::runtime_error("normaliser " + prefix + ": expected statistics of size " + std::to_string(size_) +
-                             ", got " + std::to_string(sum.numel()));
+    throw std::runtime_error("normaliser " + prefix + ": expected statistics of size " +
+                             std::to_string(size_) + ", got " + std::to_string(sum.numel()));
   }
   sum = sum.to(at::kDouble).contiguous();
   sumsq = sumsq.to(at::kDouble).contiguous();

@@ -12,7 +12,10 @@
 #include <string>
 #include <vector>
 
-namespace torch::serialize { class InputArchive; class OutputArchive; }
+namespace torch::serialize {
+class InputArchive;
+class OutputArchive;
+}  // namespace torch::serialize
 
 namespace ivpost::rl {
 

@@ -1,16 +1,17 @@
 #include "ivpost/rl/replay_buffer.h"
 
-#include "ivpost/util/random.h"
-
 #include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <stdexcept>
 #include <string>
 
+#include "ivpost/util/random.h"
+
 namespace ivpost::rl {
 
-void EpisodeBatch::Resize(int64_t n_, int64_t T_, int64_t obs_dim_, int64_t goal_dim_, int64_t action_dim_) {
+void EpisodeBatch::Resize(int64_t n_, int64_t T_, int64_t obs_dim_, int64_t goal_dim_,
+                          int64_t action_dim_) {
   n = n_;
   T = T_;
   obs_dim = obs_dim_;
@@ -86,8 +87,10 @@ Transitions SampleImpl(const EpisodeBatch& d, int64_t n_episodes, int64_t batch_
     // Four independent uniforms per sample: episode, t, relabel?, future offset.
     const uint64_t base = static_cast<uint64_t>(b) * 4;
     const int64_t ep = std::min<int64_t>(
-        static_cast<int64_t>(util::CounterUniform(key, base) * static_cast<double>(n_episodes)), n_episodes - 1);
-    const int64_t t = std::min<int64_t>(static_cast<int64_t>(util::CounterUniform(key, base + 1) * T), T - 1);
+        static_cast<int64_t>(util::CounterUniform(key, base) * static_cast<double>(n_episodes)),
+        n_episodes - 1);
+    const int64_t t =
+        std::min<int64_t>(static_cast<int64_t>(util::CounterUniform(key, base + 1) * T), T - 1);
     const float* ep_obs = d.obs.data() + ep * (T + 1) * od;
     const float* ep_ag = d.ag.data() + ep * (T + 1) * gd;
     std::memcpy(o + b * od, ep_obs + t * od, sizeof(float) * od);
@@ -113,7 +116,8 @@ Transitions SampleImpl(const EpisodeBatch& d, int64_t n_episodes, int64_t batch_
 }  // namespace
 
 void ReplayBuffer::Store(const EpisodeBatch& batch, uint64_t key) {
-  if (batch.T != T_ || batch.obs_dim != obs_dim_ || batch.goal_dim != goal_dim_ || batch.action_dim != action_dim_) {
+  if (batch.T != T_ || batch.obs_dim != obs_dim_ || batch.goal_dim != goal_dim_ ||
+      batch.action_dim != action_dim_) {
     throw std::invalid_argument("ReplayBuffer::Store: episode shape does not match the buffer");
   }
   for (int64_t i = 0; i < batch.n; ++i) {
@@ -121,8 +125,9 @@ void ReplayBuffer::Store(const EpisodeBatch& batch, uint64_t key) {
     if (size_ < capacity_) {
       slot = size_++;
     } else {
-      slot = std::min<int64_t>(static_cast<int64_t>(util::CounterUniform(key, static_cast<uint64_t>(i)) * capacity_),
-                               capacity_ - 1);
+      slot = std::min<int64_t>(
+          static_cast<int64_t>(util::CounterUniform(key, static_cast<uint64_t>(i)) * capacity_),
+          capacity_ - 1);
     }
     CopyEpisode(batch, i, &data_, slot);
     ++stored_total_;

@@ -16,10 +16,10 @@ namespace ivpost::rl {
 /// n episodes of T steps, row-major float32 buffers.
 struct EpisodeBatch {
   int64_t n = 0, T = 0, obs_dim = 0, goal_dim = 0, action_dim = 0;
-  std::vector<float> obs;     ///< [n, T+1, obs_dim]
-  std::vector<float> ag;      ///< [n, T+1, goal_dim] achieved goals
-  std::vector<float> g;       ///< [n, T, goal_dim] desired goals
-  std::vector<float> actions; ///< [n, T, action_dim]
+  std::vector<float> obs;        ///< [n, T+1, obs_dim]
+  std::vector<float> ag;         ///< [n, T+1, goal_dim] achieved goals
+  std::vector<float> g;          ///< [n, T, goal_dim] desired goals
+  std::vector<float> actions;    ///< [n, T, action_dim]
   std::vector<uint8_t> success;  ///< [n] is_success at the last step
 
   void Resize(int64_t n_, int64_t T_, int64_t obs_dim_, int64_t goal_dim_, int64_t action_dim_);
@@ -41,8 +41,8 @@ int64_t FutureIndex(int64_t t, int64_t T, double u);
 
 class ReplayBuffer {
  public:
-  ReplayBuffer(int64_t capacity_episodes, int64_t T, int64_t obs_dim, int64_t goal_dim, int64_t action_dim,
-               double replay_k, double distance_threshold);
+  ReplayBuffer(int64_t capacity_episodes, int64_t T, int64_t obs_dim, int64_t goal_dim,
+               int64_t action_dim, double replay_k, double distance_threshold);
 
   /// Stores every episode of `batch`; `key` seeds the overwrite slots once full.
   void Store(const EpisodeBatch& batch, uint64_t key);

@@ -1,19 +1,24 @@
 #include "ivpost/selection/explain.h"
 
-#include "ivpost/inference/random_streams.h"
-
 #include <algorithm>
 #include <cstdio>
 #include <sstream>
 #include <stdexcept>
 
+#include "ivpost/inference/random_streams.h"
+
 namespace ivpost::selection {
 
-std::vector<ParameterRegions> ExplainCertificate(const inference::Certificate& c, int64_t samples, int64_t bins, uint64_t seed) {
-  if (samples < 1 || bins < 2) throw std::invalid_argument("explain: need samples >= 1 and bins >= 2");
+std::vector<ParameterRegions> ExplainCertificate(const inference::Certificate& c, int64_t samples,
+                                                 int64_t bins, uint64_t seed) {
+  if (samples < 1 || bins < 2)
+    throw std::invalid_argument("explain: need samples >= 1 and bins >= 2");
   const inference::Posterior post = c.MakePosterior();
   const at::Tensor theta =
-      post.Sample(samples, c.condition_tensor(), inference::MakeGenerator(seed, 0, inference::Stream::kSampling)).to(at::kDouble).contiguous();
+      post.Sample(samples, c.condition_tensor(),
+                  inference::MakeGenerator(seed, 0, inference::Stream::kSampling))
+          .to(at::kDouble)
+          .contiguous();
   auto a = theta.accessor<double, 2>();
   std::vector<ParameterRegions> out;
   const double prior_mass = 1.0 / static_cast<double>(bins);
@@ -21,10 +26,12 @@ std::vector<ParameterRegions> ExplainCertificate(const inference::Certificate& c
     ParameterRegions r;
     r.name = c.space.names()[k];
     const double low = c.space.low()[k], high = c.space.high()[k];
-    for (int64_t b = 0; b <= bins; ++b) r.edges.push_back(low + (high - low) * static_cast<double>(b) / bins);
+    for (int64_t b = 0; b <= bins; ++b)
+      r.edges.push_back(low + (high - low) * static_cast<double>(b) / bins);
     std::vector<int64_t> counts(bins, 0);
     for (int64_t i = 0; i < samples; ++i) {
-      const int64_t b = std::clamp<int64_t>(static_cast<int64_t>((a[i][k] - low) / (high - low) * bins), 0, bins - 1);
+      const int64_t b = std::clamp<int64_t>(
+          static_cast<int64_t>((a[i][k] - low) / (high - low) * bins), 0, bins - 1);
       ++counts[b];
     }
     for (int64_t b = 0; b < bins; ++b) {
@@ -48,15 +55,16 @@ std::string FormatRegions(const std::vector<ParameterRegions>& regions, double p
     auto region = [&](int64_t b) {
       char s[160];
       if (r.success.empty()) {
-        std::snprintf(s, sizeof(s), "[%.4g, %.4g] (%.2fx the prior)", r.edges[b], r.edges[b + 1], r.ratio[b]);
+        std::snprintf(s, sizeof(s), "[%.4g, %.4g] (%.2fx the prior)", r.edges[b], r.edges[b + 1],
+                      r.ratio[b]);
       } else {
-        std::snprintf(s, sizeof(s), "[%.4g, %.4g] (%.2fx the prior, P(success) ~ %.2f)", r.edges[b], r.edges[b + 1],
-                      r.ratio[b], r.success[b]);
+        std::snprintf(s, sizeof(s), "[%.4g, %.4g] (%.2fx the prior, P(success) ~ %.2f)", r.edges[b],
+                      r.edges[b + 1], r.ratio[b], r.success[b]);
       }
       return std::string(s);
     };
-    std::snprintf(line, sizeof(line), "%-20s most favourable %s; least %s\n", r.name.c_str(), region(r.most).c_str(),
-                  region(r.least).c_str());
+    std::snprintf(line, sizeof(line), "%-20s most favourable %s; least %s\n", r.name.c_str(),
+                  region(r.most).c_str(), region(r.least).c_str());
     o << line;
   }
   if (prior_success >= 0) {
@@ -72,8 +80,8 @@ std::string RegionsCsv(const std::vector<ParameterRegions>& regions) {
   for (const auto& r : regions) {
     for (size_t b = 0; b < r.ratio.size(); ++b) {
       char line[256];
-      std::snprintf(line, sizeof(line), "%s,%zu,%.17g,%.17g,%.17g,%.17g,%s\n", r.name.c_str(), b, r.edges[b],
-                    r.edges[b + 1], r.posterior_mass[b], r.ratio[b],
+      std::snprintf(line, sizeof(line), "%s,%zu,%.17g,%.17g,%.17g,%.17g,%s\n", r.name.c_str(), b,
+                    r.edges[b], r.edges[b + 1], r.posterior_mass[b], r.ratio[b],
                     r.success.empty() ? "nan" : std::to_string(r.success[b]).c_str());
       o << line;
     }

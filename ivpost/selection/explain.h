@@ -7,11 +7,11 @@
 // with the highest and lowest ratio are the most and least favourable regions.
 #pragma once
 
-#include "ivpost/inference/certificate.h"
-
 #include <cstdint>
 #include <string>
 #include <vector>
+
+#include "ivpost/inference/certificate.h"
 
 namespace ivpost::selection {
 
@@ -20,13 +20,14 @@ struct ParameterRegions {
   std::vector<double> edges;           ///< bins + 1 edges over [low, high]
   std::vector<double> posterior_mass;  ///< fraction of q(. | r*) samples per bin
   std::vector<double> ratio;           ///< posterior_mass / prior_mass (1 = uninformative)
-  std::vector<double> success;         ///< P(success | bin) = ratio * P(success), capped at 1; empty if uncalibrated
-  int64_t most = 0, least = 0;         ///< bin indices
+  std::vector<double>
+      success;  ///< P(success | bin) = ratio * P(success), capped at 1; empty if uncalibrated
+  int64_t most = 0, least = 0;  ///< bin indices
 };
 
 /// `samples` draws of q(. | r*) (seeded), `bins` bins per parameter.
-std::vector<ParameterRegions> ExplainCertificate(const inference::Certificate& certificate, int64_t samples, int64_t bins,
-                                                 uint64_t seed);
+std::vector<ParameterRegions> ExplainCertificate(const inference::Certificate& certificate,
+                                                 int64_t samples, int64_t bins, uint64_t seed);
 
 /// One line per parameter: most and least favourable region with their ratio
 /// (and success estimate when calibrated).

@@ -1,8 +1,5 @@
 #include "ivpost/selection/selection.h"
 
-#include "ivpost/io/json.h"
-#include "ivpost/util/random.h"
-
 #include <yaml-cpp/yaml.h>
 
 #include <algorithm>
@@ -11,6 +8,9 @@
 #include <limits>
 #include <sstream>
 #include <stdexcept>
+
+#include "ivpost/io/json.h"
+#include "ivpost/util/random.h"
 
 namespace ivpost::selection {
 
@@ -24,13 +24,14 @@ std::string CriterionName(Criterion c) { return c == Criterion::kLogProb ? "logp
 
 const inference::Posterior& Candidate::posterior() const {
   if (!posterior_) {
-    posterior_ = std::make_shared<const inference::Posterior>(certificate.flow, inference::BoxUniform(certificate.space), certificate.sampling);
+    posterior_ = std::make_shared<const inference::Posterior>(
+        certificate.flow, inference::BoxUniform(certificate.space), certificate.sampling);
   }
   return *posterior_;
 }
 
-at::Tensor Belief::Sample(int64_t n, const std::vector<double>& low, const std::vector<double>& high,
-                          uint64_t seed) const {
+at::Tensor Belief::Sample(int64_t n, const std::vector<double>& low,
+                          const std::vector<double>& high, uint64_t seed) const {
   const int64_t d = static_cast<int64_t>(names.size());
   at::Tensor out = at::empty({n, d}, at::kFloat);
   auto a = out.accessor<float, 2>();
@@ -54,9 +55,10 @@ at::Tensor Belief::Sample(int64_t n, const std::vector<double>& low, const std::
           break;
         }
         if (++misses > 1000000) {
-          throw std::runtime_error("belief: " + names[k] + " ~ N(" + std::to_string(mean[k]) + ", " +
-                                   std::to_string(std[k]) + "^2) has almost no mass inside [" +
-                                   std::to_string(low[k]) + ", " + std::to_string(high[k]) + "]");
+          throw std::runtime_error("belief: " + names[k] + " ~ N(" + std::to_string(mean[k]) +
+                                   ", " + std::to_string(std[k]) +
+                                   "^2) has almost no mass inside [" + std::to_string(low[k]) +
+                                   ", " + std::to_string(high[k]) + "]");
         }
       }
     }
@@ -71,7 +73,8 @@ at::Tensor Belief::SampleInBox(int64_t n, const inference::ParameterSpace& box, 
   for (const std::string& name : names) {
     auto it = std::find(box_names.begin(), box_names.end(), name);
     if (it == box_names.end()) {
-      throw std::invalid_argument("belief parameter '" + name + "' is not a parameter of " + box_source);
+      throw std::invalid_argument("belief parameter '" + name + "' is not a parameter of " +
+                                  box_source);
     }
     low.push_back(box.low()[it - box_names.begin()]);
     high.push_back(box.high()[it - box_names.begin()]);
@@ -86,7 +89,8 @@ Belief LoadBelief(const std::string& path, int64_t* samples) {
   } catch (const YAML::BadFile&) {
     throw std::runtime_error(path + ": cannot read belief file");
   } catch (const YAML::Exception& e) {
-    throw std::runtime_error(path + ":" + std::to_string(e.mark.line + 1) + ": belief is not valid YAML: " + e.msg);
+    throw std::runtime_error(path + ":" + std::to_string(e.mark.line + 1) +
+                             ": belief is not valid YAML: " + e.msg);
   }
   if (!root.IsMap() || !root["parameters"] || !root["parameters"].IsSequence()) {
     throw std::runtime_error(path + ": expected a map with 'parameters: [{name, mean, std}, ...]'");
@@ -94,8 +98,8 @@ Belief LoadBelief(const std::string& path, int64_t* samples) {
   for (auto it = root.begin(); it != root.end(); ++it) {
     const std::string key = it->first.as<std::string>();
     if (key != "parameters" && key != "samples") {
-      throw std::runtime_error(path + ":" + std::to_string(it->first.Mark().line + 1) + ": unknown key '" + key +
-                               "' (known: parameters, samples)");
+      throw std::runtime_error(path + ":" + std::to_string(it->first.Mark().line + 1) +
+                               ": unknown key '" + key + "' (known: parameters, samples)");
     }
   }
   Belief b;
@@ -114,8 +118,10 @@ Belief LoadBelief(const std::string& path, int64_t* samples) {
     } catch (const YAML::Exception&) {
       fail("expected a name and two numbers");
     }
-    if (!std::isfinite(mean) || !std::isfinite(sd) || sd < 0) fail(name + ": need a finite mean and a std >= 0");
-    if (std::find(b.names.begin(), b.names.end(), name) != b.names.end()) fail("duplicate parameter '" + name + "'");
+    if (!std::isfinite(mean) || !std::isfinite(sd) || sd < 0)
+      fail(name + ": need a finite mean and a std >= 0");
+    if (std::find(b.names.begin(), b.names.end(), name) != b.names.end())
+      fail("duplicate parameter '" + name + "'");
     b.names.push_back(name);
     b.mean.push_back(mean);
     b.std.push_back(sd);
@@ -138,8 +144,8 @@ Belief LoadBelief(const std::string& path, int64_t* samples) {
 namespace {
 
 /// Columns of `samples` (named `names`) in the order of the certificate's parameters.
-at::Tensor ColumnsFor(const inference::Certificate& cert, const at::Tensor& samples, const std::vector<std::string>& names,
-                      const std::string& who) {
+at::Tensor ColumnsFor(const inference::Certificate& cert, const at::Tensor& samples,
+                      const std::vector<std::string>& names, const std::string& who) {
   std::vector<int64_t> cols;
   for (const std::string& p : cert.space.names()) {
     auto it = std::find(names.begin(), names.end(), p);
@@ -163,9 +169,10 @@ namespace {
 
 void CheckCalibrated(const Candidate& candidate) {
   if (candidate.certificate.calibration.prior_success_rate < 0) {
-    throw std::invalid_argument(candidate.name +
-                                ": the certificate has no prior success rate (written before calibration "
-                                "existed, or its reward is not scalar); rerun the experiment or use --criterion logprob");
+    throw std::invalid_argument(
+        candidate.name +
+        ": the certificate has no prior success rate (written before calibration "
+        "existed, or its reward is not scalar); rerun the experiment or use --criterion logprob");
   }
 }
 
@@ -184,7 +191,8 @@ at::Tensor SuccessProbability(const Candidate& candidate, const at::Tensor& beli
   CheckCalibrated(candidate);
   const inference::Certificate& c = candidate.certificate;
   const at::Tensor theta = ColumnsFor(c, belief_samples, names, candidate.name);
-  return SuccessFromLogProb(c, candidate.posterior().LogProb(theta, c.condition_tensor(), /*normalize=*/true));
+  return SuccessFromLogProb(
+      c, candidate.posterior().LogProb(theta, c.condition_tensor(), /*normalize=*/true));
 }
 
 Selection Select(const std::vector<Candidate>& candidates, const at::Tensor& belief_samples,
@@ -192,7 +200,8 @@ Selection Select(const std::vector<Candidate>& candidates, const at::Tensor& bel
   if (candidates.empty()) throw std::invalid_argument("select: no certificates");
   if (belief_samples.dim() != 2 || belief_samples.size(0) < 1 ||
       belief_samples.size(1) != static_cast<int64_t>(names.size())) {
-    throw std::invalid_argument("select: belief samples must be [M >= 1, " + std::to_string(names.size()) + "]");
+    throw std::invalid_argument("select: belief samples must be [M >= 1, " +
+                                std::to_string(names.size()) + "]");
   }
   Selection out;
   out.criterion = criterion;
@@ -212,8 +221,9 @@ Selection Select(const std::vector<Candidate>& candidates, const at::Tensor& bel
       s.expected_success = SuccessFromLogProb(c, lq).mean().item<double>();
     } else if (criterion == Criterion::kExpectedSuccess) {
       CheckCalibrated(cand);  // throws the explanation if uncalibrated
-      throw std::invalid_argument(cand.name + ": no flow draw at r* lies inside the prior box, so the density "
-                                              "cannot be normalised for the success criterion");
+      throw std::invalid_argument(cand.name +
+                                  ": no flow draw at r* lies inside the prior box, so the density "
+                                  "cannot be normalised for the success criterion");
     }
     out.scores.push_back(s);
   }
@@ -236,19 +246,23 @@ int64_t Choose(const std::vector<PolicyScore>& scores, Criterion criterion) {
 std::string FormatSelectionTable(const Selection& s) {
   std::ostringstream o;
   char line[256];
-  std::snprintf(line, sizeof(line), "%-3s %-24s %16s %18s %14s %11s\n", "", "policy", "mean log q(.|r*)",
-                "P(success|belief)", "P(success)", "acceptance");
+  std::snprintf(line, sizeof(line), "%-3s %-24s %16s %18s %14s %11s\n", "", "policy",
+                "mean log q(.|r*)", "P(success|belief)", "P(success)", "acceptance");
   o << line;
   for (size_t i = 0; i < s.scores.size(); ++i) {
     const PolicyScore& p = s.scores[i];
     char es[32], ps[32];
-    if (p.expected_success >= 0) std::snprintf(es, sizeof(es), "%.4f", p.expected_success);
-    else std::snprintf(es, sizeof(es), "n/a");
-    if (p.prior_success >= 0) std::snprintf(ps, sizeof(ps), "%.4f", p.prior_success);
-    else std::snprintf(ps, sizeof(ps), "n/a");
+    if (p.expected_success >= 0)
+      std::snprintf(es, sizeof(es), "%.4f", p.expected_success);
+    else
+      std::snprintf(es, sizeof(es), "n/a");
+    if (p.prior_success >= 0)
+      std::snprintf(ps, sizeof(ps), "%.4f", p.prior_success);
+    else
+      std::snprintf(ps, sizeof(ps), "n/a");
     std::snprintf(line, sizeof(line), "%-3s %-24s %16.4f %18s %14s %11.4f\n",
-                  static_cast<int64_t>(i) == s.chosen ? "*" : "", p.name.c_str(), p.mean_log_prob, es, ps,
-                  p.acceptance);
+                  static_cast<int64_t>(i) == s.chosen ? "*" : "", p.name.c_str(), p.mean_log_prob,
+                  es, ps, p.acceptance);
     o << line;
   }
   o << "chosen by " << CriterionName(s.criterion) << ": " << s.scores[s.chosen].name << "\n";

@@ -13,8 +13,6 @@
 //    and that mean is an estimate of the chosen policy's success probability.
 #pragma once
 
-#include "ivpost/inference/certificate.h"
-
 #include <ATen/ATen.h>
 
 #include <cstdint>
@@ -22,6 +20,8 @@
 #include <string>
 #include <utility>
 #include <vector>
+
+#include "ivpost/inference/certificate.h"
 
 namespace ivpost::selection {
 
@@ -35,8 +35,9 @@ struct Candidate {
   Candidate(std::string name_, inference::Certificate certificate_)
       : name(std::move(name_)), certificate(std::move(certificate_)) {}
 
-  std::string name;       ///< shown in tables (file stem or provenance name)
-  inference::Certificate certificate;  ///< do not change its flow or box after the first posterior() call
+  std::string name;  ///< shown in tables (file stem or provenance name)
+  inference::Certificate
+      certificate;  ///< do not change its flow or box after the first posterior() call
 
   /// The support-aware posterior, made once and shared by copies, so that its
   /// cached leakage normaliser at r* is estimated once per candidate, not per
@@ -50,7 +51,7 @@ struct Candidate {
 /// A diagonal Gaussian belief in simulator units, truncated to a box.
 struct Belief {
   std::vector<std::string> names;
-  std::vector<double> mean, std;   ///< std >= 0 (0: a point)
+  std::vector<double> mean, std;  ///< std >= 0 (0: a point)
   /// n draws [n, names.size()] float32 inside [low, high] (per name), by
   /// rejection per dimension (a dimension's mean may lie outside the box).
   /// Throws std::runtime_error if a dimension's box holds no mass.
@@ -72,15 +73,17 @@ Belief LoadBelief(const std::string& path, int64_t* samples = nullptr);
 
 struct PolicyScore {
   std::string name;
-  double mean_log_prob = 0;      ///< mean_j log q_i(theta_j | r*) (normalised); -inf if any sample is outside its box
-  double expected_success = -1;  ///< mean_j min(1, P_i(success | theta_j)); < 0 if the certificate has no calibration
-  double prior_success = -1;     ///< P_i(success) under the prior
-  double acceptance = 0;         ///< fraction of q_i(. | r*) inside its box (the leakage normaliser)
+  double mean_log_prob =
+      0;  ///< mean_j log q_i(theta_j | r*) (normalised); -inf if any sample is outside its box
+  double expected_success =
+      -1;  ///< mean_j min(1, P_i(success | theta_j)); < 0 if the certificate has no calibration
+  double prior_success = -1;  ///< P_i(success) under the prior
+  double acceptance = 0;      ///< fraction of q_i(. | r*) inside its box (the leakage normaliser)
 };
 
 struct Selection {
-  std::vector<PolicyScore> scores;   ///< in candidate order
-  int64_t chosen = -1;               ///< by the requested criterion
+  std::vector<PolicyScore> scores;  ///< in candidate order
+  int64_t chosen = -1;              ///< by the requested criterion
   Criterion criterion = Criterion::kLogProb;
 };
 

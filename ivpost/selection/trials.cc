@@ -1,10 +1,10 @@
 #include "ivpost/selection/trials.h"
 
-#include "ivpost/util/random.h"
-
 #include <algorithm>
 #include <cmath>
 #include <stdexcept>
+
+#include "ivpost/util/random.h"
 
 namespace ivpost::selection {
 namespace {
@@ -51,7 +51,8 @@ std::vector<int64_t> ChooseByEstimate(const at::Tensor& estimate) {
 
 }  // namespace
 
-TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const std::vector<inference::Simulator*>& simulators,
+TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates,
+                                const std::vector<inference::Simulator*>& simulators,
                                 const std::vector<std::string>& names, int64_t trials,
                                 const BeliefProtocol& protocol, uint64_t seed) {
   if (candidates.empty() || candidates.size() != simulators.size()) {
@@ -64,12 +65,14 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
   for (size_t c = 0; c < candidates.size(); ++c) {
     const inference::ParameterSpace& s = candidates[c].certificate.space;
     if (s.dim() != d) {
-      throw std::invalid_argument(candidates[c].name + ": the certificate has " + std::to_string(s.dim()) +
-                                  " parameters, the subset " + std::to_string(d));
+      throw std::invalid_argument(candidates[c].name + ": the certificate has " +
+                                  std::to_string(s.dim()) + " parameters, the subset " +
+                                  std::to_string(d));
     }
     for (int64_t k = 0; k < d; ++k) {
       const auto it = std::find(s.names().begin(), s.names().end(), names[k]);
-      if (it == s.names().end()) throw std::invalid_argument(candidates[c].name + ": no parameter '" + names[k] + "'");
+      if (it == s.names().end())
+        throw std::invalid_argument(candidates[c].name + ": no parameter '" + names[k] + "'");
       const int64_t j = it - s.names().begin();
       if (c == 0) {
         low[k] = s.low()[j];
@@ -81,7 +84,8 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
     }
   }
   bool calibrated = true;
-  for (const Candidate& c : candidates) calibrated = calibrated && c.certificate.calibration.prior_success_rate >= 0;
+  for (const Candidate& c : candidates)
+    calibrated = calibrated && c.certificate.calibration.prior_success_rate >= 0;
 
   TrialsResult out;
   out.truths = at::empty({trials, d}, at::kFloat);
@@ -93,7 +97,8 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
       Belief unit{names, std::vector<double>(d), std::vector<double>(d, protocol.width)};
       const uint64_t ck = Key(seed, kCentreStream, static_cast<uint64_t>(i));
       for (int64_t k = 0; k < d; ++k) {
-        unit.mean[k] = std::clamp(protocol.centre_mean + protocol.centre_std * util::CounterNormal(ck, k), 0.0, 1.0);
+        unit.mean[k] = std::clamp(
+            protocol.centre_mean + protocol.centre_std * util::CounterNormal(ck, k), 0.0, 1.0);
       }
       const at::Tensor u = unit.Sample(1, std::vector<double>(d, 0.0), std::vector<double>(d, 1.0),
                                        Key(seed, kTruthStream, static_cast<uint64_t>(i)));
@@ -131,9 +136,11 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
     const int64_t k = protocol.rollouts;
     at::Tensor draws = at::empty({trials * k, d}, at::kFloat);
     for (int64_t i = 0; i < trials; ++i) {
-      draws.narrow(0, i * k, k).copy_(beliefs[i].Sample(k, low, high, Key(seed, kRolloutStream, i)));
+      draws.narrow(0, i * k, k)
+          .copy_(beliefs[i].Sample(k, low, high, Key(seed, kRolloutStream, i)));
     }
-    at::Tensor estimate = at::empty({trials, p}, at::kFloat), half = at::empty({trials, p}, at::kFloat);
+    at::Tensor estimate = at::empty({trials, p}, at::kFloat),
+               half = at::empty({trials, p}, at::kFloat);
     for (int64_t c = 0; c < p; ++c) {
       inference::BatchInfo info;
       info.seed = Key(seed, kRolloutStream, static_cast<uint64_t>(trials));
@@ -159,7 +166,8 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
   out.predicted_success = at::full({trials, p}, std::nanf(""), at::kFloat);
   auto predicted = out.predicted_success.accessor<float, 2>();
   for (int64_t i = 0; i < trials; ++i) {
-    const at::Tensor samples = beliefs[i].Sample(protocol.samples, low, high, Key(seed, kBeliefStream, i));
+    const at::Tensor samples =
+        beliefs[i].Sample(protocol.samples, low, high, Key(seed, kBeliefStream, i));
     const Selection lp = Select(candidates, samples, names, Criterion::kLogProb);
     out.chosen_logprob.push_back(lp.chosen);
     size_t m = 0;
@@ -168,15 +176,19 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
       // lp already holds both criteria's scores. A score < 0 means the success
       // criterion is undefined here; Select with it throws the explanation.
       for (const PolicyScore& score : lp.scores) {
-        if (score.expected_success < 0) Select(candidates, samples, names, Criterion::kExpectedSuccess);
+        if (score.expected_success < 0)
+          Select(candidates, samples, names, Criterion::kExpectedSuccess);
       }
       const int64_t chosen = Choose(lp.scores, Criterion::kExpectedSuccess);
       out.chosen_success.push_back(chosen);
-      for (int64_t c = 0; c < p; ++c) predicted[i][c] = static_cast<float>(lp.scores[c].expected_success);
+      for (int64_t c = 0; c < p; ++c)
+        predicted[i][c] = static_cast<float>(lp.scores[c].expected_success);
       per_method[m++].push_back(r[i][chosen]);
     }
     const int64_t coin = std::min<int64_t>(
-        static_cast<int64_t>(util::CounterUniform(Key(seed, kRandomStream, i), 0) * static_cast<double>(p)), p - 1);
+        static_cast<int64_t>(util::CounterUniform(Key(seed, kRandomStream, i), 0) *
+                             static_cast<double>(p)),
+        p - 1);
     per_method[m++].push_back(r[i][coin]);
     double best = 0;
     for (int64_t c = 0; c < p; ++c) {
@@ -190,7 +202,8 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
   out.methods.push_back(Summarise("logprob", per_method[m++]));
   if (calibrated) out.methods.push_back(Summarise("success", per_method[m++]));
   out.methods.push_back(Summarise("random", per_method[m++]));
-  for (int64_t c = 0; c < p; ++c) out.methods.push_back(Summarise("always_" + candidates[c].name, per_method[m++]));
+  for (int64_t c = 0; c < p; ++c)
+    out.methods.push_back(Summarise("always_" + candidates[c].name, per_method[m++]));
   if (reference) out.methods.push_back(Summarise("belief_rollouts", per_method[m++]));
   out.methods.push_back(Summarise("oracle", per_method[m++]));
 
@@ -220,7 +233,8 @@ TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const 
   for (size_t s = 0; s < selectors; ++s) {
     compare(s, random_index, oracle_index);
     out.gap_closed.emplace_back(out.methods[s].method, share(s, oracle_index));
-    if (reference) out.attainable_gap_closed.emplace_back(out.methods[s].method, share(s, end_fixed));
+    if (reference)
+      out.attainable_gap_closed.emplace_back(out.methods[s].method, share(s, end_fixed));
   }
   // The reference against the same baselines, and its own share of the oracle
   // gap: how much of that gap any choice from the belief can close.

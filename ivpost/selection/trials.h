@@ -21,29 +21,30 @@
 // x policies simulations; the certificates cost none).
 #pragma once
 
-#include "ivpost/inference/simulator.h"
-#include "ivpost/selection/selection.h"
-
 #include <cmath>
 #include <cstdint>
 #include <string>
 #include <utility>
 #include <vector>
 
+#include "ivpost/inference/simulator.h"
+#include "ivpost/selection/selection.h"
+
 namespace ivpost::selection {
 
 struct BeliefProtocol {
-  double centre_mean = 0.5;   ///< unit space (the paper's mu)
-  double centre_std = 0.7;    ///< the paper's Sigma, per dimension
-  double width = 0.1;         ///< std of the belief around its centre, unit space
-  int64_t samples = 1000;     ///< belief draws per selection
-  int64_t rollouts = 0;       ///< belief_rollouts reference: draws rolled out per policy and trial (0 = off)
+  double centre_mean = 0.5;  ///< unit space (the paper's mu)
+  double centre_std = 0.7;   ///< the paper's Sigma, per dimension
+  double width = 0.1;        ///< std of the belief around its centre, unit space
+  int64_t samples = 1000;    ///< belief draws per selection
+  int64_t rollouts =
+      0;  ///< belief_rollouts reference: draws rolled out per policy and trial (0 = off)
 };
 
 struct MethodResult {
-  std::string method;   ///< logprob, success, random, always_<policy>, belief_rollouts, oracle
-  double mean = 0;      ///< mean reward over trials
-  double se = 0;        ///< standard error of that mean
+  std::string method;  ///< logprob, success, random, always_<policy>, belief_rollouts, oracle
+  double mean = 0;     ///< mean reward over trials
+  double se = 0;       ///< standard error of that mean
 };
 
 /// A selector against a baseline on the same trials: the mean of the per-trial
@@ -71,8 +72,8 @@ struct TrialsResult {
   /// (belief_rollouts - best always); empty when belief_rollouts did not run,
   /// NaN when it does no better than the best fixed policy.
   std::vector<std::pair<std::string, double>> attainable_gap_closed;
-  at::Tensor rewards;          ///< [trials, policies] float32: each policy on each true object
-  at::Tensor truths;           ///< [trials, D] the true objects, simulator units
+  at::Tensor rewards;  ///< [trials, policies] float32: each policy on each true object
+  at::Tensor truths;   ///< [trials, D] the true objects, simulator units
   std::vector<int64_t> chosen_logprob, chosen_success, chosen_rollouts;
   /// [trials, policies] float32: each certificate's estimate of P(success |
   /// belief) (the success criterion's score); NaN where it has no calibration.
@@ -84,14 +85,15 @@ struct TrialsResult {
   /// close to belief_rollouts, the reference has converged in the draw count.
   /// `method` is empty when the reference is off or has fewer than 2 draws.
   MethodResult rollouts_half;
-  int64_t failed_rollouts = 0; ///< NaN rewards, counted as 0
+  int64_t failed_rollouts = 0;  ///< NaN rewards, counted as 0
 };
 
 /// Runs `trials` trials. `candidates[i]` and `simulators[i]` are the same
 /// policy; every certificate must have the parameters `names` with the same
 /// box (std::invalid_argument otherwise). The expected-success selector runs
 /// only when every certificate is calibrated (otherwise it is left out).
-TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates, const std::vector<inference::Simulator*>& simulators,
+TrialsResult RunSelectionTrials(const std::vector<Candidate>& candidates,
+                                const std::vector<inference::Simulator*>& simulators,
                                 const std::vector<std::string>& names, int64_t trials,
                                 const BeliefProtocol& protocol, uint64_t seed);
 

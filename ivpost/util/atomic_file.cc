@@ -19,7 +19,8 @@ void FsyncPath(const std::string& path, bool directory) {
   const int rc = ::fsync(fd);
   const int err = errno;
   ::close(fd);
-  if (rc != 0 && !directory) throw std::runtime_error(path + ": fsync failed: " + std::strerror(err));
+  if (rc != 0 && !directory)
+    throw std::runtime_error(path + ": fsync failed: " + std::strerror(err));
 }
 
 }  // namespace
@@ -30,8 +31,8 @@ void AtomicWrite(const std::string& path, const std::function<void(const std::st
     write(tmp);
     FsyncPath(tmp, false);
     if (std::rename(tmp.c_str(), path.c_str()) != 0) {
-      throw std::runtime_error(path + ": cannot rename the new file into place: " +
-                               std::strerror(errno));
+      throw std::runtime_error(path +
+                               ": cannot rename the new file into place: " + std::strerror(errno));
     }
   } catch (...) {
     std::remove(tmp.c_str());

@@ -54,8 +54,8 @@ class WorkerPool {
   const ItemFn* fn_ = nullptr;
   int64_t n_items_ = 0;
   int64_t next_item_ = 0;
-  int64_t busy_workers_ = 0;   // workers still in the current batch
-  uint64_t generation_ = 0;    // batch counter: a change wakes the workers
+  int64_t busy_workers_ = 0;  // workers still in the current batch
+  uint64_t generation_ = 0;   // batch counter: a change wakes the workers
   bool stop_ = false;
   std::exception_ptr error_;
   int64_t error_item_ = std::numeric_limits<int64_t>::max();

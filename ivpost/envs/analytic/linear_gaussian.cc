@@ -1,8 +1,8 @@
 #include "ivpost/envs/analytic/linear_gaussian.h"
 
-#include "ivpost/util/random.h"
-
 #include <stdexcept>
+
+#include "ivpost/util/random.h"
 
 namespace ivpost::envs {
 
@@ -29,13 +29,15 @@ LinearGaussianSimulator::LinearGaussianSimulator(const LinearGaussianSpec& spec,
   } else if (static_cast<int64_t>(spec.offset.size()) == c) {
     offset_ = at::tensor(spec.offset, at::kDouble);
   } else {
-    throw std::invalid_argument("linear_gaussian: offset has " + std::to_string(spec.offset.size()) +
-                                " entries, expected " + std::to_string(c));
+    throw std::invalid_argument("linear_gaussian: offset has " +
+                                std::to_string(spec.offset.size()) + " entries, expected " +
+                                std::to_string(c));
   }
   if (!(noise_std_ > 0)) throw std::invalid_argument("linear_gaussian: noise_std must be > 0");
 }
 
-at::Tensor LinearGaussianSimulator::simulate(const at::Tensor& theta, const inference::BatchInfo& batch) {
+at::Tensor LinearGaussianSimulator::simulate(const at::Tensor& theta,
+                                             const inference::BatchInfo& batch) {
   if (theta.dim() != 2 || theta.size(1) != matrix_.size(1)) {
     throw std::invalid_argument("linear_gaussian: expected theta [B, " +
                                 std::to_string(matrix_.size(1)) + "]");
@@ -48,7 +50,8 @@ at::Tensor LinearGaussianSimulator::simulate(const at::Tensor& theta, const infe
   auto acc = noise.accessor<double, 2>();
   for (int64_t i = 0; i < b; ++i) {
     for (int64_t j = 0; j < c; ++j) {
-      acc[i][j] = util::CounterNormal(batch.seed, static_cast<uint64_t>((batch.first_row + i) * c + j));
+      acc[i][j] =
+          util::CounterNormal(batch.seed, static_cast<uint64_t>((batch.first_row + i) * c + j));
     }
   }
   const at::Tensor mean = at::matmul(theta.to(at::kCPU, at::kDouble), matrix_.t()) + offset_;

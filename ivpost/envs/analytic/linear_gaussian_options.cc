@@ -42,7 +42,8 @@ EnvType LinearGaussianEnvType() {
         const LinearGaussianSpec& o = s.options<LinearGaussianSpec>();
         return o.matrix.empty() ? d : static_cast<int64_t>(o.matrix.size());
       },
-      [](const SimulatorSpec& s, int64_t d, const std::string&) -> std::unique_ptr<inference::Simulator> {
+      [](const SimulatorSpec& s, int64_t d,
+         const std::string&) -> std::unique_ptr<inference::Simulator> {
         return std::make_unique<LinearGaussianSimulator>(s.options<LinearGaussianSpec>(), d);
       });
 }

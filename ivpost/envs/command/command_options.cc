@@ -31,7 +31,8 @@ EnvType CommandEnvType() {
         }
       },
       [](const SimulatorSpec& s, int64_t) { return s.options<CommandSimulatorSpec>().outputs; },
-      [](const SimulatorSpec& s, int64_t, const std::string& dir) -> std::unique_ptr<inference::Simulator> {
+      [](const SimulatorSpec& s, int64_t,
+         const std::string& dir) -> std::unique_ptr<inference::Simulator> {
         return std::make_unique<CommandSimulator>(s.options<CommandSimulatorSpec>(), dir);
       });
 }

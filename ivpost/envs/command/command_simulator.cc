@@ -13,17 +13,11 @@
 
 #include "ivpost/envs/command/command_simulator.h"
 
-#include "ivpost/envs/command/command_protocol.h"
-#include "ivpost/io/log.h"
-#include "ivpost/util/shape_string.h"
-#include "ivpost/util/subprocess.h"
-
 #include <ATen/ATen.h>
-#include <spdlog/spdlog.h>
-
 #include <fcntl.h>
 #include <poll.h>
 #include <signal.h>
+#include <spdlog/spdlog.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
@@ -45,6 +39,11 @@
 #include <thread>
 #include <utility>
 #include <vector>
+
+#include "ivpost/envs/command/command_protocol.h"
+#include "ivpost/io/log.h"
+#include "ivpost/util/shape_string.h"
+#include "ivpost/util/subprocess.h"
 
 namespace ivpost::envs {
 namespace {
@@ -185,8 +184,8 @@ struct CommandSimulator::Impl {
           throw inference::SimulatorError(
               fmt::format("{}: cannot start the program: fork: {}", Prefix(), why));
         default:  // kExec (argv[0] is a path by now, so never kNotFound)
-          throw inference::SimulatorError(fmt::format("{}: cannot start the program {}: {}", Prefix(),
-                                           Quote(argv[0]), why));
+          throw inference::SimulatorError(
+              fmt::format("{}: cannot start the program {}: {}", Prefix(), Quote(argv[0]), why));
       }
     }
 
@@ -200,7 +199,7 @@ struct CommandSimulator::Impl {
     err_state = std::make_unique<StderrState>();
     err_thread = std::thread(StderrReader, proc->stderr_fd(), wake_rd, err_state.get());
     io::Logger()->info("[command] started {} (pid {}, IVPOST_SEED={}, IVPOST_FIRST_ROW={})", label,
-                   static_cast<long>(proc->pid()), run_seed, first_row);
+                       static_cast<long>(proc->pid()), run_seed, first_row);
   }
 
   bool Running() const { return proc.has_value(); }
@@ -331,9 +330,9 @@ struct CommandSimulator::Impl {
           size_t start = 0;
           for (size_t nl; (nl = out_buf.find('\n', start)) != std::string::npos; start = nl + 1) {
             if (lines == n) break;  // surplus: reported after the loop
-            std::string error = command::ParseAnswerLine(
-                std::string_view(out_buf).substr(start, nl - start), lines, outputs,
-                xp + lines * outputs);
+            std::string error =
+                command::ParseAnswerLine(std::string_view(out_buf).substr(start, nl - start), lines,
+                                         outputs, xp + lines * outputs);
             if (!error.empty()) FailNow(BatchPrefix() + error);
             ++lines;
           }
@@ -439,7 +438,7 @@ CommandSimulator::CommandSimulator(const CommandSimulatorSpec& spec, const std::
     struct stat st {};
     if (::stat(s.argv[0].c_str(), &st) != 0) {
       throw inference::SimulatorError(fmt::format("command simulator {}: program {} not found",
-                                       Quote(s.label), Quote(s.argv[0])));
+                                                  Quote(s.label), Quote(s.argv[0])));
     }
     if (!S_ISREG(st.st_mode) || ::access(s.argv[0].c_str(), X_OK) != 0) {
       throw inference::SimulatorError(fmt::format(
@@ -508,8 +507,6 @@ std::string CommandSimulator::name() const { return "command"; }
 
 const std::vector<std::string>& CommandSimulator::resolved_argv() const { return impl_->argv; }
 
-int64_t CommandSimulator::child_pid() const {
-  return impl_->Running() ? impl_->proc->pid() : -1;
-}
+int64_t CommandSimulator::child_pid() const { return impl_->Running() ? impl_->proc->pid() : -1; }
 
 }  // namespace ivpost::envs

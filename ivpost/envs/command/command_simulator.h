@@ -5,15 +5,15 @@
 // protocol's text is in command_protocol.h.
 #pragma once
 
-#include "ivpost/envs/command/command_options.h"
-#include "ivpost/inference/simulator.h"
-
 #include <ATen/ATen.h>
 
 #include <cstdint>
 #include <memory>
 #include <string>
 #include <vector>
+
+#include "ivpost/envs/command/command_options.h"
+#include "ivpost/inference/simulator.h"
 
 namespace ivpost::envs {
 

@@ -4,7 +4,6 @@
 #include "ivpost/envs/fetch/fetch_env.h"
 
 #include <mujoco/mujoco.h>
-
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
@@ -21,14 +20,14 @@ namespace ivpost::envs::fetch {
 namespace {
 
 // ---- constants (gym fetch/push.py, fetch/pick_and_place.py, fetch_env.py) ----
-constexpr double kTableTopZ = 0.4;       // table0 pos z 0.2 + half-size 0.2 (gym push.xml)
-constexpr double kMocapStep = 0.05;      // pos_ctrl = a[0:3] * 0.05 (gym fetch_env.py::_set_action)
-constexpr double kObjRange = 0.15;       // obj_range (gym fetch/push.py)
-constexpr double kTargetRange = 0.15;    // target_range
-constexpr double kMinObjectDist = 0.1;   // object xy >= 0.1 from the gripper xy (gym _reset_sim)
-constexpr double kAirProb = 0.5;         // PickAndPlace: goal in the air, p = 0.5 (_sample_goal)
-constexpr double kAirHeight = 0.45;      // goal.z += U(0, 0.45)
-constexpr int kSetupSteps = 10;          // gym _env_setup: 10 env steps of 20 substeps
+constexpr double kTableTopZ = 0.4;      // table0 pos z 0.2 + half-size 0.2 (gym push.xml)
+constexpr double kMocapStep = 0.05;     // pos_ctrl = a[0:3] * 0.05 (gym fetch_env.py::_set_action)
+constexpr double kObjRange = 0.15;      // obj_range (gym fetch/push.py)
+constexpr double kTargetRange = 0.15;   // target_range
+constexpr double kMinObjectDist = 0.1;  // object xy >= 0.1 from the gripper xy (gym _reset_sim)
+constexpr double kAirProb = 0.5;        // PickAndPlace: goal in the air, p = 0.5 (_sample_goal)
+constexpr double kAirHeight = 0.45;     // goal.z += U(0, 0.45)
+constexpr int kSetupSteps = 10;         // gym _env_setup: 10 env steps of 20 substeps
 // gym's fixed gripper quaternion (1,0,1,0), normalised the way mj_kinematics
 // would (gym fetch_env.py::_set_action, utils.py::mocap_set_action): local +x
 // (approach axis) -> world -z.
@@ -51,8 +50,8 @@ constexpr double kPuckParkXY[2] = {0.6, 0.75};
 // ---- counter-RNG layout of one episode (util/random.h) ----
 // Draw k of episode (seed, ep) = CounterUniform(EpisodeKey(seed, ep), k).
 // Fixed slots, so the goal draws never depend on how many object tries were used.
-constexpr int kMaxObjectTries = 64;               // P(all rejected) = 0.349^64 ~ 1e-29
-constexpr uint64_t kObjectSlot = 0;               // 2 per try: [0, 128)
+constexpr int kMaxObjectTries = 64;                  // P(all rejected) = 0.349^64 ~ 1e-29
+constexpr uint64_t kObjectSlot = 0;                  // 2 per try: [0, 128)
 constexpr uint64_t kGoalSlot = 2 * kMaxObjectTries;  // 3 for xyz, then air coin, air height
 
 uint64_t EpisodeKey(uint64_t seed, uint64_t episode) {
@@ -65,7 +64,10 @@ double Uniform(uint64_t key, uint64_t k, double lo, double hi) {
 int RequireId(const mjModel* m, int type, const char* name, const std::string& path) {
   const int id = mj_name2id(m, type, name);
   if (id < 0) {
-    const char* kind = type == mjOBJ_BODY ? "body" : type == mjOBJ_SITE ? "site" : type == mjOBJ_JOINT ? "joint" : "geom";
+    const char* kind = type == mjOBJ_BODY    ? "body"
+                       : type == mjOBJ_SITE  ? "site"
+                       : type == mjOBJ_JOINT ? "joint"
+                                             : "geom";
     throw std::runtime_error(path + ": the Fetch env needs " + kind + " '" + name + "'");
   }
   return id;
@@ -89,16 +91,16 @@ int WeldBetween(const mjModel* m, int b1, int b2) {
 
 // All the ids the env needs; resolved (and validated) once per model.
 struct Ids {
-  int mocap_body = -1, mocap = -1;    // body id and mocap slot of robot0:mocap
-  int gripper_body = -1;              // robot0:gripper_link
-  int gripper_qpos = -1;              // its free joint (7 qpos)
-  int grip_site = -1;                 // robot0:grip
-  int finger_qpos[2] = {-1, -1};      // r, l finger joints
+  int mocap_body = -1, mocap = -1;  // body id and mocap slot of robot0:mocap
+  int gripper_body = -1;            // robot0:gripper_link
+  int gripper_qpos = -1;            // its free joint (7 qpos)
+  int grip_site = -1;               // robot0:grip
+  int finger_qpos[2] = {-1, -1};    // r, l finger joints
   int finger_dof[2] = {-1, -1};
   int finger_act[2] = {-1, -1};
   int object_body = -1, object_site = -1, object_geom = -1;
-  int object_qpos = -1;               // object0:joint (free, 7 qpos)
-  int object_dof = -1;                // its 6 dofs: linear (world axes), then angular
+  int object_qpos = -1;  // object0:joint (free, 7 qpos)
+  int object_dof = -1;   // its 6 dofs: linear (world axes), then angular
   int weld = -1;
 };
 
@@ -106,34 +108,44 @@ Ids ResolveIds(const mjModel* m, const std::string& path) {
   Ids ids;
   ids.mocap_body = RequireId(m, mjOBJ_BODY, "robot0:mocap", path);
   ids.mocap = m->body_mocapid[ids.mocap_body];
-  if (ids.mocap < 0) throw std::runtime_error(path + ": body 'robot0:mocap' must have mocap=\"true\"");
+  if (ids.mocap < 0)
+    throw std::runtime_error(path + ": body 'robot0:mocap' must have mocap=\"true\"");
   ids.gripper_body = RequireId(m, mjOBJ_BODY, "robot0:gripper_link", path);
-  if (m->body_jntnum[ids.gripper_body] < 1 || m->jnt_type[m->body_jntadr[ids.gripper_body]] != mjJNT_FREE) {
-    throw std::runtime_error(path + ": body 'robot0:gripper_link' must have a free joint (it is moved by the weld)");
+  if (m->body_jntnum[ids.gripper_body] < 1 ||
+      m->jnt_type[m->body_jntadr[ids.gripper_body]] != mjJNT_FREE) {
+    throw std::runtime_error(
+        path + ": body 'robot0:gripper_link' must have a free joint (it is moved by the weld)");
   }
   ids.gripper_qpos = m->jnt_qposadr[m->body_jntadr[ids.gripper_body]];
   ids.grip_site = RequireId(m, mjOBJ_SITE, "robot0:grip", path);
   const char* fingers[2] = {"robot0:r_gripper_finger_joint", "robot0:l_gripper_finger_joint"};
   for (int f = 0; f < 2; ++f) {
     const int j = RequireId(m, mjOBJ_JOINT, fingers[f], path);
-    if (m->jnt_type[j] != mjJNT_SLIDE) throw std::runtime_error(path + ": joint '" + fingers[f] + "' must be a slide");
+    if (m->jnt_type[j] != mjJNT_SLIDE)
+      throw std::runtime_error(path + ": joint '" + fingers[f] + "' must be a slide");
     ids.finger_qpos[f] = m->jnt_qposadr[j];
     ids.finger_dof[f] = m->jnt_dofadr[j];
     ids.finger_act[f] = ActuatorOnJoint(m, j);
-    if (ids.finger_act[f] < 0) throw std::runtime_error(path + ": the Fetch env needs an actuator on joint '" + fingers[f] + "'");
+    if (ids.finger_act[f] < 0)
+      throw std::runtime_error(path + ": the Fetch env needs an actuator on joint '" + fingers[f] +
+                               "'");
   }
   ids.object_body = RequireId(m, mjOBJ_BODY, "object0", path);
   ids.object_site = RequireId(m, mjOBJ_SITE, "object0", path);
   ids.object_geom = RequireId(m, mjOBJ_GEOM, "object0", path);
-  if (m->geom_type[ids.object_geom] != mjGEOM_CYLINDER || m->geom_bodyid[ids.object_geom] != ids.object_body) {
+  if (m->geom_type[ids.object_geom] != mjGEOM_CYLINDER ||
+      m->geom_bodyid[ids.object_geom] != ids.object_body) {
     throw std::runtime_error(path + ": geom 'object0' must be a cylinder of body 'object0'");
   }
   const int oj = RequireId(m, mjOBJ_JOINT, "object0:joint", path);
-  if (m->jnt_type[oj] != mjJNT_FREE) throw std::runtime_error(path + ": joint 'object0:joint' must be free");
+  if (m->jnt_type[oj] != mjJNT_FREE)
+    throw std::runtime_error(path + ": joint 'object0:joint' must be free");
   ids.object_qpos = m->jnt_qposadr[oj];
   ids.object_dof = m->jnt_dofadr[oj];
   ids.weld = WeldBetween(m, ids.mocap_body, ids.gripper_body);
-  if (ids.weld < 0) throw std::runtime_error(path + ": the Fetch env needs a weld between 'robot0:mocap' and 'robot0:gripper_link'");
+  if (ids.weld < 0)
+    throw std::runtime_error(
+        path + ": the Fetch env needs a weld between 'robot0:mocap' and 'robot0:gripper_link'");
   return ids;
 }
 
@@ -171,8 +183,8 @@ double GoalDistance(const float* ag, const float* g) {
 
 void CheckPositive(double v, const char* field) {
   if (!std::isfinite(v) || v <= 0.0) {
-    throw std::invalid_argument(std::string("PuckParams.") + field + " must be positive and finite, got " +
-                                std::to_string(v));
+    throw std::invalid_argument(std::string("PuckParams.") + field +
+                                " must be positive and finite, got " + std::to_string(v));
   }
 }
 
@@ -183,14 +195,18 @@ Task ParseTask(const std::string& name) {
   if (name == "reach") return Task::kReach;
   if (name == "push") return Task::kPush;
   if (name == "pickplace" || name == "pick_and_place") return Task::kPickAndPlace;
-  throw std::invalid_argument("unknown Fetch task '" + name + "' (expected reach, push, pickplace)");
+  throw std::invalid_argument("unknown Fetch task '" + name +
+                              "' (expected reach, push, pickplace)");
 }
 
 std::string TaskName(Task task) {
   switch (task) {
-    case Task::kReach: return "reach";
-    case Task::kPush: return "push";
-    case Task::kPickAndPlace: return "pickplace";
+    case Task::kReach:
+      return "reach";
+    case Task::kPush:
+      return "push";
+    case Task::kPickAndPlace:
+      return "pickplace";
   }
   return "?";
 }
@@ -415,7 +431,8 @@ Observation FetchEnv::Reset(uint64_t seed, uint64_t episode) {
 
 Observation FetchEnv::ResetGrasped(uint64_t seed, uint64_t episode) {
   if (task_ != Task::kPickAndPlace) {
-    throw std::logic_error("FetchEnv::ResetGrasped: only PickAndPlace opens its gripper, task is " + TaskName(task_));
+    throw std::logic_error("FetchEnv::ResetGrasped: only PickAndPlace opens its gripper, task is " +
+                           TaskName(task_));
   }
   // The script of tests/test_fetch_env.cc ScriptedGraspLiftsThePuck, with
   // shorter phases: a proportional move of gain 10 (0.5 of the error per step
@@ -442,7 +459,8 @@ Observation FetchEnv::ResetGrasped(uint64_t seed, uint64_t episode) {
   return o;
 }
 
-Observation FetchEnv::ResetTo(const std::array<double, 2>& object_xy, const std::array<double, 3>& goal) {
+Observation FetchEnv::ResetTo(const std::array<double, 2>& object_xy,
+                              const std::array<double, 3>& goal) {
   const Ids& ids = impl_->ids;
   Impl::CopyState(m_, d_, impl_->snap);
   if (task_ != Task::kReach) {
@@ -495,7 +513,8 @@ void FetchEnv::Simulate(const double* pos_delta, double finger_cmd, bool reset_m
   // observation belong to the same, final state (gym's PickAndPlace would show
   // the kinematics of the start of the last substep, docs/fetch.md "Observation").
   mj_forward(m_, d_);
-  if (!AllFinite(d_->qpos, m_->nq) || !AllFinite(d_->qvel, m_->nv) || impl_->Diverged(d_)) diverged_ = true;
+  if (!AllFinite(d_->qpos, m_->nq) || !AllFinite(d_->qvel, m_->nv) || impl_->Diverged(d_))
+    diverged_ = true;
 }
 
 Observation FetchEnv::Step(const std::array<float, kActionDim>& action) {
@@ -537,8 +556,9 @@ Observation FetchEnv::SettleUntilRest(int max_steps, int rest_steps, double rest
     if (rest_steps <= 0 || diverged_) continue;
     const mjtNum* v = d_->qvel + ids.object_dof;
     const bool still = mju_norm3(v) < rest_speed && mju_norm3(v + 3) < 10.0 * rest_speed;
-    const bool released = task_ != Task::kPickAndPlace || (d_->qpos[ids.finger_qpos[0]] > kFingerOpen &&
-                                                           d_->qpos[ids.finger_qpos[1]] > kFingerOpen);
+    const bool released =
+        task_ != Task::kPickAndPlace ||
+        (d_->qpos[ids.finger_qpos[0]] > kFingerOpen && d_->qpos[ids.finger_qpos[1]] > kFingerOpen);
     calm = still && released ? calm + 1 : 0;
     if (calm >= rest_steps) break;
   }
@@ -557,8 +577,8 @@ Observation FetchEnv::Observe() const {
   mjtNum v_grip[6], v_obj[6];  // [angular 3 | linear 3]
   mj_objectVelocity(m_, d_, mjOBJ_SITE, ids.grip_site, v_grip, 0);
   const mjtNum* grip = d_->site_xpos + 3 * ids.grip_site;
-  for (int i = 0; i < 3; ++i) o[i] = static_cast<float>(grip[i]);                 // grip_pos
-  o[9] = static_cast<float>(d_->qpos[ids.finger_qpos[0]]);                          // gripper_state
+  for (int i = 0; i < 3; ++i) o[i] = static_cast<float>(grip[i]);  // grip_pos
+  o[9] = static_cast<float>(d_->qpos[ids.finger_qpos[0]]);         // gripper_state
   o[10] = static_cast<float>(d_->qpos[ids.finger_qpos[1]]);
   for (int i = 0; i < 3; ++i) o[20 + i] = static_cast<float>(v_grip[3 + i] * kDt);  // grip_velp
   o[23] = static_cast<float>(d_->qvel[ids.finger_dof[0]] * kDt);                    // gripper_vel
@@ -574,11 +594,11 @@ Observation FetchEnv::Observe() const {
     double rot[3];
     Mat2Euler(d_->site_xmat + 9 * ids.object_site, rot);
     for (int i = 0; i < 3; ++i) {
-      o[3 + i] = static_cast<float>(obj[i]);                                // object_pos
-      o[6 + i] = static_cast<float>(obj[i] - grip[i]);                      // object_rel_pos
-      o[11 + i] = static_cast<float>(rot[i]);                               // object_rot
+      o[3 + i] = static_cast<float>(obj[i]);                                 // object_pos
+      o[6 + i] = static_cast<float>(obj[i] - grip[i]);                       // object_rel_pos
+      o[11 + i] = static_cast<float>(rot[i]);                                // object_rot
       o[14 + i] = static_cast<float>((v_obj[3 + i] - v_grip[3 + i]) * kDt);  // object_velp
-      o[17 + i] = static_cast<float>(v_obj[i] * kDt);                       // object_velr
+      o[17 + i] = static_cast<float>(v_obj[i] * kDt);                        // object_velr
       out.achieved_goal[i] = static_cast<float>(obj[i]);
     }
   }

@@ -32,9 +32,9 @@ std::string TaskName(Task task);
 inline constexpr int kObsDim = 25;
 inline constexpr int kGoalDim = 3;
 inline constexpr int kActionDim = 4;
-inline constexpr int kEpisodeSteps = 50;          // gym envs/__init__.py max_episode_steps
-inline constexpr int kSubsteps = 20;              // n_substeps
-inline constexpr double kTimestep = 0.002;        // push.xml <option timestep>
+inline constexpr int kEpisodeSteps = 50;              // gym envs/__init__.py max_episode_steps
+inline constexpr int kSubsteps = 20;                  // n_substeps
+inline constexpr double kTimestep = 0.002;            // push.xml <option timestep>
 inline constexpr double kDt = kSubsteps * kTimestep;  // 0.04 s per env step
 inline constexpr double kDistanceThreshold = 0.05;
 

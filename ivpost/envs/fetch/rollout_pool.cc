@@ -1,11 +1,12 @@
 #include "ivpost/envs/fetch/rollout_pool.h"
-#include "ivpost/util/timer.h"
 
 #include <mujoco/mujoco.h>
 
 #include <algorithm>
 #include <cmath>
 #include <stdexcept>
+
+#include "ivpost/util/timer.h"
 
 namespace ivpost::envs::fetch {
 namespace {
@@ -19,17 +20,21 @@ bool SamePuck(const PuckParams& a, const PuckParams& b) {
 }
 
 void CheckOption(int64_t v, const char* name) {
-  if (v < 1) throw std::invalid_argument(std::string("FetchRolloutOptions.") + name + " must be >= 1, got " + std::to_string(v));
+  if (v < 1)
+    throw std::invalid_argument(std::string("FetchRolloutOptions.") + name + " must be >= 1, got " +
+                                std::to_string(v));
 }
 
 // The pool's own checks, before any env or thread exists.
-const FetchRolloutOptions& Checked(const FetchRolloutOptions& options, const FetchModel* model, const GoalFn& goal) {
+const FetchRolloutOptions& Checked(const FetchRolloutOptions& options, const FetchModel* model,
+                                   const GoalFn& goal) {
   CheckOption(options.workers, "workers");
   CheckOption(options.envs_per_worker, "envs_per_worker");
   CheckOption(options.slices_per_worker, "slices_per_worker");
   CheckOption(options.policy_chunk, "policy_chunk");
   if (options.policy_steps < 0 || options.settle_steps < 0 || options.settle_rest_steps < 0) {
-    throw std::invalid_argument("FetchRolloutOptions: policy_steps, settle_steps and settle_rest_steps must be >= 0");
+    throw std::invalid_argument(
+        "FetchRolloutOptions: policy_steps, settle_steps and settle_rest_steps must be >= 0");
   }
   if (!model) throw std::invalid_argument("FetchRolloutPool: null FetchModel");
   if (!goal) throw std::invalid_argument("FetchRolloutPool: no goal function");
@@ -59,12 +64,13 @@ void FetchRolloutPool::Run(const std::vector<FetchRolloutJob>& jobs, const Batch
                            const std::function<void(int64_t)>& progress) {
   for (size_t i = 1; i < jobs.size(); ++i) {
     if (jobs[i].row <= jobs[i - 1].row) {
-      throw std::invalid_argument("FetchRolloutPool::Run: rows must be strictly increasing (job " + std::to_string(i) +
-                                  " has row " + std::to_string(jobs[i].row) + " after " +
-                                  std::to_string(jobs[i - 1].row) + ")");
+      throw std::invalid_argument("FetchRolloutPool::Run: rows must be strictly increasing (job " +
+                                  std::to_string(i) + " has row " + std::to_string(jobs[i].row) +
+                                  " after " + std::to_string(jobs[i - 1].row) + ")");
     }
   }
-  if (!jobs.empty() && jobs.front().row < 0) throw std::invalid_argument("FetchRolloutPool::Run: rows must be >= 0");
+  if (!jobs.empty() && jobs.front().row < 0)
+    throw std::invalid_argument("FetchRolloutPool::Run: rows must be >= 0");
   const auto start = Clock::now();
   stats_ = FetchRolloutStats{};
   results->assign(jobs.size(), FetchRolloutResult{});
@@ -111,7 +117,8 @@ void FetchRolloutPool::RunWave(size_t first, size_t count, const BatchPolicyFn& 
   lockstep_.ForEach(settle_);
   stats_.settle_seconds += util::SecondsSince(t0);
   for (int64_t e = 0; e < lockstep_.placed(); ++e) {
-    if (lockstep_.live(e)) stats_.env_steps += lockstep_.env(e).steps();  // policy + settle steps since ResetTo
+    if (lockstep_.live(e))
+      stats_.env_steps += lockstep_.env(e).steps();  // policy + settle steps since ResetTo
   }
   lockstep_.ReleaseActions();
 }
@@ -122,7 +129,8 @@ void FetchRolloutPool::SetupEnv(int64_t e) {
   FetchRolloutResult& r = (*results_)[job];
   FetchEnv& env = lockstep_.env(e);
   if (!std::isfinite(spec.object_xy[0]) || !std::isfinite(spec.object_xy[1])) {
-    r.error = "non-finite start (" + std::to_string(spec.object_xy[0]) + ", " + std::to_string(spec.object_xy[1]) + ")";
+    r.error = "non-finite start (" + std::to_string(spec.object_xy[0]) + ", " +
+              std::to_string(spec.object_xy[1]) + ")";
     return;
   }
   if (!SamePuck(spec.puck, env.puck())) {

@@ -27,9 +27,6 @@
 // allocates its own intermediate tensors.
 #pragma once
 
-#include "ivpost/envs/fetch/fetch_env.h"
-#include "ivpost/envs/fetch/lockstep.h"
-
 #include <ATen/core/Tensor.h>
 
 #include <array>
@@ -38,6 +35,9 @@
 #include <memory>
 #include <string>
 #include <vector>
+
+#include "ivpost/envs/fetch/fetch_env.h"
+#include "ivpost/envs/fetch/lockstep.h"
 
 namespace ivpost::envs::fetch {
 
@@ -53,11 +53,12 @@ using BatchPolicyFn = std::function<at::Tensor(const at::Tensor& obs, const at::
 using GoalFn = std::function<std::array<double, 3>(const FetchEnv& env)>;
 
 struct FetchRolloutOptions {
-  int64_t workers = 1;          ///< threads (>= 1)
-  int64_t envs_per_worker = 32; ///< envs per thread (>= 1); ~2.5 MB resident each
-  int64_t slices_per_worker = 4;  ///< work items per thread and phase (>= 1); does not change results
+  int64_t workers = 1;           ///< threads (>= 1)
+  int64_t envs_per_worker = 32;  ///< envs per thread (>= 1); ~2.5 MB resident each
+  int64_t slices_per_worker =
+      4;  ///< work items per thread and phase (>= 1); does not change results
   int64_t policy_steps = kEpisodeSteps;  ///< 50 (gym's max_episode_steps)
-  int64_t settle_steps = 20;    ///< at most this many settle steps after the policy (0.04 s each)
+  int64_t settle_steps = 20;  ///< at most this many settle steps after the policy (0.04 s each)
   /// The settle phase ends early after this many consecutive steps at rest
   /// (FetchEnv::SettleUntilRest: puck slower than 0.01 m/s, 0.1 rad/s, fingers
   /// open); 0 always runs settle_steps. A rollout's own state decides, so this
@@ -77,15 +78,15 @@ struct FetchRolloutJob {
 };
 
 struct FetchRolloutResult {
-  bool ok = false;         ///< false: refused before running (bad puck or start); see `error`
-  bool diverged = false;   ///< the physics diverged (FetchEnv::diverged) at some step
-  std::string error;       ///< why a job was refused
-  std::array<double, 3> goal{};            ///< what the policy was given
-  double height_offset = 0.0;              ///< the puck's resting centre z
+  bool ok = false;               ///< false: refused before running (bad puck or start); see `error`
+  bool diverged = false;         ///< the physics diverged (FetchEnv::diverged) at some step
+  std::string error;             ///< why a job was refused
+  std::array<double, 3> goal{};  ///< what the policy was given
+  double height_offset = 0.0;    ///< the puck's resting centre z
   std::array<double, 3> object_policy_end{};  ///< puck centre after the policy steps
-  std::array<double, 3> object_end{};      ///< puck centre after settling (double, site object0)
-  int64_t settle_steps = 0;                ///< settle steps run (<= the option: early stop at rest)
-  Observation final_obs;      ///< the observation after settling
+  std::array<double, 3> object_end{};         ///< puck centre after settling (double, site object0)
+  int64_t settle_steps = 0;  ///< settle steps run (<= the option: early stop at rest)
+  Observation final_obs;     ///< the observation after settling
 };
 
 /// Where the time of the last Run went (wall seconds on the calling thread).
@@ -95,7 +96,8 @@ struct FetchRolloutStats {
   int64_t env_steps = 0;     ///< policy + settle steps of the rollouts that ran (settle: those run)
   int64_t puck_changes = 0;  ///< SetPuck calls (the rest reused an env's puck)
   int64_t policy_calls = 0;  ///< chunk forwards
-  double setup_seconds = 0, policy_seconds = 0, step_seconds = 0, settle_seconds = 0, total_seconds = 0;
+  double setup_seconds = 0, policy_seconds = 0, step_seconds = 0, settle_seconds = 0,
+         total_seconds = 0;
 };
 
 class FetchRolloutPool {
@@ -142,8 +144,8 @@ class FetchRolloutPool {
   const std::vector<FetchRolloutJob>* jobs_ = nullptr;
   std::vector<FetchRolloutResult>* results_ = nullptr;
   size_t wave_first_ = 0;
-  std::vector<int64_t> wave_rows_;   // per wave env: its job's row
-  std::vector<char> env_changed_;    // per env: SetPuck ran in this wave's setup
+  std::vector<int64_t> wave_rows_;  // per wave env: its job's row
+  std::vector<char> env_changed_;   // per env: SetPuck ran in this wave's setup
   FetchRolloutStats stats_;
 };
 

@@ -12,11 +12,11 @@
 // the Simulator in fetchbox_simulator.h.
 #pragma once
 
-#include "ivpost/envs/fetch/fetch_env.h"
-
 #include <array>
 #include <string>
 #include <vector>
+
+#include "ivpost/envs/fetch/fetch_env.h"
 
 namespace ivpost::envs::fetchbox {
 
@@ -45,8 +45,8 @@ std::array<double, 2> PaperRange(const std::string& name);
 struct BoxGeometry {
   std::array<double, 3> centre{};  ///< m; z = half the wall height above the table
   std::array<double, 3> half{};    ///< inner half-extents; half[2] = half the wall height
-  double wall_top() const { return centre[2] + half[2]; }   ///< z of the wall tops (0.48)
-  double floor() const { return centre[2] - half[2]; }      ///< z of the table top (0.40)
+  double wall_top() const { return centre[2] + half[2]; }  ///< z of the wall tops (0.48)
+  double floor() const { return centre[2] - half[2]; }     ///< z of the table top (0.40)
 };
 /// Reads `fetchbox:inner`. Throws std::runtime_error "<path>: ..." when the site
 /// is missing or not a box.

@@ -113,7 +113,8 @@ EnvType FetchBoxEnvType() {
       },
       // FetchBox push / pick-and-place, docs/fetchbox.md: x = [reward in {0, 1}]
       [](const SimulatorSpec&, int64_t) -> int64_t { return 1; },
-      [](const SimulatorSpec& s, int64_t d, const std::string&) -> std::unique_ptr<inference::Simulator> {
+      [](const SimulatorSpec& s, int64_t d,
+         const std::string&) -> std::unique_ptr<inference::Simulator> {
         if (static_cast<int64_t>(s.parameter_names.size()) != d) {
           // FetchBox maps theta columns by name; the spec parser fills the names.
           throw std::invalid_argument(

@@ -1,7 +1,4 @@
 #include "ivpost/envs/fetchbox/fetchbox_simulator.h"
-#include "ivpost/io/log.h"
-
-#include "ivpost/policies/torchscript_policy.h"
 
 #include <spdlog/spdlog.h>
 
@@ -9,15 +6,20 @@
 #include <limits>
 #include <stdexcept>
 
+#include "ivpost/io/log.h"
+#include "ivpost/policies/torchscript_policy.h"
+
 namespace ivpost::envs {
 namespace {
 
 // The spec's task, else the policy's; they must agree when both are given.
-fetch::Task ResolveTask(const std::string& spec_task, const std::string& policy_task, const std::string& policy_path) {
+fetch::Task ResolveTask(const std::string& spec_task, const std::string& policy_task,
+                        const std::string& policy_path) {
   std::string name = spec_task.empty() ? policy_task : spec_task;
   if (name.empty()) {
-    throw inference::SimulatorError("fetchbox: cannot tell the task: " + policy_path +
-                         " has no metadata task; set simulator.fetchbox.task (push or pickplace)");
+    throw inference::SimulatorError(
+        "fetchbox: cannot tell the task: " + policy_path +
+        " has no metadata task; set simulator.fetchbox.task (push or pickplace)");
   }
   fetch::Task task;
   try {
@@ -25,10 +27,12 @@ fetch::Task ResolveTask(const std::string& spec_task, const std::string& policy_
   } catch (const std::invalid_argument& e) {
     throw inference::SimulatorError(std::string("fetchbox: ") + e.what());
   }
-  if (task == fetch::Task::kReach) throw inference::SimulatorError("fetchbox: the task must be push or pickplace, not reach");
+  if (task == fetch::Task::kReach)
+    throw inference::SimulatorError("fetchbox: the task must be push or pickplace, not reach");
   if (!spec_task.empty() && !policy_task.empty() && fetch::ParseTask(policy_task) != task) {
-    throw inference::SimulatorError("fetchbox: simulator.fetchbox.task is " + spec_task + " but the policy " + policy_path +
-                         " was trained for " + policy_task);
+    throw inference::SimulatorError("fetchbox: simulator.fetchbox.task is " + spec_task +
+                                    " but the policy " + policy_path + " was trained for " +
+                                    policy_task);
   }
   return task;
 }
@@ -36,8 +40,11 @@ fetch::Task ResolveTask(const std::string& spec_task, const std::string& policy_
 }  // namespace
 
 FetchBoxSimulator::FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers,
-                                     const std::vector<std::string>& parameter_names, const std::string& policy_path) {
-  if (policy_path.empty()) throw inference::SimulatorError("fetchbox: simulator.policy is required (a TorchScript policy file)");
+                                     const std::vector<std::string>& parameter_names,
+                                     const std::string& policy_path) {
+  if (policy_path.empty())
+    throw inference::SimulatorError(
+        "fetchbox: simulator.policy is required (a TorchScript policy file)");
   std::shared_ptr<policies::Policy> policy;
   try {
     policy = std::make_shared<policies::Policy>(policies::Policy::Load(policy_path));
@@ -45,27 +52,33 @@ FetchBoxSimulator::FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers,
     throw inference::SimulatorError(std::string("fetchbox: ") + e.what());
   }
   task_ = ResolveTask(spec.task, policy->metadata().task, policy_path);
-  policy_ = [policy](const at::Tensor& obs, const at::Tensor& goal) { return policy->Act(obs, goal); };
+  policy_ = [policy](const at::Tensor& obs, const at::Tensor& goal) {
+    return policy->Act(obs, goal);
+  };
   Init(spec, workers, parameter_names);
-  io::Logger()->info("fetchbox: task {}, policy {} (metadata: task '{}', measured success {}), model {}",
-                 fetch::TaskName(task_), policy_path, policy->metadata().task, policy->metadata().measured_success,
-                 model_->path());
+  io::Logger()->info(
+      "fetchbox: task {}, policy {} (metadata: task '{}', measured success {}), model {}",
+      fetch::TaskName(task_), policy_path, policy->metadata().task,
+      policy->metadata().measured_success, model_->path());
 }
 
 FetchBoxSimulator::FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers,
-                                     const std::vector<std::string>& parameter_names, fetch::Task task,
-                                     fetch::BatchPolicyFn policy)
+                                     const std::vector<std::string>& parameter_names,
+                                     fetch::Task task, fetch::BatchPolicyFn policy)
     : task_(task), policy_(std::move(policy)) {
-  if (task_ == fetch::Task::kReach) throw std::invalid_argument("fetchbox: the task must be push or pickplace");
+  if (task_ == fetch::Task::kReach)
+    throw std::invalid_argument("fetchbox: the task must be push or pickplace");
   if (!policy_) throw std::invalid_argument("fetchbox: no policy function");
   Init(spec, workers, parameter_names);
 }
 
-void FetchBoxSimulator::Init(const FetchBoxSpec& spec, int64_t workers, const std::vector<std::string>& names) {
+void FetchBoxSimulator::Init(const FetchBoxSpec& spec, int64_t workers,
+                             const std::vector<std::string>& names) {
   if (spec.start.size() != 2) throw std::invalid_argument("fetchbox: start must be [x, y]");
-  if (!(spec.pickplace_goal_height > 0.0)) throw std::invalid_argument("fetchbox: pickplace_goal_height must be > 0");
-  mapper_ = std::make_unique<fetchbox::ThetaMapper>(names, spec.puck,
-                                                    std::array<double, 2>{spec.start[0], spec.start[1]});
+  if (!(spec.pickplace_goal_height > 0.0))
+    throw std::invalid_argument("fetchbox: pickplace_goal_height must be > 0");
+  mapper_ = std::make_unique<fetchbox::ThetaMapper>(
+      names, spec.puck, std::array<double, 2>{spec.start[0], spec.start[1]});
   const std::string path = spec.model.empty() ? fetchbox::DefaultFetchBoxPath() : spec.model;
   try {
     model_ = fetch::FetchModel::Load(path);
@@ -120,7 +133,8 @@ at::Tensor FetchBoxSimulator::simulate(const at::Tensor& theta, const inference:
       row.reward = std::numeric_limits<float>::quiet_NaN();
       refused += r.ok ? 0 : 1;
       diverged += r.diverged ? 1 : 0;
-      if (!r.ok && refused <= 3) io::Logger()->warn("fetchbox: row {} refused: {}", batch.first_row + i, r.error);
+      if (!r.ok && refused <= 3)
+        io::Logger()->warn("fetchbox: row {} refused: {}", batch.first_row + i, r.error);
     } else {
       row.reward = fetchbox::InsideBox(box_, r.object_end) ? 1.0f : 0.0f;
       inside += row.reward > 0 ? 1 : 0;
@@ -128,11 +142,14 @@ at::Tensor FetchBoxSimulator::simulate(const at::Tensor& theta, const inference:
     out[i] = row.reward;
   }
   const fetch::FetchRolloutStats& s = pool_->last_stats();
-  io::Logger()->info("fetchbox: round {} rows {}..{}: {} inside the box, {} refused, {} diverged; {:.1f} s on {} workers "
-                 "({:.0f} env steps/s; setup {:.1f} s, {} SetPuck, policy {:.1f} s)",
-                 batch.round, batch.first_row, batch.first_row + n - 1, inside, refused, diverged, s.total_seconds,
-                 pool_->workers(), s.total_seconds > 0 ? static_cast<double>(s.env_steps) / s.total_seconds : 0.0,
-                 s.setup_seconds, s.puck_changes, s.policy_seconds);
+  io::Logger()->info(
+      "fetchbox: round {} rows {}..{}: {} inside the box, {} refused, {} diverged; {:.1f} s on {} "
+      "workers "
+      "({:.0f} env steps/s; setup {:.1f} s, {} SetPuck, policy {:.1f} s)",
+      batch.round, batch.first_row, batch.first_row + n - 1, inside, refused, diverged,
+      s.total_seconds, pool_->workers(),
+      s.total_seconds > 0 ? static_cast<double>(s.env_steps) / s.total_seconds : 0.0,
+      s.setup_seconds, s.puck_changes, s.policy_seconds);
   return x;
 }
 

@@ -8,20 +8,20 @@
 // (theta row, global row) only, never on workers or batch splits.
 #pragma once
 
-#include "ivpost/envs/fetchbox/fetchbox_options.h"
-#include "ivpost/envs/fetchbox/fetchbox.h"
-#include "ivpost/inference/simulator.h"
-#include "ivpost/envs/fetch/rollout_pool.h"
-
 #include <memory>
 #include <string>
 #include <vector>
+
+#include "ivpost/envs/fetch/rollout_pool.h"
+#include "ivpost/envs/fetchbox/fetchbox.h"
+#include "ivpost/envs/fetchbox/fetchbox_options.h"
+#include "ivpost/inference/simulator.h"
 
 namespace ivpost::envs {
 
 /// Per-row details of the last batch.
 struct FetchBoxRow {
-  float reward = 0.0f;                   ///< 0, 1 or NaN
+  float reward = 0.0f;  ///< 0, 1 or NaN
   bool ok = false, diverged = false;
   std::array<double, 3> goal{};
   std::array<double, 3> puck_policy_end{};  ///< puck centre after the 50 policy steps
@@ -35,12 +35,14 @@ class FetchBoxSimulator : public inference::Simulator {
   /// Throws SimulatorError naming the file when the model or policy cannot be
   /// loaded, when the task is unknown or contradicts the policy's metadata;
   /// std::invalid_argument for bad parameter names or options.
-  FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers, const std::vector<std::string>& parameter_names,
+  FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers,
+                    const std::vector<std::string>& parameter_names,
                     const std::string& policy_path);
 
   /// With any batched controller (tests, scripted checks, benchmarks).
-  FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers, const std::vector<std::string>& parameter_names,
-                    fetch::Task task, fetch::BatchPolicyFn policy);
+  FetchBoxSimulator(const FetchBoxSpec& spec, int64_t workers,
+                    const std::vector<std::string>& parameter_names, fetch::Task task,
+                    fetch::BatchPolicyFn policy);
 
   /// One rollout per row; about 20-30 ms of one core per row (70 env steps plus
   /// a SetPuck when the puck changes). Rows beyond a failed one still run.
@@ -56,7 +58,8 @@ class FetchBoxSimulator : public inference::Simulator {
   const fetch::FetchRolloutStats& last_stats() const { return pool_->last_stats(); }
 
  private:
-  void Init(const FetchBoxSpec& spec, int64_t workers, const std::vector<std::string>& parameter_names);
+  void Init(const FetchBoxSpec& spec, int64_t workers,
+            const std::vector<std::string>& parameter_names);
 
   fetch::Task task_ = fetch::Task::kPush;
   fetch::BatchPolicyFn policy_;

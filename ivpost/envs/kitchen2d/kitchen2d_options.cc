@@ -51,7 +51,8 @@ EnvType Kitchen2dPourEnvType() {
       },
       // Kitchen2D pouring, docs/kitchen2d.md: x = [reward]
       [](const SimulatorSpec&, int64_t) -> int64_t { return 1; },
-      [](const SimulatorSpec& s, int64_t d, const std::string&) -> std::unique_ptr<inference::Simulator> {
+      [](const SimulatorSpec& s, int64_t d,
+         const std::string&) -> std::unique_ptr<inference::Simulator> {
         return std::make_unique<Kitchen2dPourSimulator>(s.options<Kitchen2dSpec>(), s.workers, d);
       });
 }

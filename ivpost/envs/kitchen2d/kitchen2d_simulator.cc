@@ -1,9 +1,5 @@
 #include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
 
-#include "ivpost/envs/kitchen2d/snapshot.h"
-#include "ivpost/io/log.h"
-#include "ivpost/util/timer.h"
-
 #include <spdlog/spdlog.h>
 
 #include <atomic>
@@ -12,18 +8,25 @@
 #include <stdexcept>
 #include <string>
 
+#include "ivpost/envs/kitchen2d/snapshot.h"
+#include "ivpost/io/log.h"
+#include "ivpost/util/timer.h"
+
 namespace ivpost::envs {
 void RequestKitchen2dSnapshot(SimulatorSpec* spec, const std::string& png_path, int64_t row) {
-  if (spec->type != "kitchen2d_pour") throw std::invalid_argument("only kitchen2d_pour draws a snapshot");
+  if (spec->type != "kitchen2d_pour")
+    throw std::invalid_argument("only kitchen2d_pour draws a snapshot");
   spec->mutable_options<Kitchen2dSpec>().snapshot_png = png_path;
   spec->mutable_options<Kitchen2dSpec>().snapshot_row = row;
 }
 
-Kitchen2dPourSimulator::Kitchen2dPourSimulator(const Kitchen2dSpec& spec, int64_t workers, int64_t parameter_dim)
+Kitchen2dPourSimulator::Kitchen2dPourSimulator(const Kitchen2dSpec& spec, int64_t workers,
+                                               int64_t parameter_dim)
     : spec_(spec) {
   if (parameter_dim != 4) {
-    throw std::invalid_argument("kitchen2d_pour: expected 4 parameters (grasp_ratio, rel_x, rel_y, dangle), got " +
-                                std::to_string(parameter_dim));
+    throw std::invalid_argument(
+        "kitchen2d_pour: expected 4 parameters (grasp_ratio, rel_x, rel_y, dangle), got " +
+        std::to_string(parameter_dim));
   }
   cups_.target_width = spec.target_width;
   cups_.target_height = spec.target_height;
@@ -35,16 +38,19 @@ Kitchen2dPourSimulator::Kitchen2dPourSimulator(const Kitchen2dSpec& spec, int64_
   pool_ = std::make_unique<util::WorkerPool>(workers);
 }
 
-at::Tensor Kitchen2dPourSimulator::simulate(const at::Tensor& theta, const inference::BatchInfo& batch) {
+at::Tensor Kitchen2dPourSimulator::simulate(const at::Tensor& theta,
+                                            const inference::BatchInfo& batch) {
   if (theta.dim() != 2 || theta.size(1) != 4) {
-    throw std::invalid_argument("kitchen2d_pour: expected theta [B, 4], got " + std::to_string(theta.dim()) +
-                                "-d with " + std::to_string(theta.dim() == 2 ? theta.size(1) : 0) + " columns");
+    throw std::invalid_argument("kitchen2d_pour: expected theta [B, 4], got " +
+                                std::to_string(theta.dim()) + "-d with " +
+                                std::to_string(theta.dim() == 2 ? theta.size(1) : 0) + " columns");
   }
   const at::Tensor t = theta.to(at::kCPU, at::kDouble).contiguous();
   const int64_t rows = t.size(0);
   const double* th = t.data_ptr<double>();
   const int64_t snapshot_local = spec_.snapshot_row - batch.first_row;
-  const bool want_snapshot = !spec_.snapshot_png.empty() && snapshot_local >= 0 && snapshot_local < rows;
+  const bool want_snapshot =
+      !spec_.snapshot_png.empty() && snapshot_local >= 0 && snapshot_local < rows;
 
   last_.assign(static_cast<size_t>(rows), kitchen2d::PourResult{});
   const auto start = util::Clock::now();
@@ -79,15 +85,20 @@ at::Tensor Kitchen2dPourSimulator::simulate(const at::Tensor& theta, const infer
     failed += std::isnan(r.reward) ? 1 : 0;
     good += r.reward > 0 ? 1 : 0;
   }
-  io::Logger()->info("kitchen2d_pour: round {} rows {}..{}: {} feasible, {} with x > 0.95, {} failed; {:.1f} s on {} workers",
-                 batch.round, batch.first_row, batch.first_row + rows - 1, feasible, good, failed, seconds,
-                 pool_->size());
+  io::Logger()->info(
+      "kitchen2d_pour: round {} rows {}..{}: {} feasible, {} with x > 0.95, {} failed; {:.1f} s on "
+      "{} workers",
+      batch.round, batch.first_row, batch.first_row + rows - 1, feasible, good, failed, seconds,
+      pool_->size());
   if (want_snapshot) {
     try {
-      kitchen2d::WriteScenePng(last_[static_cast<size_t>(snapshot_local)].scene, spec_.snapshot_png);
-      io::Logger()->info("kitchen2d_pour: wrote the final state of row {} to {}", spec_.snapshot_row, spec_.snapshot_png);
+      kitchen2d::WriteScenePng(last_[static_cast<size_t>(snapshot_local)].scene,
+                               spec_.snapshot_png);
+      io::Logger()->info("kitchen2d_pour: wrote the final state of row {} to {}",
+                         spec_.snapshot_row, spec_.snapshot_png);
     } catch (const std::exception& e) {
-      io::Logger()->warn("kitchen2d_pour: cannot write snapshot {}: {}", spec_.snapshot_png, e.what());
+      io::Logger()->warn("kitchen2d_pour: cannot write snapshot {}: {}", spec_.snapshot_png,
+                         e.what());
     }
     last_[static_cast<size_t>(snapshot_local)].scene.clear();
   }

@@ -5,16 +5,16 @@
 // only, never on the worker count or the batch split.
 #pragma once
 
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <vector>
+
 #include "ivpost/envs/env_options.h"
 #include "ivpost/envs/kitchen2d/kitchen2d_options.h"
 #include "ivpost/envs/kitchen2d/pour.h"
 #include "ivpost/inference/simulator.h"
 #include "ivpost/util/worker_pool.h"
-
-#include <cstdint>
-#include <memory>
-#include <string>
-#include <vector>
 
 namespace ivpost::envs {
 

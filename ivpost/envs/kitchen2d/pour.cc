@@ -18,10 +18,10 @@ namespace {
 
 // ---- Constants (kitchen_constants.py, kitchen_stuff.py unless noted) ---------
 
-constexpr double kDt = 1.0 / 100.0;         // TIME_STEP, seconds
-constexpr int32 kVelocityIterations = 10;   // VEL_ITERS
-constexpr int32 kPositionIterations = 10;   // POS_ITERS
-constexpr double kGravityY = -10.0;         // m/s^2
+constexpr double kDt = 1.0 / 100.0;        // TIME_STEP, seconds
+constexpr int32 kVelocityIterations = 10;  // VEL_ITERS
+constexpr int32 kPositionIterations = 10;  // POS_ITERS
+constexpr double kGravityY = -10.0;        // m/s^2
 
 constexpr double kGripperWidth = 0.6;       // finger box width (m)
 constexpr double kGripperHeight = 2.0;      // finger box height (m)
@@ -30,24 +30,24 @@ constexpr double kMotorSpeed = 5.0;         // prismatic motor speed (m/s), - cl
 constexpr double kMaxMotorForce = 10000.0;  // N
 constexpr float kFingerDensity = 100.0f;    // kg/m^2 -> 120 kg per finger
 constexpr float kFingerFriction = 10.0f;
-constexpr double kEps = 0.1;                // EPS, grasp offset (m)
-constexpr double kAccThres = 0.1;           // ACC_THRES: find_path's "already there"
+constexpr double kEps = 0.1;       // EPS, grasp offset (m)
+constexpr double kAccThres = 0.1;  // ACC_THRES: find_path's "already there"
 
-constexpr double kWall = 0.5;               // cup wall thickness d (m), pour.py check_legal
+constexpr double kWall = 0.5;  // cup wall thickness d (m), pour.py check_legal
 constexpr float kCupDensity = 0.5f;
 constexpr float kCupFriction = 1.0f;
-constexpr float kStaticFriction = 0.2f;     // b2FixtureDef default, pybox2d `shapes=` fixtures
+constexpr float kStaticFriction = 0.2f;  // b2FixtureDef default, pybox2d `shapes=` fixtures
 
-constexpr double kParticleRadius = 0.05;    // m
+constexpr double kParticleRadius = 0.05;  // m
 constexpr float kParticleDensity = 0.01f;
 constexpr float kParticleFriction = 0.0f;
 
-constexpr double kPourMaxTime = 30.0;       // s, includes the rotation (gripper.py pour)
-constexpr double kPourSpeed = 0.1;          // rad/s (m/s) of the pour rotation and holds
-constexpr double kCheckSpeed = 1.0;         // of the collision-check sweep (pour.py check_legal)
-constexpr double kReturnSpeed = 0.5;        // of the return rotation, after scoring
-constexpr double kStopSpeed = 0.01;         // m/s, |v_y| threshold of the stop test
-constexpr double kStopMinY = 0.1;           // m, particles below are ignored by the stop test
+constexpr double kPourMaxTime = 30.0;  // s, includes the rotation (gripper.py pour)
+constexpr double kPourSpeed = 0.1;     // rad/s (m/s) of the pour rotation and holds
+constexpr double kCheckSpeed = 1.0;    // of the collision-check sweep (pour.py check_legal)
+constexpr double kReturnSpeed = 0.5;   // of the return rotation, after scoring
+constexpr double kStopSpeed = 0.01;    // m/s, |v_y| threshold of the stop test
+constexpr double kStopMinY = 0.1;      // m, particles below are ignored by the stop test
 
 // Fast path: a particle on the table this far outside the target's outer wall
 // (m) is retired. The margin is a safety distance only: a resting particle
@@ -91,16 +91,16 @@ void MakeKitchen(b2World* world, bool sensor) {
   bd.position = ToB2(50.0, -5.0);
   b2Body* base = world->CreateBody(&bd);
   // Body coordinates: sink_w 4, sink_h 5, sink_d 1, tables 100 wide.
-  AddStaticFixture(base, Box(0, 0, 4, 1), sensor);        // sink bottom
-  AddStaticFixture(base, Box(0, 1, 1, 5), sensor);        // sink left wall
-  AddStaticFixture(base, Box(3, 1, 4, 5), sensor);        // sink right wall
-  AddStaticFixture(base, Box(-100, 4, 0, 5), sensor);     // left table: world x -50..50, y -1..0
-  AddStaticFixture(base, Box(4, 4, 104, 5), sensor);      // right table: world x 54..154
+  AddStaticFixture(base, Box(0, 0, 4, 1), sensor);     // sink bottom
+  AddStaticFixture(base, Box(0, 1, 1, 5), sensor);     // sink left wall
+  AddStaticFixture(base, Box(3, 1, 4, 5), sensor);     // sink right wall
+  AddStaticFixture(base, Box(-100, 4, 0, 5), sensor);  // left table: world x -50..50, y -1..0
+  AddStaticFixture(base, Box(4, 4, 104, 5), sensor);   // right table: world x 54..154
   bd.position = ToB2(49.0, -5.0);
   b2Body* faucet = world->CreateBody(&bd);
-  AddStaticFixture(faucet, Box(4, 5, 4.5, 13), sensor);      // world x 53..53.5, y 0..8
-  AddStaticFixture(faucet, Box(-1, 12.5, 4, 13), sensor);    // world x 48..53, y 7.5..8
-  AddStaticFixture(faucet, Box(-1, 12, -0.5, 12.5), sensor); // world x 48..48.5, y 7..7.5
+  AddStaticFixture(faucet, Box(4, 5, 4.5, 13), sensor);       // world x 53..53.5, y 0..8
+  AddStaticFixture(faucet, Box(-1, 12.5, 4, 13), sensor);     // world x 48..53, y 7.5..8
+  AddStaticFixture(faucet, Box(-1, 12, -0.5, 12.5), sensor);  // world x 48..48.5, y 7..7.5
 }
 
 struct Cup {
@@ -129,8 +129,8 @@ Cup MakeCup(b2World* world, V2 pos, double angle, double w, double h, bool obsta
   bd.position = ToB2(pos.x, pos.y);
   bd.angle = static_cast<float>(angle);
   Cup cup{world->CreateBody(&bd), w, h, d};
-  const b2PolygonShape shapes[3] = {Box(d / 2 - w / 2, 0, w / 2 - d / 2, d), Box(-w / 2, 0, -w / 2 + d, h),
-                                    Box(w / 2 - d, 0, w / 2, h)};
+  const b2PolygonShape shapes[3] = {Box(d / 2 - w / 2, 0, w / 2 - d / 2, d),
+                                    Box(-w / 2, 0, -w / 2 + d, h), Box(w / 2 - d, 0, w / 2, h)};
   for (const auto& s : shapes) {
     if (obstacle) {
       AddStaticFixture(cup.body, s, true);
@@ -181,7 +181,8 @@ struct Gripper {
   /// Sum of finger I_c + m r^2 plus m_cup |cup centre - gripper centre|^2 (kg m^2).
   double Inertia() const {
     const double r = Radius();
-    double inertia = left->GetInertia() + left->GetMass() * r * r + right->GetInertia() + right->GetMass() * r * r;
+    double inertia = left->GetInertia() + left->GetMass() * r * r + right->GetInertia() +
+                     right->GetMass() * r * r;
     if (held != nullptr) {
       const V2 wc = Of(held->body->GetWorldCenter()), c = Position();
       const double dx = wc.x - c.x, dy = wc.y - c.y;
@@ -217,8 +218,7 @@ Gripper CreateGripper(b2World* world, V2 lpos, V2 rpos, double angle, double mot
 
   const double init_width = std::hypot(lpos.x - rpos.x, lpos.y - rpos.y) - kGripperWidth;
   b2PrismaticJointDef jd;
-  jd.Initialize(g.left, g.right, g.left->GetWorldCenter(),
-                ToB2(std::cos(angle), std::sin(angle)));
+  jd.Initialize(g.left, g.right, g.left->GetWorldCenter(), ToB2(std::cos(angle), std::sin(angle)));
   jd.lowerTranslation = static_cast<float>(-init_width);
   jd.upperTranslation = static_cast<float>(kOpenWidth - init_width);
   jd.enableLimit = true;
@@ -260,8 +260,10 @@ int64_t LowLevelControl(b2World* world, Gripper& g, V2 target, double target_ang
   for (int64_t k = 0; k < steps; ++k) {
     double a[3] = {0, 0, 0};
     for (int i = 0; i < 3; ++i) {
-      if (k == 0) a[i] = (v[i] - v0[i]) / kDt;
-      else if (k == steps - 1) a[i] = -v[i] / kDt;
+      if (k == 0)
+        a[i] = (v[i] - v0[i]) / kDt;
+      else if (k == steps - 1)
+        a[i] = -v[i] / kDt;
     }
     const V2 c = g.Position();
     const double angle = g.Angle();
@@ -270,7 +272,8 @@ int64_t LowLevelControl(b2World* world, Gripper& g, V2 target, double target_ang
     const double fy = (a[1] - kGravityY) * g.mass / 2;
     double torque_force = a[2] * g.Inertia() / radius;
     if (g.held != nullptr) {
-      torque_force += -kGravityY * g.held->body->GetMass() * (double(g.held->body->GetWorldCenter().x) - c.x) / radius;
+      torque_force += -kGravityY * g.held->body->GetMass() *
+                      (double(g.held->body->GetWorldCenter().x) - c.x) / radius;
     }
     const double tx = torque_force * std::sin(angle) / 2, ty = -torque_force * std::cos(angle) / 2;
     g.left->ApplyForce(ToB2(fx + tx, fy + ty), g.left->GetPosition(), true);
@@ -305,14 +308,16 @@ struct StartPose {
 StartPose MakeStartPose(const PourAction& act, const CupContext& cups) {
   const double half = (cups.source_width + kGripperWidth) / 2;
   const double drop = act.grasp_ratio * (cups.source_height - kEps) + kGripperHeight / 2 + kEps / 2;
-  return {{act.rel_x - half, act.rel_y}, {act.rel_x + half, act.rel_y}, {act.rel_x, act.rel_y - drop}};
+  return {
+      {act.rel_x - half, act.rel_y}, {act.rel_x + half, act.rel_y}, {act.rel_x, act.rel_y - drop}};
 }
 
 /// check_legal (pour.py): a copy world where the kitchen and the target
 /// cup are static sensors, a fresh closed gripper and a dynamic copy of the
 /// source cup at the start pose, swept to the tilt at 1 rad/s; infeasible on
 /// the first touching contact. Returns true when feasible.
-bool FeasibleSweep(const PourAction& act, const CupContext& cups, double signed_dangle, int64_t* steps) {
+bool FeasibleSweep(const PourAction& act, const CupContext& cups, double signed_dangle,
+                   int64_t* steps) {
   b2World world(b2Vec2(0.0f, static_cast<float>(kGravityY)));
   world.SetAllowSleeping(true);
   MakeKitchen(&world, true);
@@ -323,8 +328,9 @@ bool FeasibleSweep(const PourAction& act, const CupContext& cups, double signed_
   g.held = &cup;
   g.mass += cup.body->GetMass();
   bool collided = false;
-  *steps = LowLevelControl(&world, g, {act.rel_x, act.rel_y}, signed_dangle, kCheckSpeed,
-                           [&] { return TouchesObstacle(g); }, &collided);
+  *steps = LowLevelControl(
+      &world, g, {act.rel_x, act.rel_y}, signed_dangle, kCheckSpeed,
+      [&] { return TouchesObstacle(g); }, &collided);
   return !collided;
 }
 
@@ -333,10 +339,14 @@ void CaptureScene(b2World* world, const Cup& target, const Cup& source, const Gr
                   std::vector<SceneShape>* out) {
   for (b2Body* b = world->GetBodyList(); b != nullptr; b = b->GetNext()) {
     SceneShape::Kind kind = SceneShape::Kind::kStatic;
-    if (b == target.body) kind = SceneShape::Kind::kTargetCup;
-    else if (b == source.body) kind = SceneShape::Kind::kSourceCup;
-    else if (b == g.left || b == g.right) kind = SceneShape::Kind::kFinger;
-    else if (b->GetType() != b2_staticBody) continue;  // particles below
+    if (b == target.body)
+      kind = SceneShape::Kind::kTargetCup;
+    else if (b == source.body)
+      kind = SceneShape::Kind::kSourceCup;
+    else if (b == g.left || b == g.right)
+      kind = SceneShape::Kind::kFinger;
+    else if (b->GetType() != b2_staticBody)
+      continue;  // particles below
     for (b2Fixture* f = b->GetFixtureList(); f != nullptr; f = f->GetNext()) {
       if (f->GetType() != b2Shape::e_polygon) continue;
       const auto* poly = static_cast<const b2PolygonShape*>(f->GetShape());
@@ -392,8 +402,10 @@ std::string CheckContext(const CupContext& c, int64_t particles) {
   for (double x : v) {
     if (!std::isfinite(x)) return "cup sizes must be finite";
   }
-  if (c.target_width <= 2 * kWall || c.source_width <= 2 * kWall) return "cup widths must exceed the two walls (1 m)";
-  if (c.target_height <= kWall || c.source_height <= kWall) return "cup heights must exceed the bottom (0.5 m)";
+  if (c.target_width <= 2 * kWall || c.source_width <= 2 * kWall)
+    return "cup widths must exceed the two walls (1 m)";
+  if (c.target_height <= kWall || c.source_height <= kWall)
+    return "cup heights must exceed the bottom (0.5 m)";
   if (c.source_width > kOpenWidth) return "the source cup must fit the open gripper (width <= 5 m)";
   if (particles < 1) return "particles must be >= 1";
   // gen_liquid_in_cup's fit check, widths in both factors as in Kitchen2D (kitchen_stuff.py).
@@ -407,7 +419,8 @@ std::string CheckContext(const CupContext& c, int64_t particles) {
 }
 
 bool PourFeasible(const PourAction& act, const CupContext& cups, int64_t* check_steps) {
-  if (const std::string why = CheckContext(cups); !why.empty()) throw std::invalid_argument("kitchen2d: " + why);
+  if (const std::string why = CheckContext(cups); !why.empty())
+    throw std::invalid_argument("kitchen2d: " + why);
   int64_t steps = 0;
   const bool ok = FeasibleSweep(act, cups, SignedTilt(act), &steps);
   if (check_steps != nullptr) *check_steps = steps;
@@ -504,7 +517,8 @@ PourResult SimulatePour(const PourAction& act, const CupContext& cups, const Pou
       const b2Vec2 pos = p->GetPosition();
       if (source.Contains(pos)) g.mass += p->GetMass();
       // |x| (not x - target.x) because the target sits at x = 0 (gripper.py incup).
-      if (std::fabs(p->GetLinearVelocity().y) > kStopSpeed && std::fabs(pos.x) < p_range && pos.y >= kStopMinY) {
+      if (std::fabs(p->GetLinearVelocity().y) > kStopSpeed && std::fabs(pos.x) < p_range &&
+          pos.y >= kStopMinY) {
         stopped = false;
       }
     }
@@ -560,7 +574,8 @@ PourResult SimulatePour(const PourAction& act, const CupContext& cups, const Pou
   int64_t t = 0;
   bool settled = false;
   while (!stopped && double(t) * kDt < kPourMaxTime) {
-    const int64_t n = LowLevelControl(&world, g, dpos, dangle, kPourSpeed, fast_after_step, &settled);
+    const int64_t n =
+        LowLevelControl(&world, g, dpos, dangle, kPourSpeed, fast_after_step, &settled);
     if (t == 0) res.rotation_steps = n;
     t += n;
     stopped = update_mass_and_stopped();
@@ -575,7 +590,8 @@ PourResult SimulatePour(const PourAction& act, const CupContext& cups, const Pou
   // 5. Score before the return rotation: initial particles now inside the target.
   int64_t inside = 0;
   for (size_t i = 0; i < particles.size(); ++i) {
-    if (initially_in[i] && particles[i] != nullptr && target.Contains(particles[i]->GetPosition())) ++inside;
+    if (initially_in[i] && particles[i] != nullptr && target.Contains(particles[i]->GetPosition()))
+      ++inside;
   }
   res.fraction = res.n_particles > 0 ? double(inside) / double(res.n_particles) : 0.0;
   res.reward = PourReward(res.fraction);

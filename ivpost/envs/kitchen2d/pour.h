@@ -48,23 +48,23 @@ struct PourOptions {
 struct SceneShape {
   enum class Kind { kStatic, kTargetCup, kSourceCup, kFinger, kParticle };
   Kind kind = Kind::kStatic;
-  std::vector<float> xy;  ///< polygon vertices x0,y0,x1,y1,... (empty for circles)
+  std::vector<float> xy;             ///< polygon vertices x0,y0,x1,y1,... (empty for circles)
   float cx = 0, cy = 0, radius = 0;  ///< circles (particles)
   bool in_target = false;            ///< particles: counted in x
 };
 
 struct PourResult {
-  bool feasible = false;        ///< false: the start pose or the rotation sweep collides -> reward -1
-  double fraction = 0.0;        ///< x: share of the source cup's particles that end inside the target
-  double reward = -1.0;         ///< PourReward(x), or exactly -1 when infeasible
-  int64_t n_particles = 0;      ///< particles inside the source cup at the start (usually N)
-  int64_t check_steps = 0;      ///< steps of the feasibility sweep (collision-check world)
-  int64_t pour_steps = 0;       ///< steps of the pour loop (rotation + holds), main world
-  int64_t rotation_steps = 0;   ///< of which the first (rotation) call
-  int64_t return_steps = 0;     ///< steps of the return rotation (literal path only)
-  int64_t retired = 0;          ///< particles taken out of the solver (fast path only)
-  bool stopped_early = false;   ///< fast path: ended because every particle's fate was settled
-  double final_angle = 0.0;     ///< gripper angle (rad, CCW) when x was scored
+  bool feasible = false;    ///< false: the start pose or the rotation sweep collides -> reward -1
+  double fraction = 0.0;    ///< x: share of the source cup's particles that end inside the target
+  double reward = -1.0;     ///< PourReward(x), or exactly -1 when infeasible
+  int64_t n_particles = 0;  ///< particles inside the source cup at the start (usually N)
+  int64_t check_steps = 0;  ///< steps of the feasibility sweep (collision-check world)
+  int64_t pour_steps = 0;   ///< steps of the pour loop (rotation + holds), main world
+  int64_t rotation_steps = 0;     ///< of which the first (rotation) call
+  int64_t return_steps = 0;       ///< steps of the return rotation (literal path only)
+  int64_t retired = 0;            ///< particles taken out of the solver (fast path only)
+  bool stopped_early = false;     ///< fast path: ended because every particle's fate was settled
+  double final_angle = 0.0;       ///< gripper angle (rad, CCW) when x was scored
   std::vector<SceneShape> scene;  ///< final state when PourOptions::keep_scene
 };
 
@@ -93,6 +93,7 @@ bool PourFeasible(const PourAction& action, const CupContext& cups, int64_t* che
 /// results on any thread. Typical cost: ~1 ms when infeasible, 1-5 s when
 /// feasible on one core (docs/kitchen2d.md). Throws std::invalid_argument for a
 /// context that CheckContext rejects or a non-finite action.
-PourResult SimulatePour(const PourAction& action, const CupContext& cups, const PourOptions& options = {});
+PourResult SimulatePour(const PourAction& action, const CupContext& cups,
+                        const PourOptions& options = {});
 
 }  // namespace ivpost::envs::kitchen2d

@@ -1,13 +1,13 @@
 #include "ivpost/envs/kitchen2d/snapshot.h"
 
-#include "ivpost/util/atomic_file.h"
-
 #include <zlib.h>
 
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <stdexcept>
+
+#include "ivpost/util/atomic_file.h"
 
 namespace ivpost::envs::kitchen2d {
 namespace {
@@ -21,24 +21,31 @@ struct Rgb {
 
 Rgb ColourOf(const SceneShape& s) {
   switch (s.kind) {
-    case SceneShape::Kind::kStatic: return {90, 90, 90};
-    case SceneShape::Kind::kTargetCup: return {20, 30, 120};
-    case SceneShape::Kind::kSourceCup: return {120, 40, 140};
-    case SceneShape::Kind::kFinger: return {244, 170, 66};
-    case SceneShape::Kind::kParticle: return s.in_target ? Rgb{26, 130, 252} : Rgb{220, 40, 40};
+    case SceneShape::Kind::kStatic:
+      return {90, 90, 90};
+    case SceneShape::Kind::kTargetCup:
+      return {20, 30, 120};
+    case SceneShape::Kind::kSourceCup:
+      return {120, 40, 140};
+    case SceneShape::Kind::kFinger:
+      return {244, 170, 66};
+    case SceneShape::Kind::kParticle:
+      return s.in_target ? Rgb{26, 130, 252} : Rgb{220, 40, 40};
   }
   return {0, 0, 0};
 }
 
 void Put32(std::string* out, uint32_t v) {
-  for (int shift = 24; shift >= 0; shift -= 8) out->push_back(static_cast<char>((v >> shift) & 0xff));
+  for (int shift = 24; shift >= 0; shift -= 8)
+    out->push_back(static_cast<char>((v >> shift) & 0xff));
 }
 
 void Chunk(std::string* out, const char* type, const std::string& data) {
   Put32(out, static_cast<uint32_t>(data.size()));
   const std::string body = std::string(type, 4) + data;
   out->append(body);
-  Put32(out, static_cast<uint32_t>(crc32(0L, reinterpret_cast<const Bytef*>(body.data()), body.size())));
+  Put32(out,
+        static_cast<uint32_t>(crc32(0L, reinterpret_cast<const Bytef*>(body.data()), body.size())));
 }
 
 }  // namespace
@@ -51,12 +58,14 @@ std::string EncodePng(const std::vector<unsigned char>& rgb, int width, int heig
   raw.reserve(size_t(height) * (1 + 3 * size_t(width)));
   for (int y = 0; y < height; ++y) {
     raw.push_back('\0');  // filter type 0 (none)
-    raw.append(reinterpret_cast<const char*>(rgb.data()) + size_t(y) * 3 * width, size_t(3) * width);
+    raw.append(reinterpret_cast<const char*>(rgb.data()) + size_t(y) * 3 * width,
+               size_t(3) * width);
   }
   uLongf packed_size = compressBound(raw.size());
   std::string packed(packed_size, '\0');
-  if (compress2(reinterpret_cast<Bytef*>(&packed[0]), &packed_size, reinterpret_cast<const Bytef*>(raw.data()),
-                raw.size(), Z_BEST_COMPRESSION) != Z_OK) {
+  if (compress2(reinterpret_cast<Bytef*>(&packed[0]), &packed_size,
+                reinterpret_cast<const Bytef*>(raw.data()), raw.size(),
+                Z_BEST_COMPRESSION) != Z_OK) {
     throw std::runtime_error("EncodePng: zlib compress failed");
   }
   packed.resize(packed_size);
@@ -112,8 +121,10 @@ void WriteScenePng(const std::vector<SceneShape>& scene, const std::string& path
       ymin = std::min(ymin, double(s->xy[2 * k + 1]));
       ymax = std::max(ymax, double(s->xy[2 * k + 1]));
     }
-    const int i0 = std::max(0, int(std::floor(to_px(xmin)))), i1 = std::min(width - 1, int(std::ceil(to_px(xmax))));
-    const int j0 = std::max(0, int(std::floor(to_py(ymax)))), j1 = std::min(height - 1, int(std::ceil(to_py(ymin))));
+    const int i0 = std::max(0, int(std::floor(to_px(xmin)))),
+              i1 = std::min(width - 1, int(std::ceil(to_px(xmax))));
+    const int j0 = std::max(0, int(std::floor(to_py(ymax)))),
+              j1 = std::min(height - 1, int(std::ceil(to_py(ymin))));
     for (int j = j0; j <= j1; ++j) {
       const double wy = kViewY1 - (j + 0.5) / kPixelsPerMetre;
       for (int i = i0; i <= i1; ++i) {

@@ -2,10 +2,10 @@
 // with keep_scene). Written with zlib only: filter 0 scanlines, one IDAT.
 #pragma once
 
-#include "ivpost/envs/kitchen2d/pour.h"
-
 #include <string>
 #include <vector>
+
+#include "ivpost/envs/kitchen2d/pour.h"
 
 namespace ivpost::envs::kitchen2d {
 
