@@ -25,6 +25,8 @@
 #include <vector>
 
 #include "ivpost/envs/command/command_simulator.h"
+#include "ivpost/util/timer.h"
+#include "tests/test_support.h"
 
 namespace {
 
@@ -32,7 +34,10 @@ using ivpost::envs::CommandSimulator;
 using ivpost::envs::CommandSimulatorSpec;
 using ivpost::inference::BatchInfo;
 using ivpost::inference::SimulatorError;
-using Clock = std::chrono::steady_clock;
+using ivpost::testing::ExpectNoChildren;
+using ivpost::testing::OpenFdCount;
+using ivpost::util::Clock;
+using ivpost::util::SecondsSince;
 
 const std::string kSource = IVPOST_SOURCE_DIR;
 const std::string kDataDir = kSource + "/tests/data/command";
@@ -85,25 +90,6 @@ std::vector<float> RowSums(const at::Tensor& theta) {
   return sums;
 }
 
-// After every simulator is destroyed (or stopped by an error) this process must
-// have no children left, neither running nor zombie.
-void ExpectNoChildren() {
-  errno = 0;
-  pid_t r = ::waitpid(-1, nullptr, WNOHANG);
-  EXPECT_EQ(r, -1) << "a child process is still around (pid " << r << ")";
-  EXPECT_EQ(errno, ECHILD);
-}
-
-// Pipes must not leak either: count this process's open file descriptors.
-int OpenFdCount() {
-  int n = 0;
-  for (const auto& entry : std::filesystem::directory_iterator("/proc/self/fd")) {
-    (void)entry;
-    ++n;
-  }
-  return n;
-}
-
 // Runs `f` expecting a SimulatorError and returns its message.
 template <typename F>
 std::string ErrorOf(F&& f) {
@@ -114,10 +100,6 @@ std::string ErrorOf(F&& f) {
   }
   ADD_FAILURE() << "expected a SimulatorError";
   return {};
-}
-
-double SecondsSince(Clock::time_point t0) {
-  return std::chrono::duration<double>(Clock::now() - t0).count();
 }
 
 TEST(CommandSimulator, SumsRowsExactlyOverSeveralBatchesIncludingALargeOne) {

@@ -17,38 +17,22 @@
 #include <vector>
 
 #include "ivpost/util/subprocess.h"
+#include "ivpost/util/timer.h"
+#include "tests/test_support.h"
 
 namespace {
 
+using ivpost::testing::ExpectNoChildren;
+using ivpost::testing::OpenFdCount;
+using ivpost::util::Clock;
 using ivpost::util::ProcessResult;
 using ivpost::util::RunOptions;
 using ivpost::util::RunProcess;
+using ivpost::util::SecondsSince;
 using ivpost::util::SpawnError;
 using ivpost::util::SpawnOptions;
 using ivpost::util::Stream;
 using ivpost::util::Subprocess;
-using Clock = std::chrono::steady_clock;
-
-double SecondsSince(Clock::time_point t0) {
-  return std::chrono::duration<double>(Clock::now() - t0).count();
-}
-
-// After each test this process must have no children left, running or zombie.
-void ExpectNoChildren() {
-  errno = 0;
-  pid_t r = ::waitpid(-1, nullptr, WNOHANG);
-  EXPECT_EQ(r, -1) << "a child process is still around (pid " << r << ")";
-  EXPECT_EQ(errno, ECHILD);
-}
-
-int OpenFdCount() {
-  int n = 0;
-  for (const auto& entry : std::filesystem::directory_iterator("/proc/self/fd")) {
-    (void)entry;
-    ++n;
-  }
-  return n;
-}
 
 // Alive: it exists and is not a zombie waiting for its (new) parent to reap it.
 bool ProcessAlive(pid_t pid) {

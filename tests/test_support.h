@@ -2,10 +2,12 @@
 // a shell command with its output, and whether Debian's Python has torch.
 #pragma once
 
+#include <gtest/gtest.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
 #include <array>
+#include <cerrno>
 #include <cstdio>
 #include <filesystem>
 #include <string>
@@ -47,6 +49,25 @@ inline bool PythonHasTorch() {
   static const bool ok = std::filesystem::exists(kPython) &&
                          Shell(std::string(kPython) + " -c 'import torch, numpy'").code == 0;
   return ok;
+}
+
+/// Expects this process to have no child left, running or zombie (after every
+/// subprocess or simulator is destroyed or stopped by an error).
+inline void ExpectNoChildren() {
+  errno = 0;
+  const pid_t r = ::waitpid(-1, nullptr, WNOHANG);
+  EXPECT_EQ(r, -1) << "a child process is still around (pid " << r << ")";
+  EXPECT_EQ(errno, ECHILD);
+}
+
+/// This process's open file descriptors (pipes must not leak).
+inline int OpenFdCount() {
+  int n = 0;
+  for (const auto& entry : std::filesystem::directory_iterator("/proc/self/fd")) {
+    (void)entry;
+    ++n;
+  }
+  return n;
 }
 
 }  // namespace ivpost::testing
