@@ -2,10 +2,17 @@
 // (what users do): bit-identical log_prob in a fresh process, clear errors,
 // finished rounds kept when a simulator dies, and resume.
 #include <gtest/gtest.h>
+#include <signal.h>
+#include <sys/resource.h>
+#include <sys/stat.h>
+#include <sys/wait.h>
 #include <torch/serialize.h>
+#include <unistd.h>
 
 #include <array>
+#include <cerrno>
 #include <cstdio>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <limits>
@@ -200,6 +207,62 @@ TEST(Cli, SampleWritesNamedColumnsInsideTheSupportAndRefusesBadContexts) {
   EXPECT_EQ(missing.err,
             "ivpost sample: " + (dir / "nope.pt").string() + ": certificate file not found\n");
   fs::remove_all(dir);
+}
+
+// Issue 15: a full disk while saving gave SIGABRT (c10::Error thrown from the zip
+// writer's destructor) and left the temporary. RLIMIT_FSIZE makes writes fail with EFBIG.
+TEST(Certificate, ADiskFullSaveThrowsKeepsTheOldCertificateAndLeavesNoTemporary) {
+  const fs::path dir = TempDir("full_disk");
+  const std::string path = (dir / "c.pt").string();
+  SaveCertificate(MakeCertificate(), path);
+  const auto before = fs::file_size(path);
+  const pid_t pid = ::fork();
+  if (pid == 0) {
+    ::signal(SIGXFSZ, SIG_IGN);
+    const rlimit r{2048, 2048};
+    ::setrlimit(RLIMIT_FSIZE, &r);
+    try {
+      SaveCertificate(MakeCertificate(true), path);
+    } catch (const std::runtime_error& e) {
+      const std::string m = e.what();
+      ::_exit(m == path + ": cannot write: write: " + std::strerror(EFBIG) ? 0 : 3);
+    }
+    ::_exit(2);
+  }
+  int status = 0;
+  ::waitpid(pid, &status, 0);
+  ASSERT_TRUE(WIFEXITED(status)) << "killed by signal " << WTERMSIG(status);
+  EXPECT_EQ(WEXITSTATUS(status), 0);
+  EXPECT_EQ(fs::file_size(path), before);
+  EXPECT_NO_THROW(LoadCertificate(path));
+  for (const auto& e : fs::directory_iterator(dir)) EXPECT_EQ(e.path().filename(), "c.pt");
+  fs::remove_all(dir);
+}
+
+// Issue 15: the temp-then-rename replaced a symlink with a file and /dev/full with a file.
+TEST(Cli, SampleOutFollowsSymlinksAndReportsAFullDevice) {
+  const fs::path dir = TempDir("cli_sample_out");
+  SaveCertificate(MakeCertificate(), (dir / "c.pt").string());
+  std::ofstream(dir / "target.csv") << "old\n";
+  fs::create_symlink("target.csv", dir / "link.csv");
+  const Result ok =
+      Ivpost("sample " + (dir / "c.pt").string() + " -n 2 --out " + (dir / "link.csv").string());
+  ASSERT_EQ(ok.code, 0) << ok.err;
+  EXPECT_TRUE(fs::is_symlink(fs::symlink_status(dir / "link.csv")));
+  EXPECT_EQ(io::ReadCsv((dir / "target.csv").string()).values.size(0), 2);
+  fs::remove_all(dir);
+
+  struct stat st {};
+  if (::stat("/dev/full", &st) != 0 || !S_ISCHR(st.st_mode)) GTEST_SKIP() << "no /dev/full";
+  const fs::path cert = TempDir("cli_sample_full") / "c.pt";
+  SaveCertificate(MakeCertificate(), cert.string());
+  const Result full = Ivpost("sample " + cert.string() + " -n 2 --out /dev/full");
+  EXPECT_EQ(full.code, 1);
+  EXPECT_EQ(full.err, std::string("ivpost sample: /dev/full: cannot write: write: ") +
+                          std::strerror(ENOSPC) + "\n");
+  ASSERT_EQ(::lstat("/dev/full", &st), 0);
+  EXPECT_TRUE(S_ISCHR(st.st_mode)) << "/dev/full was replaced";
+  fs::remove_all(cert.parent_path());
 }
 
 TEST(Cli, ValidateRefusesABadSpecWithFileLineAndKey) {

@@ -290,6 +290,7 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
   std::vector<std::vector<double>> previous_rows;
   const std::string checkpoint = (fs::path(run_dir) / "checkpoint" / "state.pt").string();
   if (resume) {
+    util::RemoveStaleTemporaries(run_dir);  // left by a run killed mid-write
     inference.LoadCheckpoint(checkpoint);
     const std::string metrics = (fs::path(run_dir) / "metrics.csv").string();
     if (fs::exists(metrics)) {

@@ -113,7 +113,7 @@ void SaveCertificate(const Certificate& certificate, const std::string& path) {
   torch::serialize::OutputArchive flow_archive;
   certificate.flow->save(flow_archive);
   archive.write("flow", flow_archive);
-  util::AtomicWrite(path, [&](const std::string& tmp) { archive.save_to(tmp); });
+  util::AtomicWriteStream(path, [&](std::ostream& out) { archive.save_to(out); });
 }
 
 Certificate LoadCertificate(const std::string& path) {

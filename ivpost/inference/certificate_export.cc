@@ -585,9 +585,9 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
 
 void ExportCertificate(const Certificate& certificate, const std::string& out_path) {
   const torch::jit::Module m = ExportCertificateModule(certificate);
-  util::AtomicWrite(out_path, [&](const std::string& tmp) {
+  util::AtomicWriteStream(out_path, [&](std::ostream& out) {
     try {
-      m.save(tmp);
+      m.save(out);
     } catch (const std::exception& e) {
       throw std::runtime_error(out_path + ": cannot write the certificate module: " + OneLine(e));
     }

@@ -4,6 +4,8 @@
 
 #include <stdexcept>
 
+#include "ivpost/util/atomic_file.h"
+
 namespace ivpost::inference {
 
 Dataset::Dataset(int64_t theta_dim, int64_t x_dim)
@@ -54,7 +56,7 @@ void Dataset::Save(const std::string& path) const {
   archive.write("x", x_);
   archive.write("round", round_);
   archive.write("valid", valid_);
-  archive.save_to(path);
+  util::AtomicWriteStream(path, [&](std::ostream& out) { archive.save_to(out); });
 }
 
 Dataset Dataset::Load(const std::string& path) {

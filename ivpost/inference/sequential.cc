@@ -172,7 +172,7 @@ void SequentialInference::SaveCheckpoint(const std::string& path) const {
   torch::serialize::OutputArchive flow_archive;
   flow_->save(flow_archive);
   archive.write("flow", flow_archive);
-  util::AtomicWrite(path, [&](const std::string& tmp) { archive.save_to(tmp); });
+  util::AtomicWriteStream(path, [&](std::ostream& out) { archive.save_to(out); });
 }
 
 void SequentialInference::LoadCheckpoint(const std::string& path) {

@@ -16,6 +16,8 @@
 #include <stdexcept>
 #include <system_error>
 
+#include "ivpost/util/atomic_file.h"
+
 namespace ivpost::io {
 namespace {
 
@@ -240,9 +242,13 @@ std::string FormatCsv(const std::vector<std::string>& header, const at::Tensor& 
   return out;
 }
 
-void WriteCsv(const std::string& path, const std::vector<std::string>& header,
+void WriteCsv(const std::string& out_path, const std::vector<std::string>& header,
               const at::Tensor& values) {
   const std::string text = FormatCsv(header, values);
+  // Stdout ("-"), FIFOs and devices are written in place, and a symlink's target is
+  // replaced, not the link: a rename over them would put a plain file there.
+  if (util::IsWrittenInPlace(out_path)) return util::AtomicWriteBytes(out_path, text);
+  const std::string path = util::FollowSymlinks(out_path);
   const std::string tmp = path + ".tmp";
   const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
   if (fd < 0) WriteError(path, "open " + tmp, errno);

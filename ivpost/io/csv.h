@@ -35,7 +35,8 @@ CsvTable ParseCsv(const std::string& text, const std::string& name_for_errors);
 std::string FormatCsv(const std::vector<std::string>& header, const at::Tensor& values);
 
 /// Writes FormatCsv(header, values) to `path` atomically: to path + ".tmp", fsync,
-/// then rename, so a crash never leaves a half-written file. Throws
+/// then rename, so a crash never leaves a half-written file (a symlink's target is
+/// replaced; stdout "-", FIFOs and devices are written in place). Throws
 /// std::runtime_error "<path>: cannot write CSV file: <reason>" on I/O failure.
 void WriteCsv(const std::string& path, const std::vector<std::string>& header,
               const at::Tensor& values);

@@ -227,9 +227,9 @@ void SavePolicy(const ActorWeights& actor, const PolicyMetadata& meta, const std
         ") differ from the actor's (obs " + std::to_string(actor.o_mean.size(0)) + ", goal " +
         std::to_string(actor.g_mean.size(0)) + ", action " + std::to_string(action_dim) + ")");
   }
-  util::AtomicWrite(path, [&](const std::string& tmp) {
+  util::AtomicWriteStream(path, [&](std::ostream& out) {
     try {
-      m.save(tmp);
+      m.save(out);
     } catch (const std::exception& e) {
       throw std::runtime_error(path + ": cannot write the policy: " + OneLine(e));
     }

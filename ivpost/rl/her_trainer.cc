@@ -82,7 +82,7 @@ struct Counters {
 
 void SaveState(const std::string& path, const HerConfig& c, const DdpgAgent& agent,
                const Counters& n, const std::vector<EpochRecord>& history) {
-  util::AtomicWrite(path, [&](const std::string& tmp) {
+  util::AtomicWriteStream(path, [&](std::ostream& out) {
     torch::serialize::OutputArchive archive;
     archive.write("version", c10::IValue(kStateVersion));
     archive.write("task", c10::IValue(fetch::TaskName(c.task)));
@@ -96,7 +96,7 @@ void SaveState(const std::string& path, const HerConfig& c, const DdpgAgent& age
     archive.write("wall_s", c10::IValue(n.wall_s));
     archive.write("history", HistoryTensor(history));
     agent.Save(archive);
-    archive.save_to(tmp);
+    archive.save_to(out);
   });
 }
 
@@ -198,6 +198,7 @@ TrainResult HerTrainer::Train(bool fresh) {
   Counters n;
   std::vector<EpochRecord>& history = result.history;
   if (!fresh && fs::exists(state_path)) {
+    util::RemoveStaleTemporaries(c.training_dir);  // left by a run killed mid-write
     LoadState(state_path, c, &agent, &n, &history);
     ++n.resumes;
     result.resumed = true;

@@ -1,54 +1,226 @@
 #include "ivpost/util/atomic_file.h"
 
 #include <fcntl.h>
+#include <signal.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <cerrno>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
+#include <exception>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
+#include <sstream>
 #include <stdexcept>
+#include <system_error>
+#include <vector>
 
 namespace ivpost::util {
 namespace {
 
-void FsyncPath(const std::string& path, bool directory) {
-  const int fd = ::open(path.c_str(), directory ? (O_RDONLY | O_DIRECTORY) : O_RDONLY);
-  if (fd < 0) throw std::runtime_error(path + ": cannot open for fsync: " + std::strerror(errno));
-  const int rc = ::fsync(fd);
-  const int err = errno;
-  ::close(fd);
-  if (rc != 0 && !directory)
-    throw std::runtime_error(path + ": fsync failed: " + std::strerror(err));
+namespace fs = std::filesystem;
+
+[[noreturn]] void Fail(const std::string& path, const std::string& step, int err) {
+  throw std::runtime_error(path + ": cannot write: " + step + ": " + std::strerror(err));
+}
+
+// Writes all of `bytes` to `fd`; returns 0 or the errno of the failed write.
+int WriteAll(int fd, std::string_view bytes) {
+  size_t done = 0;
+  while (done < bytes.size()) {
+    const ssize_t n = ::write(fd, bytes.data() + done, bytes.size() - done);
+    if (n < 0) {
+      if (errno == EINTR) continue;
+      return errno;
+    }
+    if (n == 0) return EIO;  // no progress and no errno: never loop forever
+    done += static_cast<size_t>(n);
+  }
+  return 0;
+}
+
+// True when `target` exists and is something a rename must not replace (a FIFO,
+// a device, a socket); a directory is not, so the rename reports EISDIR as before.
+bool WriteInPlace(const std::string& target) {
+  struct stat st {};
+  if (::stat(target.c_str(), &st) != 0) return false;
+  return !S_ISREG(st.st_mode) && !S_ISDIR(st.st_mode);
+}
+
+void WriteToFd(const std::string& path, int fd, std::string_view bytes) {
+  if (const int err = WriteAll(fd, bytes)) Fail(path, "write", err);
+}
+
+void WriteInPlaceBytes(const std::string& path, const std::string& target, std::string_view bytes) {
+  const int fd = ::open(target.c_str(), O_WRONLY | O_CLOEXEC);
+  if (fd < 0) Fail(path, "open", errno);
+  if (const int err = WriteAll(fd, bytes)) {
+    ::close(fd);
+    Fail(path, "write", err);
+  }
+  if (::close(fd) != 0) Fail(path, "close", errno);
+}
+
+void FsyncFolderOf(const std::string& target) {
+  // Makes the rename itself durable; a failure here loses nothing already written.
+  std::string dir = fs::path(target).parent_path().string();
+  if (dir.empty()) dir = ".";
+  const int fd = ::open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+  if (fd >= 0) {
+    ::fsync(fd);
+    ::close(fd);
+  }
+}
+
+std::string FirstLine(const char* what) {
+  std::string s(what);
+  const size_t end = s.find('\n');
+  return end == std::string::npos ? s : s.substr(0, end);
 }
 
 }  // namespace
 
-void AtomicWrite(const std::string& path, const std::function<void(const std::string&)>& write) {
-  const std::string tmp = path + ".tmp." + std::to_string(::getpid());
-  try {
-    write(tmp);
-    FsyncPath(tmp, false);
-    if (std::rename(tmp.c_str(), path.c_str()) != 0) {
-      throw std::runtime_error(path +
-                               ": cannot rename the new file into place: " + std::strerror(errno));
-    }
-  } catch (...) {
-    std::remove(tmp.c_str());
-    throw;
+// Symlinks followed to their final target (which
+// need not exist yet, so fs::canonical cannot be used), relative targets taken from
+// the link's folder. 40 hops is Linux's own limit (MAXSYMLINKS, fs/namei.c).
+std::string FollowSymlinks(const std::string& path) {
+  fs::path p(path);
+  for (int hops = 0; hops < 40; ++hops) {
+    std::error_code ec;
+    if (!fs::is_symlink(fs::symlink_status(p, ec))) return p.string();
+    const fs::path next = fs::read_symlink(p, ec);
+    if (ec) Fail(path, "read the symlink " + p.string(), ec.value());
+    p = next.is_absolute() ? next : p.parent_path() / next;
   }
-  std::filesystem::path dir = std::filesystem::path(path).parent_path();
-  FsyncPath(dir.empty() ? std::string(".") : dir.string(), true);
+  Fail(path, "follow symlinks", ELOOP);
+}
+
+bool IsWrittenInPlace(const std::string& path) {
+  return path == "-" || WriteInPlace(FollowSymlinks(path));
+}
+
+std::string TemporaryPath(const std::string& path) {
+  return path + ".tmp." + std::to_string(::getpid());
+}
+
+void AtomicWriteBytes(const std::string& path, std::string_view bytes) {
+  if (path == "-") {
+    WriteToFd(path, STDOUT_FILENO, bytes);
+    return;
+  }
+  const std::string target = FollowSymlinks(path);
+  if (WriteInPlace(target)) {
+    WriteInPlaceBytes(path, target, bytes);
+    return;
+  }
+  const std::string tmp = TemporaryPath(target);
+  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0666);
+  if (fd < 0) Fail(path, "open " + tmp, errno);
+  const auto abandon = [&](const std::string& step, int err) {
+    ::close(fd);
+    ::unlink(tmp.c_str());
+    Fail(path, step, err);
+  };
+  if (const int err = WriteAll(fd, bytes)) abandon("write", err);
+  if (::fsync(fd) != 0) abandon("fsync", errno);
+  if (::close(fd) != 0) {
+    const int err = errno;
+    ::unlink(tmp.c_str());
+    Fail(path, "close", err);
+  }
+  if (::rename(tmp.c_str(), target.c_str()) != 0) {
+    const int err = errno;
+    ::unlink(tmp.c_str());
+    Fail(path, "rename the new file into place", err);
+  }
+  FsyncFolderOf(target);
 }
 
 void AtomicWriteText(const std::string& path, const std::string& text) {
-  AtomicWrite(path, [&](const std::string& tmp) {
-    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
-    out << text;
-    out.close();
-    if (!out) throw std::runtime_error(tmp + ": write failed");
-  });
+  AtomicWriteBytes(path, text);
+}
+
+void AtomicWriteStream(const std::string& path, const std::function<void(std::ostream&)>& write) {
+  std::ostringstream buffer(std::ios::out | std::ios::binary);
+  try {
+    write(buffer);
+  } catch (const std::runtime_error&) {
+    throw;  // the caller's own message, already naming the file
+  } catch (const std::exception& e) {
+    throw std::runtime_error(path + ": cannot write: " + FirstLine(e.what()));
+  }
+  if (!buffer) throw std::runtime_error(path + ": cannot write: the in-memory stream failed");
+  AtomicWriteBytes(path, buffer.str());
+}
+
+void AtomicWrite(const std::string& path, const std::function<void(const std::string&)>& write) {
+  const std::string target = path == "-" ? path : FollowSymlinks(path);
+  if (target == "-" || WriteInPlace(target)) {
+    // The callback needs a path: let it write a private temporary, then copy the bytes.
+    std::string scratch = (fs::temp_directory_path() / "ivpost-XXXXXX").string();
+    const int fd = ::mkstemp(scratch.data());
+    if (fd < 0) Fail(path, "create a temporary in " + fs::temp_directory_path().string(), errno);
+    ::close(fd);
+    std::string bytes;
+    try {
+      write(scratch);
+      std::ifstream in(scratch, std::ios::binary);
+      bytes.assign(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+      if (in.bad()) Fail(path, "read back " + scratch, EIO);
+    } catch (...) {
+      ::unlink(scratch.c_str());
+      throw;
+    }
+    ::unlink(scratch.c_str());
+    AtomicWriteBytes(path, bytes);
+    return;
+  }
+  const std::string tmp = TemporaryPath(target);
+  try {
+    write(tmp);
+    const int fd = ::open(tmp.c_str(), O_RDONLY | O_CLOEXEC);
+    if (fd < 0) Fail(path, "open " + tmp + " for fsync", errno);
+    if (::fsync(fd) != 0) {
+      const int err = errno;
+      ::close(fd);
+      Fail(path, "fsync", err);
+    }
+    ::close(fd);
+    if (::rename(tmp.c_str(), target.c_str()) != 0)
+      Fail(path, "rename the new file into place", errno);
+  } catch (...) {
+    ::unlink(tmp.c_str());
+    throw;
+  }
+  FsyncFolderOf(target);
+}
+
+int RemoveStaleTemporaries(const std::string& dir) {
+  std::error_code ec;
+  std::vector<fs::path> stale;
+  for (fs::recursive_directory_iterator it(dir, fs::directory_options::skip_permission_denied, ec),
+       end;
+       !ec && it != end; it.increment(ec)) {
+    if (!it->is_regular_file(ec)) continue;
+    const std::string name = it->path().filename().string();
+    const size_t at = name.rfind(".tmp.");
+    if (at == std::string::npos || at == 0) continue;
+    const std::string digits = name.substr(at + 5);
+    if (digits.empty() || digits.size() > 9 ||
+        digits.find_first_not_of("0123456789") != std::string::npos)
+      continue;
+    const pid_t pid = static_cast<pid_t>(std::stol(digits));
+    if (pid <= 0 || pid == ::getpid()) continue;
+    // kill(pid, 0) probes without signalling: 0 or EPERM means the writer still lives.
+    if (::kill(pid, 0) == 0 || errno == EPERM) continue;
+    stale.push_back(it->path());
+  }
+  int removed = 0;
+  for (const auto& p : stale) removed += fs::remove(p, ec) ? 1 : 0;
+  return removed;
 }
 
 }  // namespace ivpost::util
