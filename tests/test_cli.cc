@@ -155,6 +155,27 @@ TEST(CommandLine, UsageErrorsExitTwoNamingTheCommand) {
   EXPECT_EQ(missing.err.rfind("ivpost sample: ", 0), 0u) << missing.err;
 }
 
+// The flow conditions in float32: nan, inf, or a value that overflows float
+// gave nan samples and log-probs. Refused while the command line is parsed
+// (exit 2), before the certificate is read.
+TEST(CommandLine, NonFiniteContextIsAUsageError) {
+  for (const std::string command : {"sample", "log-prob"}) {
+    for (const std::string value : {"nan", "inf", "-inf", "1,nan", "0.5,1e39", "NaN,2"}) {
+      std::vector<std::string> args{command, "c.pt", "--context", value};
+      if (command == "log-prob") args.insert(args.begin() + 2, {"--theta", "theta.csv"});
+      const Result r = Ivpost(args);
+      EXPECT_EQ(r.code, 2) << command << " " << value << "\n" << r.err;
+      EXPECT_EQ(r.err.rfind("ivpost " + command + ": --context", 0), 0u)
+          << command << " " << value << "\n"
+          << r.err;
+      EXPECT_NE(r.err.find("finite float32"), std::string::npos) << r.err;
+    }
+  }
+  // A finite context passes the parser and fails on the missing certificate (exit 1).
+  const Result finite = Ivpost({"sample", "/nonexistent/c.pt", "--context", "1,2.5"});
+  EXPECT_EQ(finite.code, 1) << finite.err;
+}
+
 // `policy eval --json`: one JSON object that parses, with the policy path
 // (here holding a quote and a backslash) escaped.
 TEST(CommandLine, PolicyEvalJsonEscapesThePath) {

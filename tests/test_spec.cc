@@ -6,6 +6,7 @@
 
 #include <filesystem>
 #include <fstream>
+#include <regex>
 #include <string>
 #include <vector>
 
@@ -847,6 +848,219 @@ TEST(PuckKeys, OneReaderBothWordings) {
   const std::string box = std::string(kMin) + "  fetchbox: {puck: {radius: -1}}\n";
   EXPECT_EQ(ErrorOf(box),
             "x.yaml:6: simulator.fetchbox.puck.radius: expected a number > 0, got '-1'");
+}
+
+}  // namespace
+}  // namespace ivpost::experiment
+
+// ---------------------------------------------------------------------------
+// Input limits (issue 15, items 4, 6 and 9)
+// ---------------------------------------------------------------------------
+
+namespace ivpost::experiment {
+namespace {
+
+/// The SpecError message of an HER spec text, or a marker when it parses.
+std::string HerErrorOf(const std::string& text) {
+  try {
+    ParseHerSpec(text, "h.yaml");
+  } catch (const SpecError& e) {
+    return e.what();
+  }
+  return "<no error>";
+}
+
+// A scalar of 30k characters used to overflow the stack in std::regex_match
+// (libstdc++'s matcher recurses once per character); now each is refused at
+// the tree with the limit named, and a long but valid scalar is checked by
+// the hand-written scanners without recursion.
+TEST(SpecLimits, LongScalarsAreRefusedWithTheLimit) {
+  const std::string long_name(30000, 'a');
+  EXPECT_EQ(ErrorOf(Replace(kMin, "name: demo", "name: " + long_name)),
+            "x.yaml:1: name: the value is 30000 characters, longer than 4096 characters (the "
+            "limit for one scalar)");
+  const std::string digits(100000, '7');
+  EXPECT_EQ(ErrorOf(Replace(kMin, "high: 1}", "high: " + digits + "}")),
+            "x.yaml:3: parameters[0].high: the value is 100000 characters, longer than 4096 "
+            "characters (the limit for one scalar)");
+  EXPECT_EQ(ErrorOf(kMin, {"name=" + long_name}),
+            "--set name=" + std::string(55, 'a') +
+                "...: name: the value is 30000 characters, longer than 4096 characters (the "
+                "limit for one scalar)");
+  EXPECT_EQ(ErrorOf(kMin, {long_name + "=1"}),
+            "--set " + std::string(60, 'a') +
+                "...: the key path is 30000 characters, longer than 4096 characters (the limit "
+                "for one scalar)");
+  EXPECT_EQ(ErrorOf(std::string(kMin) + long_name + ": 1\n"),
+            "x.yaml:6: the key '" + std::string(60, 'a') +
+                "...' is 30000 characters, longer than 4096 characters (the limit for one "
+                "scalar)");
+  // At the limit: parsed, and matched by the non-recursive scanners.
+  const std::string at_limit(4096, 'b');
+  EXPECT_EQ(ParseSpec(Replace(kMin, "name: demo", "name: " + at_limit), "x.yaml").name, at_limit);
+  EXPECT_EQ(
+      ParseSpec(Replace(kMin, "name: x,", "name: " + at_limit + ","), "x.yaml").parameters[0].name,
+      at_limit);
+  const std::string number = "0." + std::string(4000, '1') + "e-30";
+  EXPECT_EQ(ErrorOf(Replace(kMin, "low: 0,", "low: " + number + ",")), "<no error>");
+  const std::string bad_number = std::string(4000, '1') + "x";
+  EXPECT_EQ(ErrorOf(Replace(kMin, "low: 0,", "low: " + bad_number + ",")),
+            "x.yaml:3: parameters[0].low: expected a finite number, got '" + std::string(60, '1') +
+                "...'");
+}
+
+// The scanners that replaced std::regex accept exactly the old patterns.
+TEST(SpecLimits, ScannersAcceptWhatTheOldPatternsAccepted) {
+  const std::regex decimal(R"([-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?)");
+  for (const std::string text :
+       {"1",    "+1",  "-1",  "0",   ".5",  "-.5", "5.",   "5.25",  "1e3",  "1E+3",  "2.5e-3",
+        ".5e2", "1e",  "e3",  ".",   "+.",  "-",   "+",    "1.2.3", "0x10", "1_000", "1e3.5",
+        "1ee3", "--1", "+-1", "inf", "nan", ".e3", "5.e3", "1e+",   "１"}) {
+    const std::string message =
+        ErrorOf(std::string(kMin) + "inference: {sampling: {max_seconds: " + text + "}}\n");
+    EXPECT_EQ(message == "<no error>", std::regex_match(text, decimal)) << text << ": " << message;
+  }
+  const std::regex integer("[-+]?[0-9]+");
+  for (const std::string text : {"3", "+3", "03", "3.0", "3e0"}) {
+    EXPECT_EQ(ErrorOf(std::string(kMin) + "inference: {rounds: " + text + "}\n"), "<no error>")
+        << text;
+  }
+  for (const std::string text : {"3.5", "x3", "3x", "+-3", "0x3"}) {
+    EXPECT_FALSE(std::regex_match(text, integer));
+    EXPECT_NE(ErrorOf(std::string(kMin) + "inference: {rounds: " + text + "}\n"), "<no error>")
+        << text;
+  }
+  for (const std::string text : {".inf", "-.Inf", "+.INF", ".nan", ".NaN", ".NAN"}) {
+    EXPECT_EQ(ErrorOf(std::string(kMin) + "inference: {sampling: {max_seconds: " + text + "}}\n"),
+              "x.yaml:6: inference.sampling.max_seconds: expected a finite number of seconds (<= 0 "
+              "disables the limit), got '" +
+                  text + "'")
+        << text;
+  }
+  const std::regex name("[A-Za-z0-9_.-]+");
+  for (const std::string text : {"a", "A-b_c.9", "run/x", "a b", "é", "a:b", "-", "x~"}) {
+    const std::string message = ErrorOf(Replace(kMin, "name: demo", "name: '" + text + "'"));
+    EXPECT_EQ(message == "<no error>", std::regex_match(text, name)) << text << ": " << message;
+  }
+  const std::regex identifier("[A-Za-z_][A-Za-z0-9_]*");
+  for (const std::string text : {"x", "_x1", "X_Y", "1x", "x-y", "x.y", "é", "x y"}) {
+    const std::string message = ErrorOf(Replace(kMin, "name: x,", "name: '" + text + "',"));
+    EXPECT_EQ(message == "<no error>", std::regex_match(text, identifier))
+        << text << ": " << message;
+  }
+  const std::regex device("cpu|cuda(:[0-9]+)?");
+  for (const std::string text :
+       {"cpu", "cuda", "cuda:0", "cuda:12", "cuda:", "cuda:x", "cuda:1x", "cpu:0", "CPU", "gpu"}) {
+    const std::string message = ErrorOf(std::string(kMin) + "device: '" + text + "'\n");
+    EXPECT_EQ(message == "<no error>", std::regex_match(text, device)) << text << ": " << message;
+  }
+}
+
+// A "billion laughs" document is a few hundred bytes; expanded, it grew to
+// 3.3 GB. The merged tree now stops at the node and character limits.
+TEST(SpecLimits, AliasExpansionIsBounded) {
+  std::string laughs = std::string(kMin) + "l0: &l0 [ha, ha, ha, ha, ha, ha, ha, ha, ha, ha]\n";
+  for (int i = 1; i < 9; ++i) {
+    const std::string prev = "*l" + std::to_string(i - 1);
+    laughs += "l" + std::to_string(i) + ": &l" + std::to_string(i) + " [" + prev;
+    for (int k = 1; k < 10; ++k) laughs += ", " + prev;
+    laughs += "]\n";
+  }
+  const std::string message = ErrorOf(laughs);
+  EXPECT_NE(
+      message.find("the spec has more than 100000 YAML nodes once aliases are expanded (the limit "
+                   "for one spec)"),
+      std::string::npos)
+      << message;
+  EXPECT_EQ(message.rfind("x.yaml:", 0), 0u) << message;
+
+  // Few nodes, but each a long scalar: the character limit.
+  std::string wide = std::string(kMin) + "v: &v " + std::string(4000, 'w') + "\ns: [*v";
+  for (int k = 1; k < 1100; ++k) wide += ", *v";
+  wide += "]\n";
+  const std::string chars = ErrorOf(wide);
+  EXPECT_NE(chars.find("the spec holds more than 4194304 characters of text once YAML aliases are "
+                       "expanded (the limit for one spec)"),
+            std::string::npos)
+      << chars;
+  // --set values count against the same budget.
+  std::string set_value = "[&a [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]";
+  for (int k = 0; k < 20000; ++k) set_value += ", *a";
+  set_value += "]";
+  const std::string from_set = ErrorOf(kMin, {"extra=" + set_value});
+  EXPECT_NE(from_set.find("YAML nodes once aliases are expanded"), std::string::npos) << from_set;
+}
+
+TEST_F(SpecFiles, SpecFilesAreRegularAndAtMostOneMebibyte) {
+  const std::string big = Write("big.yaml", std::string(kMin) + "#" + std::string(1 << 20, 'x'));
+  try {
+    LoadSpec(big);
+    FAIL() << "no error";
+  } catch (const SpecError& e) {
+    EXPECT_EQ(std::string(e.what()),
+              big +
+                  ": cannot read spec file: is larger than 1 MiB (1048576 bytes), the limit "
+                  "for a spec file");
+  }
+  const std::string child = Write("child.yaml", "base: /dev/zero\n");
+  try {
+    LoadSpec(child);
+    FAIL() << "no error";
+  } catch (const SpecError& e) {
+    EXPECT_EQ(std::string(e.what()),
+              child + ":1: base: cannot read spec file '/dev/zero': is not a regular file");
+  }
+  try {
+    LoadSpec("/dev/zero");
+    FAIL() << "no error";
+  } catch (const SpecError& e) {
+    EXPECT_STREQ(e.what(), "/dev/zero: cannot read spec file: is not a regular file");
+  }
+  EXPECT_EQ(ErrorOf(std::string(kMin) + "#" + std::string(1 << 20, 'x')),
+            "x.yaml: spec text is larger than 1 MiB (1048576 bytes), the limit for a spec file");
+  // Just under the limit still loads.
+  const std::string fits = std::string(kMin) + "#";
+  const std::string under = Write("under.yaml", fits + std::string((1 << 20) - fits.size(), 'x'));
+  EXPECT_EQ(LoadSpec(under).name, "demo");
+}
+
+// Bounds beyond float32 became inf parameters; a huge timeout overflowed the
+// deadline; a huge thread count started that many threads.
+TEST(SpecLimits, Float32BoundsTimeoutsAndThreadCounts) {
+  EXPECT_EQ(ErrorOf(Replace(kMin, "high: 1}", "high: 1e39}")),
+            "x.yaml:3: parameters[0].high: expected a number within float32's finite range "
+            "(magnitude at most 3.4028234663852886e+38), got '1e39'");
+  EXPECT_EQ(ErrorOf(Replace(kMin, "low: 0,", "low: -1e39,")),
+            "x.yaml:3: parameters[0].low: expected a number within float32's finite range "
+            "(magnitude at most 3.4028234663852886e+38), got '-1e39'");
+  EXPECT_EQ(ErrorOf(Replace(kMin, "low: 0, high: 1}", "low: 1, high: 1.00000001}")),
+            "x.yaml:3: parameters[0]: low (1) and high (1.00000001) are the same number in "
+            "float32");
+  // The old messages stay: a non-finite bound and low >= high.
+  EXPECT_EQ(ErrorOf(Replace(kMin, "high: 1}", "high: .inf}")),
+            "x.yaml:3: parameters[0].high: expected a finite number, got '.inf'");
+  EXPECT_EQ(ErrorOf(Replace(kMin, "high: 1}", "high: 0}")),
+            "x.yaml:3: parameters[0]: low (0) must be < high (0)");
+  EXPECT_EQ(ErrorOf(Replace(kMin, "high: 1}", "high: 3.4e38}")), "<no error>");
+
+  const std::string command = std::string(kMin) + "  command: {argv: [sim], timeout_s: ";
+  EXPECT_EQ(ErrorOf(command + "1e16}\n"),
+            "x.yaml:6: simulator.command.timeout_s: at most 1e6 seconds (the limit for one "
+            "batch), got 1e+16");
+  EXPECT_EQ(ErrorOf(command + "0}\n"),
+            "x.yaml:6: simulator.command.timeout_s: expected a number > 0 (seconds), got '0'");
+  EXPECT_EQ(ErrorOf(command + "1e6}\n"), "<no error>");
+
+  EXPECT_EQ(ErrorOf(std::string(kMin) + "threads: 100000\n"),
+            "x.yaml:6: threads: at most 1024 threads, got 100000");
+  EXPECT_EQ(ErrorOf(std::string(kMin) + "threads: 0\n"),
+            "x.yaml:6: threads: expected an integer >= 1, got '0'");
+  EXPECT_EQ(ErrorOf(std::string(kMin) + "threads: 1024\n"), "<no error>");
+  EXPECT_EQ(ErrorOf(std::string(kMin) + "  workers: 1025\n"),
+            "x.yaml:6: simulator.workers: at most 1024 threads, got 1025");
+  const std::string her = "name: h\ntask: push\noutput: {training_dir: t}\nworkers: ";
+  EXPECT_EQ(HerErrorOf(her + "5000\n"), "h.yaml:4: workers: at most 1024 threads, got 5000");
+  EXPECT_EQ(HerErrorOf(her + "8\n"), "<no error>");
 }
 
 }  // namespace

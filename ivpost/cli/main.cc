@@ -3,7 +3,11 @@
 #include <malloc.h>
 
 #include <CLI/CLI.hpp>
+#include <algorithm>
 #include <cctype>
+#include <cfloat>
+#include <cmath>
+#include <cstdlib>
 #include <filesystem>
 #include <iostream>
 #include <map>
@@ -100,7 +104,22 @@ void AddContext(CLI::App* cmd, std::vector<double>* context) {
                   "condition on these values instead of the certificate's r*")
       ->type_name("V[,V...]")
       ->delimiter(',')
-      ->allow_extra_args(false);
+      ->allow_extra_args(false)
+      // The flow conditions in float32: nan, inf or a value beyond float's range
+      // would give nan samples and log-probs. Text that is no number at all is
+      // left to CLI11's conversion, which reports it.
+      ->check(CLI::Validator(
+          [](std::string& text) -> std::string {
+            for (size_t begin = 0; begin <= text.size();) {
+              const size_t end = std::min(text.find(',', begin), text.size());
+              const std::string value = text.substr(begin, end - begin);
+              if (!(std::fabs(std::strtod(value.c_str(), nullptr)) <= FLT_MAX))
+                return "expected finite float32 numbers, got " + value;
+              begin = end + 1;
+            }
+            return "";
+          },
+          "FINITE"));
 }
 
 // Each command's options live in one struct, shared by the parser and the action.

@@ -27,7 +27,7 @@ rl::HerConfig ValidateHer(const Doc& root, const std::string& path) {
             "output"});
   rl::HerConfig c;
   ParseCommonKeys(root, &c.name, &c.seed, &c.device, &c.threads);
-  if (const Doc* d = root.Find("workers")) c.workers = GetInt(*d, "workers", 1);
+  if (const Doc* d = root.Find("workers")) c.workers = GetThreadCount(*d, "workers");
   const std::vector<std::string> tasks = {"reach", "push", "pickplace"};
   const Doc& task = Require(root, "", "task", "one of: " + JoinList(tasks));
   const std::string task_name = GetString(task, "task", "one of: " + JoinList(tasks));

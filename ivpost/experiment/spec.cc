@@ -8,9 +8,10 @@
 #include <yaml-cpp/yaml.h>
 
 #include <algorithm>
+#include <cfloat>
+#include <cmath>
 #include <cstdio>
 #include <filesystem>
-#include <regex>
 #include <stdexcept>
 
 #include "ivpost/envs/registry.h"
@@ -30,7 +31,6 @@ void ParseParameters(const Doc& root, std::vector<ParameterSpec>* out) {
   if (!seq.IsSeq() || seq.items.empty())
     Fail(seq.origin, "parameters",
          "expected " + expected + ", got " + (seq.IsSeq() ? "an empty sequence" : Describe(seq)));
-  static const std::regex kIdentifier("[A-Za-z_][A-Za-z0-9_]*");
   for (size_t i = 0; i < seq.items.size(); ++i) {
     const Doc& item = seq.items[i];
     const std::string path = Index("parameters", i);
@@ -38,7 +38,7 @@ void ParseParameters(const Doc& root, std::vector<ParameterSpec>* out) {
     ParameterSpec p;
     const Doc& name = Require(item, path, "name", "an identifier");
     p.name = GetString(name, path + ".name", "an identifier ([A-Za-z_][A-Za-z0-9_]*)");
-    if (!std::regex_match(p.name, kIdentifier)) {
+    if (!IsIdentifier(p.name)) {
       Fail(name.origin, path + ".name",
            "expected an identifier ([A-Za-z_][A-Za-z0-9_]*), got " + Describe(name));
     }
@@ -54,6 +54,23 @@ void ParseParameters(const Doc& root, std::vector<ParameterSpec>* out) {
     p.high = GetNumber(high, path + ".high", "a finite number");
     if (!(p.low < p.high)) {
       Fail(item.origin, path, "low (" + low.text + ") must be < high (" + high.text + ")");
+    }
+    // theta lives in float32 (ParameterSpace::low_tensor): a bound beyond its finite
+    // range becomes inf there, and bounds that round to one float leave an empty box.
+    // Checked after low < high so that the old message keeps its precedence.
+    const auto check_float32 = [&](const Doc& bound, const std::string& key, double v) {
+      if (std::fabs(v) > FLT_MAX) {
+        Fail(bound.origin, path + "." + key,
+             "expected a number within float32's finite range (magnitude at most "
+             "3.4028234663852886e+38), got " +
+                 Describe(bound));
+      }
+    };
+    check_float32(low, "low", p.low);
+    check_float32(high, "high", p.high);
+    if (!(static_cast<float>(p.low) < static_cast<float>(p.high))) {
+      Fail(item.origin, path,
+           "low (" + low.text + ") and high (" + high.text + ") are the same number in float32");
     }
     out->push_back(p);
   }
@@ -81,7 +98,7 @@ void ParseSimulator(const Doc& root, const std::vector<ParameterSpec>& parameter
          "unknown simulator type " + Quote(sim->type) + Suggestion(sim->type, types) +
              " (known types: " + JoinList(types) + ")");
   }
-  if (const Doc* d = s.Find("workers")) sim->workers = GetInt(*d, p + ".workers", 1);
+  if (const Doc* d = s.Find("workers")) sim->workers = GetThreadCount(*d, p + ".workers");
   if (const Doc* d = s.Find("policy")) {
     sim->policy = GetString(*d, p + ".policy", "the path of a TorchScript policy file");
     bool found = false;

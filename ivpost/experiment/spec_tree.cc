@@ -78,9 +78,38 @@ int64_t LineOf(const YAML::Node& n, int64_t fallback) {
   return line >= 0 ? line + 1 : fallback;
 }
 
-/// Converts a yaml-cpp node. `with_lines` is false for `--set` values, whose
-/// "file" is the argument itself.
-Doc FromYaml(const YAML::Node& n, const Origin& here, const std::string& path, bool with_lines) {
+/// What is left of the merged tree's node and character limits (spec_tree.h).
+struct TreeBudget {
+  int64_t nodes = kMaxTreeNodes;
+  int64_t chars = kMaxTreeChars;
+};
+
+/// Charges one scalar or key of `size` characters; fails past either limit.
+void Charge(size_t size, const Origin& where, const std::string& path, const std::string& what,
+            TreeBudget* budget) {
+  if (size > kMaxScalarChars) {
+    Fail(where, path,
+         what + " is " + std::to_string(size) + " characters, longer than " +
+             std::to_string(kMaxScalarChars) + " characters (the limit for one scalar)");
+  }
+  budget->chars -= static_cast<int64_t>(size);
+  if (budget->chars < 0) {
+    Fail(where, path,
+         "the spec holds more than " + std::to_string(kMaxTreeChars) +
+             " characters of text once YAML aliases are expanded (the limit for one spec)");
+  }
+}
+
+/// Converts a yaml-cpp node, charging `budget` for every node it expands (an
+/// alias is converted, and charged, once per use). `with_lines` is false for
+/// `--set` values, whose "file" is the argument itself.
+Doc FromYaml(const YAML::Node& n, const Origin& here, const std::string& path, bool with_lines,
+             TreeBudget* budget) {
+  if (--budget->nodes < 0) {
+    Fail(here, path,
+         "the spec has more than " + std::to_string(kMaxTreeNodes) +
+             " YAML nodes once aliases are expanded (the limit for one spec)");
+  }
   Doc d;
   d.origin = here;
   d.key_origin = here;
@@ -96,6 +125,7 @@ Doc FromYaml(const YAML::Node& n, const Origin& here, const std::string& path, b
       break;
     case YAML::NodeType::Scalar:
       d.kind = Doc::Kind::kScalar;
+      Charge(n.Scalar().size(), here, path, "the value", budget);
       d.text = n.Scalar();
       // "?" is yaml-cpp's tag for a plain, untagged scalar; quoted scalars get
       // "!" and explicit tags their own name. Only plain ones may be numbers.
@@ -106,7 +136,7 @@ Doc FromYaml(const YAML::Node& n, const Origin& here, const std::string& path, b
       size_t i = 0;
       for (const auto& child : n) {
         Origin o = origin_of(child, here.line);
-        d.items.push_back(FromYaml(child, o, Index(path, i), with_lines));
+        d.items.push_back(FromYaml(child, o, Index(path, i), with_lines, budget));
         ++i;
       }
       break;
@@ -120,6 +150,8 @@ Doc FromYaml(const YAML::Node& n, const Origin& here, const std::string& path, b
                "map keys must be names, got a " +
                    std::string(it->first.IsMap() ? "map" : "sequence"));
         }
+        Charge(it->first.Scalar().size(), key_origin, path, "the key " + Quote(it->first.Scalar()),
+               budget);
         const std::string key = it->first.Scalar();
         const std::string key_path = Join(path, key);
         if (int64_t prev = d.IndexOf(key); prev >= 0) {
@@ -131,7 +163,7 @@ Doc FromYaml(const YAML::Node& n, const Origin& here, const std::string& path, b
         // where the user looks.
         Origin value_origin =
             it->second.IsNull() ? key_origin : origin_of(it->second, key_origin.line);
-        Doc value = FromYaml(it->second, value_origin, key_path, with_lines);
+        Doc value = FromYaml(it->second, value_origin, key_path, with_lines, budget);
         value.key_origin = key_origin;
         d.keys.push_back(key);
         d.items.push_back(std::move(value));
@@ -142,7 +174,7 @@ Doc FromYaml(const YAML::Node& n, const Origin& here, const std::string& path, b
 }
 
 /// Parses one YAML document from `text`, naming `file` in errors.
-Doc ParseDocument(const std::string& text, const std::string& file) {
+Doc ParseDocument(const std::string& text, const std::string& file, TreeBudget* budget) {
   std::vector<YAML::Node> docs;
   try {
     docs = YAML::LoadAll(text);
@@ -157,7 +189,7 @@ Doc ParseDocument(const std::string& text, const std::string& file) {
   }
   if (docs.empty()) return Doc{Doc::Kind::kNull, "", true, {}, {}, {file, 1}, {file, 1}};
   Origin root{file, LineOf(docs[0], 1)};
-  Doc d = FromYaml(docs[0], root, "", true);
+  Doc d = FromYaml(docs[0], root, "", true, budget);
   if (!d.IsMap() && !d.IsNull()) {
     Fail(d.origin, "", "expected a map of keys at the top level, got " + Describe(d));
   }
@@ -172,18 +204,31 @@ bool ReadText(const std::string& path, std::string* text, std::string* reason) {
     *reason = "is a directory";
     return false;
   }
+  // A missing file falls through to open(), whose errno names it.
+  const fs::file_status status = fs::status(path, ec);
+  if (!ec && fs::exists(status) && !fs::is_regular_file(status)) {
+    *reason = "is not a regular file";
+    return false;
+  }
   std::ifstream in(path, std::ios::binary);
   if (!in) {
     *reason = std::strerror(errno);
     return false;
   }
-  std::ostringstream buffer;
-  buffer << in.rdbuf();
+  // Read at most one byte past the limit: the file may grow while it is read.
+  std::string buffer(kMaxSpecFileBytes + 1, '\0');
+  in.read(buffer.data(), static_cast<std::streamsize>(buffer.size()));
   if (in.bad()) {
     *reason = std::strerror(errno);
     return false;
   }
-  *text = buffer.str();
+  buffer.resize(static_cast<size_t>(in.gcount()));
+  if (buffer.size() > kMaxSpecFileBytes) {
+    *reason = "is larger than 1 MiB (" + std::to_string(kMaxSpecFileBytes) +
+              " bytes), the limit for a spec file";
+    return false;
+  }
+  *text = std::move(buffer);
   return true;
 }
 
@@ -228,6 +273,7 @@ void PruneNulls(Doc* d) {
 struct LoadState {
   std::vector<std::string> chain_canonical;  ///< the files being loaded, outermost first
   std::vector<std::string> chain_display;
+  TreeBudget budget;  ///< shared by every file of the chain and the --set values
 };
 
 fs::path Canonical(const std::string& path) {
@@ -239,7 +285,7 @@ fs::path Canonical(const std::string& path) {
 /// Parses `text` (the contents of `file`) and, if it names a `base:`, loads
 /// the base (recursively) and merges this document over it.
 Doc LoadWithBases(const std::string& text, const std::string& file, LoadState* state) {
-  Doc doc = ParseDocument(text, file);
+  Doc doc = ParseDocument(text, file, &state->budget);
   if (!doc.IsMap()) return doc;
   const Doc* base = doc.Find("base");
   if (base == nullptr) return doc;
@@ -273,13 +319,21 @@ Doc LoadWithBases(const std::string& text, const std::string& file, LoadState* s
 }
 
 /// Applies one `key.path=value` override to the merged tree.
-void ApplyOverride(const std::string& spec, Doc* root) {
-  const Origin here{"--set " + spec, 0};
+void ApplyOverride(const std::string& spec, Doc* root, TreeBudget* budget) {
+  // The argument names itself in errors; one too long to be valid is cut so that
+  // the message stays one readable line.
+  const Origin here{"--set " + (spec.size() > kMaxScalarChars ? spec.substr(0, 60) + "..." : spec),
+                    0};
   const size_t eq = spec.find('=');
   if (eq == std::string::npos || eq == 0) {
     Fail(here, "", "expected key.path=value (e.g. inference.rounds=5)");
   }
   const std::string key_path = spec.substr(0, eq);
+  if (key_path.size() > kMaxScalarChars) {
+    Fail(here, "",
+         "the key path is " + std::to_string(key_path.size()) + " characters, longer than " +
+             std::to_string(kMaxScalarChars) + " characters (the limit for one scalar)");
+  }
   const std::string value_text = spec.substr(eq + 1);
 
   // Split "a.b[2].c" into keys and indices; a segment is a key or an index.
@@ -326,7 +380,7 @@ void ApplyOverride(const std::string& spec, Doc* root) {
 
   Doc value;
   try {
-    value = FromYaml(YAML::Load(value_text), here, key_path, false);
+    value = FromYaml(YAML::Load(value_text), here, key_path, false, budget);
   } catch (const YAML::Exception& e) {
     Fail(here, key_path, "value is not valid YAML: " + e.msg);
   }
@@ -416,12 +470,16 @@ void Emit(YAML::Emitter& out, const Doc& d, bool in_seq) {
 /// The merged tree of a spec text: `base:` files, then `--set` overrides.
 Doc MergedTree(const std::string& text, const std::string& path,
                const std::vector<std::string>& overrides) {
+  if (text.size() > kMaxSpecFileBytes) {
+    throw SpecError(path + ": spec text is larger than 1 MiB (" +
+                    std::to_string(kMaxSpecFileBytes) + " bytes), the limit for a spec file");
+  }
   LoadState state;
   state.chain_canonical.push_back(Canonical(path).string());
   state.chain_display.push_back(path);
   Doc root = LoadWithBases(text, path, &state);
   if (root.IsNull()) root.kind = Doc::Kind::kMap;  // an empty file plus --set keys
-  for (const auto& o : overrides) ApplyOverride(o, &root);
+  for (const auto& o : overrides) ApplyOverride(o, &root, &state.budget);
   PruneNulls(&root);
   return root;
 }

@@ -78,12 +78,26 @@ std::string Describe(const Doc& d);
 /// "a, b, c".
 std::string JoinList(const std::vector<std::string>& names);
 
-/// Reads a whole file; false with `reason` (strerror or "is a directory") if it cannot.
+/// Limits on what one spec may hold, so that no input can exhaust memory or the
+/// stack: a spec file is a regular file of at most kMaxSpecFileBytes (a FIFO or
+/// /dev/zero would read without end); one scalar (a value or a key) holds at most
+/// kMaxScalarChars characters; the merged tree (base files and --set values
+/// included) holds at most kMaxTreeNodes nodes and kMaxTreeChars characters of
+/// scalars and keys, counted after YAML aliases are expanded (a "billion laughs"
+/// document is a few hundred bytes and expands exponentially).
+inline constexpr size_t kMaxSpecFileBytes = size_t{1} << 20;
+inline constexpr size_t kMaxScalarChars = 4096;
+inline constexpr int64_t kMaxTreeNodes = 100000;
+inline constexpr int64_t kMaxTreeChars = int64_t{4} << 20;
+
+/// Reads a whole spec file; false with `reason` (strerror, "is a directory", "is
+/// not a regular file" or "is larger than 1 MiB ...") if it cannot.
 bool ReadText(const std::string& path, std::string* text, std::string* reason);
 
 /// The merged tree of a spec text: its `base:` files (recursively, relative to
 /// the file naming them, cycles refused), then the `--set key.path=value`
 /// overrides in order, then null values pruned (a null key counts as absent).
+/// Enforces the limits above (text, scalar length, nodes and characters).
 Doc MergedTree(const std::string& text, const std::string& path,
                const std::vector<std::string>& overrides);
 

@@ -5,7 +5,6 @@
 #include <charconv>
 #include <cmath>
 #include <filesystem>
-#include <regex>
 #include <system_error>
 
 namespace ivpost::experiment::spec_detail {
@@ -28,26 +27,69 @@ size_t EditDistance(const std::string& a, const std::string& b) {
   return row[b.size()];
 }
 
-bool IsIntegerText(const std::string& s) {
-  static const std::regex kInteger("[-+]?[0-9]+");
-  return std::regex_match(s, kInteger);
+bool IsDigit(char c) { return c >= '0' && c <= '9'; }
+
+/// The count of decimal digits at s[i..]; hand-written scanners like this one
+/// replace std::regex, whose libstdc++ matcher recurses once per character and
+/// overflows the stack on a long scalar (GCC bug 86164).
+size_t Digits(const std::string& s, size_t i) {
+  size_t n = 0;
+  while (i + n < s.size() && IsDigit(s[i + n])) ++n;
+  return n;
 }
+
+/// `[-+]?[0-9]+`
+bool IsIntegerText(const std::string& s) {
+  const size_t sign = !s.empty() && (s[0] == '-' || s[0] == '+') ? 1 : 0;
+  const size_t n = Digits(s, sign);
+  return n > 0 && sign + n == s.size();
+}
+
+/// `[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?`
+bool IsDecimalText(const std::string& s) {
+  size_t i = !s.empty() && (s[0] == '-' || s[0] == '+') ? 1 : 0;
+  const size_t whole = Digits(s, i);
+  i += whole;
+  if (i < s.size() && s[i] == '.') {
+    ++i;
+    const size_t fraction = Digits(s, i);
+    if (whole == 0 && fraction == 0) return false;
+    i += fraction;
+  } else if (whole == 0) {
+    return false;
+  }
+  if (i < s.size() && (s[i] == 'e' || s[i] == 'E')) {
+    ++i;
+    if (i < s.size() && (s[i] == '-' || s[i] == '+')) ++i;
+    const size_t exponent = Digits(s, i);
+    if (exponent == 0) return false;
+    i += exponent;
+  }
+  return i == s.size();
+}
+
+/// `[-+]?\.(inf|Inf|INF)`
+bool IsInfText(const std::string& s) {
+  const size_t sign = !s.empty() && (s[0] == '-' || s[0] == '+') ? 1 : 0;
+  const std::string rest = s.substr(sign);
+  return rest == ".inf" || rest == ".Inf" || rest == ".INF";
+}
+
+/// `\.(nan|NaN|NAN)`
+bool IsNanText(const std::string& s) { return s == ".nan" || s == ".NaN" || s == ".NAN"; }
 
 /// A YAML 1.2 core-schema float (decimal, exponent, .inf, .nan).
 bool ParseNumberText(const std::string& s, double* out) {
-  static const std::regex kDecimal(R"([-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?)");
-  static const std::regex kInf(R"([-+]?\.(inf|Inf|INF))");
-  static const std::regex kNan(R"(\.(nan|NaN|NAN))");
-  if (std::regex_match(s, kInf)) {
+  if (IsInfText(s)) {
     *out = s[0] == '-' ? -std::numeric_limits<double>::infinity()
                        : std::numeric_limits<double>::infinity();
     return true;
   }
-  if (std::regex_match(s, kNan)) {
+  if (IsNanText(s)) {
     *out = std::numeric_limits<double>::quiet_NaN();
     return true;
   }
-  if (!std::regex_match(s, kDecimal)) return false;
+  if (!IsDecimalText(s)) return false;
   const char* begin = s.data() + (s[0] == '+' ? 1 : 0);
   const char* end = s.data() + s.size();
   auto [ptr, ec] = std::from_chars(begin, end, *out);
@@ -126,6 +168,23 @@ int64_t GetInt(const Doc& d, const std::string& path, int64_t min, int64_t max) 
   return v;
 }
 
+int64_t GetThreadCount(const Doc& d, const std::string& path) {
+  const int64_t v = GetInt(d, path, 1);
+  if (v > kMaxThreads) {
+    Fail(d.origin, path,
+         "at most " + std::to_string(kMaxThreads) + " threads, got " + std::to_string(v));
+  }
+  return v;
+}
+
+bool IsIdentifier(const std::string& s) {
+  const auto letter = [](char c) {
+    return (c >= 'A' && c <= 'Z') || (c >= 'a' && c <= 'z') || c == '_';
+  };
+  return !s.empty() && letter(s[0]) &&
+         std::all_of(s.begin() + 1, s.end(), [&](char c) { return letter(c) || IsDigit(c); });
+}
+
 uint64_t GetUInt64(const Doc& d, const std::string& path) {
   uint64_t v = 0;
   bool ok = false;
@@ -201,24 +260,29 @@ std::string ResolveExisting(const std::string& relative, const std::string& spec
 /// name (required), seed, device, threads: the keys every spec kind shares.
 void ParseCommonKeys(const Doc& root, std::string* name_out, uint64_t* seed, std::string* device,
                      int64_t* threads) {
-  static const std::regex kName("[A-Za-z0-9_.-]+");
   const std::string name_expected = "a run name matching [A-Za-z0-9_.-]+";
   const Doc& name = Require(root, "", "name", name_expected);
   *name_out = GetString(name, "name", name_expected);
   // "." and ".." match the pattern but would escape the run directory.
-  if (!std::regex_match(*name_out, kName) || *name_out == "." || *name_out == "..") {
+  const bool name_chars = std::all_of(name_out->begin(), name_out->end(), [](char c) {
+    return IsDigit(c) || (c >= 'A' && c <= 'Z') || (c >= 'a' && c <= 'z') || c == '_' || c == '.' ||
+           c == '-';
+  });
+  if (!name_chars || *name_out == "." || *name_out == "..") {
     Fail(name.origin, "name",
          "expected " + name_expected + " (not . or ..), got " + Describe(name));
   }
   if (const Doc* d = root.Find("seed")) *seed = GetUInt64(*d, "seed");
   if (const Doc* d = root.Find("device")) {
-    static const std::regex kDevice("cpu|cuda(:[0-9]+)?");
     const std::string expected = "a torch device: cpu, cuda or cuda:N";
     *device = GetString(*d, "device", expected);
-    if (!std::regex_match(*device, kDevice))
-      Fail(d->origin, "device", "expected " + expected + ", got " + Describe(*d));
+    // cpu|cuda(:[0-9]+)?
+    const bool device_ok = *device == "cpu" || *device == "cuda" ||
+                           (device->compare(0, 5, "cuda:") == 0 && Digits(*device, 5) > 0 &&
+                            5 + Digits(*device, 5) == device->size());
+    if (!device_ok) Fail(d->origin, "device", "expected " + expected + ", got " + Describe(*d));
   }
-  if (const Doc* d = root.Find("threads")) *threads = GetInt(*d, "threads", 1);
+  if (const Doc* d = root.Find("threads")) *threads = GetThreadCount(*d, "threads");
 }
 
 }  // namespace ivpost::experiment::spec_detail

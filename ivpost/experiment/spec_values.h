@@ -29,6 +29,15 @@ const Doc& Require(const Doc& map, const std::string& path, const std::string& k
 /// large counts can be written in exponent form.
 int64_t GetInt(const Doc& d, const std::string& path, int64_t min,
                int64_t max = std::numeric_limits<int64_t>::max());
+/// The most threads (or worker processes) one count key may ask for: far above any
+/// machine this runs on, low enough that a typo (`threads: 100000`) cannot start
+/// thousands of threads.
+inline constexpr int64_t kMaxThreads = 1024;
+/// A thread or worker count in [1, kMaxThreads]; the lower bound keeps GetInt's
+/// message, the upper one names the limit.
+int64_t GetThreadCount(const Doc& d, const std::string& path);
+/// `[A-Za-z_][A-Za-z0-9_]*`, checked without std::regex (see spec_values.cc).
+bool IsIdentifier(const std::string& s);
 /// An unsigned 64-bit integer written in decimal digits (seeds).
 uint64_t GetUInt64(const Doc& d, const std::string& path);
 /// A finite number accepted by `in_range`; `expected` names the range ("a number > 0").
