@@ -13,6 +13,7 @@
 #include <nlohmann/json.hpp>
 #include <sstream>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "ivpost/policies/torchscript_policy.h"
@@ -159,17 +160,19 @@ TEST(CommandLine, UsageErrorsExitTwoNamingTheCommand) {
 // gave nan samples and log-probs. Refused while the command line is parsed
 // (exit 2), before the certificate is read.
 TEST(CommandLine, NonFiniteContextIsAUsageError) {
-  for (const std::string command : {"sample", "log-prob"}) {
-    for (const std::string value : {"nan", "inf", "-inf", "1,nan", "0.5,1e39", "NaN,2"}) {
-      std::vector<std::string> args{command, "c.pt", "--context", value};
-      if (command == "log-prob") args.insert(args.begin() + 2, {"--theta", "theta.csv"});
-      const Result r = Ivpost(args);
-      EXPECT_EQ(r.code, 2) << command << " " << value << "\n" << r.err;
-      EXPECT_EQ(r.err.rfind("ivpost " + command + ": --context", 0), 0u)
-          << command << " " << value << "\n"
-          << r.err;
-      EXPECT_NE(r.err.find("finite float32"), std::string::npos) << r.err;
-    }
+  // Each run starts the binary (about a second): three values per command.
+  const std::vector<std::pair<std::string, std::string>> cases = {
+      {"sample", "nan"},    {"sample", "1,inf"},   {"sample", "0.5,1e39"},
+      {"log-prob", "-inf"}, {"log-prob", "NaN,2"}, {"log-prob", "1,-1e39"}};
+  for (const auto& [command, value] : cases) {
+    std::vector<std::string> args{command, "c.pt", "--context", value};
+    if (command == "log-prob") args.insert(args.begin() + 2, {"--theta", "theta.csv"});
+    const Result r = Ivpost(args);
+    EXPECT_EQ(r.code, 2) << command << " " << value << "\n" << r.err;
+    EXPECT_EQ(r.err.rfind("ivpost " + command + ": --context", 0), 0u)
+        << command << " " << value << "\n"
+        << r.err;
+    EXPECT_NE(r.err.find("finite float32"), std::string::npos) << r.err;
   }
   // A finite context passes the parser and fails on the missing certificate (exit 1).
   const Result finite = Ivpost({"sample", "/nonexistent/c.pt", "--context", "1,2.5"});

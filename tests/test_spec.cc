@@ -891,7 +891,8 @@ TEST(SpecLimits, LongScalarsAreRefusedWithTheLimit) {
             "--set " + std::string(60, 'a') +
                 "...: the key path is 30000 characters, longer than 4096 characters (the limit "
                 "for one scalar)");
-  EXPECT_EQ(ErrorOf(std::string(kMin) + long_name + ": 1\n"),
+  // An explicit key ("? "): YAML caps implicit keys at 1024 characters.
+  EXPECT_EQ(ErrorOf(std::string(kMin) + "? " + long_name + "\n: 1\n"),
             "x.yaml:6: the key '" + std::string(60, 'a') +
                 "...' is 30000 characters, longer than 4096 characters (the limit for one "
                 "scalar)");
