@@ -16,7 +16,8 @@ files. Per file, by kind:
   * other text (.yaml, .txt, .json, ...): line by line, without "created:" and "spec_path:"
     lines (a time stamp and the checkout the spec was read from).
   * anything else (.png, ...): byte for byte.
-Left out entirely: event files (events.out.tfevents.*), log.txt (both are clocks and logs).
+Left out entirely: event files (events.out.tfevents.*), log.txt (both are clocks and logs), the
+run lock ivpost.lock (a PID).
 Each run's own path (as given and absolute) is replaced by <RUN> before comparing text, so
 summaries that name their run directory agree.
 
@@ -34,7 +35,7 @@ import re
 import sys
 import zipfile
 
-SKIP_ALWAYS = ["events.out.tfevents.*", "log.txt"]
+SKIP_ALWAYS = ["events.out.tfevents.*", "log.txt", "ivpost.lock"]
 CLOCK_CSV = re.compile(r"^(seconds|.*_seconds|.*_s|wall_time|timestamp)$")
 CLOCK_MD = re.compile(r"^(seconds|.*_s|.*\(s\)|.*seconds.*|wall.*)$", re.IGNORECASE)
 CLOCK_TEXT = re.compile(r"^\s*(created|spec_path)\s*:")

@@ -1,10 +1,17 @@
 #include "ivpost/experiment/run.h"
 
 #include <ATen/Parallel.h>
+#include <fcntl.h>
+#include <spdlog/sinks/basic_file_sink.h>
 #include <spdlog/spdlog.h>
+#include <sys/file.h>
+#include <unistd.h>
 #include <yaml-cpp/yaml.h>
 
+#include <cerrno>
 #include <chrono>
+#include <cstdlib>
+#include <cstring>
 #include <ctime>
 #include <filesystem>
 #include <fstream>
@@ -66,6 +73,198 @@ std::string SpecDir(const ExperimentSpec& spec) {
 
 SummaryInfo SummaryInfoOf(const ExperimentSpec& spec) {
   return {spec.name, SpecHash(spec), spec.seed, spec.simulator.type};
+}
+
+// The lock file of a run directory: one process runs a directory at a time.
+constexpr const char* kLockFile = "ivpost.lock";
+
+// An exclusive flock(2) on RUN/ivpost.lock for as long as the run executes; the
+// file holds the holder's PID so that a second process can name it. The kernel
+// drops the lock when the process dies (SIGKILL included), so a stale file
+// never blocks a resume. O_CLOEXEC: simulator children must not inherit it.
+class RunLock {
+ public:
+  explicit RunLock(const fs::path& dir) {
+    const std::string path = (dir / kLockFile).string();
+    fd_ = ::open(path.c_str(), O_RDWR | O_CREAT | O_CLOEXEC, 0644);
+    if (fd_ < 0)
+      throw std::runtime_error(path + ": cannot open the run lock: " + std::strerror(errno));
+    if (::flock(fd_, LOCK_EX | LOCK_NB) != 0) {
+      const int err = errno;
+      std::string holder;
+      char buf[32] = {};
+      if (::pread(fd_, buf, sizeof buf - 1, 0) > 0) holder = buf;
+      while (!holder.empty() && (holder.back() == '\n' || holder.back() == ' ')) holder.pop_back();
+      ::close(fd_);
+      if (err == EWOULDBLOCK) {
+        throw std::runtime_error(dir.string() + ": in use by another ivpost process" +
+                                 (holder.empty() ? std::string() : " (PID " + holder + ")") +
+                                 "; wait for it to finish or stop it (lock: " + path + ")");
+      }
+      throw std::runtime_error(path + ": cannot lock: " + std::strerror(err));
+    }
+    const std::string pid = std::to_string(::getpid()) + "\n";
+    if (::ftruncate(fd_, 0) != 0 || ::pwrite(fd_, pid.data(), pid.size(), 0) < 0) {
+      spdlog::warn("{}: cannot record the PID: {}", path, std::strerror(errno));
+    }
+  }
+  ~RunLock() { ::close(fd_); }  // closing the descriptor releases the flock
+  RunLock(const RunLock&) = delete;
+  RunLock& operator=(const RunLock&) = delete;
+
+ private:
+  int fd_ = -1;
+};
+
+// True when `dir` holds nothing but (possibly) a lock file and the temp files
+// of writes that a kill interrupted (NAME.tmp.PID).
+bool EmptyButLock(const fs::path& dir) {
+  for (const auto& e : fs::directory_iterator(dir)) {
+    const std::string name = e.path().filename().string();
+    if (name != kLockFile && name.find(".tmp.") == std::string::npos) return false;
+  }
+  return true;
+}
+
+std::string ReadText(const fs::path& path) {
+  std::ifstream in(path, std::ios::binary);
+  std::stringstream text;
+  text << in.rdbuf();
+  return text.str();
+}
+
+// Whether a new run may write into `dir`: absent or empty, or the same spec
+// started there before and stopped before its first checkpoint (a restart of
+// that run, as after a kill during round 1). Anything else belongs to another
+// run or to the user; one line says so and how to go on.
+void CheckNewRunDir(const fs::path& dir, const ExperimentSpec& spec) {
+  std::error_code ec;
+  if (!fs::exists(dir, ec)) return;
+  if (!fs::is_directory(dir, ec))
+    throw std::runtime_error(dir.string() + ": exists and is not a directory; pick another --out");
+  if (EmptyButLock(dir)) return;
+  const bool is_run = fs::exists(dir / "spec.yaml");
+  const bool checkpointed = fs::exists(dir / "checkpoint" / "state.pt");
+  if (is_run && !checkpointed && ReadText(dir / "spec.yaml") == spec.resolved_yaml) return;
+  if (is_run && checkpointed) {
+    throw std::runtime_error(dir.string() +
+                             ": already holds a run; continue it with: ivpost run --resume " +
+                             dir.string() + ", or pick another --out");
+  }
+  throw std::runtime_error(dir.string() + ": exists and is not empty" +
+                           (is_run ? " (a run of another spec)" : "") +
+                           "; pick another --out (or an empty directory)");
+}
+
+// A YAML scalar as text, or "(not set)".
+std::string Show(const YAML::Node& n) {
+  if (!n || n.IsNull()) return "(not set)";
+  if (n.IsScalar()) return n.Scalar();
+  YAML::Emitter e;
+  e << YAML::Flow << n;
+  return e.c_str();
+}
+
+bool SameScalar(const std::string& a, const std::string& b) {
+  if (a == b) return true;
+  char* end_a = nullptr;
+  char* end_b = nullptr;
+  const double x = std::strtod(a.c_str(), &end_a);
+  const double y = std::strtod(b.c_str(), &end_b);
+  return !a.empty() && !b.empty() && *end_a == '\0' && *end_b == '\0' && x == y;
+}
+
+// The first key path (a.b[2].c) where two resolved specs differ, or "".
+std::string FirstDifference(const YAML::Node& a, const YAML::Node& b, const std::string& path) {
+  const bool a_set = a && !a.IsNull(), b_set = b && !b.IsNull();
+  if (!a_set || !b_set) return a_set == b_set ? "" : path;
+  if (a.Type() != b.Type()) return path;
+  if (a.IsScalar()) return SameScalar(a.Scalar(), b.Scalar()) ? "" : path;
+  if (a.IsSequence()) {
+    if (a.size() != b.size()) return path;
+    for (size_t i = 0; i < a.size(); ++i) {
+      const std::string d = FirstDifference(a[i], b[i], path + "[" + std::to_string(i) + "]");
+      if (!d.empty()) return d;
+    }
+    return "";
+  }
+  std::vector<std::string> keys;
+  for (const auto& kv : a) keys.push_back(kv.first.Scalar());
+  for (const auto& kv : b) {
+    if (!a[kv.first.Scalar()]) keys.push_back(kv.first.Scalar());
+  }
+  for (const auto& k : keys) {
+    const std::string d = FirstDifference(a[k], b[k], path.empty() ? k : path + "." + k);
+    if (!d.empty()) return d;
+  }
+  return "";
+}
+
+// The node at a key path built by FirstDifference (keys joined by '.', indices
+// in []); an undefined node when the path leaves the tree.
+YAML::Node At(const YAML::Node& root, const std::string& path) {
+  YAML::Node n;
+  n.reset(root);  // rebinds; operator= would overwrite the tree's node
+  size_t i = 0;
+  while (i < path.size()) {
+    if (path[i] == '.') ++i;
+    const YAML::Node& cur = n;
+    size_t next = 0;
+    // Copy-constructed, not assigned: assigning a missing key's node throws.
+    const YAML::Node child = [&] {
+      if (path[i] == '[') {
+        const size_t close = path.find(']', i);
+        next = close + 1;
+        return cur[std::stoul(path.substr(i + 1, close - i - 1))];
+      }
+      const size_t stop = path.find_first_of(".[", i);
+      next = stop == std::string::npos ? path.size() : stop;
+      return cur[path.substr(i, next - i)];
+    }();
+    i = next;
+    if (!child) return YAML::Node(YAML::NodeType::Undefined);
+    n.reset(child);
+  }
+  return n;
+}
+
+// Keys that may change on resume: they choose how the run executes, not which
+// model it fits (worker and thread counts, the device, where outputs go, the
+// posterior-sampling limits, envs per worker, which docs/specs.md says changes
+// no result, and Kitchen2D's snapshot picture). inference.rounds is checked on
+// its own: it may be raised.
+YAML::Node ModelKeys(const std::string& resolved_yaml) {
+  YAML::Node n = YAML::Clone(YAML::Load(resolved_yaml));
+  for (const char* k : {"name", "device", "threads", "output", "base"}) n.remove(k);
+  if (n["simulator"]) {
+    n["simulator"].remove("workers");
+    if (n["simulator"]["fetchbox"]) n["simulator"]["fetchbox"].remove("envs_per_worker");
+    if (n["simulator"]["kitchen2d"]) {
+      n["simulator"]["kitchen2d"].remove("snapshot_png");
+      n["simulator"]["kitchen2d"].remove("snapshot_row");
+    }
+  }
+  if (n["inference"]) {
+    n["inference"].remove("rounds");
+    n["inference"].remove("sampling");
+  }
+  return n;
+}
+
+// Refuses a resume whose RUN/spec.yaml changed a model-defining key since the
+// run started (recorded in run.yaml): the pooled rounds would mix two models'
+// data (say, two prior boxes) under one certificate.
+void CheckResumedSpec(const fs::path& spec_path, const std::string& started_yaml,
+                      const ExperimentSpec& now) {
+  const YAML::Node a = ModelKeys(started_yaml);
+  const YAML::Node b = ModelKeys(now.resolved_yaml);
+  const std::string key = FirstDifference(a, b, "");
+  if (key.empty()) return;
+  throw std::runtime_error(spec_path.string() + ": " + key + " is " + Show(At(b, key)) +
+                           " but the run was started with " + Show(At(a, key)) +
+                           "; a resumed run keeps every key that defines its model (only "
+                           "inference.rounds may be raised, and workers or threads changed); "
+                           "start a new run for the new value");
 }
 
 // Everything a round leaves in the run directory. The order matters for
@@ -274,7 +473,22 @@ void RunWriter::WriteMetrics() const {
                MetricsHeader(cols - kMetricsFixedColumns), t);
 }
 
-RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool resume) {
+// Writes `message` to the run's log.txt only: an error that propagates is
+// printed on stderr once, by the command line ("ivpost run: ..."), and would
+// otherwise appear there twice.
+void LogErrorToFileOnly(const std::string& message) {
+  for (const auto& sink : io::Logger()->sinks()) {
+    if (std::dynamic_pointer_cast<spdlog::sinks::basic_file_sink_mt>(sink)) {
+      spdlog::details::log_msg msg(io::Logger()->name(), spdlog::level::err, message);
+      sink->log(msg);
+      sink->flush();
+    }
+  }
+}
+
+// `started_rounds`: inference.rounds when the run started (0: not recorded).
+RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool resume,
+                   int64_t started_rounds = 0) {
   io::SetupLogging((fs::path(run_dir) / "log.txt").string());
   at::set_num_threads(static_cast<int>(spec.threads));
   const c10::Device device(spec.device);
@@ -302,8 +516,25 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
         previous_rows.emplace_back(row.data_ptr<double>(), row.data_ptr<double>() + row.numel());
       }
     }
-    spdlog::info("resuming {} at round {}/{}", run_dir, inference.next_round() + 1,
-                 spec.inference.rounds);
+    const int64_t done = inference.next_round();
+    const std::string spec_yaml = (fs::path(run_dir) / "spec.yaml").string();
+    if (done > spec.inference.rounds) {
+      throw std::runtime_error(
+          spec_yaml + ": inference.rounds is " + std::to_string(spec.inference.rounds) + " but " +
+          std::to_string(done) + " rounds are already done; rounds can only be raised");
+    }
+    if (started_rounds > 0 && spec.inference.rounds > started_rounds) {
+      spdlog::info("inference.rounds raised from {} to {} ({})", started_rounds,
+                   spec.inference.rounds, spec_yaml);
+    }
+    if (done == spec.inference.rounds) {
+      spdlog::info(
+          "run {} is complete ({} of {} rounds); writing its report again (raise "
+          "inference.rounds in {} to run more)",
+          run_dir, done, spec.inference.rounds, spec_yaml);
+    } else {
+      spdlog::info("resuming {} at round {}/{}", run_dir, done + 1, spec.inference.rounds);
+    }
   } else {
     spdlog::info("run {}: {} rounds x {} simulations, {} parameters, simulator {}, seed {}",
                  run_dir, spec.inference.rounds, spec.inference.simulations_per_round, space.dim(),
@@ -319,9 +550,16 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
   try {
     out.rounds = inference.Run(&writer);
   } catch (const std::exception& e) {
-    spdlog::error("{}", e.what());
-    spdlog::error("rounds 1..{} are saved; continue with: ivpost run --resume {}",
-                  inference.next_round(), run_dir);
+    LogErrorToFileOnly(e.what());
+    if (inference.next_round() == 0) {
+      spdlog::error(
+          "no round is saved (round 1 did not complete); run the same command again "
+          "to start {} over",
+          run_dir);
+    } else {
+      spdlog::error("rounds 1..{} are saved; continue with: ivpost run --resume {}",
+                    inference.next_round(), run_dir);
+    }
     throw;
   }
   spdlog::info("done: certificate {}", out.certificate_path);
@@ -363,13 +601,25 @@ std::vector<std::string> ContextNames(int64_t c) {
 
 RunOutcome RunExperiment(const ExperimentSpec& spec, const std::string& run_dir_arg) {
   const std::string run_dir = run_dir_arg.empty() ? NewRunDir(spec) : run_dir_arg;
+  CheckNewRunDir(run_dir, spec);
   fs::create_directories(run_dir);
+  const RunLock lock(run_dir);
+  CheckNewRunDir(run_dir, spec);  // again under the lock: another run may have just written it
+  if (!EmptyButLock(run_dir)) {
+    spdlog::info("{}: restarting this spec's run from round 1 (it stopped before saving a round)",
+                 run_dir);
+    // The aborted attempt's event files would repeat its scalars in TensorBoard.
+    for (const auto& e : fs::directory_iterator(run_dir)) {
+      if (e.path().filename().string().rfind("events.out.tfevents.", 0) == 0) fs::remove(e.path());
+    }
+  }
   util::AtomicWriteText((fs::path(run_dir) / "spec.yaml").string(), spec.resolved_yaml);
   YAML::Emitter info;
   info << YAML::BeginMap << YAML::Key << "spec_path" << YAML::Value
        << fs::absolute(spec.source_path).string() << YAML::Key << "created" << YAML::Value
        << UtcNow("%Y-%m-%dT%H:%M:%SZ") << YAML::Key << "ivpost_version" << YAML::Value
-       << IVPOST_VERSION << YAML::EndMap;
+       << IVPOST_VERSION << YAML::Key << "started_spec" << YAML::Value << YAML::Literal
+       << spec.resolved_yaml << YAML::EndMap;
   util::AtomicWriteText((fs::path(run_dir) / "run.yaml").string(),
                         std::string(info.c_str()) + "\n");
   return Execute(spec, run_dir, /*resume=*/false);
@@ -388,16 +638,36 @@ RunOutcome ResumeExperiment(const std::string& run_dir) {
                              ": no checkpoint yet (the run stopped before its "
                              "first round completed); start it again with ivpost run");
   }
+  const RunLock lock(run_dir);
   const YAML::Node info = YAML::LoadFile(info_path.string());
-  std::ifstream in(spec_path);
-  std::stringstream text;
-  text << in.rdbuf();
   // Parse as if from the original spec's location, so relative paths (command
-  // argv, policy files) resolve exactly as in the first run.
+  // argv, policy files) resolve exactly as in the first run; but a problem in
+  // the file is reported under the name of the file that has it.
   const std::string original =
       info["spec_path"] ? info["spec_path"].as<std::string>() : spec_path.string();
-  ExperimentSpec spec = ParseSpec(text.str(), original);
-  return Execute(spec, run_dir, /*resume=*/true);
+  ExperimentSpec spec;
+  try {
+    spec = ParseSpec(ReadText(spec_path), original);
+  } catch (const SpecError& e) {
+    std::string what = e.what();
+    if (what.rfind(original, 0) == 0) what = spec_path.string() + what.substr(original.size());
+    throw SpecError(what);
+  }
+  int64_t started_rounds = 0;
+  if (info["started_spec"]) {
+    const std::string started = info["started_spec"].as<std::string>();
+    CheckResumedSpec(spec_path, started, spec);
+    const YAML::Node root = YAML::Load(started);
+    const YAML::Node inf = root["inference"];
+    started_rounds = inf && inf.IsMap() && inf["rounds"] ? inf["rounds"].as<int64_t>()
+                                                         : inference::SequentialOptions{}.rounds;
+  } else {
+    spdlog::warn(
+        "{}: records no started_spec (a run of an older ivpost); the model-defining "
+        "keys of {} are not compared",
+        info_path.string(), spec_path.string());
+  }
+  return Execute(spec, run_dir, /*resume=*/true, started_rounds);
 }
 
 }  // namespace ivpost::experiment

@@ -249,7 +249,7 @@ void WriteCsv(const std::string& out_path, const std::vector<std::string>& heade
   // replaced, not the link: a rename over them would put a plain file there.
   if (util::IsWrittenInPlace(out_path)) return util::AtomicWriteBytes(out_path, text);
   const std::string path = util::FollowSymlinks(out_path);
-  const std::string tmp = path + ".tmp";
+  const std::string tmp = path + ".tmp." + std::to_string(::getpid());  // unique per process
   const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
   if (fd < 0) WriteError(path, "open " + tmp, errno);
   const auto abandon = [&](const std::string& what) {

@@ -496,8 +496,7 @@ at::Tensor CommandSimulator::simulate(const at::Tensor& theta, const inference::
     // is unknown now: stop it and refuse further batches.
     s.broken = e.what();
     s.Stop(0);
-    io::Logger()->error("[command] {}", s.broken);
-    throw;
+    throw;  // not logged here: whoever catches it reports it (once)
   }
 }
 

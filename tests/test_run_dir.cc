@@ -1,0 +1,238 @@
+// A run directory belongs to one run (issue 15, items 1, 5, 10 and 11): `--out`
+// refuses a directory that holds anything else, a run holds an exclusive lock,
+// `--resume` refuses a RUN/spec.yaml whose model changed, and the messages on
+// failure and resume say what is true.
+#include <fcntl.h>
+#include <gtest/gtest.h>
+#include <sys/file.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <regex>
+#include <sstream>
+#include <string>
+#include <tuple>
+#include <vector>
+
+namespace ivpost {
+namespace {
+namespace fs = std::filesystem;
+
+struct Result {
+  int code = -1;
+  std::string output;  ///< stdout and stderr together
+};
+
+// Runs ivpost with `args` (no spaces in them) and waits for it.
+Result Ivpost(const std::string& args) {
+  Result r;
+  FILE* p = ::popen((std::string(IVPOST_BINARY) + " " + args + " 2>&1").c_str(), "r");
+  if (p == nullptr) return r;
+  char buf[4096];
+  size_t n = 0;
+  while ((n = std::fread(buf, 1, sizeof buf, p)) > 0) r.output.append(buf, n);
+  const int status = ::pclose(p);
+  r.code = WIFEXITED(status) ? WEXITSTATUS(status) : -2;
+  return r;
+}
+
+std::string Read(const fs::path& p) {
+  std::ifstream in(p, std::ios::binary);
+  std::stringstream s;
+  s << in.rdbuf();
+  return s.str();
+}
+
+void Write(const fs::path& p, const std::string& text) { std::ofstream(p) << text; }
+
+// Replaces the first occurrence of `from` in the file.
+void Edit(const fs::path& p, const std::string& from, const std::string& to) {
+  std::string text = Read(p);
+  const size_t at = text.find(from);
+  ASSERT_NE(at, std::string::npos) << from << " not in " << text;
+  text.replace(at, from.size(), to);
+  Write(p, text);
+}
+
+size_t Count(const std::string& text, const std::string& what) {
+  size_t n = 0;
+  for (size_t at = text.find(what); at != std::string::npos; at = text.find(what, at + 1)) ++n;
+  return n;
+}
+
+class RunDir : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = fs::temp_directory_path() /
+           ("ivpost_rundir_" + std::to_string(::getpid()) + "_" +
+            ::testing::UnitTest::GetInstance()->current_test_info()->name());
+    fs::remove_all(dir_);
+    fs::create_directories(dir_);
+    spec_ = dir_ / "spec.yaml";
+    Write(spec_,
+          "name: rd\nseed: 3\nparameters:\n  - {name: a, low: -3, high: 3}\n"
+          "simulator: {type: linear_gaussian, workers: 1}\n"
+          "inference:\n  rounds: 1\n  simulations_per_round: 50\n"
+          "  condition: {value: [0.5]}\n"
+          "  flow: {hidden: 8, transforms: 1}\n  training: {max_epochs: 2}\n");
+    ::setenv("IVPOST_TOOLS_DIR", (dir_ / "no_tools").c_str(), 1);  // no plots: faster
+  }
+  void TearDown() override {
+    ::unsetenv("IVPOST_TOOLS_DIR");
+    fs::remove_all(dir_);
+  }
+  fs::path dir_, spec_;
+};
+
+TEST_F(RunDir, OutRefusesANonEmptyFolderAndAnotherRunButTakesAnEmptyOne) {
+  const fs::path mine = dir_ / "mine";
+  fs::create_directories(mine);
+  Write(mine / "notes.txt", "keep me\n");
+  Result r = Ivpost("run " + spec_.string() + " --out " + mine.string());
+  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_NE(r.output.find(mine.string() + ": exists and is not empty"), std::string::npos)
+      << r.output;
+  EXPECT_EQ(Count(r.output, "\n"), 1u) << r.output;  // one line
+  EXPECT_FALSE(fs::exists(mine / "spec.yaml"));
+  EXPECT_FALSE(fs::exists(mine / "ivpost.lock"));
+  EXPECT_EQ(Read(mine / "notes.txt"), "keep me\n");
+
+  const fs::path run = dir_ / "run";
+  fs::create_directories(run);  // empty: fine
+  r = Ivpost("run " + spec_.string() + " --out " + run.string());
+  ASSERT_EQ(r.code, 0) << r.output;
+  const std::string certificate = Read(run / "certificate.pt");
+
+  r = Ivpost("run " + spec_.string() + " --set seed=4 --out " + run.string());
+  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_NE(r.output.find(run.string() +
+                          ": already holds a run; continue it with: ivpost run "
+                          "--resume " +
+                          run.string() + ", or pick another --out"),
+            std::string::npos)
+      << r.output;
+  EXPECT_EQ(Read(run / "certificate.pt"), certificate);
+  EXPECT_EQ(Read(run / "spec.yaml").find("seed: 4"), std::string::npos);
+}
+
+TEST_F(RunDir, ARunStoppedBeforeItsFirstCheckpointMayBeStartedAgainWithTheSameSpec) {
+  const fs::path run = dir_ / "run";
+  ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string()).code, 0);
+  fs::remove_all(run / "checkpoint");  // as if killed before the checkpoint was written
+  const Result r = Ivpost("run " + spec_.string() + " --out " + run.string());
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("restarting this spec's run from round 1"), std::string::npos)
+      << r.output;
+  int events = 0;
+  for (const auto& e : fs::directory_iterator(run))
+    events += e.path().filename().string().rfind("events.out.tfevents.", 0) == 0;
+  EXPECT_EQ(events, 1);
+}
+
+TEST_F(RunDir, ASecondProcessOnALockedRunGetsTheHoldersPid) {
+  const fs::path run = dir_ / "run";
+  ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string()).code, 0);
+  const std::string pid = Read(run / "ivpost.lock");
+  EXPECT_TRUE(std::regex_match(pid, std::regex("[0-9]+\n"))) << pid;
+
+  // Hold the lock as a running ivpost would, with a PID of its own.
+  const int fd = ::open((run / "ivpost.lock").c_str(), O_RDWR);
+  ASSERT_GE(fd, 0);
+  ASSERT_EQ(::flock(fd, LOCK_EX | LOCK_NB), 0);
+  ASSERT_EQ(::ftruncate(fd, 0), 0);
+  ASSERT_EQ(::pwrite(fd, "424242\n", 7, 0), 7);
+  Result r = Ivpost("run --resume " + run.string());
+  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_NE(r.output.find(run.string() + ": in use by another ivpost process (PID 424242)"),
+            std::string::npos)
+      << r.output;
+  EXPECT_EQ(Count(r.output, "\n"), 1u) << r.output;
+  r = Ivpost("run " + spec_.string() + " --out " + run.string());  // a new run there too
+  EXPECT_EQ(r.code, 1) << r.output;
+  ::close(fd);  // released: the resume goes ahead (the run is complete)
+  r = Ivpost("run --resume " + run.string());
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("is complete (1 of 1 rounds)"), std::string::npos) << r.output;
+}
+
+TEST_F(RunDir, ResumeRefusesAChangedModelKeyAndLetsRoundsRiseButNotFall) {
+  const fs::path run = dir_ / "run";
+  ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string()).code, 0);
+  const fs::path edited = run / "spec.yaml";
+  const std::string original = Read(edited);
+
+  Edit(edited, "high: 3", "high: 4");
+  Result r = Ivpost("run --resume " + run.string());
+  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_NE(
+      r.output.find(edited.string() + ": parameters[0].high is 4 but the run was started with 3"),
+      std::string::npos)
+      << r.output;
+
+  for (const auto& [from, to, key] : std::vector<std::tuple<std::string, std::string, std::string>>{
+           {"hidden: 8", "hidden: 9", "inference.flow.hidden"},
+           {"simulations_per_round: 50", "simulations_per_round: 60",
+            "inference.simulations_per_round"},
+           {"value: [0.5]", "value: [0.25]", "inference.condition.value[0]"},
+           {"  workers: 1\n", "  workers: 1\n  linear_gaussian: {noise_std: 0.2}\n",
+            "simulator.linear_gaussian"}}) {
+    Write(edited, original);
+    Edit(edited, from, to);
+    r = Ivpost("run --resume " + run.string());
+    EXPECT_EQ(r.code, 1) << r.output;
+    EXPECT_NE(r.output.find(": " + key + " is "), std::string::npos) << key << ": " << r.output;
+  }
+
+  // More rounds and more workers: allowed, and said.
+  Write(edited, original);
+  Edit(edited, "rounds: 1", "rounds: 2");
+  Edit(edited, "workers: 1", "workers: 2");
+  r = Ivpost("run --resume " + run.string());
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("inference.rounds raised from 1 to 2"), std::string::npos) << r.output;
+  EXPECT_NE(r.output.find("resuming " + run.string() + " at round 2/2"), std::string::npos)
+      << r.output;
+
+  // Fewer rounds than are done: refused, not "resuming at round 3/1".
+  Edit(edited, "rounds: 2", "rounds: 1");
+  r = Ivpost("run --resume " + run.string());
+  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_NE(r.output.find(edited.string() +
+                          ": inference.rounds is 1 but 2 rounds are already done; rounds can "
+                          "only be raised"),
+            std::string::npos)
+      << r.output;
+  EXPECT_EQ(r.output.find("3/1"), std::string::npos) << r.output;
+}
+
+TEST_F(RunDir, ABrokenRunSpecIsReportedUnderItsOwnPath) {
+  const fs::path run = dir_ / "run";
+  ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string()).code, 0);
+  Edit(run / "spec.yaml", "simulations_per_round: 50", "simulations_per_round: -5");
+  const Result r = Ivpost("run --resume " + run.string());
+  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_NE(r.output.find("ivpost run: " + (run / "spec.yaml").string() + ":"), std::string::npos)
+      << r.output;
+  EXPECT_EQ(r.output.find(spec_.string()), std::string::npos) << r.output;
+}
+
+TEST_F(RunDir, ARoundOneFailureSaysNoRoundIsSavedAndLogsTheErrorOnce) {
+  Edit(spec_, "{type: linear_gaussian, workers: 1}",
+       "{type: command, command: {argv: [/bin/false]}}");
+  const fs::path run = dir_ / "run";
+  const Result r = Ivpost("run " + spec_.string() + " --out " + run.string());
+  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_NE(r.output.find("no round is saved"), std::string::npos) << r.output;
+  EXPECT_EQ(r.output.find("rounds 1..0"), std::string::npos) << r.output;
+  const size_t at = r.output.find("ivpost run: ");
+  ASSERT_NE(at, std::string::npos) << r.output;
+  const std::string error = r.output.substr(at + 12, 40);
+  EXPECT_EQ(Count(r.output, error), 1u) << r.output;   // stderr: once
+  EXPECT_EQ(Count(Read(run / "log.txt"), error), 1u);  // the log has it too
+}
+
+}  // namespace
+}  // namespace ivpost
