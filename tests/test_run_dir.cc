@@ -158,6 +158,32 @@ TEST_F(RunDir, ASecondProcessOnALockedRunGetsTheHoldersPid) {
   EXPECT_NE(r.output.find("is complete (1 of 1 rounds)"), std::string::npos) << r.output;
 }
 
+TEST_F(RunDir, TwoProcessesAtOnceOnOneDirectory) {
+  // Process A's simulator answers nothing for 3 s, so A holds the lock while B starts.
+  Edit(spec_, "{type: linear_gaussian, workers: 1}",
+       "{type: command, command: {argv: [/bin/sh, -c, 'sleep 3']}}");
+  const fs::path run = dir_ / "run";
+  const pid_t a = ::fork();
+  if (a == 0) {
+    const int devnull = ::open("/dev/null", O_WRONLY);
+    ::dup2(devnull, 1);
+    ::dup2(devnull, 2);
+    ::execl(IVPOST_BINARY, IVPOST_BINARY, "run", spec_.c_str(), "--out", run.c_str(), nullptr);
+    ::_exit(127);
+  }
+  const std::string a_pid = std::to_string(a) + "\n";
+  for (int i = 0; i < 1000 && Read(run / "ivpost.lock") != a_pid; ++i) ::usleep(10000);
+  ASSERT_EQ(Read(run / "ivpost.lock"), a_pid);
+  const Result b = Ivpost("run " + spec_.string() + " --out " + run.string());
+  EXPECT_EQ(b.code, 1) << b.output;
+  EXPECT_NE(b.output.find("in use by another ivpost process (PID " + std::to_string(a) + ")"),
+            std::string::npos)
+      << b.output;
+  int status = 0;
+  ::waitpid(a, &status, 0);
+  EXPECT_EQ(WEXITSTATUS(status), 1);  // A's simulator failed, as it was made to
+}
+
 TEST_F(RunDir, ResumeRefusesAChangedModelKeyAndLetsRoundsRiseButNotFall) {
   const fs::path run = dir_ / "run";
   ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string()).code, 0);
