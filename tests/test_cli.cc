@@ -7,6 +7,7 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cmath>
 #include <filesystem>
 #include <fstream>
@@ -16,6 +17,10 @@
 #include <utility>
 #include <vector>
 
+#include "ivpost/inference/apt_trainer.h"
+#include "ivpost/inference/certificate.h"
+#include "ivpost/inference/random_streams.h"
+#include "ivpost/io/csv.h"
 #include "ivpost/policies/torchscript_policy.h"
 
 extern char** environ;
@@ -218,6 +223,157 @@ TEST(CommandLine, PolicyEvalJsonEscapesThePath) {
   EXPECT_NE(r.out.find("\\\"quoted\\\\ policy.pt\", \"task\": \"reach\", \"episodes\": 2, "),
             std::string::npos)
       << r.out;
+  fs::remove_all(dir);
+}
+
+/// A random 2-parameter, 1-context certificate (box [-2, 2]^2), saved to `path`.
+ivpost::inference::Certificate SaveSmallCertificate(const std::string& path) {
+  namespace inf = ivpost::inference;
+  inf::Certificate cert;
+  cert.space = inf::ParameterSpace({"a", "b"}, {-2.0, -2.0}, {2.0, 2.0});
+  cert.flow_options = ivpost::flows::MafOptions(2, 1).hidden(8).transforms(2).blocks(1).seed(5);
+  cert.flow = ivpost::flows::Maf(cert.flow_options);
+  inf::InitializeFlowParameters(*cert.flow, inf::MakeGenerator(5, 0, inf::Stream::kInit));
+  at::Generator gen = at::detail::createCPUGenerator(6);
+  cert.flow->FitStandardization(4 * at::rand({100, 2}, gen) - 2, at::randn({100, 1}, gen));
+  cert.condition = {0.3};
+  cert.context_names = {"reward"};
+  cert.provenance.name = "cli_chunks";
+  ivpost::inference::SaveCertificate(cert, path);
+  return cert;
+}
+
+// Issue 15 item 12: log-prob reads and writes in chunks of 65536 rows, and
+// sample writes in chunks; both give the numbers of one batch, on stdout and
+// in --out alike.
+TEST(CommandLine, LogProbAndSampleStreamInChunks) {
+  const fs::path dir =
+      fs::temp_directory_path() / ("ivpost_cli_chunks_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  const std::string cert_path = (dir / "c.pt").string();
+  const ivpost::inference::Certificate cert = SaveSmallCertificate(cert_path);
+  const ivpost::inference::Posterior posterior = cert.MakePosterior();
+
+  // More than two chunks, some rows outside the box (-inf), columns reordered.
+  const int64_t n = 2 * 65536 + 123;
+  at::Generator gen = at::detail::createCPUGenerator(8);
+  const at::Tensor theta = (5 * at::rand({n, 2}, gen) - 2.5).to(at::kFloat);
+  const std::string theta_path = (dir / "theta.csv").string();
+  ivpost::io::WriteCsv(theta_path, {"b", "x", "a"},
+                       at::stack({theta.select(1, 1), at::zeros({n}), theta.select(1, 0)}, 1));
+  for (bool normalize : {false, true}) {
+    SCOPED_TRACE(normalize ? "--normalize" : "");
+    const at::Tensor want =
+        posterior.LogProb(theta, cert.condition_tensor(), normalize).unsqueeze(1);
+    const std::string out_path = (dir / "lp.csv").string();
+    std::vector<std::string> args = {"log-prob", cert_path, "--theta", theta_path};
+    if (normalize) args.push_back("--normalize");
+    const Result to_stdout = Ivpost(args);
+    ASSERT_EQ(to_stdout.code, 0) << to_stdout.err;
+    EXPECT_EQ(to_stdout.out, ivpost::io::FormatCsv({"log_prob"}, want));
+    args.insert(args.end(), {"--out", out_path});
+    const Result to_file = Ivpost(args);
+    ASSERT_EQ(to_file.code, 0) << to_file.err;
+    EXPECT_EQ(ReadFile(out_path), to_stdout.out);
+    EXPECT_NE(to_file.err.find("wrote " + std::to_string(n) + " rows to " + out_path),
+              std::string::npos)
+        << to_file.err;
+  }
+  // A header alone: the header alone out; a bad row in the third chunk: the
+  // file:line error, exit 1, and no --out file.
+  std::ofstream(dir / "empty.csv") << "a,b\n";
+  const Result empty = Ivpost({"log-prob", cert_path, "--theta", (dir / "empty.csv").string()});
+  EXPECT_EQ(empty.code, 0) << empty.err;
+  EXPECT_EQ(empty.out, "log_prob\n");
+  {
+    std::ofstream bad(dir / "bad.csv");
+    bad << "a,b\n";
+    for (int64_t i = 0; i < 2 * 65536 + 5; ++i) bad << "0.5,0.25\n";
+    bad << "0.5,oops\n";
+  }
+  const std::string bad_out = (dir / "bad_out.csv").string();
+  const Result bad =
+      Ivpost({"log-prob", cert_path, "--theta", (dir / "bad.csv").string(), "--out", bad_out});
+  EXPECT_EQ(bad.code, 1);
+  EXPECT_EQ(bad.err, "ivpost log-prob: " + (dir / "bad.csv").string() + ":" +
+                         std::to_string(2 * 65536 + 7) +
+                         ": column 'b': expected a number, got 'oops'\n");
+  EXPECT_FALSE(fs::exists(bad_out));
+  EXPECT_FALSE(fs::exists(bad_out + ".tmp"));
+
+  // sample: the draws of one Sample call for the same seed and n.
+  const int64_t m = 65536 + 1000;
+  const at::Tensor draws = posterior.Sample(
+      m, cert.condition_tensor(),
+      ivpost::inference::MakeGenerator(4, 0, ivpost::inference::Stream::kSampling));
+  const Result sampled = Ivpost({"sample", cert_path, "-n", std::to_string(m), "--seed", "4"});
+  ASSERT_EQ(sampled.code, 0) << sampled.err;
+  EXPECT_EQ(sampled.out, ivpost::io::FormatCsv({"a", "b"}, draws));
+  fs::remove_all(dir);
+}
+
+// Issue 15 item 13: theta outside a spec's prior box is simulated, with one
+// warning naming how many rows and the first.
+TEST(CommandLine, SimulateWarnsOnceAboutThetaOutsideThePrior) {
+  const fs::path dir = fs::temp_directory_path() / ("ivpost_cli_box_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  const std::string spec = std::string(IVPOST_SOURCE_DIR) + "/experiments/linear_gaussian.yaml";
+  std::ofstream(dir / "inside.csv") << "a,b\n0.5,-0.4\n-3,3\n";
+  std::ofstream(dir / "outside.csv") << "b,a\n0,0\n0,5\n-7,0\n0,nan\n";
+  const Result inside = Ivpost({"simulate", spec, "--theta", (dir / "inside.csv").string()});
+  ASSERT_EQ(inside.code, 0) << inside.err;
+  EXPECT_EQ(inside.err.find("outside the prior"), std::string::npos) << inside.err;
+  const Result outside = Ivpost({"simulate", spec, "--theta", (dir / "outside.csv").string()});
+  ASSERT_EQ(outside.code, 0) << outside.err;
+  EXPECT_NE(outside.err.find("simulate: 3 of 4 theta rows lie outside the prior box of " + spec +
+                             "; the first is data row 2, column 'a' = 5 (box [-3, 3])"),
+            std::string::npos)
+      << outside.err;
+  size_t count = 0;
+  for (size_t at = outside.err.find("outside the prior"); at != std::string::npos;
+       at = outside.err.find("outside the prior", at + 1))
+    ++count;
+  EXPECT_EQ(count, 1u) << outside.err;
+  // Still simulated: one output row per theta row (and the header).
+  EXPECT_EQ(std::count(outside.out.begin(), outside.out.end(), '\n'), 5) << outside.out;
+  // An env type has no prior box: no warning.
+  const Result type =
+      Ivpost({"simulate", "linear_gaussian", "--theta", (dir / "outside.csv").string()});
+  ASSERT_EQ(type.code, 0) << type.err;
+  EXPECT_EQ(type.err.find("outside the prior"), std::string::npos) << type.err;
+  fs::remove_all(dir);
+}
+
+// Issue 15 item 13: a policy whose metadata names another task is evaluated,
+// with one warning line naming the file and both tasks.
+TEST(CommandLine, PolicyEvalWarnsAboutAnotherTasksPolicy) {
+  at::Generator gen = at::detail::createCPUGenerator(3);
+  ivpost::policies::ActorWeights a;
+  a.o_mean = at::zeros({25});
+  a.o_std = at::ones({25});
+  a.g_mean = at::zeros({3});
+  a.g_std = at::ones({3});
+  a.weights.push_back((2 * at::rand({4, 28}, gen) - 1) / std::sqrt(28.0));
+  a.biases.push_back(at::zeros({4}));
+  ivpost::policies::PolicyMetadata meta;
+  meta.task = "push";
+  const fs::path dir =
+      fs::temp_directory_path() / ("ivpost_cli_task_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  const std::string path = (dir / "push.pt").string();
+  ivpost::policies::SavePolicy(a, meta, path);
+  const std::string warning = "policy eval: " + path +
+                              " was trained for task 'push' (its metadata " + path +
+                              ".yaml) but is evaluated on 'pickplace'";
+  const Result other =
+      Ivpost({"policy", "eval", path, "--task", "pickplace", "--episodes", "1", "--workers", "1"});
+  ASSERT_EQ(other.code, 0) << other.err;
+  EXPECT_NE(other.err.find(warning), std::string::npos) << other.err;
+  EXPECT_EQ(std::count(other.err.begin(), other.err.end(), '\n'), 1) << other.err;
+  const Result same =
+      Ivpost({"policy", "eval", path, "--task", "push", "--episodes", "1", "--workers", "1"});
+  ASSERT_EQ(same.code, 0) << same.err;
+  EXPECT_EQ(same.err.find("was trained for task"), std::string::npos) << same.err;
   fs::remove_all(dir);
 }
 

@@ -4,10 +4,12 @@
 #include <gtest/gtest.h>
 #include <stdlib.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
 #include <limits>
 #include <string>
 #include <vector>
@@ -171,6 +173,115 @@ TEST_F(CsvFiles, FileErrors) {
         std::string(e.what()).rfind(Path("no/such/dir/x.csv") + ": cannot write CSV file: ", 0), 0u)
         << e.what();
   }
+}
+
+// Issue 15 item 12: the chunked reader gives ReadCsv's rows, whatever the chunk
+// size, and ReadCsv's errors (file:line) from the chunk that reaches them.
+TEST_F(CsvFiles, ChunkReaderMatchesReadCsv) {
+  const std::string text =
+      "\xEF\xBB\xBF# made by hand\r\n x , y \r\n1, +2.5\r\n# note\r\n\r\n-3,4e2\r\n\n5,6\n7,8";
+  const std::string path = Path("t.csv");
+  std::ofstream(path, std::ios::binary) << text;
+  const CsvTable whole = ReadCsv(path);
+  for (int64_t chunk_rows : {1, 2, 3, 4, 100}) {
+    SCOPED_TRACE("chunk of " + std::to_string(chunk_rows));
+    CsvChunkReader reader(path);
+    EXPECT_EQ(reader.header(), whole.header);
+    std::vector<at::Tensor> parts;
+    CsvTable chunk;
+    while (true) {
+      const int64_t n = reader.Next(chunk_rows, &chunk);
+      EXPECT_EQ(chunk.header, whole.header);
+      ASSERT_EQ(chunk.values.size(0), n);
+      ASSERT_LE(n, chunk_rows);
+      if (n == 0) break;
+      parts.push_back(chunk.values);
+    }
+    EXPECT_EQ(reader.Next(chunk_rows, &chunk), 0);  // stays at the end
+    EXPECT_TRUE(at::equal(at::cat(parts), whole.values));
+  }
+  // A header and no rows: one empty chunk [0, K].
+  std::ofstream(Path("h.csv")) << "a,b,c\n# nothing\n";
+  CsvChunkReader header_only(Path("h.csv"));
+  CsvTable chunk;
+  EXPECT_EQ(header_only.Next(5, &chunk), 0);
+  EXPECT_EQ(chunk.values.sizes(), (at::IntArrayRef{0, 3}));
+}
+
+TEST_F(CsvFiles, ChunkReaderErrorsAreReadCsvErrors) {
+  const std::vector<std::string> texts = {"",
+                                          "\n  \n",
+                                          "# only\n# comments\n",
+                                          "# c\n1,2\n3,4\n",
+                                          "x,y\n1,2\n3,4\n5,6\n7,abc\n",
+                                          "x,y\n1,2\r\n\n3,4\n5\n",
+                                          "x,y,x\n1,2,3\n",
+                                          "x\n1\n2\n3\n1e999\n"};
+  for (size_t i = 0; i < texts.size(); ++i) {
+    const std::string path = Path("bad" + std::to_string(i) + ".csv");
+    std::ofstream(path, std::ios::binary) << texts[i];
+    std::string want = "<no error>", got = "<no error>";
+    try {
+      ReadCsv(path);
+    } catch (const std::runtime_error& e) {
+      want = e.what();
+    }
+    try {
+      CsvChunkReader reader(path);
+      CsvTable chunk;
+      while (reader.Next(2, &chunk) > 0) {
+      }
+    } catch (const std::runtime_error& e) {
+      got = e.what();
+    }
+    EXPECT_NE(want, "<no error>") << texts[i];
+    EXPECT_EQ(got, want) << texts[i];
+  }
+  std::string missing;
+  try {
+    CsvChunkReader reader(Path("missing.csv"));
+  } catch (const std::runtime_error& e) {
+    missing = e.what();
+  }
+  EXPECT_EQ(missing, Path("missing.csv") + ": cannot read CSV file: No such file or directory");
+  try {
+    CsvChunkReader reader(dir_);
+    FAIL() << "no error";
+  } catch (const std::runtime_error& e) {
+    EXPECT_EQ(std::string(e.what()), dir_ + ": cannot read CSV file: is a directory");
+  }
+}
+
+// CsvWriter's file is FormatCsv of all its chunks at once; abandoned, it leaves
+// the old file and no temporary.
+TEST_F(CsvFiles, ChunkWriterGivesFormatCsvText) {
+  const at::Tensor v = HardValues(at::kFloat);
+  const std::string path = Path("out.csv");
+  {
+    CsvWriter writer(path, {"a", "b", "c"});
+    for (int64_t begin = 0; begin < v.size(0); begin += 50) {
+      writer.Append(v.slice(0, begin, std::min<int64_t>(begin + 50, v.size(0))));
+    }
+    writer.Append(v.slice(0, 0, 0));
+    EXPECT_EQ(writer.rows(), v.size(0));
+    EXPECT_FALSE(fs::exists(path));  // nothing at `path` before Commit
+    writer.Commit();
+  }
+  std::ifstream in(path, std::ios::binary);
+  const std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  EXPECT_EQ(text, FormatCsv({"a", "b", "c"}, v));
+  EXPECT_EQ(FormatCsv({"a", "b", "c"}, v), "a,b,c\n" + FormatCsvRows(v));
+  EXPECT_FALSE(fs::exists(path + ".tmp"));
+  {
+    CsvWriter abandoned(path, {"x"});
+    abandoned.Append(at::ones({3, 1}));
+    EXPECT_THROW(abandoned.Append(at::ones({3, 2})), std::invalid_argument);
+  }
+  EXPECT_FALSE(fs::exists(path + ".tmp"));
+  std::ifstream again(path, std::ios::binary);
+  EXPECT_EQ(std::string((std::istreambuf_iterator<char>(again)), std::istreambuf_iterator<char>()),
+            text);
+  EXPECT_THROW(CsvWriter(path, {"a", "a"}), std::invalid_argument);
 }
 
 TEST(Csv, WriteArgumentErrors) {

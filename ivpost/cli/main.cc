@@ -79,6 +79,42 @@ void Emit(const std::string& out_path, const std::vector<std::string>& header,
   }
 }
 
+/// Rows per chunk for the commands that stream (log-prob, sample): 65536 rows
+/// of a few float64 columns are a few MB, so memory is flat in the row count.
+constexpr int64_t kChunkRows = 65536;
+
+/// Emit for rows that come a chunk at a time: the text is FormatCsv of all the
+/// rows at once, on stdout or in --out (written atomically: a failure part-way
+/// leaves the file as it was). On stdout the chunks before a failure are out.
+class ChunkedEmit {
+ public:
+  ChunkedEmit(std::string out_path, std::vector<std::string> header)
+      : path_(std::move(out_path)), header_(std::move(header)) {}
+
+  void Append(const at::Tensor& t) {
+    if (path_.empty() || path_ == "-") {
+      std::cout << (appended_ ? io::FormatCsvRows(t) : io::FormatCsv(header_, t));
+    } else {
+      if (!writer_) writer_ = std::make_unique<io::CsvWriter>(path_, header_);
+      writer_->Append(t);
+    }
+    appended_ = true;
+  }
+
+  /// After the last Append (there must be one, if of no rows).
+  void Finish() {
+    if (!writer_) return;
+    writer_->Commit();
+    std::cerr << "wrote " << writer_->rows() << " rows to " << path_ << "\n";
+  }
+
+ private:
+  std::string path_;
+  std::vector<std::string> header_;
+  std::unique_ptr<io::CsvWriter> writer_;
+  bool appended_ = false;
+};
+
 /// --context V[,V...] (empty: the certificate's own r*).
 at::Tensor ContextFor(const inference::Certificate& cert, const std::vector<double>& context) {
   if (context.empty()) return cert.condition_tensor();
@@ -213,11 +249,19 @@ void AddSample(CLI::App* app, Action* action) {
   cmd->callback([o, action] {
     *action = [o] {
       const inference::Certificate cert = inference::LoadCertificate(o->cert);
+      // One Sample call for all n rows: its proposal batches, and so the draws,
+      // depend on n (Posterior::Sample), so chunking it would change the numbers
+      // for a seed. The draws are 4 bytes per value; the CSV text (about 5 times
+      // that) is made and written a chunk at a time.
       const at::Tensor samples =
           cert.MakePosterior().Sample(o->n, ContextFor(cert, o->context),
                                       inference::MakeGenerator(static_cast<uint64_t>(o->seed), 0,
                                                                inference::Stream::kSampling));
-      Emit(o->out, cert.space.names(), samples);
+      ChunkedEmit out(o->out, cert.space.names());
+      for (int64_t begin = 0; begin == 0 || begin < samples.size(0); begin += kChunkRows) {
+        out.Append(samples.slice(0, begin, std::min(begin + kChunkRows, samples.size(0))));
+      }
+      out.Finish();
       return 0;
     };
   });
@@ -242,12 +286,23 @@ void AddLogProb(CLI::App* app, Action* action) {
   cmd->callback([o, action] {
     *action = [o] {
       const inference::Certificate cert = inference::LoadCertificate(o->cert);
-      const io::CsvTable table = io::ReadCsv(o->theta);
-      const at::Tensor theta =
-          io::SelectColumns(table, cert.space.names(), o->theta).to(at::kFloat);
-      const at::Tensor lp =
-          cert.MakePosterior().LogProb(theta, ContextFor(cert, o->context), o->normalize);
-      Emit(o->out, {"log_prob"}, lp.unsqueeze(1));
+      // log q is per row, so chunks of rows give the numbers of one batch
+      // (tests/test_cli.cc LogProbAndSampleStreamInChunks) in flat memory.
+      io::CsvChunkReader reader(o->theta);
+      io::CsvTable chunk;
+      int64_t rows = reader.Next(kChunkRows, &chunk);
+      at::Tensor theta = io::SelectColumns(chunk, cert.space.names(), o->theta).to(at::kFloat);
+      const inference::Posterior posterior = cert.MakePosterior();
+      const at::Tensor context = ContextFor(cert, o->context);
+      ChunkedEmit out(o->out, {"log_prob"});
+      while (true) {
+        out.Append(posterior.LogProb(theta, context, o->normalize).unsqueeze(1));
+        if (rows < kChunkRows) break;
+        rows = reader.Next(kChunkRows, &chunk);
+        if (rows == 0) break;
+        theta = io::SelectColumns(chunk, cert.space.names(), o->theta).to(at::kFloat);
+      }
+      out.Finish();
       return 0;
     };
   });

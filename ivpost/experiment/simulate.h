@@ -7,8 +7,10 @@
 
 #include <cstdint>
 #include <string>
+#include <vector>
 
 #include "ivpost/envs/env_options.h"
+#include "ivpost/experiment/spec.h"
 #include "ivpost/io/csv.h"
 
 namespace ivpost::experiment {
@@ -16,10 +18,23 @@ namespace ivpost::experiment {
 /// One simulate call: what to build and what to feed it.
 struct SimulateJob {
   envs::SimulatorSpec simulator;
-  std::string spec_dir = ".";  ///< resolves the simulator's relative paths
-  at::Tensor theta;            ///< float64 [N, D]
-  uint64_t seed = 1;           ///< BatchInfo::seed
+  std::string spec_dir = ".";        ///< resolves the simulator's relative paths
+  at::Tensor theta;                  ///< float64 [N, D]
+  uint64_t seed = 1;                 ///< BatchInfo::seed
+  std::vector<ParameterSpec> prior;  ///< the spec's box, one per theta column; empty for a type
+  std::string prior_source;          ///< the spec file, for messages
 };
+
+/// The rows of job.theta outside job.prior (a coordinate below low, above high or
+/// NaN, compared in float32 as the simulator sees them and as ParameterSpace::Contains
+/// does), with the first one. No rows for a job without a prior.
+struct OutsidePrior {
+  int64_t rows = 0;
+  int64_t first_row = -1;     ///< 0-based data row
+  int64_t first_column = -1;  ///< 0-based index into job.prior
+  double first_value = 0;
+};
+OutsidePrior FindOutsidePrior(const SimulateJob& job);
 
 /// Resolves `target` against the parameter table read from `theta_path`:
 ///  - an existing file is an experiment spec: its simulator and seed, the
@@ -34,6 +49,8 @@ SimulateJob ResolveSimulateTarget(const std::string& target, const io::CsvTable&
                                   const std::string& theta_path);
 
 /// Builds the job's simulator and runs every row in one batch: x float32 [N, C].
+/// Rows outside the spec's prior box are simulated too (the simulator may be
+/// asked anything), with one warning per call naming how many and the first.
 /// Throws what envs::MakeSimulator and the simulator throw.
 at::Tensor RunSimulateJob(const SimulateJob& job);
 

@@ -117,76 +117,110 @@ void CheckHeaderForWriting(const std::vector<std::string>& header) {
   throw std::runtime_error(path + ": cannot write CSV file: " + what + ": " + std::strerror(err));
 }
 
-}  // namespace
+/// One line at a time of ParseCsv's grammar, so that the whole-text parser and
+/// CsvChunkReader give the same rows and the same "<file>:<line>: ..." errors.
+class LineParser {
+ public:
+  explicit LineParser(std::string file) : file_(std::move(file)) {}
 
-CsvTable ParseCsv(const std::string& text, const std::string& name_for_errors) {
-  const std::string& file = name_for_errors;
-  if (text.find_first_not_of(" \t\r\n") == std::string::npos) {
-    Fail(file, 1, "empty file; expected a header row of column names");
-  }
-  CsvTable table;
-  std::vector<double> values;
-  bool have_header = false;
-  size_t columns = 0;
-  size_t rows = 0;
-  size_t line_number = 0;
-  size_t start = 0;
-  while (start < text.size()) {
-    size_t end = text.find('\n', start);
-    if (end == std::string::npos) end = text.size();
-    std::string line = text.substr(start, end - start);
-    start = end + 1;
-    ++line_number;
+  bool have_header() const { return have_header_; }
+  const std::vector<std::string>& header() const { return header_; }
+  size_t rows() const { return rows_; }
+
+  /// One line without its '\n'; a data row's cells are appended to `values`.
+  /// Returns true for a data row.
+  bool Feed(std::string line, std::vector<double>* values) {
+    ++line_number_;
     if (!line.empty() && line.back() == '\r') line.pop_back();
-    if (line_number == 1 && line.compare(0, 3, "\xEF\xBB\xBF") == 0) line.erase(0, 3);  // UTF-8 BOM
+    if (line.find_first_not_of(" \t\r") != std::string::npos) non_blank_ = true;
+    if (line_number_ == 1 && line.compare(0, 3, "\xEF\xBB\xBF") == 0)
+      line.erase(0, 3);  // UTF-8 BOM
     const std::string trimmed = Trim(line);
-    if (trimmed.empty() || trimmed[0] == '#') continue;
+    if (trimmed.empty() || trimmed[0] == '#') return false;
 
     std::vector<std::string> cells = SplitCells(line);
-    if (!have_header) {
+    if (!have_header_) {
       double unused = 0;
       if (std::all_of(cells.begin(), cells.end(),
                       [&](const std::string& c) { return ParseNumber(c, &unused); })) {
-        Fail(file, line_number,
+        Fail(file_, line_number_,
              "missing header row: the first row " + Quoted(trimmed) +
                  " holds numbers; expected column names");
       }
       for (size_t i = 0; i < cells.size(); ++i) {
         if (cells[i].empty())
-          Fail(file, line_number, "empty column name in column " + std::to_string(i + 1));
+          Fail(file_, line_number_, "empty column name in column " + std::to_string(i + 1));
         for (size_t k = 0; k < i; ++k) {
           if (cells[k] == cells[i]) {
-            Fail(file, line_number,
+            Fail(file_, line_number_,
                  "duplicate column name " + Quoted(cells[i]) + " (columns " +
                      std::to_string(k + 1) + " and " + std::to_string(i + 1) + ")");
           }
         }
       }
-      table.header = std::move(cells);
-      columns = table.header.size();
-      have_header = true;
-      continue;
+      header_ = std::move(cells);
+      have_header_ = true;
+      return false;
     }
+    const size_t columns = header_.size();
     if (cells.size() != columns) {
-      Fail(file, line_number,
+      Fail(file_, line_number_,
            "expected " + std::to_string(columns) + " cells, got " + std::to_string(cells.size()));
     }
     for (size_t i = 0; i < columns; ++i) {
       double v = 0;
       if (!ParseNumber(cells[i], &v)) {
-        Fail(file, line_number,
-             "column " + Quoted(table.header[i]) + ": expected a number, got " + Quoted(cells[i]));
+        Fail(file_, line_number_,
+             "column " + Quoted(header_[i]) + ": expected a number, got " + Quoted(cells[i]));
       }
-      values.push_back(v);
+      values->push_back(v);
     }
-    ++rows;
+    ++rows_;
+    return true;
   }
-  if (!have_header)
-    Fail(file, 1, "missing header row: the file holds only comments and blank lines");
-  table.values =
-      at::empty({static_cast<int64_t>(rows), static_cast<int64_t>(columns)}, at::kDouble);
-  std::copy(values.begin(), values.end(), table.values.data_ptr<double>());
-  return table;
+
+  /// At the end of the text: the errors of a file without a header row.
+  void Finish() const {
+    if (!non_blank_) Fail(file_, 1, "empty file; expected a header row of column names");
+    if (!have_header_)
+      Fail(file_, 1, "missing header row: the file holds only comments and blank lines");
+  }
+
+  /// `values` (rows of header().size() cells) as a table.
+  CsvTable Table(const std::vector<double>& values) const {
+    CsvTable table;
+    table.header = header_;
+    const size_t columns = header_.size();
+    const size_t rows = columns == 0 ? 0 : values.size() / columns;
+    table.values =
+        at::empty({static_cast<int64_t>(rows), static_cast<int64_t>(columns)}, at::kDouble);
+    std::copy(values.begin(), values.end(), table.values.data_ptr<double>());
+    return table;
+  }
+
+ private:
+  std::string file_;
+  std::vector<std::string> header_;
+  bool have_header_ = false;
+  bool non_blank_ = false;  ///< a character other than blanks and line ends
+  size_t line_number_ = 0;
+  size_t rows_ = 0;
+};
+
+}  // namespace
+
+CsvTable ParseCsv(const std::string& text, const std::string& name_for_errors) {
+  LineParser parser(name_for_errors);
+  std::vector<double> values;
+  size_t start = 0;
+  while (start < text.size()) {
+    size_t end = text.find('\n', start);
+    if (end == std::string::npos) end = text.size();
+    parser.Feed(text.substr(start, end - start), &values);
+    start = end + 1;
+  }
+  parser.Finish();
+  return parser.Table(values);
 }
 
 CsvTable ReadCsv(const std::string& path) {
@@ -202,7 +236,59 @@ CsvTable ReadCsv(const std::string& path) {
   return ParseCsv(buffer.str(), path);
 }
 
-std::string FormatCsv(const std::vector<std::string>& header, const at::Tensor& values) {
+struct CsvChunkReader::State {
+  State(const std::string& path) : path(path), parser(path) {}
+  std::string path;
+  std::ifstream in;
+  LineParser parser;
+  std::vector<double> values;
+  bool done = false;
+
+  /// Feeds lines until `rows` more data rows (0: until the header row) or the
+  /// end of the file.
+  void Read(size_t rows) {
+    const size_t target = parser.rows() + rows;
+    std::string line;
+    while (!done && (rows == 0 ? !parser.have_header() : parser.rows() < target)) {
+      if (!std::getline(in, line)) {
+        if (in.bad())
+          throw std::runtime_error(path + ": cannot read CSV file: " + std::strerror(errno));
+        done = true;
+        parser.Finish();
+        break;
+      }
+      parser.Feed(std::move(line), &values);
+      line.clear();
+    }
+  }
+};
+
+CsvChunkReader::CsvChunkReader(const std::string& path) : state_(std::make_unique<State>(path)) {
+  std::error_code ec;
+  if (std::filesystem::is_directory(path, ec)) {
+    throw std::runtime_error(path + ": cannot read CSV file: is a directory");
+  }
+  state_->in.open(path, std::ios::binary);
+  if (!state_->in)
+    throw std::runtime_error(path + ": cannot read CSV file: " + std::strerror(errno));
+  state_->Read(0);
+}
+
+CsvChunkReader::~CsvChunkReader() = default;
+
+const std::vector<std::string>& CsvChunkReader::header() const { return state_->parser.header(); }
+
+int64_t CsvChunkReader::Next(int64_t max_rows, CsvTable* chunk) {
+  if (max_rows < 1) throw std::invalid_argument("CsvChunkReader::Next: max_rows must be >= 1");
+  state_->values.clear();
+  state_->Read(static_cast<size_t>(max_rows));
+  *chunk = state_->parser.Table(state_->values);
+  return chunk->values.size(0);
+}
+
+namespace {
+
+void CheckValues(const at::Tensor& values) {
   if (!values.defined() || values.dim() != 2 || !at::isFloatingType(values.scalar_type())) {
     throw std::invalid_argument("CSV values must be a 2-D floating-point tensor, got " +
                                 (values.defined()
@@ -210,82 +296,169 @@ std::string FormatCsv(const std::vector<std::string>& header, const at::Tensor& 
                                            std::string(c10::toString(values.scalar_type()))
                                      : std::string("an undefined tensor")));
   }
+}
+
+void CheckHeaderFits(const std::vector<std::string>& header, const at::Tensor& values) {
   if (static_cast<int64_t>(header.size()) != values.size(1)) {
     throw std::invalid_argument("CSV header has " + std::to_string(header.size()) +
                                 " names but the values have " + std::to_string(values.size(1)) +
                                 " columns");
   }
-  CheckHeaderForWriting(header);
+}
+
+std::string HeaderLine(const std::vector<std::string>& header) {
   std::string out;
   for (size_t i = 0; i < header.size(); ++i) out += (i ? "," : "") + header[i];
   out += '\n';
+  return out;
+}
 
+void AppendRows(std::string* out, const at::Tensor& values) {
   const int64_t rows = values.size(0);
   const int64_t cols = values.size(1);
   // float64 keeps its precision; every narrower float type is exact in float32.
   const bool is_double = values.scalar_type() == at::kDouble;
   at::Tensor v = values.detach().to(at::kCPU, is_double ? at::kDouble : at::kFloat).contiguous();
-  out.reserve(out.size() + static_cast<size_t>(rows * cols) * (is_double ? 20 : 12));
+  out->reserve(out->size() + static_cast<size_t>(rows * cols) * (is_double ? 20 : 12));
   const double* d = is_double ? v.data_ptr<double>() : nullptr;
   const float* f = is_double ? nullptr : v.data_ptr<float>();
   for (int64_t r = 0; r < rows; ++r) {
     for (int64_t c = 0; c < cols; ++c) {
-      if (c) out += ',';
+      if (c) *out += ',';
       if (is_double) {
-        AppendNumber(&out, d[r * cols + c]);
+        AppendNumber(out, d[r * cols + c]);
       } else {
-        AppendNumber(&out, f[r * cols + c]);
+        AppendNumber(out, f[r * cols + c]);
       }
     }
-    out += '\n';
+    *out += '\n';
   }
+}
+
+}  // namespace
+
+std::string FormatCsv(const std::vector<std::string>& header, const at::Tensor& values) {
+  CheckValues(values);
+  CheckHeaderFits(header, values);
+  CheckHeaderForWriting(header);
+  std::string out = HeaderLine(header);
+  AppendRows(&out, values);
   return out;
 }
 
-void WriteCsv(const std::string& out_path, const std::vector<std::string>& header,
-              const at::Tensor& values) {
-  const std::string text = FormatCsv(header, values);
-  // Stdout ("-"), FIFOs and devices are written in place, and a symlink's target is
-  // replaced, not the link: a rename over them would put a plain file there.
-  if (util::IsWrittenInPlace(out_path)) return util::AtomicWriteBytes(out_path, text);
-  const std::string path = util::FollowSymlinks(out_path);
-  const std::string tmp = path + ".tmp." + std::to_string(::getpid());  // unique per process
-  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
-  if (fd < 0) WriteError(path, "open " + tmp, errno);
-  const auto abandon = [&](const std::string& what) {
-    const int err = errno;
-    ::close(fd);
-    ::unlink(tmp.c_str());
-    WriteError(path, what, err);
-  };
+std::string FormatCsvRows(const at::Tensor& values) {
+  CheckValues(values);
+  std::string out;
+  AppendRows(&out, values);
+  return out;
+}
+
+CsvWriter::CsvWriter(const std::string& path, const std::vector<std::string>& header)
+    : columns_(header.size()), in_place_(util::IsWrittenInPlace(path)) {
+  CheckHeaderForWriting(header);
+  if (in_place_) {
+    // Stdout ("-"), FIFOs and devices are written in place: a rename over them
+    // would put a plain file there. Errors read as util/atomic_file.h's.
+    path_ = tmp_ = path;
+    fd_ = path == "-" ? ::dup(STDOUT_FILENO) : ::open(path.c_str(), O_WRONLY | O_CLOEXEC);
+    if (fd_ < 0) throw std::runtime_error(path + ": cannot write: open: " + std::strerror(errno));
+  } else {
+    // A symlink's target is replaced, not the link; the temporary name carries
+    // the PID, so two processes never share one.
+    path_ = util::FollowSymlinks(path);
+    tmp_ = path_ + ".tmp." + std::to_string(::getpid());
+    fd_ = ::open(tmp_.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+    if (fd_ < 0) WriteError(path_, "open " + tmp_, errno);
+  }
+  WriteText(HeaderLine(header));
+}
+
+CsvWriter::~CsvWriter() {
+  if (fd_ >= 0) {
+    ::close(fd_);
+    if (!in_place_) ::unlink(tmp_.c_str());
+  }
+}
+
+void CsvWriter::Abandon(const std::string& what) {
+  const int err = errno;
+  ::close(fd_);
+  fd_ = -1;
+  if (in_place_) {
+    throw std::runtime_error(path_ + ": cannot write: " + what.substr(0, what.find(' ')) + ": " +
+                             std::strerror(err));
+  }
+  ::unlink(tmp_.c_str());
+  WriteError(path_, what, err);
+}
+
+void CsvWriter::WriteText(const std::string& text) {
   size_t done = 0;
   while (done < text.size()) {
-    const ssize_t n = ::write(fd, text.data() + done, text.size() - done);
+    const ssize_t n = ::write(fd_, text.data() + done, text.size() - done);
     if (n < 0) {
       if (errno == EINTR) continue;
-      abandon("write " + tmp);
+      Abandon("write " + tmp_);
     }
     done += static_cast<size_t>(n);
   }
-  if (::fsync(fd) != 0) abandon("fsync " + tmp);
+}
+
+void CsvWriter::Append(const at::Tensor& values) {
+  if (fd_ < 0) throw std::logic_error("CsvWriter::Append after Commit or a failed write");
+  CheckValues(values);
+  if (static_cast<int64_t>(columns_) != values.size(1)) {
+    throw std::invalid_argument("CSV header has " + std::to_string(columns_) +
+                                " names but the values have " + std::to_string(values.size(1)) +
+                                " columns");
+  }
+  std::string text;
+  AppendRows(&text, values);
+  WriteText(text);
+  rows_ += values.size(0);
+}
+
+void CsvWriter::Commit() {
+  if (fd_ < 0) throw std::logic_error("CsvWriter::Commit twice or after a failed write");
+  if (in_place_) {
+    const int fd = fd_;
+    fd_ = -1;
+    if (::close(fd) != 0) {
+      throw std::runtime_error(path_ + ": cannot write: close: " + std::strerror(errno));
+    }
+    return;
+  }
+  if (::fsync(fd_) != 0) Abandon("fsync " + tmp_);
+  const int fd = fd_;
+  fd_ = -1;
   if (::close(fd) != 0) {
     const int err = errno;
-    ::unlink(tmp.c_str());
-    WriteError(path, "close " + tmp, err);
+    ::unlink(tmp_.c_str());
+    WriteError(path_, "close " + tmp_, err);
   }
-  if (::rename(tmp.c_str(), path.c_str()) != 0) {
+  if (::rename(tmp_.c_str(), path_.c_str()) != 0) {
     const int err = errno;
-    ::unlink(tmp.c_str());
-    WriteError(path, "rename " + tmp, err);
+    ::unlink(tmp_.c_str());
+    WriteError(path_, "rename " + tmp_, err);
   }
   // Make the rename itself durable; a failure here loses nothing already written.
-  std::string dir = std::filesystem::path(path).parent_path().string();
+  std::string dir = std::filesystem::path(path_).parent_path().string();
   if (dir.empty()) dir = ".";
   const int dir_fd = ::open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
   if (dir_fd >= 0) {
     ::fsync(dir_fd);
     ::close(dir_fd);
   }
+}
+
+void WriteCsv(const std::string& path, const std::vector<std::string>& header,
+              const at::Tensor& values) {
+  // The checks FormatCsv makes, in its order, before the temporary file exists.
+  CheckValues(values);
+  CheckHeaderFits(header, values);
+  CsvWriter writer(path, header);
+  writer.Append(values);
+  writer.Commit();
 }
 
 at::Tensor SelectColumns(const CsvTable& table, const std::vector<std::string>& names,

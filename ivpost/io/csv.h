@@ -6,6 +6,8 @@
 
 #include <ATen/core/Tensor.h>
 
+#include <cstdint>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -25,6 +27,30 @@ CsvTable ReadCsv(const std::string& path);
 /// Parses CSV text like ReadCsv; `name_for_errors` stands for the file in messages.
 CsvTable ParseCsv(const std::string& text, const std::string& name_for_errors);
 
+/// Reads a CSV file a chunk of rows at a time, so that memory does not grow with
+/// the file (`ivpost log-prob` on a million rows). The rows, and every error with
+/// its "<file>:<line>: <problem>" text, are those ReadCsv gives; an error in a
+/// later row is thrown by the Next call that reaches it.
+class CsvChunkReader {
+ public:
+  /// Opens `path` and reads up to its header row. Throws what ReadCsv throws for
+  /// a missing, unreadable, empty or header-less file.
+  explicit CsvChunkReader(const std::string& path);
+  ~CsvChunkReader();
+  CsvChunkReader(const CsvChunkReader&) = delete;
+  CsvChunkReader& operator=(const CsvChunkReader&) = delete;
+
+  const std::vector<std::string>& header() const;
+
+  /// The next at most `max_rows` (>= 1) rows: chunk->header is the file's header,
+  /// chunk->values float64 [n, K]. Returns n; 0 once every row has been read.
+  int64_t Next(int64_t max_rows, CsvTable* chunk);
+
+ private:
+  struct State;
+  std::unique_ptr<State> state_;
+};
+
 /// The CSV text for a 2-D floating-point tensor (any float dtype, any device).
 /// Each value is written with the fewest digits that read back to exactly the same
 /// value of its dtype (float64 values as doubles, every other dtype as float32);
@@ -33,6 +59,41 @@ CsvTable ParseCsv(const std::string& text, const std::string& name_for_errors);
 /// header name that would not read back (empty, duplicate, or holding ',', '"',
 /// a line break, surrounding blanks, or a leading '#').
 std::string FormatCsv(const std::vector<std::string>& header, const at::Tensor& values);
+
+/// FormatCsv's rows alone, without the header line (the same checks on `values`).
+std::string FormatCsvRows(const at::Tensor& values);
+
+/// Writes a CSV file a chunk of rows at a time: the file holds exactly the text
+/// FormatCsv(header, all rows) would give, written atomically like WriteCsv (to
+/// <target>.tmp.<pid>, fsync, rename on Commit; a symlink's target is replaced;
+/// stdout "-", FIFOs and devices are written in place). Destroyed without Commit,
+/// the temporary file is removed and `path` is left as it was. Throws what WriteCsv
+/// throws (std::invalid_argument for the header or values, std::runtime_error
+/// "<path>: cannot write CSV file: <reason>").
+class CsvWriter {
+ public:
+  CsvWriter(const std::string& path, const std::vector<std::string>& header);
+  ~CsvWriter();
+  CsvWriter(const CsvWriter&) = delete;
+  CsvWriter& operator=(const CsvWriter&) = delete;
+
+  /// Appends the rows of `values`, 2-D floating point with header.size() columns.
+  void Append(const at::Tensor& values);
+  /// fsync, rename onto `path`, fsync the folder.
+  void Commit();
+  /// Rows appended so far.
+  int64_t rows() const { return rows_; }
+
+ private:
+  void WriteText(const std::string& text);
+  [[noreturn]] void Abandon(const std::string& what);
+
+  std::string path_, tmp_;
+  size_t columns_ = 0;
+  bool in_place_ = false;  ///< stdout, a FIFO or a device: no temporary file, no rename
+  int fd_ = -1;
+  int64_t rows_ = 0;
+};
 
 /// Writes FormatCsv(header, values) to `path` atomically: to path + ".tmp", fsync,
 /// then rename, so a crash never leaves a half-written file (a symlink's target is

@@ -1,5 +1,7 @@
 #include "ivpost/rl/evaluate.h"
 
+#include <spdlog/spdlog.h>
+
 #include <algorithm>
 #include <cmath>
 #include <cstring>
@@ -126,6 +128,21 @@ PolicyEvalResult EvaluatePolicyFile(const std::string& policy_path, envs::fetch:
                                     const envs::fetch::PuckParams& puck, int64_t envs_per_batch) {
   const auto start = util::Clock::now();
   const policies::Policy policy = policies::Policy::Load(policy_path);
+  // A policy trained for one task evaluated on another is allowed (a push
+  // policy on pickplace measures how far pushing gets) but is easily a typo.
+  const std::string& trained = policy.metadata().task;
+  if (!trained.empty()) {
+    bool same = false;
+    try {
+      same = envs::fetch::ParseTask(trained) == task;
+    } catch (const std::invalid_argument&) {
+    }
+    if (!same) {
+      spdlog::warn(
+          "policy eval: {} was trained for task '{}' (its metadata {}) but is evaluated on '{}'",
+          policy_path, trained, policies::MetadataPath(policy_path), envs::fetch::TaskName(task));
+    }
+  }
   auto model = envs::fetch::FetchModel::Load(model_path.empty() ? envs::fetch::DefaultTabletopPath()
                                                                 : model_path);
   EpisodeRunner runner(model, task, std::min(episodes, envs_per_batch), workers, puck);
