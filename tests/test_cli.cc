@@ -243,9 +243,9 @@ ivpost::inference::Certificate SaveSmallCertificate(const std::string& path) {
   return cert;
 }
 
-// Issue 15 item 12: log-prob reads and writes in chunks of 65536 rows, and
+// Issue 15 item 12: log-prob reads and writes in chunks (of 16384 rows), and
 // sample writes in chunks; both give the numbers of one batch, on stdout and
-// in --out alike.
+// in --out alike. The row counts span several chunks and end inside one.
 TEST(CommandLine, LogProbAndSampleStreamInChunks) {
   const fs::path dir =
       fs::temp_directory_path() / ("ivpost_cli_chunks_" + std::to_string(::getpid()));

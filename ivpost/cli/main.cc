@@ -79,9 +79,11 @@ void Emit(const std::string& out_path, const std::vector<std::string>& header,
   }
 }
 
-/// Rows per chunk for the commands that stream (log-prob, sample): 65536 rows
-/// of a few float64 columns are a few MB, so memory is flat in the row count.
-constexpr int64_t kChunkRows = 65536;
+/// Rows per chunk for the commands that stream (log-prob, sample), so that memory
+/// is flat in the row count. The flow's activations dominate (about 3.4 KB a row
+/// for the fetchbox_push certificate): 16384 rows add about 50 MB to the process,
+/// 65536 rows about 220 MB (peak RSS, /usr/bin/time -v).
+constexpr int64_t kChunkRows = 16384;
 
 /// Emit for rows that come a chunk at a time: the text is FormatCsv of all the
 /// rows at once, on stdout or in --out (written atomically: a failure part-way
