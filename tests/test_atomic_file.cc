@@ -23,6 +23,7 @@
 #include "ivpost/inference/dataset.h"
 #include "ivpost/io/csv.h"
 #include "ivpost/util/atomic_file.h"
+#include "tests/test_support.h"
 
 namespace fs = std::filesystem;
 using ivpost::util::AtomicWriteStream;
@@ -31,21 +32,6 @@ using ivpost::util::RemoveStaleTemporaries;
 using ivpost::util::TemporaryPath;
 
 namespace {
-
-fs::path FreshDir(const std::string& name) {
-  const fs::path dir =
-      fs::temp_directory_path() / ("ivpost_atomic_" + name + "_" + std::to_string(::getpid()));
-  fs::remove_all(dir);
-  fs::create_directories(dir);
-  return dir;
-}
-
-std::string Slurp(const fs::path& p) {
-  std::ifstream in(p, std::ios::binary);
-  std::stringstream s;
-  s << in.rdbuf();
-  return s.str();
-}
 
 // Names under `dir` that look like temporaries (".tmp" anywhere in the name).
 std::vector<std::string> Temporaries(const fs::path& dir) {
@@ -91,17 +77,17 @@ TEST(AtomicFile, TemporaryNameCarriesThePid) {
 }
 
 TEST(AtomicFile, WritesAndReplacesLeavingNoTemporary) {
-  const fs::path dir = FreshDir("replace");
+  const fs::path dir = ivpost::testing::TempDir("atomic", "replace");
   const std::string path = (dir / "a.txt").string();
   AtomicWriteText(path, "first\n");
   AtomicWriteText(path, "second\n");
-  EXPECT_EQ(Slurp(path), "second\n");
+  EXPECT_EQ(ivpost::testing::ReadFile(path), "second\n");
   EXPECT_TRUE(Temporaries(dir).empty());
   fs::remove_all(dir);
 }
 
 TEST(AtomicFile, FollowsSymlinksAndKeepsThem) {
-  const fs::path dir = FreshDir("symlink");
+  const fs::path dir = ivpost::testing::TempDir("atomic", "symlink");
   fs::create_directories(dir / "real");
   std::ofstream(dir / "real" / "target.csv") << "old\n";
   fs::create_symlink("real/target.csv", dir / "link.csv");  // relative to the link's folder
@@ -109,22 +95,22 @@ TEST(AtomicFile, FollowsSymlinksAndKeepsThem) {
   AtomicWriteText((dir / "link2.csv").string(), "new\n");
   EXPECT_TRUE(fs::is_symlink(fs::symlink_status(dir / "link.csv")));
   EXPECT_TRUE(fs::is_symlink(fs::symlink_status(dir / "link2.csv")));
-  EXPECT_EQ(Slurp(dir / "real" / "target.csv"), "new\n");
+  EXPECT_EQ(ivpost::testing::ReadFile(dir / "real" / "target.csv"), "new\n");
   // A dangling link creates its target.
   fs::create_symlink("real/later.csv", dir / "dangling.csv");
   AtomicWriteText((dir / "dangling.csv").string(), "made\n");
   EXPECT_TRUE(fs::is_symlink(fs::symlink_status(dir / "dangling.csv")));
-  EXPECT_EQ(Slurp(dir / "real" / "later.csv"), "made\n");
+  EXPECT_EQ(ivpost::testing::ReadFile(dir / "real" / "later.csv"), "made\n");
   EXPECT_TRUE(Temporaries(dir).empty());
   fs::remove_all(dir);
 }
 
 TEST(AtomicFile, WritesAFifoInPlace) {
-  const fs::path dir = FreshDir("fifo");
+  const fs::path dir = ivpost::testing::TempDir("atomic", "fifo");
   const fs::path fifo = dir / "pipe.csv";
   ASSERT_EQ(::mkfifo(fifo.c_str(), 0600), 0) << std::strerror(errno);
   std::string got;
-  std::thread reader([&] { got = Slurp(fifo); });
+  std::thread reader([&] { got = ivpost::testing::ReadFile(fifo); });
   AtomicWriteText(fifo.string(), "through the pipe\n");
   reader.join();
   EXPECT_EQ(got, "through the pipe\n");
@@ -160,13 +146,13 @@ TEST(AtomicFile, ADeviceIsWrittenInPlaceAndAFullOneReported) {
 }
 
 TEST(AtomicFile, ADiskFullTextWriteKeepsTheOldFile) {
-  const fs::path dir = FreshDir("full_text");
+  const fs::path dir = ivpost::testing::TempDir("atomic", "full_text");
   const std::string path = (dir / "metrics.csv").string();
   AtomicWriteText(path, "old\n");
   const int rc = WriteUnderFileSizeLimit(
       path, 1024, [&] { AtomicWriteText(path, std::string(64 * 1024, 'x')); });
   EXPECT_EQ(rc, 0);
-  EXPECT_EQ(Slurp(path), "old\n");
+  EXPECT_EQ(ivpost::testing::ReadFile(path), "old\n");
   EXPECT_TRUE(Temporaries(dir).empty());
   fs::remove_all(dir);
 }
@@ -174,19 +160,19 @@ TEST(AtomicFile, ADiskFullTextWriteKeepsTheOldFile) {
 // Before the fix, LibTorch's zip writer threw c10::Error from its destructor
 // (inline_container.cc "unexpected pos") and the process aborted with SIGABRT.
 TEST(AtomicFile, ADiskFullArchiveWriteThrowsKeepsTheOldFileAndLeavesNoTemporary) {
-  const fs::path dir = FreshDir("full_archive");
+  const fs::path dir = ivpost::testing::TempDir("atomic", "full_archive");
   const std::string path = (dir / "data.pt").string();
   ivpost::inference::Dataset small(2, 3);
   small.Append(at::zeros({4, 2}), at::zeros({4, 3}), 1);
   small.Save(path);
-  const std::string before = Slurp(path);
+  const std::string before = ivpost::testing::ReadFile(path);
   const int rc = WriteUnderFileSizeLimit(path, 64 * 1024, [&] {
     ivpost::inference::Dataset big(2, 3);
     big.Append(at::rand({20000, 2}), at::rand({20000, 3}), 1);
     big.Save(path);
   });
   EXPECT_EQ(rc, 0);
-  EXPECT_EQ(Slurp(path), before);
+  EXPECT_EQ(ivpost::testing::ReadFile(path), before);
   EXPECT_TRUE(Temporaries(dir).empty());
   const auto loaded = ivpost::inference::Dataset::Load(path);
   EXPECT_EQ(loaded.size(), 4);
@@ -194,7 +180,7 @@ TEST(AtomicFile, ADiskFullArchiveWriteThrowsKeepsTheOldFileAndLeavesNoTemporary)
 }
 
 TEST(AtomicFile, AStreamWriterErrorNamesTheFileInOneLine) {
-  const fs::path dir = FreshDir("stream_error");
+  const fs::path dir = ivpost::testing::TempDir("atomic", "stream_error");
   const std::string path = (dir / "c.pt").string();
   try {
     AtomicWriteStream(path, [](std::ostream& out) {
@@ -211,7 +197,7 @@ TEST(AtomicFile, AStreamWriterErrorNamesTheFileInOneLine) {
 }
 
 TEST(AtomicFile, RemovesOnlyTheTemporariesOfDeadWriters) {
-  const fs::path dir = FreshDir("stale");
+  const fs::path dir = ivpost::testing::TempDir("atomic", "stale");
   fs::create_directories(dir / "round_1");
   const pid_t dead = ::fork();
   if (dead == 0) ::_exit(0);
@@ -232,12 +218,12 @@ TEST(AtomicFile, RemovesOnlyTheTemporariesOfDeadWriters) {
 
 // io::WriteCsv (every CSV output, `ivpost sample --out` included) keeps the same promises.
 TEST(AtomicFile, CsvFollowsSymlinksAndWritesDevicesInPlace) {
-  const fs::path dir = FreshDir("csv");
+  const fs::path dir = ivpost::testing::TempDir("atomic", "csv");
   std::ofstream(dir / "target.csv") << "old\n";
   fs::create_symlink("target.csv", dir / "link.csv");
   ivpost::io::WriteCsv((dir / "link.csv").string(), {"a", "b"}, at::ones({1, 2}));
   EXPECT_TRUE(fs::is_symlink(fs::symlink_status(dir / "link.csv")));
-  EXPECT_EQ(Slurp(dir / "target.csv"), "a,b\n1,1\n");
+  EXPECT_EQ(ivpost::testing::ReadFile(dir / "target.csv"), "a,b\n1,1\n");
   EXPECT_TRUE(Temporaries(dir).empty());
   fs::remove_all(dir);
 

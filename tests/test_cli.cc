@@ -184,9 +184,10 @@ TEST(CommandLine, NonFiniteContextIsAUsageError) {
   EXPECT_EQ(finite.code, 1) << finite.err;
 }
 
-// `policy eval --json`: one JSON object that parses, with the policy path
-// (here holding a quote and a backslash) escaped.
-TEST(CommandLine, PolicyEvalJsonEscapesThePath) {
+// A policy file with random weights: obs 25 + goal 3 in, the given
+// layer widths (the last is the action's 4), metadata naming `task`.
+void SaveRandomPolicy(const std::string& path, const std::string& task,
+                      const std::vector<int64_t>& widths) {
   at::Generator gen = at::detail::createCPUGenerator(3);
   ivpost::policies::ActorWeights a;
   a.o_mean = at::zeros({25});
@@ -194,18 +195,24 @@ TEST(CommandLine, PolicyEvalJsonEscapesThePath) {
   a.g_mean = at::zeros({3});
   a.g_std = at::ones({3});
   int64_t in = 28;
-  for (int64_t out : {16, 4}) {
+  for (int64_t out : widths) {
     a.weights.push_back((2 * at::rand({out, in}, gen) - 1) / std::sqrt(static_cast<double>(in)));
     a.biases.push_back(at::zeros({out}));
     in = out;
   }
   ivpost::policies::PolicyMetadata meta;
-  meta.task = "reach";
+  meta.task = task;
+  ivpost::policies::SavePolicy(a, meta, path);
+}
+
+// `policy eval --json`: one JSON object that parses, with the policy path
+// (here holding a quote and a backslash) escaped.
+TEST(CommandLine, PolicyEvalJsonEscapesThePath) {
   const fs::path dir =
       fs::temp_directory_path() / ("ivpost_cli_json_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   const std::string path = (dir / "my \"quoted\\ policy.pt").string();
-  ivpost::policies::SavePolicy(a, meta, path);
+  SaveRandomPolicy(path, "reach", {16, 4});
 
   const Result r = Ivpost(
       {"policy", "eval", path, "--task", "reach", "--episodes", "2", "--workers", "1", "--json"});
@@ -347,21 +354,11 @@ TEST(CommandLine, SimulateWarnsOnceAboutThetaOutsideThePrior) {
 // Issue 15 item 13: a policy whose metadata names another task is evaluated,
 // with one warning line naming the file and both tasks.
 TEST(CommandLine, PolicyEvalWarnsAboutAnotherTasksPolicy) {
-  at::Generator gen = at::detail::createCPUGenerator(3);
-  ivpost::policies::ActorWeights a;
-  a.o_mean = at::zeros({25});
-  a.o_std = at::ones({25});
-  a.g_mean = at::zeros({3});
-  a.g_std = at::ones({3});
-  a.weights.push_back((2 * at::rand({4, 28}, gen) - 1) / std::sqrt(28.0));
-  a.biases.push_back(at::zeros({4}));
-  ivpost::policies::PolicyMetadata meta;
-  meta.task = "push";
   const fs::path dir =
       fs::temp_directory_path() / ("ivpost_cli_task_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   const std::string path = (dir / "push.pt").string();
-  ivpost::policies::SavePolicy(a, meta, path);
+  SaveRandomPolicy(path, "push", {4});
   const std::string warning = "policy eval: " + path +
                               " was trained for task 'push' (its metadata " + path +
                               ".yaml) but is evaluated on 'pickplace'";

@@ -17,6 +17,8 @@
 #include <tuple>
 #include <vector>
 
+#include "tests/test_support.h"
+
 namespace ivpost {
 namespace {
 namespace fs = std::filesystem;
@@ -39,18 +41,11 @@ Result Ivpost(const std::string& args) {
   return r;
 }
 
-std::string Read(const fs::path& p) {
-  std::ifstream in(p, std::ios::binary);
-  std::stringstream s;
-  s << in.rdbuf();
-  return s.str();
-}
-
 void Write(const fs::path& p, const std::string& text) { std::ofstream(p) << text; }
 
 // Replaces the first occurrence of `from` in the file.
 void Edit(const fs::path& p, const std::string& from, const std::string& to) {
-  std::string text = Read(p);
+  std::string text = testing::ReadFile(p);
   const size_t at = text.find(from);
   ASSERT_NE(at, std::string::npos) << from << " not in " << text;
   text.replace(at, from.size(), to);
@@ -98,13 +93,13 @@ TEST_F(RunDir, OutRefusesANonEmptyFolderAndAnotherRunButTakesAnEmptyOne) {
   EXPECT_EQ(Count(r.output, "\n"), 1u) << r.output;  // one line
   EXPECT_FALSE(fs::exists(mine / "spec.yaml"));
   EXPECT_FALSE(fs::exists(mine / "ivpost.lock"));
-  EXPECT_EQ(Read(mine / "notes.txt"), "keep me\n");
+  EXPECT_EQ(testing::ReadFile(mine / "notes.txt"), "keep me\n");
 
   const fs::path run = dir_ / "run";
   fs::create_directories(run);  // empty: fine
   r = Ivpost("run " + spec_.string() + " --out " + run.string());
   ASSERT_EQ(r.code, 0) << r.output;
-  const std::string certificate = Read(run / "certificate.pt");
+  const std::string certificate = testing::ReadFile(run / "certificate.pt");
 
   r = Ivpost("run " + spec_.string() + " --set seed=4 --out " + run.string());
   EXPECT_EQ(r.code, 1) << r.output;
@@ -114,8 +109,8 @@ TEST_F(RunDir, OutRefusesANonEmptyFolderAndAnotherRunButTakesAnEmptyOne) {
                           run.string() + ", or pick another --out"),
             std::string::npos)
       << r.output;
-  EXPECT_EQ(Read(run / "certificate.pt"), certificate);
-  EXPECT_EQ(Read(run / "spec.yaml").find("seed: 4"), std::string::npos);
+  EXPECT_EQ(testing::ReadFile(run / "certificate.pt"), certificate);
+  EXPECT_EQ(testing::ReadFile(run / "spec.yaml").find("seed: 4"), std::string::npos);
 }
 
 TEST_F(RunDir, ARunStoppedBeforeItsFirstCheckpointMayBeStartedAgainWithTheSameSpec) {
@@ -135,7 +130,7 @@ TEST_F(RunDir, ARunStoppedBeforeItsFirstCheckpointMayBeStartedAgainWithTheSameSp
 TEST_F(RunDir, ASecondProcessOnALockedRunGetsTheHoldersPid) {
   const fs::path run = dir_ / "run";
   ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string()).code, 0);
-  const std::string pid = Read(run / "ivpost.lock");
+  const std::string pid = testing::ReadFile(run / "ivpost.lock");
   EXPECT_TRUE(std::regex_match(pid, std::regex("[0-9]+\n"))) << pid;
 
   // Hold the lock as a running ivpost would, with a PID of its own.
@@ -172,8 +167,8 @@ TEST_F(RunDir, TwoProcessesAtOnceOnOneDirectory) {
     ::_exit(127);
   }
   const std::string a_pid = std::to_string(a) + "\n";
-  for (int i = 0; i < 1000 && Read(run / "ivpost.lock") != a_pid; ++i) ::usleep(10000);
-  ASSERT_EQ(Read(run / "ivpost.lock"), a_pid);
+  for (int i = 0; i < 1000 && testing::ReadFile(run / "ivpost.lock") != a_pid; ++i) ::usleep(10000);
+  ASSERT_EQ(testing::ReadFile(run / "ivpost.lock"), a_pid);
   const Result b = Ivpost("run " + spec_.string() + " --out " + run.string());
   EXPECT_EQ(b.code, 1) << b.output;
   EXPECT_NE(b.output.find("in use by another ivpost process (PID " + std::to_string(a) + ")"),
@@ -188,7 +183,7 @@ TEST_F(RunDir, ResumeRefusesAChangedModelKeyAndLetsRoundsRiseButNotFall) {
   const fs::path run = dir_ / "run";
   ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string()).code, 0);
   const fs::path edited = run / "spec.yaml";
-  const std::string original = Read(edited);
+  const std::string original = testing::ReadFile(edited);
 
   Edit(edited, "high: 3", "high: 4");
   Result r = Ivpost("run --resume " + run.string());
@@ -256,8 +251,8 @@ TEST_F(RunDir, ARoundOneFailureSaysNoRoundIsSavedAndLogsTheErrorOnce) {
   const size_t at = r.output.find("ivpost run: ");
   ASSERT_NE(at, std::string::npos) << r.output;
   const std::string error = r.output.substr(at + 12, 40);
-  EXPECT_EQ(Count(r.output, error), 1u) << r.output;   // stderr: once
-  EXPECT_EQ(Count(Read(run / "log.txt"), error), 1u);  // the log has it too
+  EXPECT_EQ(Count(r.output, error), 1u) << r.output;                // stderr: once
+  EXPECT_EQ(Count(testing::ReadFile(run / "log.txt"), error), 1u);  // the log has it too
 }
 
 }  // namespace

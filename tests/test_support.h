@@ -10,6 +10,8 @@
 #include <cerrno>
 #include <cstdio>
 #include <filesystem>
+#include <fstream>
+#include <sstream>
 #include <string>
 
 namespace ivpost::testing {
@@ -49,6 +51,14 @@ inline bool PythonHasTorch() {
   static const bool ok = std::filesystem::exists(kPython) &&
                          Shell(std::string(kPython) + " -c 'import torch, numpy'").code == 0;
   return ok;
+}
+
+/// The whole file as bytes ("" when it cannot be opened).
+inline std::string ReadFile(const std::filesystem::path& path) {
+  std::ifstream in(path, std::ios::binary);
+  std::stringstream text;
+  text << in.rdbuf();
+  return text.str();
 }
 
 /// Expects this process to have no child left, running or zombie (after every
