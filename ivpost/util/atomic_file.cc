@@ -156,48 +156,6 @@ void AtomicWriteStream(const std::string& path, const std::function<void(std::os
   AtomicWriteBytes(path, buffer.str());
 }
 
-void AtomicWrite(const std::string& path, const std::function<void(const std::string&)>& write) {
-  const std::string target = path == "-" ? path : FollowSymlinks(path);
-  if (target == "-" || WriteInPlace(target)) {
-    // The callback needs a path: let it write a private temporary, then copy the bytes.
-    std::string scratch = (fs::temp_directory_path() / "ivpost-XXXXXX").string();
-    const int fd = ::mkstemp(scratch.data());
-    if (fd < 0) Fail(path, "create a temporary in " + fs::temp_directory_path().string(), errno);
-    ::close(fd);
-    std::string bytes;
-    try {
-      write(scratch);
-      std::ifstream in(scratch, std::ios::binary);
-      bytes.assign(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
-      if (in.bad()) Fail(path, "read back " + scratch, EIO);
-    } catch (...) {
-      ::unlink(scratch.c_str());
-      throw;
-    }
-    ::unlink(scratch.c_str());
-    AtomicWriteBytes(path, bytes);
-    return;
-  }
-  const std::string tmp = TemporaryPath(target);
-  try {
-    write(tmp);
-    const int fd = ::open(tmp.c_str(), O_RDONLY | O_CLOEXEC);
-    if (fd < 0) Fail(path, "open " + tmp + " for fsync", errno);
-    if (::fsync(fd) != 0) {
-      const int err = errno;
-      ::close(fd);
-      Fail(path, "fsync", err);
-    }
-    ::close(fd);
-    if (::rename(tmp.c_str(), target.c_str()) != 0)
-      Fail(path, "rename the new file into place", errno);
-  } catch (...) {
-    ::unlink(tmp.c_str());
-    throw;
-  }
-  FsyncFolderOf(target);
-}
-
 int RemoveStaleTemporaries(const std::string& dir) {
   std::error_code ec;
   std::vector<fs::path> stale;

@@ -42,11 +42,6 @@ void AtomicWriteText(const std::string& path, const std::string& text);
 /// `write` is rethrown as one std::runtime_error naming `path` (its first line only).
 void AtomicWriteStream(const std::string& path, const std::function<void(std::ostream&)>& write);
 
-/// Calls write(tmp_path) to produce the file, then makes it durable and moves it to
-/// `path`. Throws std::runtime_error naming `path` on failure (the target is left
-/// untouched, the temporary removed). Prefer AtomicWriteStream for torch archives.
-void AtomicWrite(const std::string& path, const std::function<void(const std::string&)>& write);
-
 /// Removes, under `dir` and its subfolders, the temporaries `<name>.tmp.<pid>` whose
 /// process is gone (killed mid-write); a live process's are kept. Returns how many
 /// were removed. A missing `dir` removes nothing.
