@@ -132,6 +132,14 @@ TEST(CommandLine, UsageErrorsExitTwoNamingTheCommand) {
       {{"bench", "apt", "--rows", "x"}, "ivpost bench apt: --rows"},
       {{"bench", "apt", "--threads", "1,0"}, "ivpost bench apt: --threads"},
       {{"bench", "pour", "--n", "0"}, "ivpost bench pour: --n"},
+      // Issue 15 item 9: thread and worker counts on the command line have the
+      // spec's limit, named in the message.
+      {{"bench", "apt", "--threads", "1,5000"}, "ivpost bench apt: --threads"},
+      {{"bench", "pour", "--workers", "100000"}, "ivpost bench pour: --workers"},
+      {{"bench", "rollout", "--workers", "2000"}, "ivpost bench rollout: --workers"},
+      {{"bench", "her", "--threads", "1025"}, "ivpost bench her: --threads"},
+      {{"policy", "eval", "p.pt", "--task", "push", "--workers", "100000"},
+       "ivpost policy eval: --workers"},
       {{"sample", "c.pt", "--bogus"}, "ivpost sample: unknown option '--bogus'"},
       {{"export-cert", "c.pt"}, "ivpost export-cert: export-cert needs CERT and OUT.pt"},
       {{"sample", "c.pt", "-n", "0"}, "ivpost sample: -n"},
@@ -150,6 +158,10 @@ TEST(CommandLine, UsageErrorsExitTwoNamingTheCommand) {
     for (const auto& a : c.args) name += " " + a;
     EXPECT_EQ(r.code, 2) << name << "\n" << r.err;
     EXPECT_EQ(r.err.rfind(c.prefix, 0), 0u) << name << "\n" << r.err;
+    if (c.prefix.find("--workers") != std::string::npos ||
+        (c.prefix.find("--threads") != std::string::npos && name.find(",0") == std::string::npos)) {
+      EXPECT_NE(r.err.find("must be <= 1024"), std::string::npos) << name << "\n" << r.err;
+    }
   }
   // No command at all: the help on stderr, exit 2.
   const Result none = Ivpost({});

@@ -95,6 +95,23 @@ TEST(Posterior, SamplesNeverLeaveTheSupport) {
   EXPECT_LT(acc, 0.6);
 }
 
+// `ivpost sample` streams: SampleEach hands over Sample's rows, in order, one
+// proposal batch (at most max_batch rows) at a time.
+TEST(Posterior, SampleEachGivesSampleRowsInBatchesOfAtMostMaxBatch) {
+  PosteriorSamplingOptions opt;
+  opt.max_batch = 700;
+  Posterior post(LeakyFlow(), BoxUniform(ParameterSpace({"a"}, {0}, {1})), opt);
+  const at::Tensor all = post.Sample(5000, at::zeros({1}), Gen(9));
+  std::vector<at::Tensor> parts;
+  post.SampleEach(5000, at::zeros({1}), Gen(9), [&parts](const at::Tensor& rows) {
+    EXPECT_GE(rows.size(0), 1);
+    EXPECT_LE(rows.size(0), 700);
+    parts.push_back(rows.clone());
+  });
+  EXPECT_GT(parts.size(), 7u);
+  EXPECT_TRUE(at::equal(at::cat(parts), all));
+}
+
 TEST(Posterior, LogProbIsMinusInfOutsideAndTheNormalisedDensityIntegratesToOne) {
   Posterior post(LeakyFlow(), BoxUniform(ParameterSpace({"a"}, {0}, {1})));
   const at::Tensor outside = at::tensor(std::vector<float>{-0.1f, 1.5f}).view({2, 1});

@@ -45,6 +45,13 @@ uint64_t HashDoubles(const std::vector<double>& v) {
 TEST(WorkerPool, RejectsZeroWorkers) {
   EXPECT_THROW(WorkerPool(0), std::invalid_argument);
   EXPECT_THROW(WorkerPool(-3), std::invalid_argument);
+  // Issue 15 item 9: a typo must not start thousands of threads.
+  try {
+    WorkerPool pool(ivpost::util::kMaxThreads + 1);
+    FAIL() << "no error";
+  } catch (const std::invalid_argument& e) {
+    EXPECT_STREQ(e.what(), "WorkerPool: at most 1024 workers, got 1025");
+  }
 }
 
 TEST(WorkerPool, EveryItemExactlyOnceWithValidWorkerIds) {

@@ -211,7 +211,8 @@ void AddBenchApt(CLI::App* bench, Action* action) {
   auto o = std::make_shared<Options>();
   CLI::App* cmd = bench->add_subcommand(
       "apt", "seconds per NLL and atomic APT epoch, samples/s, and memory over a 10-round run");
-  AddIntList(cmd, "--threads", &o->config.threads, "torch thread counts to time");
+  AddIntList(cmd, "--threads", &o->config.threads, "torch thread counts to time",
+             util::kMaxThreads);
   cmd->add_option("--rows", o->config.rows, "training rows N")
       ->check(AtLeast(1))
       ->capture_default_str();

@@ -102,7 +102,7 @@ void AddBenchHer(CLI::App* bench, Action* action) {
   auto o = std::make_shared<Options>();
   CLI::App* cmd = bench->add_subcommand("her", "DDPG update cost, Fetch env steps/s");
   AddIntList(cmd, "--batch", &o->batches, "DDPG batch sizes");
-  AddIntList(cmd, "--threads", &o->threads, "torch thread counts");
+  AddIntList(cmd, "--threads", &o->threads, "torch thread counts", util::kMaxThreads);
   cmd->add_option("--steps", o->steps, "env steps per task")
       ->check(AtLeast(1))
       ->capture_default_str();

@@ -171,7 +171,7 @@ void AddBenchPour(CLI::App* bench, Action* action) {
       ->check(AtLeast(0));
   cmd->add_option("--seed", o->seed, "prior draw stream")->capture_default_str();
   cmd->add_option("--workers", o->workers, "pours run side by side")
-      ->check(AtLeast(1))
+      ->check(ThreadCount())
       ->capture_default_str();
   cmd->add_option("--tolerance", o->tolerance, "--compare: largest |x_fast - x_literal| accepted")
       ->check(CLI::Validator(

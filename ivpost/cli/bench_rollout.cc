@@ -262,7 +262,7 @@ void AddBenchRollout(CLI::App* bench, Action* action) {
   auto o = std::make_shared<RolloutBenchConfig>();
   CLI::App* cmd =
       bench->add_subcommand("rollout", "FetchBox env steps/s, raw physics vs full rollouts");
-  AddIntList(cmd, "--workers", &o->workers, "worker counts");
+  AddIntList(cmd, "--workers", &o->workers, "worker counts", util::kMaxThreads);
   cmd->add_option("--envs", o->envs_per_worker, "envs per worker")
       ->check(AtLeast(1))
       ->capture_default_str();

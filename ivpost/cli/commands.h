@@ -7,9 +7,12 @@
 
 #include <cstdint>
 #include <functional>
+#include <limits>
 #include <stdexcept>
 #include <string>
 #include <vector>
+
+#include "ivpost/util/worker_pool.h"  // util::kMaxThreads
 
 namespace CLI {
 class App;
@@ -30,10 +33,17 @@ using Action = std::function<int()>;
 /// Applies to each item of a comma-separated list option.
 CLI::Validator AtLeast(int64_t min);
 
-/// A comma-separated list of integers >= 1 (thread, worker or batch counts):
-/// `--threads 1,2`; `values` holds the defaults and gets the parsed list.
+/// An integer option's check: a whole integer in [min, max]; the message names
+/// the bound that failed.
+CLI::Validator Between(int64_t min, int64_t max);
+
+/// A thread or worker count: Between(1, util::kMaxThreads).
+CLI::Validator ThreadCount();
+
+/// A comma-separated list of integers in [1, max] (thread, worker or batch
+/// counts): `--threads 1,2`; `values` holds the defaults and gets the parsed list.
 void AddIntList(CLI::App* cmd, const std::string& name, std::vector<int64_t>* values,
-                const std::string& description);
+                const std::string& description, int64_t max = std::numeric_limits<int64_t>::max());
 
 /// Declares `bench apt|pour|her|rollout` under `bench`.
 void AddBenchApt(CLI::App* bench, Action* action);

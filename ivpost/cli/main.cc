@@ -41,29 +41,36 @@
 
 namespace ivpost::cli {
 
-CLI::Validator AtLeast(int64_t min) {
+CLI::Validator Between(int64_t min, int64_t max) {
+  const bool bounded = max != std::numeric_limits<int64_t>::max();
   return CLI::Validator(
-      [min](std::string& text) -> std::string {
+      [min, max, bounded](std::string& text) -> std::string {
         try {
           size_t used = 0;
           const long long v = std::stoll(text, &used);
           if (used != text.size()) return "expected an integer, got '" + text + "'";
           if (v < min) return "must be >= " + std::to_string(min) + ", got " + text;
+          if (bounded && v > max) return "must be <= " + std::to_string(max) + ", got " + text;
           return "";
         } catch (const std::exception&) {
           return "expected an integer, got '" + text + "'";
         }
       },
-      "INT>=" + std::to_string(min));
+      bounded ? "INT in [" + std::to_string(min) + ", " + std::to_string(max) + "]"
+              : "INT>=" + std::to_string(min));
 }
 
+CLI::Validator AtLeast(int64_t min) { return Between(min, std::numeric_limits<int64_t>::max()); }
+
+CLI::Validator ThreadCount() { return Between(1, util::kMaxThreads); }
+
 void AddIntList(CLI::App* cmd, const std::string& name, std::vector<int64_t>* values,
-                const std::string& description) {
+                const std::string& description, int64_t max) {
   cmd->add_option(name, *values, description)
       ->type_name("N[,N...]")
       ->delimiter(',')
       ->allow_extra_args(false)  // one list per occurrence: `--threads 1 SPEC` leaves SPEC alone
-      ->check(AtLeast(1))
+      ->check(Between(1, max))
       ->capture_default_str();
 }
 
@@ -251,18 +258,14 @@ void AddSample(CLI::App* app, Action* action) {
   cmd->callback([o, action] {
     *action = [o] {
       const inference::Certificate cert = inference::LoadCertificate(o->cert);
-      // One Sample call for all n rows: its proposal batches, and so the draws,
-      // depend on n (Posterior::Sample), so chunking it would change the numbers
-      // for a seed. The draws are 4 bytes per value; the CSV text (about 5 times
-      // that) is made and written a chunk at a time.
-      const at::Tensor samples =
-          cert.MakePosterior().Sample(o->n, ContextFor(cert, o->context),
-                                      inference::MakeGenerator(static_cast<uint64_t>(o->seed), 0,
-                                                               inference::Stream::kSampling));
+      // SampleEach gives Sample's rows (which depend on n through its proposal
+      // batches, so n cannot be split into calls) one accepted batch at a time:
+      // memory is flat in n, and the CSV is written as the rows come.
       ChunkedEmit out(o->out, cert.space.names());
-      for (int64_t begin = 0; begin == 0 || begin < samples.size(0); begin += kChunkRows) {
-        out.Append(samples.slice(0, begin, std::min(begin + kChunkRows, samples.size(0))));
-      }
+      cert.MakePosterior().SampleEach(
+          o->n, ContextFor(cert, o->context),
+          inference::MakeGenerator(static_cast<uint64_t>(o->seed), 0, inference::Stream::kSampling),
+          [&out](const at::Tensor& rows) { out.Append(rows); });
       out.Finish();
       return 0;
     };
@@ -546,7 +549,7 @@ void AddPolicy(CLI::App* app, Action* action) {
       ->capture_default_str();
   cmd->add_option("--seed", o->seed, "episode seed")->capture_default_str();
   cmd->add_option("--workers", o->workers, "worker threads")
-      ->check(AtLeast(1))
+      ->check(ThreadCount())
       ->capture_default_str();
   cmd->add_option("--model", o->model, "MJCF model (default: the Fetch tabletop)")
       ->type_name("MJCF");

@@ -11,6 +11,7 @@
 #include <vector>
 
 #include "ivpost/experiment/spec_tree.h"
+#include "ivpost/util/worker_pool.h"
 
 namespace ivpost::experiment::spec_detail {
 
@@ -29,10 +30,8 @@ const Doc& Require(const Doc& map, const std::string& path, const std::string& k
 /// large counts can be written in exponent form.
 int64_t GetInt(const Doc& d, const std::string& path, int64_t min,
                int64_t max = std::numeric_limits<int64_t>::max());
-/// The most threads (or worker processes) one count key may ask for: far above any
-/// machine this runs on, low enough that a typo (`threads: 100000`) cannot start
-/// thousands of threads.
-inline constexpr int64_t kMaxThreads = 1024;
+/// The most threads (or worker processes) one count key may ask for (util/worker_pool.h).
+inline constexpr int64_t kMaxThreads = util::kMaxThreads;
 /// A thread or worker count in [1, kMaxThreads]; the lower bound keeps GetInt's
 /// message, the upper one names the limit.
 int64_t GetThreadCount(const Doc& d, const std::string& path);

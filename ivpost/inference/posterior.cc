@@ -39,9 +39,16 @@ Posterior::Posterior(flows::Maf flow, BoxUniform prior, PosteriorSamplingOptions
 }
 
 at::Tensor Posterior::Sample(int64_t n, const at::Tensor& context, at::Generator generator) const {
+  std::vector<at::Tensor> accepted;
+  SampleEach(n, context, std::move(generator),
+             [&accepted](const at::Tensor& rows) { accepted.push_back(rows); });
+  return accepted.empty() ? at::empty({0, prior_.space().dim()}) : at::cat(accepted);
+}
+
+void Posterior::SampleEach(int64_t n, const at::Tensor& context, at::Generator generator,
+                           const std::function<void(const at::Tensor&)>& emit) const {
   torch::NoGradGuard no_grad;
   const auto t0 = util::Clock::now();
-  std::vector<at::Tensor> accepted;
   int64_t have = 0, proposed = 0, kept = 0;
   bool warned = false;
   int64_t batch = std::min(n, options_.max_batch);
@@ -52,8 +59,9 @@ at::Tensor Posterior::Sample(int64_t n, const at::Tensor& context, at::Generator
     proposed += batch;
     kept += good.size(0);
     if (good.size(0) > 0) {
-      accepted.push_back(good.slice(0, 0, std::min<int64_t>(good.size(0), n - have)));
-      have += accepted.back().size(0);
+      const at::Tensor rows = good.slice(0, 0, std::min<int64_t>(good.size(0), n - have));
+      have += rows.size(0);
+      emit(rows);
     }
     const double acceptance = static_cast<double>(kept) / static_cast<double>(proposed);
     if (!warned && acceptance < options_.warn_acceptance && proposed >= 1000) {
@@ -78,7 +86,6 @@ at::Tensor Posterior::Sample(int64_t n, const at::Tensor& context, at::Generator
     batch = static_cast<int64_t>(std::min<double>(
         options_.max_batch, std::max(1.5 * remaining / std::max(acceptance, 1e-12), 100.0)));
   }
-  return have == 0 ? at::empty({0, prior_.space().dim()}) : at::cat(accepted);
 }
 
 double Posterior::Acceptance(const at::Tensor& context, int64_t n) const {

@@ -6,6 +6,7 @@
 // correction) so that it integrates to 1 over the box.
 #pragma once
 
+#include <functional>
 #include <map>
 #include <mutex>
 #include <stdexcept>
@@ -33,6 +34,13 @@ class Posterior {
   /// options.warn_acceptance; throws SamplingError past max_proposals draws or
   /// max_seconds instead of hanging.
   at::Tensor Sample(int64_t n, const at::Tensor& context, at::Generator generator) const;
+
+  /// Sample's draws, handed to `emit` as they are accepted instead of kept: the
+  /// same rows in the same order for the same (n, context, generator), so that
+  /// memory stays flat in n (one proposal batch, at most options.max_batch
+  /// rows, at a time). Each call gets [k, D] with k >= 1; the k sum to n.
+  void SampleEach(int64_t n, const at::Tensor& context, at::Generator generator,
+                  const std::function<void(const at::Tensor&)>& emit) const;
 
   /// log q(theta | context) [N], -inf outside the support. With normalize, minus
   /// log(acceptance), the acceptance estimated from `normalizer_samples` flow

@@ -14,6 +14,10 @@ WorkerPool::WorkerPool(int64_t workers) {
   if (workers < 1) {
     throw std::invalid_argument("WorkerPool: workers must be >= 1, got " + std::to_string(workers));
   }
+  if (workers > kMaxThreads) {
+    throw std::invalid_argument("WorkerPool: at most " + std::to_string(kMaxThreads) +
+                                " workers, got " + std::to_string(workers));
+  }
   threads_.reserve(static_cast<size_t>(workers));
   for (int64_t w = 0; w < workers; ++w) threads_.emplace_back([this, w] { WorkerLoop(w); });
 }

@@ -19,13 +19,18 @@
 
 namespace ivpost::util {
 
+/// The most threads (or worker processes) one count may ask for, in a spec or on
+/// the command line: far above any machine this runs on, low enough that a typo
+/// (`threads: 100000`) cannot start thousands of threads.
+inline constexpr int64_t kMaxThreads = 1024;
+
 class WorkerPool {
  public:
   /// fn(item, worker_id): item in [0, n_items), worker_id in [0, size()).
   using ItemFn = std::function<void(int64_t item, int64_t worker_id)>;
 
-  /// Starts `workers` threads (>= 1; std::invalid_argument otherwise). They
-  /// sleep on a condition variable between batches. Typical: 1-16.
+  /// Starts `workers` threads (in [1, kMaxThreads]; std::invalid_argument
+  /// otherwise). They sleep on a condition variable between batches. Typical: 1-16.
   explicit WorkerPool(int64_t workers);
   /// Joins the threads (waits for nothing else: ParallelFor is synchronous).
   ~WorkerPool();
