@@ -7,6 +7,7 @@
 set(IVPOST_UTIL_SOURCES
   util/atomic_file.cc
   util/paths.cc
+  util/signals.cc
   util/subprocess.cc
   util/worker_pool.cc
 )

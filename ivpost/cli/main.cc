@@ -36,6 +36,7 @@
 #include "ivpost/selection/selection.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/paths.h"
+#include "ivpost/util/signals.h"
 #include "ivpost/util/stats.h"
 #include "ivpost/util/subprocess.h"
 
@@ -677,6 +678,9 @@ std::string UsageMessage(const CLI::ParseError& e, CLI::App* leaf, const std::st
 }  // namespace ivpost::cli
 
 int main(int argc, char** argv) {
+  // First, while this is the only thread: SIGINT and SIGTERM stop the children,
+  // say what is saved and exit 130 or 143 (util/signals.h).
+  ivpost::util::StartInterruptWatcher("ivpost");
   // Flow training allocates many ~400 KB tensors per step; above glibc's mmap
   // threshold each one is a fresh mmap with page faults. Keeping them on the
   // heap made atomic APT epochs ~30% faster here (ivpost bench apt).
@@ -735,16 +739,24 @@ int main(int argc, char** argv) {
   // Data errors keep their old prefix, the first word of the command.
   const std::string command = path.substr(0, path.find(' '));
   ivpost::io::SetupLogging();
+  // An error caused by an interrupt (a simulator the watcher stopped) is not
+  // reported: ParkIfInterrupted waits for the watcher to end the process.
+  int code = 0;
   try {
-    return action();
+    code = action();
   } catch (const UsageError& e) {
+    ivpost::util::ParkIfInterrupted();
     std::cerr << "ivpost " << path << ": " << e.what() << "\n";
-    return 2;
+    code = 2;
   } catch (const c10::Error& e) {
+    ivpost::util::ParkIfInterrupted();
     std::cerr << "ivpost " << command << ": " << e.what_without_backtrace() << "\n";
-    return 1;
+    code = 1;
   } catch (const std::exception& e) {
+    ivpost::util::ParkIfInterrupted();
     std::cerr << "ivpost " << command << ": " << e.what() << "\n";
-    return 1;
+    code = 1;
   }
+  ivpost::util::FinishInterruptHandling();
+  return code;
 }

@@ -8,6 +8,7 @@
 #include <unistd.h>
 #include <yaml-cpp/yaml.h>
 
+#include <atomic>
 #include <cerrno>
 #include <chrono>
 #include <cstdlib>
@@ -27,6 +28,7 @@
 #include "ivpost/io/progress.h"
 #include "ivpost/io/tfevents.h"
 #include "ivpost/util/atomic_file.h"
+#include "ivpost/util/signals.h"
 
 #ifndef IVPOST_VERSION
 #define IVPOST_VERSION "0.1.0"
@@ -272,9 +274,12 @@ void CheckResumedSpec(const fs::path& spec_path, const std::string& started_yaml
 // a checkpoint always describes files that exist.
 class RunWriter : public inference::SequentialObserver {
  public:
+  // `saved_rounds`: how many rounds the checkpoint on disk holds, for the line
+  // on interrupt (util/signals.h); updated with each checkpoint.
   RunWriter(const ExperimentSpec& spec, std::string run_dir, std::vector<std::vector<double>> rows,
-            int64_t epoch_offset)
+            int64_t epoch_offset, std::atomic<int64_t>* saved_rounds)
       : spec_(spec),
+        saved_rounds_(saved_rounds),
         run_dir_(std::move(run_dir)),
         metrics_rows_(std::move(rows)),
         events_(run_dir_),
@@ -324,6 +329,7 @@ class RunWriter : public inference::SequentialObserver {
                       const at::Tensor& samples, double success_rate);
 
   const ExperimentSpec& spec_;
+  std::atomic<int64_t>* saved_rounds_;
   std::string run_dir_;
   std::vector<std::vector<double>> metrics_rows_;
   io::EventWriter events_;
@@ -425,7 +431,14 @@ void RunWriter::OnRoundEnd(const inference::RoundSummary& s,
   WriteSummary(run_dir_, SummaryInfoOf(spec_), metrics_rows_, {});
 
   fs::create_directories(fs::path(run_dir_) / "checkpoint");
-  state.SaveCheckpoint((fs::path(run_dir_) / "checkpoint" / "state.pt").string());
+  {
+    // The checkpoint and the count the interrupt line reports change together:
+    // an interrupt waits for both, and the rename inside leaves the old
+    // checkpoint or the new one, never a torn file.
+    const util::CommitSection commit;
+    state.SaveCheckpoint((fs::path(run_dir_) / "checkpoint" / "state.pt").string());
+    saved_rounds_->store(s.round + 1);
+  }
   spdlog::info(
       "round {}/{} done: reward mean {} max {} | r* = [{}] | {} epochs ({:.1f} s) | "
       "proposal acceptance {:.3f} | {:.1f} s",
@@ -489,6 +502,21 @@ void LogErrorToFileOnly(const std::string& message) {
 // `started_rounds`: inference.rounds when the run started (0: not recorded).
 RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool resume,
                    int64_t started_rounds = 0) {
+  // What the line on SIGINT or SIGTERM says (util/signals.h): the rounds the
+  // checkpoint holds; -1 while a resume has not read it yet (the run is then as
+  // the last process left it).
+  std::atomic<int64_t> saved_rounds(resume ? -1 : 0);
+  const util::InterruptNote note([&saved_rounds, run_dir]() -> std::string {
+    const int64_t n = saved_rounds.load();
+    if (n == 0) {
+      return "no round of " + run_dir +
+             " is saved yet; run the same command again to start it over";
+    }
+    const std::string saved = n < 0    ? " is as the last process left it"
+                              : n == 1 ? " has round 1 saved"
+                                       : " has rounds 1.." + std::to_string(n) + " saved";
+    return run_dir + saved + "; continue with: ivpost run --resume " + run_dir;
+  });
   io::SetupLogging((fs::path(run_dir) / "log.txt").string());
   at::set_num_threads(static_cast<int>(spec.threads));
   const c10::Device device(spec.device);
@@ -543,13 +571,15 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
   int64_t epoch_offset = 0;
   for (const auto& row : previous_rows)
     epoch_offset += static_cast<int64_t>(row[MetricsColumn(row, "epochs")]);
-  RunWriter writer(spec, run_dir, previous_rows, epoch_offset);
+  saved_rounds.store(inference.next_round());
+  RunWriter writer(spec, run_dir, previous_rows, epoch_offset, &saved_rounds);
   RunOutcome out;
   out.run_dir = run_dir;
   out.certificate_path = writer.certificate_path();
   try {
     out.rounds = inference.Run(&writer);
   } catch (const std::exception& e) {
+    util::ParkIfInterrupted();  // a simulator the interrupt stopped: the watcher reports
     LogErrorToFileOnly(e.what());
     if (inference.next_round() == 0) {
       spdlog::error(

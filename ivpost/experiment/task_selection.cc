@@ -18,6 +18,7 @@
 #include "ivpost/inference/certificate.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/paths.h"
+#include "ivpost/util/signals.h"
 #include "ivpost/util/subprocess.h"
 
 namespace ivpost::experiment {
@@ -185,6 +186,12 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   const fs::path cert_root =
       t.certificates_dir.empty() ? out_dir / "certificates" : fs::path(t.certificates_dir);
   fs::create_directories(out_dir);
+  // On SIGINT or SIGTERM (util/signals.h), after the note of the run in
+  // progress, if any: a run that finished is reused, one stopped part-way is
+  // resumed with the command that its own note names.
+  const util::InterruptNote note([spec = t.source_path, root = cert_root.string()] {
+    return "ivpost select-experiment " + spec + " reuses the runs finished under " + root;
+  });
   std::vector<std::string> csv_lines = {
       "subset,dimension,method,mean_reward,standard_error,trials,failed_rollouts"};
   std::vector<std::string> methods_order;

@@ -17,6 +17,7 @@
 #include <system_error>
 
 #include "ivpost/util/atomic_file.h"
+#include "ivpost/util/signals.h"
 
 namespace ivpost::io {
 namespace {
@@ -367,8 +368,11 @@ CsvWriter::CsvWriter(const std::string& path, const std::vector<std::string>& he
     // the PID, so two processes never share one.
     path_ = util::FollowSymlinks(path);
     tmp_ = path_ + ".tmp." + std::to_string(::getpid());
+    // Created and registered at once: an interrupt removes it (util/signals.h).
+    const util::CommitSection commit;
     fd_ = ::open(tmp_.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
     if (fd_ < 0) WriteError(path_, "open " + tmp_, errno);
+    registration_ = std::make_unique<util::TemporaryFileRegistration>(tmp_);
   }
   WriteText(HeaderLine(header));
 }
@@ -428,6 +432,7 @@ void CsvWriter::Commit() {
     }
     return;
   }
+  const util::CommitSection commit;  // an interrupt sees the old file or the new one
   if (::fsync(fd_) != 0) Abandon("fsync " + tmp_);
   const int fd = fd_;
   fd_ = -1;

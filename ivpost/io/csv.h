@@ -11,6 +11,10 @@
 #include <string>
 #include <vector>
 
+namespace ivpost::util {
+class TemporaryFileRegistration;
+}  // namespace ivpost::util
+
 namespace ivpost::io {
 
 struct CsvTable {
@@ -93,6 +97,8 @@ class CsvWriter {
   bool in_place_ = false;  ///< stdout, a FIFO or a device: no temporary file, no rename
   int fd_ = -1;
   int64_t rows_ = 0;
+  /// The temporary, for an interrupt to remove (util/signals.h).
+  std::unique_ptr<util::TemporaryFileRegistration> registration_;
 };
 
 /// Writes FormatCsv(header, values) to `path` atomically: to path + ".tmp", fsync,

@@ -6,6 +6,7 @@
 #include <torch/serialize/output-archive.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <filesystem>
 #include <stdexcept>
@@ -20,6 +21,7 @@
 #include "ivpost/rl/replay_buffer.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/random.h"
+#include "ivpost/util/signals.h"
 #include "ivpost/util/timer.h"
 
 namespace ivpost::rl {
@@ -208,6 +210,14 @@ TrainResult HerTrainer::Train(bool fresh) {
     spdlog::info("training {} ({} task) from scratch into {}", c.name, fetch::TaskName(c.task),
                  c.training_dir);
   }
+  // The epochs state.pt holds, for the line on SIGINT or SIGTERM (util/signals.h).
+  std::atomic<int64_t> saved_epochs(result.resumed ? n.epoch : 0);
+  const util::InterruptNote note([&saved_epochs, state_path]() -> std::string {
+    const int64_t e = saved_epochs.load();
+    if (e == 0) return "no epoch of this training is saved yet";
+    return state_path + (e == 1 ? " has epoch 1" : " has epochs 1.." + std::to_string(e)) +
+           " saved; run the same command again (without --fresh) to continue";
+  });
   spdlog::info(
       "her: {} rollouts/cycle, batch {}, {} cycles x {} updates per epoch, {} torch threads, {} "
       "env workers",
@@ -349,7 +359,11 @@ TrainResult HerTrainer::Train(bool fresh) {
     meta.source += " (epoch " + std::to_string(n.epoch) + ", not yet measured)";
     policies::SavePolicy(agent.ExportActor(), meta, latest_path);
     WriteMetrics(metrics_path, history);
-    SaveState(state_path, c, agent, n, history);
+    {
+      const util::CommitSection commit;  // the checkpoint and the count together
+      SaveState(state_path, c, agent, n, history);
+      saved_epochs.store(n.epoch);
+    }
 
     for (const EpochColumn& col : kEpochColumns) {
       if (col.tag != nullptr) events.AddScalar(col.tag, rec.epoch, col.get(rec));

@@ -13,10 +13,14 @@
 #include <filesystem>
 #include <fstream>
 #include <iterator>
+#include <mutex>
 #include <sstream>
 #include <stdexcept>
 #include <system_error>
+#include <utility>
 #include <vector>
+
+#include "ivpost/util/signals.h"
 
 namespace ivpost::util {
 namespace {
@@ -75,6 +79,18 @@ void FsyncFolderOf(const std::string& target) {
   }
 }
 
+// The temporaries of writes still open (TemporaryFileRegistration). Never
+// destroyed: the watcher may use it while main's static destructors run.
+struct Temporaries {
+  std::mutex mu;
+  std::vector<std::string> paths;
+};
+
+Temporaries& InFlight() {
+  static Temporaries* t = new Temporaries;
+  return *t;
+}
+
 std::string FirstLine(const char* what) {
   std::string s(what);
   const size_t end = s.find('\n');
@@ -116,6 +132,10 @@ void AtomicWriteBytes(const std::string& path, std::string_view bytes) {
     WriteInPlaceBytes(path, target, bytes);
     return;
   }
+  // From the temporary's creation to its rename: an interrupt waits for this
+  // to end, so it never leaves the temporary behind nor the target half
+  // replaced (rename(2) replaces it whole or not at all).
+  const CommitSection commit;
   const std::string tmp = TemporaryPath(target);
   const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0666);
   if (fd < 0) Fail(path, "open " + tmp, errno);
@@ -178,6 +198,29 @@ int RemoveStaleTemporaries(const std::string& dir) {
   }
   int removed = 0;
   for (const auto& p : stale) removed += fs::remove(p, ec) ? 1 : 0;
+  return removed;
+}
+
+TemporaryFileRegistration::TemporaryFileRegistration(std::string path) : path_(std::move(path)) {
+  std::lock_guard<std::mutex> lock(InFlight().mu);
+  InFlight().paths.push_back(path_);
+}
+
+TemporaryFileRegistration::~TemporaryFileRegistration() {
+  std::lock_guard<std::mutex> lock(InFlight().mu);
+  auto& paths = InFlight().paths;
+  for (auto it = paths.begin(); it != paths.end(); ++it) {
+    if (*it == path_) {
+      paths.erase(it);
+      break;
+    }
+  }
+}
+
+int RemoveInFlightTemporaries() {
+  std::lock_guard<std::mutex> lock(InFlight().mu);
+  int removed = 0;
+  for (const std::string& p : InFlight().paths) removed += ::unlink(p.c_str()) == 0 ? 1 : 0;
   return removed;
 }
 

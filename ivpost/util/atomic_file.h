@@ -47,4 +47,25 @@ void AtomicWriteStream(const std::string& path, const std::function<void(std::os
 /// were removed. A missing `dir` removes nothing.
 int RemoveStaleTemporaries(const std::string& dir);
 
+/// Registers a temporary file for as long as it is alive, so that an interrupt
+/// (util/signals.h) removes it: for a temporary that stays open across long work
+/// (io::CsvWriter streams rows into one). Create it with `path` under the same
+/// CommitSection as the registration, and rename it in a CommitSection, so that
+/// the watcher never misses a file that is being created. A temporary written and
+/// renamed within one section (AtomicWriteBytes) needs none.
+class TemporaryFileRegistration {
+ public:
+  explicit TemporaryFileRegistration(std::string path);
+  ~TemporaryFileRegistration();
+  TemporaryFileRegistration(const TemporaryFileRegistration&) = delete;
+  TemporaryFileRegistration& operator=(const TemporaryFileRegistration&) = delete;
+
+ private:
+  std::string path_;
+};
+
+/// Unlinks every registered temporary (the watcher of util/signals.h, once no
+/// CommitSection is in progress). Returns how many it removed.
+int RemoveInFlightTemporaries();
+
 }  // namespace ivpost::util

@@ -15,6 +15,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
+#include <mutex>
 #include <string_view>
 #include <thread>
 
@@ -67,6 +68,23 @@ bool IsExecutableFile(const std::string& p) {
 }
 
 std::string Quoted(const std::string& s) { return "'" + s + "'"; }
+
+// The children Start made and nobody reaped yet (their pids are their process
+// group ids). Never destroyed: TerminateAllChildren may run while main's static
+// destructors do. Holding `mu` while a child is forked, registered or reaped
+// means TerminateAllChildren, which keeps it, sees every live child and no
+// pid that was freed.
+struct Registry {
+  std::mutex mu;
+  std::vector<pid_t> live;
+
+  void Erase(pid_t pid) { live.erase(std::remove(live.begin(), live.end(), pid), live.end()); }
+};
+
+Registry& Children() {
+  static Registry* registry = new Registry;
+  return *registry;
+}
 
 // Writes errno to the exec-error pipe and ends the child. Async-signal-safe.
 [[noreturn]] void ChildFail(int err_fd) {
@@ -218,6 +236,7 @@ Subprocess Subprocess::Start(const std::vector<std::string>& argv, const SpawnOp
   const int child_err = source_fd(options.stderr_mode, err[1]);
   const bool err_to_out = options.stderr_mode == Stream::kStdout;
 
+  std::unique_lock<std::mutex> registered(Children().mu);
   pid_t child = ::fork();
   if (child < 0) {
     int e = errno;
@@ -251,6 +270,8 @@ Subprocess Subprocess::Start(const std::vector<std::string>& argv, const SpawnOp
   // Parent. Also set the group here: whichever of parent and child runs first,
   // the group exists before the parent might signal it.
   ::setpgid(child, child);
+  Children().live.push_back(child);
+  registered.unlock();
   CloseFd(in[0]);
   CloseFd(out[1]);
   CloseFd(err[1]);
@@ -264,8 +285,12 @@ Subprocess Subprocess::Start(const std::vector<std::string>& argv, const SpawnOp
   } while (got < 0 && errno == EINTR);
   CloseFd(exec_err[0]);
   if (got > 0) {
-    int status = 0;
-    while (::waitpid(child, &status, 0) < 0 && errno == EINTR) {
+    {
+      std::lock_guard<std::mutex> lock(Children().mu);
+      int status = 0;
+      while (::waitpid(child, &status, 0) < 0 && errno == EINTR) {
+      }
+      Children().Erase(child);
     }
     close_all();
     throw SpawnError(SpawnError::Stage::kExec, exec_errno,
@@ -315,6 +340,7 @@ void Subprocess::CloseStderr() { CloseFd(err_fd_); }
 
 bool Subprocess::TryReap() {
   if (reaped_) return true;
+  std::lock_guard<std::mutex> lock(Children().mu);
   int status = 0;
   pid_t r = ::waitpid(pid_, &status, WNOHANG);
   if (r == pid_) {
@@ -324,6 +350,7 @@ bool Subprocess::TryReap() {
     reaped_ = true;  // someone else reaped it (SIGCHLD set to SIG_IGN)
     wait_status_ = 0;
   }
+  if (reaped_) Children().Erase(pid_);
   return reaped_;
 }
 
@@ -339,15 +366,12 @@ bool Subprocess::WaitFor(double seconds) {
 }
 
 void Subprocess::Wait() {
-  while (!reaped_) {
-    int status = 0;
-    pid_t r = ::waitpid(pid_, &status, 0);
-    if (r == pid_) {
-      reaped_ = true;
-      wait_status_ = status;
-    } else if (r < 0 && errno != EINTR) {
-      reaped_ = true;  // ECHILD: reaped elsewhere
-      wait_status_ = 0;
+  // Waits without reaping (WNOWAIT), then reaps under the registry's lock.
+  while (!TryReap()) {
+    siginfo_t info{};
+    if (::waitid(P_PID, static_cast<id_t>(pid_), &info, WEXITED | WNOWAIT) < 0 &&
+        errno != EINTR && errno != ECHILD) {
+      std::this_thread::sleep_for(std::chrono::milliseconds(1));
     }
   }
 }
@@ -482,6 +506,38 @@ ProcessResult RunProcess(const std::vector<std::string>& argv, const RunOptions&
   result.exit_code = status.exit_code;
   result.signal = status.signal;
   return result;
+}
+
+// ---- TerminateAllChildren ----------------------------------------------------
+
+void TerminateAllChildren(double grace_s) {
+  Registry& r = Children();
+  r.mu.lock();  // never unlocked: the process is ending (see the header)
+  const std::vector<pid_t> pids = r.live;
+  for (pid_t pid : pids) {
+    ::kill(-pid, SIGTERM);
+    ::kill(pid, SIGTERM);  // in case it left the group
+  }
+  // Until each child has exited (a zombie now, which still holds its pid, as
+  // nobody can reap it) or the grace is over.
+  const auto deadline = Clock::now() + Seconds(grace_s);
+  std::vector<pid_t> running = pids;
+  while (!running.empty() && Clock::now() < deadline) {
+    running.erase(std::remove_if(running.begin(), running.end(),
+                                 [](pid_t pid) {
+                                   siginfo_t info{};
+                                   const int rc = ::waitid(P_PID, static_cast<id_t>(pid), &info,
+                                                           WEXITED | WNOHANG | WNOWAIT);
+                                   return (rc == 0 && info.si_pid == pid) ||
+                                          (rc < 0 && errno == ECHILD);
+                                 }),
+                  running.end());
+    if (!running.empty()) std::this_thread::sleep_for(std::chrono::milliseconds(2));
+  }
+  for (pid_t pid : pids) {
+    ::kill(-pid, SIGKILL);
+    ::kill(pid, SIGKILL);
+  }
 }
 
 }  // namespace ivpost::util

@@ -11,7 +11,8 @@
 //   calls (the plotting scripts under tools/).
 //
 // Nothing here touches process-global state (no signal handlers, no SIGPIPE
-// disposition): the child gets a default signal mask and SIGPIPE disposition
+// disposition) but one registry of the children not yet reaped, which
+// TerminateAllChildren stops on SIGINT or SIGTERM (util/signals.h): the child gets a default signal mask and SIGPIPE disposition
 // of its own, and RunProcess blocks SIGPIPE only on the calling thread while
 // it writes. The child's file descriptors are only the three standard ones:
 // every pipe end is close-on-exec.
@@ -213,5 +214,14 @@ struct ProcessResult {
 /// them open). A program that neither exits nor ends before `timeout_s` is
 /// killed with its whole process group.
 ProcessResult RunProcess(const std::vector<std::string>& argv, const RunOptions& options = {});
+
+/// Stops every child that Subprocess::Start made and that is not reaped yet,
+/// with its process group: SIGTERM to each group, up to `grace_s` seconds for
+/// the children to exit, then SIGKILL to each group (whatever is left of it: a
+/// helper that ignored SIGTERM, a grandchild). For a process that is about to
+/// end (util/signals.h): from the call on, Subprocess::Start and every reap
+/// block for good, so that no child starts after it and no child's pid is freed
+/// (and reused) while it signals the groups.
+void TerminateAllChildren(double grace_s);
 
 }  // namespace ivpost::util
