@@ -499,15 +499,13 @@ void LogErrorToFileOnly(const std::string& message) {
   }
 }
 
-// `started_rounds`: inference.rounds when the run started (0: not recorded).
-RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool resume,
-                   int64_t started_rounds = 0) {
-  // What the line on SIGINT or SIGTERM says (util/signals.h): the rounds the
-  // checkpoint holds; -1 while a resume has not read it yet (the run is then as
-  // the last process left it).
-  std::atomic<int64_t> saved_rounds(resume ? -1 : 0);
-  const util::InterruptNote note([&saved_rounds, run_dir]() -> std::string {
-    const int64_t n = saved_rounds.load();
+// The note for the line on SIGINT or SIGTERM (util/signals.h): the rounds the
+// checkpoint holds, `*saved_rounds`; -1 while a resume has not read it yet (the
+// run is then as the last process left it).
+std::unique_ptr<util::InterruptNote> RunNote(const std::atomic<int64_t>* saved_rounds,
+                                             const std::string& run_dir) {
+  return std::make_unique<util::InterruptNote>([saved_rounds, run_dir]() -> std::string {
+    const int64_t n = saved_rounds->load();
     if (n == 0) {
       return "no round of " + run_dir +
              " is saved yet; run the same command again to start it over";
@@ -517,6 +515,12 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
                                        : " has rounds 1.." + std::to_string(n) + " saved";
     return run_dir + saved + "; continue with: ivpost run --resume " + run_dir;
   });
+}
+
+// `started_rounds`: inference.rounds when the run started (0: not recorded).
+// `saved_rounds`: see RunNote; kept up to date with each checkpoint.
+RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool resume,
+                   std::atomic<int64_t>* saved_rounds, int64_t started_rounds = 0) {
   io::SetupLogging((fs::path(run_dir) / "log.txt").string());
   at::set_num_threads(static_cast<int>(spec.threads));
   const c10::Device device(spec.device);
@@ -571,8 +575,8 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
   int64_t epoch_offset = 0;
   for (const auto& row : previous_rows)
     epoch_offset += static_cast<int64_t>(row[MetricsColumn(row, "epochs")]);
-  saved_rounds.store(inference.next_round());
-  RunWriter writer(spec, run_dir, previous_rows, epoch_offset, &saved_rounds);
+  saved_rounds->store(inference.next_round());
+  RunWriter writer(spec, run_dir, previous_rows, epoch_offset, saved_rounds);
   RunOutcome out;
   out.run_dir = run_dir;
   out.certificate_path = writer.certificate_path();
@@ -634,6 +638,8 @@ RunOutcome RunExperiment(const ExperimentSpec& spec, const std::string& run_dir_
   CheckNewRunDir(run_dir, spec);
   fs::create_directories(run_dir);
   const RunLock lock(run_dir);
+  std::atomic<int64_t> saved_rounds(0);
+  const auto note = RunNote(&saved_rounds, run_dir);
   CheckNewRunDir(run_dir, spec);  // again under the lock: another run may have just written it
   if (!EmptyButLock(run_dir)) {
     spdlog::info("{}: restarting this spec's run from round 1 (it stopped before saving a round)",
@@ -652,7 +658,7 @@ RunOutcome RunExperiment(const ExperimentSpec& spec, const std::string& run_dir_
        << spec.resolved_yaml << YAML::EndMap;
   util::AtomicWriteText((fs::path(run_dir) / "run.yaml").string(),
                         std::string(info.c_str()) + "\n");
-  return Execute(spec, run_dir, /*resume=*/false);
+  return Execute(spec, run_dir, /*resume=*/false, &saved_rounds);
 }
 
 RunOutcome ResumeExperiment(const std::string& run_dir) {
@@ -669,6 +675,8 @@ RunOutcome ResumeExperiment(const std::string& run_dir) {
                              "first round completed); start it again with ivpost run");
   }
   const RunLock lock(run_dir);
+  std::atomic<int64_t> saved_rounds(-1);
+  const auto note = RunNote(&saved_rounds, run_dir);
   const YAML::Node info = YAML::LoadFile(info_path.string());
   // Parse as if from the original spec's location, so relative paths (command
   // argv, policy files) resolve exactly as in the first run; but a problem in
@@ -697,7 +705,7 @@ RunOutcome ResumeExperiment(const std::string& run_dir) {
         "keys of {} are not compared",
         info_path.string(), spec_path.string());
   }
-  return Execute(spec, run_dir, /*resume=*/true, started_rounds);
+  return Execute(spec, run_dir, /*resume=*/true, &saved_rounds, started_rounds);
 }
 
 }  // namespace ivpost::experiment
