@@ -4,9 +4,11 @@
 // what is saved, exits 130 or 143, and a resumed run ends with the numbers of
 // an uninterrupted one.
 #include <ATen/ATen.h>
+#include <fcntl.h>
 #include <gtest/gtest.h>
 #include <signal.h>
 #include <sys/prctl.h>
+#include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -351,6 +353,44 @@ TEST_F(Signals, SimulateStopsItsSimulatorAndSaysOnlyThatItWasInterrupted) {
   EXPECT_EQ(LastLine(r.output), "ivpost: interrupted by SIGINT") << r.output;
   EXPECT_FALSE(fs::exists(dir_ / "x.csv"));
   ExpectNothingLeft();
+}
+
+// `log-prob --out` streams chunks into a temporary (io::CsvWriter): the
+// interrupt removes it, and the target is not written. The rows come from a
+// FIFO that stays open, so that the command waits with its temporary open.
+TEST_F(Signals, LogProbToAFileLeavesNoTemporary) {
+  const fs::path fifo = dir_ / "theta.fifo";
+  const fs::path out = dir_ / "log_prob.csv";
+  ASSERT_EQ(::mkfifo(fifo.c_str(), 0600), 0);
+  util::Subprocess p = Start(dir_, {"log-prob", (*ref_ / "run" / "certificate.pt").string(),
+                                    "--theta", fifo.string(), "--out", out.string()});
+  std::string rows = "a\n";
+  for (int i = 0; i < 20000; ++i) rows += "0.25\n";  // more than one chunk of 16384
+  std::thread writer([&] {
+    const util::SigpipeGuard sigpipe;  // ivpost may be gone before the last write
+    const int fd = ::open(fifo.c_str(), O_WRONLY | O_CLOEXEC);
+    if (fd < 0) return;
+    for (size_t done = 0; done < rows.size();) {
+      const ssize_t n = ::write(fd, rows.data() + done, rows.size() - done);
+      if (n <= 0) break;
+      done += static_cast<size_t>(n);
+    }
+    std::this_thread::sleep_for(std::chrono::seconds(2));  // open, without EOF
+    ::close(fd);
+  });
+  const auto give_up = Clock::now() + std::chrono::seconds(30);
+  while (Temporaries(dir_).empty() && Clock::now() < give_up && !p.TryReap())
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  EXPECT_EQ(Temporaries(dir_).size(), 1u);
+  const auto sent = Clock::now();
+  p.Signal(SIGINT);
+  const Outcome r = Finish(dir_, p, 30, sent);
+  writer.join();
+  EXPECT_EQ(r.code, 130) << r.output;
+  EXPECT_LT(r.exit_s, 1.0);
+  EXPECT_EQ(LastLine(r.output), "ivpost: interrupted by SIGINT") << r.output;
+  EXPECT_EQ(Temporaries(dir_), std::vector<std::string>{});
+  EXPECT_FALSE(fs::exists(out));
 }
 
 // A long computation on worker threads (policy evaluation) does not delay the exit.
