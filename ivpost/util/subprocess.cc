@@ -369,8 +369,8 @@ void Subprocess::Wait() {
   // Waits without reaping (WNOWAIT), then reaps under the registry's lock.
   while (!TryReap()) {
     siginfo_t info{};
-    if (::waitid(P_PID, static_cast<id_t>(pid_), &info, WEXITED | WNOWAIT) < 0 &&
-        errno != EINTR && errno != ECHILD) {
+    if (::waitid(P_PID, static_cast<id_t>(pid_), &info, WEXITED | WNOWAIT) < 0 && errno != EINTR &&
+        errno != ECHILD) {
       std::this_thread::sleep_for(std::chrono::milliseconds(1));
     }
   }

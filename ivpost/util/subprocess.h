@@ -12,10 +12,10 @@
 //
 // Nothing here touches process-global state (no signal handlers, no SIGPIPE
 // disposition) but one registry of the children not yet reaped, which
-// TerminateAllChildren stops on SIGINT or SIGTERM (util/signals.h): the child gets a default signal mask and SIGPIPE disposition
-// of its own, and RunProcess blocks SIGPIPE only on the calling thread while
-// it writes. The child's file descriptors are only the three standard ones:
-// every pipe end is close-on-exec.
+// TerminateAllChildren stops on SIGINT or SIGTERM (util/signals.h). The child
+// gets a default signal mask and SIGPIPE disposition of its own, and
+// RunProcess blocks SIGPIPE only on the calling thread while it writes. The child's file
+// descriptors are only the three standard ones: every pipe end is close-on-exec.
 #pragma once
 
 #include <signal.h>
