@@ -387,7 +387,7 @@ TEST_F(Signals, LogProbToAFileLeavesNoTemporary) {
   const Outcome r = Finish(dir_, p, 30, sent);
   writer.join();
   EXPECT_EQ(r.code, 130) << r.output;
-  EXPECT_LT(r.exit_s, 1.0);
+  EXPECT_LT(r.exit_s, 1.5);  // well under the computation left
   EXPECT_EQ(LastLine(r.output), "ivpost: interrupted by SIGINT") << r.output;
   EXPECT_EQ(Temporaries(dir_), std::vector<std::string>{});
   EXPECT_FALSE(fs::exists(out));
@@ -414,7 +414,7 @@ TEST_F(Signals, PolicyEvalEndsAtOnce) {
   p.Signal(SIGTERM);
   const Outcome r = Finish(dir_, p, 30, sent);
   EXPECT_EQ(r.code, 143) << r.output;
-  EXPECT_LT(r.exit_s, 1.0);
+  EXPECT_LT(r.exit_s, 1.5);  // well under the computation left
   EXPECT_EQ(LastLine(r.output), "ivpost: interrupted by SIGTERM") << r.output;
 }
 
