@@ -21,8 +21,8 @@
 //   written to a temporary and renamed into place within a CommitSection: once
 //   the gate is closed, each output is the old file or the new one, never half
 //   of one; the run lock is an flock the kernel drops. A thread that reaches a
-//   CommitSection, util::Subprocess::Start or a reap after the interrupt began
-//   blocks until the process ends. Error paths call ParkIfInterrupted before
+//   CommitSection (from step 2 on), util::Subprocess::Start or a reap (from
+//   step 6 on) blocks until the process ends. Error paths call ParkIfInterrupted before
 //   they report, so that a simulator the watcher stopped is not reported as a
 //   failure.
 #pragma once
