@@ -355,6 +355,18 @@ TEST_F(Signals, SimulateStopsItsSimulatorAndSaysOnlyThatItWasInterrupted) {
   ExpectNothingLeft();
 }
 
+// A closed terminal sends SIGHUP: handled as SIGTERM is, exit 129.
+TEST_F(Signals, SighupFromAClosedTerminalStopsTheChildrenToo) {
+  std::ofstream(dir_ / "theta.csv") << "a\n0.1\n0.2\n";
+  const Outcome r = Interrupt({"simulate", (dir_ / "spec.yaml").string(), "--theta",
+                               (dir_ / "theta.csv").string(), "--out", (dir_ / "x.csv").string()},
+                              SIGHUP, 0);
+  EXPECT_EQ(r.code, 129) << r.output;
+  EXPECT_EQ(LastLine(r.output), "ivpost: interrupted by SIGHUP") << r.output;
+  EXPECT_FALSE(fs::exists(dir_ / "x.csv"));
+  ExpectNothingLeft();
+}
+
 // `log-prob --out` streams chunks into a temporary (io::CsvWriter): the
 // interrupt removes it, and the target is not written. The rows come from a
 // FIFO that stays open, so that the command waits with its temporary open.

@@ -51,7 +51,9 @@ thread_local int section_depth = 0;
   for (;;) std::this_thread::sleep_for(std::chrono::hours(1));
 }
 
-const char* SignalName(int sig) { return sig == SIGINT ? "SIGINT" : "SIGTERM"; }
+const char* SignalName(int sig) {
+  return sig == SIGINT ? "SIGINT" : sig == SIGHUP ? "SIGHUP" : "SIGTERM";
+}
 
 void WriteAll(int fd, const std::string& text) {
   size_t done = 0;
@@ -135,7 +137,9 @@ void PrintLine(int fd, const std::string& line) {
 void Watch(sigset_t set) {
   for (;;) {
     int sig = 0;
-    if (::sigwait(&set, &sig) == 0 && (sig == SIGINT || sig == SIGTERM)) HandleInterrupt(sig);
+    if (::sigwait(&set, &sig) == 0 && (sig == SIGINT || sig == SIGTERM || sig == SIGHUP)) {
+      HandleInterrupt(sig);
+    }
   }
 }
 
@@ -150,6 +154,9 @@ void StartInterruptWatcher(const std::string& program) {
   sigemptyset(&set);
   sigaddset(&set, SIGINT);
   sigaddset(&set, SIGTERM);
+  // A closed terminal (or ssh session) sends SIGHUP, whose default would end
+  // ivpost and leave its children, each in its own process group, running.
+  sigaddset(&set, SIGHUP);
   // Blocked before any other thread exists, so that every thread inherits the
   // mask and the watcher is the only one that takes these signals. Children
   // get the default mask back (util::Subprocess::Start).

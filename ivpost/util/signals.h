@@ -1,8 +1,8 @@
-// SIGINT and SIGTERM: stop the children, say what is saved, exit 130 or 143.
+// SIGINT, SIGTERM and SIGHUP: stop the children, say what is saved, exit 128 + signal.
 //
 // The process model (docs/architecture.md, "Signals"):
 // - StartInterruptWatcher, first thing in main and before any thread exists,
-//   blocks SIGINT and SIGTERM (every thread started later inherits the mask)
+//   blocks SIGINT, SIGTERM and SIGHUP (every thread started later inherits the mask)
 //   and starts one watcher thread that takes them with sigwait(3). No work
 //   happens in an asynchronous handler, so the watcher may lock, allocate and
 //   call anything.
@@ -15,7 +15,8 @@
 //   log writes the line to log.txt, flushes and goes quiet), (6) stops every
 //   child process group util::Subprocess started (SIGTERM, then SIGKILL after
 //   a short grace), (7) prints the one line on stderr and ends the process
-//   with _exit(128 + signal): 130 for SIGINT, 143 for SIGTERM.
+//   with _exit(128 + signal): 130 for SIGINT, 143 for SIGTERM (129 for SIGHUP,
+//   handled the same way: a closed terminal must not leave children running).
 // - The other threads are not stopped cooperatively: a long torch computation
 //   would delay the exit. _exit is safe because every file a command leaves is
 //   written to a temporary and renamed into place within a CommitSection: once
@@ -33,7 +34,7 @@
 
 namespace ivpost::util {
 
-/// Blocks SIGINT and SIGTERM in the calling thread and starts the watcher
+/// Blocks SIGINT, SIGTERM and SIGHUP in the calling thread and starts the watcher
 /// thread described above. Call it once, first thing in main, while the
 /// process has one thread. `program` starts the line ("ivpost").
 void StartInterruptWatcher(const std::string& program);
