@@ -7,6 +7,7 @@
 set(IVPOST_UTIL_SOURCES
   util/atomic_file.cc
   util/paths.cc
+  util/sha256.cc
   util/signals.cc
   util/subprocess.cc
   util/worker_pool.cc
@@ -16,6 +17,7 @@ set(IVPOST_IO_SOURCES
   io/log.cc
   io/progress.cc
   io/tfevents.cc
+  io/verified_archive.cc
 )
 set(IVPOST_FLOWS_SOURCES
   flows/fast_math.cc
@@ -97,6 +99,7 @@ set(IVPOST_CLI_SOURCES
   cli/bench_her.cc
   cli/bench_rollout.cc
   cli/version.cc
+  cli/upgrade.cc
 )
 
 # What every layer shares: the include root, LibTorch, spdlog (pch.h includes

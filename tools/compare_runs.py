@@ -185,8 +185,9 @@ def canonical(obj):
             return "<tensor>"
         return (obj.qualname, canonical(getattr(obj, "args", ())),
                 canonical(getattr(obj, "state", None)))
-    if isinstance(obj, dict):
-        return tuple(sorted((repr(canonical(k)), canonical(v)) for k, v in obj.items()))
+    if isinstance(obj, dict):  # ivpost_integrity: a marker of the file format, not content
+        return tuple(sorted((repr(canonical(k)), canonical(v)) for k, v in obj.items()
+                            if k != "ivpost_integrity"))
     if isinstance(obj, (list, tuple)):
         return tuple(canonical(x) for x in obj)
     if isinstance(obj, float) and math.isnan(obj):

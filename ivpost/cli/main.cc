@@ -659,6 +659,7 @@ std::string UsageMessage(const CLI::ParseError& e, CLI::App* leaf, const std::st
       {"her train", "her train needs exactly one SPEC"},
       {"policy eval", "policy eval needs POLICY and --task"},
       {"export-cert", "export-cert needs CERT and OUT.pt"},
+      {"upgrade", "upgrade needs FILE..."},
       {"run", "run needs exactly one SPEC"}};
   const auto needs = kNeeds.find(path);
   if (dynamic_cast<const CLI::ExtrasError*>(&e) != nullptr) {
@@ -708,6 +709,7 @@ int main(int argc, char** argv) {
   AddHer(&app, &action);
   AddPolicy(&app, &action);
   AddBench(&app, &action);
+  AddUpgrade(&app, &action);  // cli/upgrade.cc
   app.footer(
       "Run 'ivpost COMMAND --help' for a command's options.");  // after the commands: not inherited
 

@@ -3,10 +3,12 @@
 #include <torch/serialize.h>
 #include <yaml-cpp/yaml.h>
 
+#include <algorithm>
+#include <cmath>
 #include <filesystem>
 #include <stdexcept>
 
-#include "ivpost/util/atomic_file.h"
+#include "ivpost/io/verified_archive.h"
 
 namespace ivpost::inference {
 namespace {
@@ -91,6 +93,26 @@ void CheckSupport(const Certificate& c) {
   }
 }
 
+// NaN or inf anywhere in the numbers that define q would make sampling spin
+// (no draw is ever inside the box) and log_prob NaN: refused at load.
+void RequireFiniteContents(const Certificate& c, const std::string& path) {
+  auto finite = [](const std::vector<double>& v) {
+    return std::all_of(v.begin(), v.end(), [](double x) { return std::isfinite(x); });
+  };
+  if (!finite(c.space.low()) || !finite(c.space.high())) {
+    throw std::runtime_error(path + ": corrupt: non-finite values in the parameter box");
+  }
+  if (!finite(c.condition)) {
+    throw std::runtime_error(path + ": corrupt: non-finite values in r* (condition)");
+  }
+  for (const auto& p : c.flow->named_parameters()) {
+    io::RequireFinite(p.value(), path, "flow parameter", p.key());
+  }
+  for (const auto& b : c.flow->named_buffers()) {
+    io::RequireFinite(b.value(), path, "flow buffer", b.key());
+  }
+}
+
 }  // namespace
 
 Posterior Certificate::MakePosterior() const {
@@ -113,22 +135,22 @@ void SaveCertificate(const Certificate& certificate, const std::string& path) {
   torch::serialize::OutputArchive flow_archive;
   certificate.flow->save(flow_archive);
   archive.write("flow", flow_archive);
-  util::AtomicWriteStream(path, [&](std::ostream& out) { archive.save_to(out); });
+  io::SaveVerifiedArchive(archive, path);
 }
 
 Certificate LoadCertificate(const std::string& path) {
   if (!std::filesystem::exists(path))
     throw std::runtime_error(path + ": certificate file not found");
-  torch::serialize::InputArchive archive;
+  // Checks the integrity record (io/verified_archive.h) before anything is parsed.
+  torch::serialize::InputArchive archive =
+      io::LoadVerifiedArchive(path, "not an ivpost certificate").archive;
   c10::IValue format, version, metadata;
   try {
-    archive.load_from(path);
     archive.read("format", format);
     archive.read("format_version", version);
     archive.read("metadata", metadata);
   } catch (const std::exception&) {  // c10::Error, or jit errors for missing attributes
-    throw std::runtime_error(path +
-                             ": not an ivpost certificate (unreadable archive or missing keys)");
+    throw std::runtime_error(path + ": not an ivpost certificate (missing keys)");
   }
   if (!format.isString() || format.toStringRef() != kFormatTag) {
     throw std::runtime_error(path + ": not an ivpost certificate (format tag missing)");
@@ -216,6 +238,7 @@ Certificate LoadCertificate(const std::string& path) {
                              ": certificate flow weights do not match its options: " + e.what());
   }
   c.flow->eval();
+  RequireFiniteContents(c, path);
   return c;
 }
 

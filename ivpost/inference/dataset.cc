@@ -4,7 +4,7 @@
 
 #include <stdexcept>
 
-#include "ivpost/util/atomic_file.h"
+#include "ivpost/io/verified_archive.h"
 
 namespace ivpost::inference {
 
@@ -56,14 +56,15 @@ void Dataset::Save(const std::string& path) const {
   archive.write("x", x_);
   archive.write("round", round_);
   archive.write("valid", valid_);
-  util::AtomicWriteStream(path, [&](std::ostream& out) { archive.save_to(out); });
+  io::SaveVerifiedArchive(archive, path);
 }
 
 Dataset Dataset::Load(const std::string& path) {
   Dataset d;
+  // Checks the integrity record (io/verified_archive.h) before anything is parsed.
+  torch::serialize::InputArchive archive =
+      io::LoadVerifiedArchive(path, "not a readable dataset file").archive;
   try {
-    torch::serialize::InputArchive archive;
-    archive.load_from(path);
     archive.read("theta", d.theta_);
     archive.read("x", d.x_);
     archive.read("round", d.round_);

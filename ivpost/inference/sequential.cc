@@ -8,7 +8,7 @@
 #include <stdexcept>
 
 #include "ivpost/inference/random_streams.h"
-#include "ivpost/util/atomic_file.h"
+#include "ivpost/io/verified_archive.h"
 #include "ivpost/util/timer.h"
 
 namespace ivpost::inference {
@@ -172,15 +172,16 @@ void SequentialInference::SaveCheckpoint(const std::string& path) const {
   torch::serialize::OutputArchive flow_archive;
   flow_->save(flow_archive);
   archive.write("flow", flow_archive);
-  util::AtomicWriteStream(path, [&](std::ostream& out) { archive.save_to(out); });
+  io::SaveVerifiedArchive(archive, path);
 }
 
 void SequentialInference::LoadCheckpoint(const std::string& path) {
-  torch::serialize::InputArchive archive;
+  // Checks the integrity record (io/verified_archive.h) before anything is parsed.
+  torch::serialize::InputArchive archive =
+      io::LoadVerifiedArchive(path, "not a readable ivpost checkpoint").archive;
   c10::IValue version, next_round, seed;
   at::Tensor condition, theta, x, round, valid;
   try {
-    archive.load_from(path);
     archive.read("version", version);
     archive.read("next_round", next_round);
     archive.read("seed", seed);
@@ -204,6 +205,10 @@ void SequentialInference::LoadCheckpoint(const std::string& path) {
       x.size(1) != data_.x_dim()) {
     throw std::runtime_error(path + ": checkpoint dimensions do not match the spec");
   }
+  // Simulator outputs may be NaN/inf (failed simulations are data); r* and
+  // the weights may not.
+  io::RequireFinite(condition, path, "checkpoint tensor", "condition");
+  io::RequireFinite(theta, path, "checkpoint tensor", "theta");
   Dataset restored(data_.theta_dim(), data_.x_dim());
   // Rebuild through Append so the validity mask is recomputed, not trusted.
   const at::Tensor rounds = round.to(at::kLong);
@@ -218,6 +223,13 @@ void SequentialInference::LoadCheckpoint(const std::string& path) {
     flow_->load(flow_archive);
   } catch (const std::exception&) {
     throw std::runtime_error(path + ": checkpoint flow does not match the spec's flow options");
+  }
+  // Refused before any state below changes (the run stops; nothing is written).
+  for (const auto& p : flow_->named_parameters()) {
+    io::RequireFinite(p.value(), path, "flow parameter", p.key());
+  }
+  for (const auto& b : flow_->named_buffers()) {
+    io::RequireFinite(b.value(), path, "flow buffer", b.key());
   }
   data_ = std::move(restored);
   next_round_ = next_round.toInt();

@@ -196,6 +196,18 @@ void DdpgAgent::Load(torch::serialize::InputArchive& archive) {
   if (shapes(critic_) != critic_shapes || shapes(critic_target_) != critic_shapes) {
     throw std::runtime_error("the critic" + expected);
   }
+  // NaN or inf in a weight would make every action NaN: refused, not trained on.
+  for (const auto& [name, m] : {std::pair<const char*, Mlp*>{"actor", &actor_},
+                                {"critic", &critic_},
+                                {"actor_target", &actor_target_},
+                                {"critic_target", &critic_target_}}) {
+    for (const auto& p : (*m)->named_parameters()) {
+      if (!at::isfinite(p.value()).all().item<bool>()) {
+        throw std::runtime_error(std::string("corrupt: non-finite values in ") + name +
+                                 " parameter '" + p.key() + "'");
+      }
+    }
+  }
   o_norm_.Load(archive, "o_norm");
   g_norm_.Load(archive, "g_norm");
   SetRequiresGrad(actor_target_, false);

@@ -15,6 +15,7 @@
 #include "ivpost/io/log.h"
 #include "ivpost/io/progress.h"
 #include "ivpost/io/tfevents.h"
+#include "ivpost/io/verified_archive.h"
 #include "ivpost/policies/torchscript_policy.h"
 #include "ivpost/rl/ddpg.h"
 #include "ivpost/rl/evaluate.h"
@@ -84,22 +85,20 @@ struct Counters {
 
 void SaveState(const std::string& path, const HerConfig& c, const DdpgAgent& agent,
                const Counters& n, const std::vector<EpochRecord>& history) {
-  util::AtomicWriteStream(path, [&](std::ostream& out) {
-    torch::serialize::OutputArchive archive;
-    archive.write("version", c10::IValue(kStateVersion));
-    archive.write("task", c10::IValue(fetch::TaskName(c.task)));
-    archive.write("hidden", c10::IValue(c.ddpg.hidden));
-    archive.write("layers", c10::IValue(c.ddpg.layers));
-    archive.write("epoch", c10::IValue(n.epoch));
-    archive.write("env_steps", c10::IValue(n.env_steps));
-    archive.write("episodes", c10::IValue(n.episodes));
-    archive.write("updates", c10::IValue(n.updates));
-    archive.write("resumes", c10::IValue(n.resumes));
-    archive.write("wall_s", c10::IValue(n.wall_s));
-    archive.write("history", HistoryTensor(history));
-    agent.Save(archive);
-    archive.save_to(out);
-  });
+  torch::serialize::OutputArchive archive;
+  archive.write("version", c10::IValue(kStateVersion));
+  archive.write("task", c10::IValue(fetch::TaskName(c.task)));
+  archive.write("hidden", c10::IValue(c.ddpg.hidden));
+  archive.write("layers", c10::IValue(c.ddpg.layers));
+  archive.write("epoch", c10::IValue(n.epoch));
+  archive.write("env_steps", c10::IValue(n.env_steps));
+  archive.write("episodes", c10::IValue(n.episodes));
+  archive.write("updates", c10::IValue(n.updates));
+  archive.write("resumes", c10::IValue(n.resumes));
+  archive.write("wall_s", c10::IValue(n.wall_s));
+  archive.write("history", HistoryTensor(history));
+  agent.Save(archive);
+  io::SaveVerifiedArchive(archive, path);
 }
 
 int64_t ReadInt(torch::serialize::InputArchive& a, const std::string& key,
@@ -112,13 +111,9 @@ int64_t ReadInt(torch::serialize::InputArchive& a, const std::string& key,
 
 void LoadState(const std::string& path, const HerConfig& c, DdpgAgent* agent, Counters* n,
                std::vector<EpochRecord>* history) {
-  torch::serialize::InputArchive archive;
-  try {
-    archive.load_from(path);
-  } catch (const c10::Error& e) {
-    throw std::runtime_error(path + ": not a HER checkpoint (cannot open the archive: " +
-                             std::string(e.what_without_backtrace()).substr(0, 200) + ")");
-  }
+  // Checks the integrity record (io/verified_archive.h) before anything is parsed.
+  torch::serialize::InputArchive archive =
+      io::LoadVerifiedArchive(path, "not a HER checkpoint").archive;
   if (ReadInt(archive, "version", path) != kStateVersion) {
     throw std::runtime_error(path + ": unsupported checkpoint version");
   }

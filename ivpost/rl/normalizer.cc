@@ -60,6 +60,10 @@ void Normalizer::Load(torch::serialize::InputArchive& archive, const std::string
     throw std::runtime_error("normaliser " + prefix + ": expected statistics of size " +
                              std::to_string(size_) + ", got " + std::to_string(sum.numel()));
   }
+  if (!(at::isfinite(sum).all().item<bool>() && at::isfinite(sumsq).all().item<bool>() &&
+        at::isfinite(count).all().item<bool>())) {
+    throw std::runtime_error("corrupt: non-finite values in normaliser " + prefix + " statistics");
+  }
   sum = sum.to(at::kDouble).contiguous();
   sumsq = sumsq.to(at::kDouble).contiguous();
   sum_.assign(sum.data_ptr<double>(), sum.data_ptr<double>() + size_);
