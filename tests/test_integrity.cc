@@ -9,6 +9,7 @@
 #include <torch/serialize.h>
 
 #include <algorithm>
+#include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <limits>
@@ -172,6 +173,29 @@ TEST_F(Integrity, NoFlipAnywhereLoadsDifferentNumbers) {
     }
   }
   EXPECT_GT(refused, 10 * std::max(harmless, 1)) << refused << " refused, " << harmless;
+  std::printf("%d flips refused, %d in padding loaded the same numbers\n", refused, harmless);
+}
+
+// An old file has no digest, so damage to a tensor's bytes goes unseen (the
+// warning says so); damage that torch notices is still one line, never an abort.
+TEST_F(Integrity, DamagedLegacyFilesGiveOneLineNeverAnAbort) {
+  const fs::path legacy = fs::path(IVPOST_SOURCE_DIR) / "results/fetchbox_push/certificate.pt";
+  const std::string bytes = ReadFile(legacy);
+  const fs::path bad = dir_ / "bad.pt";
+  int refused = 0, loaded = 0;
+  for (size_t at = 0; at < bytes.size(); at += 1021) {
+    WriteBytes(bad, Flip(bytes, at));
+    const std::string m = LoadError(bad);
+    if (m.empty()) {
+      ++loaded;
+      continue;
+    }
+    EXPECT_EQ(m.rfind(bad.string() + ": ", 0), 0u) << m;
+    EXPECT_EQ(m.find('\n'), std::string::npos) << m;
+    ++refused;
+  }
+  EXPECT_GT(refused, 0);
+  std::printf("old file: %d flips refused, %d loaded unchecked\n", refused, loaded);
 }
 
 TEST_F(Integrity, TruncatedFilesAndShortenedTensorsAreRefused) {
