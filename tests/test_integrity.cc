@@ -6,6 +6,7 @@
 // changing a byte of their records.
 #include <caffe2/serialize/inline_container.h>
 #include <gtest/gtest.h>
+#include <torch/script.h>
 #include <torch/serialize.h>
 
 #include <algorithm>
@@ -400,6 +401,43 @@ TEST_F(Integrity, DatasetAndDdpgArchivesAreVerifiedToo) {
   } catch (const std::runtime_error& e) {
     EXPECT_EQ(std::string(e.what()), "corrupt: non-finite values in critic parameter '" +
                                          a.critic()->named_parameters().begin()->key() + "'");
+  }
+}
+
+// Any torch zip (a TorchScript module here) can carry the record; torch.jit.load
+// in C++ and Python reads the file as before.
+TEST_F(Integrity, TorchScriptModulesCanCarryTheRecordAndStillLoad) {
+  torch::jit::Module m("__torch__.Probe");
+  m.register_buffer("w", at::arange(6, at::kFloat));
+  const fs::path p = dir_ / "module.pt";
+  io::SaveVerifiedZip(p.string(), [&](std::ostream& out) { m.save(out); });
+  bool verified = false;
+  std::istringstream in(io::ReadVerifiedZip(p.string(), "not a module", &verified));
+  EXPECT_TRUE(verified);
+  EXPECT_TRUE(at::equal(torch::jit::load(in).attr("w").toTensor(), at::arange(6, at::kFloat)));
+  if (testing::PythonHasTorch()) {
+    const testing::ShellResult r = testing::Shell(
+        std::string(testing::kPython) + " -c \"import torch; print(torch.jit.load('" + p.string() +
+        "').w.sum().item())\" && " + testing::kPython +
+        " " IVPOST_SOURCE_DIR "/tools/archive_integrity.py " + p.string());
+    EXPECT_EQ(r.code, 0) << r.out;
+    EXPECT_NE(r.out.find("15.0\n" + p.string() + ": ok"), std::string::npos) << r.out;
+  }
+  const std::string bytes = ReadFile(p);
+  WriteBytes(p, Flip(bytes, RecordOffset(bytes, "data/0"), 4));
+  try {
+    io::ReadVerifiedZip(p.string(), "not a module");
+    ADD_FAILURE() << "read";
+  } catch (const std::runtime_error& e) {
+    EXPECT_EQ(std::string(e.what()),
+              p.string() + ": corrupt: checksum mismatch (integrity format 1)");
+  }
+  if (testing::PythonHasTorch()) {
+    const testing::ShellResult r =
+        testing::Shell(std::string(testing::kPython) +
+                       " " IVPOST_SOURCE_DIR "/tools/archive_integrity.py " + p.string());
+    EXPECT_EQ(r.code, 1) << r.out;
+    EXPECT_NE(r.out.find(p.string() + ": corrupt"), std::string::npos) << r.out;
   }
 }
 

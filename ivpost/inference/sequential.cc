@@ -224,7 +224,7 @@ void SequentialInference::LoadCheckpoint(const std::string& path) {
   } catch (const std::exception&) {
     throw std::runtime_error(path + ": checkpoint flow does not match the spec's flow options");
   }
-  // Refused before any state below changes (the run stops; nothing is written).
+  // Refused before the data, the round and r* change (the run stops; nothing is written).
   for (const auto& p : flow_->named_parameters()) {
     io::RequireFinite(p.value(), path, "flow parameter", p.key());
   }

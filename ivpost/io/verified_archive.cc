@@ -9,6 +9,7 @@
 #include <cerrno>
 #include <cstring>
 #include <fstream>
+#include <functional>
 #include <iterator>
 #include <memory>
 #include <mutex>
@@ -210,22 +211,30 @@ void WarnUnverifiedOnce(const std::string& path) {
 
 }  // namespace
 
-void SaveVerifiedArchive(torch::serialize::OutputArchive& archive, const std::string& path) {
-  archive.write(kIntegrityRecordName, c10::IValue(kIntegrityFormatVersion));
+void SaveVerifiedZip(const std::string& path, const std::function<void(std::ostream&)>& write) {
   util::AtomicWriteStream(path, [&](std::ostream& out) {
-    std::string plain;
-    archive.save_to([&plain](const void* data, size_t n) {
-      plain.append(static_cast<const char*>(data), n);
-      return n;
-    });
-    const std::string bytes = WithIntegrityRecord(plain);
+    std::ostringstream plain(std::ios::out | std::ios::binary);
+    write(plain);
+    const std::string bytes = WithIntegrityRecord(plain.str());
     // The digest is of the first serialization's records; check it holds for
     // the bytes that go to disk (the copy must not have changed any record).
     if (!Check(path, bytes, "not a torch archive").present) {
-      throw std::logic_error("SaveVerifiedArchive: the integrity record did not survive the copy");
+      throw std::logic_error("SaveVerifiedZip: the integrity record did not survive the copy");
     }
     out.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
   });
+}
+
+void SaveVerifiedArchive(torch::serialize::OutputArchive& archive, const std::string& path) {
+  archive.write(kIntegrityRecordName, c10::IValue(kIntegrityFormatVersion));
+  SaveVerifiedZip(path, [&](std::ostream& out) { archive.save_to(out); });
+}
+
+std::string ReadVerifiedZip(const std::string& path, const std::string& not_kind, bool* verified) {
+  std::string bytes = ReadFile(path);
+  const bool present = Check(path, bytes, not_kind).present;
+  if (verified != nullptr) *verified = present;
+  return bytes;
 }
 
 LoadedArchive LoadVerifiedArchive(const std::string& path, const std::string& not_kind) {

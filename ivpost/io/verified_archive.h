@@ -32,6 +32,8 @@
 #include <torch/serialize/output-archive.h>
 
 #include <cstdint>
+#include <functional>
+#include <iosfwd>
 #include <string>
 
 namespace ivpost::io {
@@ -46,6 +48,18 @@ constexpr const char* kIntegrityRecordName = "ivpost_integrity";
 /// record and writes the file atomically (util::AtomicWriteBytes). Throws one
 /// std::runtime_error naming `path` ("<path>: cannot write: ...").
 void SaveVerifiedArchive(torch::serialize::OutputArchive& archive, const std::string& path);
+
+/// SaveVerifiedArchive for any torch zip: `write` serializes it (for example
+/// `jit::Module::save(out)`), the integrity record is added, the file written
+/// atomically. No data.pkl marker (a module's attributes are its interface).
+void SaveVerifiedZip(const std::string& path, const std::function<void(std::ostream&)>& write);
+
+/// The bytes of `path` after the integrity check of LoadVerifiedArchive (same
+/// errors), for loaders that parse them themselves (`torch::jit::load` of an
+/// istringstream). *verified (when given) says whether a record was there; no
+/// warning is logged.
+std::string ReadVerifiedZip(const std::string& path, const std::string& not_kind,
+                            bool* verified = nullptr);
 
 /// What LoadVerifiedArchive found.
 struct LoadedArchive {
