@@ -55,7 +55,8 @@ void AddUpgrade(CLI::App* app, Action* action) {
   cmd->add_option("FILE", *files,
                   "certificate.pt, checkpoint/state.pt, HER state.pt or dataset .pt; each is "
                   "rewritten in place with the same records plus an integrity record "
-                  "(docs/certificates.md, \"File format\"); files that have one are left as "
+                  "(docs/certificates.md, \"The certificate file and its integrity\"); files that "
+                  "have one are left as "
                   "they are. Exit 1 if any file failed (the others are still upgraded)")
       ->required();
   cmd->callback([files, action] { *action = [files] { return Upgrade(*files); }; });
