@@ -26,6 +26,7 @@
 #include "ivpost/io/csv.h"
 #include "ivpost/io/verified_archive.h"
 #include "ivpost/rl/ddpg.h"
+#include "ivpost/rl/normalizer.h"
 #include "ivpost/util/sha256.h"
 #include "tests/test_support.h"
 
@@ -401,6 +402,24 @@ TEST_F(Integrity, DatasetAndDdpgArchivesAreVerifiedToo) {
   } catch (const std::runtime_error& e) {
     EXPECT_EQ(std::string(e.what()), "corrupt: non-finite values in critic parameter '" +
                                          a.critic()->named_parameters().begin()->key() + "'");
+  }
+}
+
+TEST_F(Integrity, NonFiniteNormaliserStatisticsAreRefused) {
+  rl::Normalizer a(3);
+  const float rows[] = {1, 2, 3, 4, NAN, 6};
+  a.Update(rows, 2);
+  torch::serialize::OutputArchive out;
+  a.Save(out, "o_norm");
+  const fs::path f = dir_ / "norm.pt";
+  io::SaveVerifiedArchive(out, f.string());
+  io::LoadedArchive in = io::LoadVerifiedArchive(f.string(), "not a normaliser");
+  rl::Normalizer b(3);
+  try {
+    b.Load(in.archive, "o_norm");
+    ADD_FAILURE() << "loaded";
+  } catch (const std::runtime_error& e) {
+    EXPECT_EQ(std::string(e.what()), "corrupt: non-finite values in normaliser o_norm statistics");
   }
 }
 
