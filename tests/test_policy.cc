@@ -16,6 +16,7 @@
 #include <filesystem>
 #include <fstream>
 #include <functional>
+#include <limits>
 #include <set>
 #include <sstream>
 #include <thread>
@@ -457,9 +458,28 @@ TEST(PolicyFile, LoadErrorsNameThePath) {
   SavePolicy(MakeActor(15), PolicyMetadata{}, good);
   const std::string bytes = ReadText(good);
   WriteText(dir / "truncated.pt", bytes.substr(0, bytes.size() / 2));
-  expect_error((dir / "truncated.pt").string(), "not a TorchScript archive");
+  expect_error((dir / "truncated.pt").string(), "corrupt: unreadable archive");
   WriteText(dir / "empty.pt", "");
   expect_error((dir / "empty.pt").string(), "not a TorchScript archive");
+
+  // Issue 15 item 8: a policy ivpost wrote carries the integrity record of
+  // every ivpost archive (io/verified_archive.h): damage in the middle is a
+  // checksum mismatch, and non-finite weights are refused.
+  std::string flipped = bytes;
+  for (size_t i = flipped.size() / 2; i < flipped.size() / 2 + 64; ++i) flipped[i] ^= 0x5a;
+  WriteText(dir / "flipped.pt", flipped);
+  expect_error((dir / "flipped.pt").string(), "corrupt: checksum mismatch");
+  // SavePolicy refuses NaN weights, so the NaN goes into a copy saved by torch
+  // (without a record, as a Python-made policy would be).
+  torch::jit::Module nan_module = torch::jit::load(good);
+  for (const auto& attr : nan_module.named_attributes(/*recurse=*/true)) {
+    if (attr.value.isTensor() && attr.value.toTensor().dim() == 2) {
+      attr.value.toTensor()[0][0] = std::numeric_limits<float>::quiet_NaN();
+      break;
+    }
+  }
+  nan_module.save((dir / "nan.pt").string());
+  expect_error((dir / "nan.pt").string(), "corrupt: non-finite values in policy tensor");
 
   // Archives that load but are not policies.
   torch::jit::Module no_forward("NotAPolicy");

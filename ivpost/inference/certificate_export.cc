@@ -10,6 +10,7 @@
 #include <stdexcept>
 #include <vector>
 
+#include "ivpost/io/verified_archive.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/shape_string.h"
 
@@ -585,7 +586,9 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
 
 void ExportCertificate(const Certificate& certificate, const std::string& out_path) {
   const torch::jit::Module m = ExportCertificateModule(certificate);
-  util::AtomicWriteStream(out_path, [&](std::ostream& out) {
+  // With the integrity record of every ivpost archive (io/verified_archive.h);
+  // torch.jit.load and torch::jit::load ignore the extra record.
+  io::SaveVerifiedZip(out_path, [&](std::ostream& out) {
     try {
       m.save(out);
     } catch (const std::exception& e) {

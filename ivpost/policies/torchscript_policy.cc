@@ -13,6 +13,7 @@
 #include <sstream>
 #include <stdexcept>
 
+#include "ivpost/io/verified_archive.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/shape_string.h"
 
@@ -227,7 +228,8 @@ void SavePolicy(const ActorWeights& actor, const PolicyMetadata& meta, const std
         ") differ from the actor's (obs " + std::to_string(actor.o_mean.size(0)) + ", goal " +
         std::to_string(actor.g_mean.size(0)) + ", action " + std::to_string(action_dim) + ")");
   }
-  util::AtomicWriteStream(path, [&](std::ostream& out) {
+  // With the integrity record of every ivpost archive (io/verified_archive.h).
+  io::SaveVerifiedZip(path, [&](std::ostream& out) {
     try {
       m.save(out);
     } catch (const std::exception& e) {
@@ -297,8 +299,13 @@ Policy Policy::Load(const std::string& path) {
   if (std::filesystem::is_directory(path, ec)) throw std::runtime_error(path + ": is a directory");
   Policy p;
   p.path_ = path;
+  // A policy ivpost wrote carries an integrity record, checked here; one from
+  // Python (tools/her_to_torchscript.py, torch.jit.save) has none and loads
+  // without a warning, since TorchScript is the interchange format.
+  const std::string bytes = io::ReadVerifiedZip(path, "not a TorchScript archive");
   try {
-    p.module_ = std::make_shared<torch::jit::Module>(torch::jit::load(path, at::Device(at::kCPU)));
+    std::istringstream in(bytes);
+    p.module_ = std::make_shared<torch::jit::Module>(torch::jit::load(in, at::Device(at::kCPU)));
   } catch (const std::exception& e) {
     const std::string detail = OneLine(e);
     std::string hint;
@@ -311,6 +318,15 @@ Policy Policy::Load(const std::string& path) {
     throw std::runtime_error(path + ": not a TorchScript archive: " + detail + hint);
   }
   p.module_->eval();
+  // NaN or inf weights would give NaN actions on every step, silently.
+  for (const auto& attr : p.module_->named_attributes(/*recurse=*/true)) {
+    if (!attr.value.isTensor()) continue;
+    const at::Tensor& t = attr.value.toTensor();
+    if (t.is_floating_point() && !at::isfinite(t).all().item<bool>()) {
+      throw std::runtime_error(path + ": corrupt: non-finite values in policy tensor '" +
+                               attr.name + "'");
+    }
+  }
   const auto forward = p.module_->find_method("forward");
   if (!forward) throw std::runtime_error(path + ": the module has no forward method");
   const size_t num_args = forward->function().getSchema().arguments().size();
