@@ -15,10 +15,17 @@ option(IVPOST_BUILD_BENCHMARKS "Build the Google Benchmark binaries" ON)
 # All third-party code comes from Debian packages; cmake/IvpostDependencies.cmake
 # holds every find_package call in one place.
 include(cmake/IvpostDependencies.cmake)
+include(cmake/IvpostFuzz.cmake)  # IVPOST_FUZZ: libFuzzer harnesses (fuzz/README.md)
 
 add_subdirectory(ivpost)
 
 if(IVPOST_BUILD_TESTS)
   enable_testing()
   add_subdirectory(tests)
+endif()
+
+# The fuzz harnesses: libFuzzer binaries when IVPOST_FUZZ is ON, else plain
+# replay programs for ctest FuzzRegressions (fuzz/CMakeLists.txt).
+if(IVPOST_FUZZ OR IVPOST_BUILD_TESTS)
+  add_subdirectory(fuzz)
 endif()

@@ -1,0 +1,31 @@
+# DDPG + HER on our Fetch-like PickAndPlace (docs/her.md). One process standing
+# in for N = 16 MPI workers (TD's PickAndPlace setting; TD README.md and
+# figures/results.png: ~0.76 success at epoch 20, ~0.9 at 33-35, ~2.7M env steps to 90%).
+name: her_pickplace
+seed: 1
+threads: 1
+workers: 2
+task: pickplace
+her:
+  # The shipped policy: 36 epochs (2.88M env steps), stopped there for time at
+  # 0.84 over 1000 evaluation episodes (docs/her.md); TD's curve keeps rising
+  # to ~0.9 by epoch 33-35 of its own run, so more epochs should help.
+  epochs: 36
+  cycles: 50
+  batches: 40
+  rollouts_per_cycle: 32
+  batch_size: 4096
+  test_rollouts: 100
+  stop_success: 0.9
+  stop_epochs: 3
+  # Epochs 1-25 explored from gym's resets alone and stalled at pushing:
+  # epoch 24's policy solved 154/162 table goals but 10/138 goals above the
+  # table (`ivpost policy eval ... --task pickplace` prints the split). From
+  # epoch 26 on, half of the exploration episodes start with the puck grasped,
+  # the HER paper's aid for this task (docs/her.md, "Grasped starts").
+  grasped_start: 0.5
+  grasped_start_from_epoch: 26
+output:
+  training_dir: policies/training/pickplace
+  policy: policies/fetch_pickplace.pt
+  final_eval_episodes: 1000

@@ -1,0 +1,112 @@
+// What every fuzz harness shares (fuzz/README.md): the rule that tells a
+// correct outcome from a bug, and scratch files for loaders that take a path.
+//
+// The rule: for any input, a loader either succeeds or throws a std::exception
+// whose what() says what is wrong (non-empty; one line where the loader
+// promises one line; starting with the file's path where it promises that).
+// Anything else is a bug that libFuzzer reports and keeps: a crash, an
+// ASan/UBSan report, an abort (a broken promise below calls std::abort), an
+// exception that is not a std::exception (it reaches std::terminate), a hang
+// (-timeout) or memory beyond -rss_limit_mb / -malloc_limit_mb.
+#pragma once
+
+#include <unistd.h>
+
+#include <cstdint>
+#include <cstdio>
+#include <cstdlib>
+#include <exception>
+#include <filesystem>
+#include <fstream>
+#include <string>
+#include <string_view>
+#include <vector>
+
+namespace ivpost::fuzz {
+
+/// Prints `what` and the promise it broke, then aborts (libFuzzer saves the input).
+[[noreturn]] inline void Broken(const std::string& promise, const std::string& what) {
+  std::fprintf(stderr, "\nfuzz: broken promise: %s\nfuzz: message was: %s\n", promise.c_str(),
+               what.c_str());
+  std::fflush(stderr);
+  std::abort();
+}
+
+/// What a thrown exception must look like.
+struct MessageRules {
+  bool one_line = false;              ///< no '\n' in what()
+  std::vector<std::string> prefixes;  ///< what() starts with one of these (none: anything)
+};
+
+/// Checks one caught exception's message against `rules`.
+inline void CheckMessage(const std::exception& e, const MessageRules& rules) {
+  const std::string what = e.what() ? e.what() : "";
+  if (what.empty()) Broken("an error says what is wrong (empty what())", what);
+  if (rules.one_line && what.find('\n') != std::string::npos)
+    Broken("the error is one line", what);
+  bool prefixed = rules.prefixes.empty();
+  for (const std::string& p : rules.prefixes) prefixed = prefixed || what.compare(0, p.size(), p) == 0;
+  if (!prefixed) {
+    std::string list;
+    for (const std::string& p : rules.prefixes) list += (list.empty() ? "'" : " or '") + p + "'";
+    Broken("the error starts with " + list, what);
+  }
+  if (std::getenv("IVPOST_FUZZ_VERBOSE")) std::fprintf(stderr, "  error: %s\n", what.c_str());
+}
+
+/// Runs `body`: returning, or throwing a std::exception that satisfies `rules`,
+/// is the expected outcome for any input. Returns true when `body` returned.
+template <typename F>
+bool ExpectCleanOutcome(const MessageRules& rules, F&& body) {
+  try {
+    body();
+    if (std::getenv("IVPOST_FUZZ_VERBOSE")) std::fprintf(stderr, "  ok\n");
+    return true;
+  } catch (const std::exception& e) {
+    CheckMessage(e, rules);
+    return false;
+  }
+}
+
+/// A scratch folder in memory (/dev/shm when it exists, else the temp
+/// folder), one per process, removed at exit; loaders that take a path read
+/// the input from a file in it.
+class ScratchDir {
+ public:
+  ScratchDir() {
+    std::error_code ec;
+    std::filesystem::path base =
+        std::filesystem::is_directory("/dev/shm", ec) ? "/dev/shm"
+                                                       : std::filesystem::temp_directory_path();
+    dir_ = base / ("ivpost_fuzz." + std::to_string(::getpid()));
+    std::filesystem::create_directories(dir_);
+  }
+  ~ScratchDir() {
+    std::error_code ec;
+    std::filesystem::remove_all(dir_, ec);
+  }
+  ScratchDir(const ScratchDir&) = delete;
+  ScratchDir& operator=(const ScratchDir&) = delete;
+
+  /// Writes `data` to <dir>/<name> (replacing it) and returns the path.
+  std::string Write(const std::string& name, std::string_view data) const {
+    const std::string path = (dir_ / name).string();
+    std::ofstream out(path, std::ios::binary | std::ios::trunc);
+    out.write(data.data(), static_cast<std::streamsize>(data.size()));
+    out.close();
+    if (!out) Broken("the harness can write its scratch file", path);
+    return path;
+  }
+  const std::filesystem::path& path() const { return dir_; }
+
+ private:
+  std::filesystem::path dir_;
+};
+
+/// The process's scratch folder.
+inline const ScratchDir& Scratch() {
+  static const ScratchDir dir;
+  return dir;
+}
+
+}  // namespace ivpost::fuzz
