@@ -15,6 +15,7 @@
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <exception>
 #include <filesystem>
 #include <fstream>
@@ -101,6 +102,44 @@ class ScratchDir {
 
  private:
   std::filesystem::path dir_;
+};
+
+/// Reads fixed-size values off the front of a fuzz input (zeros once it is
+/// used up), for harnesses that build a structured file from the bytes.
+class ByteReader {
+ public:
+  ByteReader(const uint8_t* data, size_t size) : data_(data), size_(size) {}
+  uint8_t U8() { return pos_ < size_ ? data_[pos_++] : 0; }
+  uint64_t U64() {
+    uint64_t v = 0;
+    for (int i = 0; i < 8; ++i) v |= static_cast<uint64_t>(U8()) << (8 * i);
+    return v;
+  }
+  int64_t I64() { return static_cast<int64_t>(U64()); }
+  double F64() {
+    const uint64_t bits = U64();
+    double d;
+    std::memcpy(&d, &bits, sizeof d);
+    return d;
+  }
+  float F32() {
+    uint32_t bits = 0;
+    for (int i = 0; i < 4; ++i) bits |= static_cast<uint32_t>(U8()) << (8 * i);
+    float f;
+    std::memcpy(&f, &bits, sizeof f);
+    return f;
+  }
+  /// Everything not read yet.
+  std::string Rest() {
+    std::string out(reinterpret_cast<const char*>(data_) + pos_, size_ - pos_);
+    pos_ = size_;
+    return out;
+  }
+
+ private:
+  const uint8_t* data_;
+  size_t size_;
+  size_t pos_ = 0;
 };
 
 /// The process's scratch folder.

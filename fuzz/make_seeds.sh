@@ -2,13 +2,15 @@
 # Regenerates the committed seed corpora fuzz/corpus/<target>/ (fuzz/README.md,
 # "Seeds") from a release `ivpost` and the repository's own files. Run it from
 # any folder after building ivpost (tools/build.sh):
-#   fuzz/make_seeds.sh [path/to/ivpost]      (default build/bin/ivpost)
+#   fuzz/make_seeds.sh [BUILD]      (default build: BUILD/bin/ivpost and
+#                                    BUILD/fuzz/fuzz_certificate_replay)
 # It replaces the generated seeds only; hand-written seeds (names starting
 # with "hand_") stay. Certificates and checkpoints hold a creation time and
 # random weights, so their bytes differ from run to run; that is fine for seeds.
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
-IVPOST="${1:-$ROOT/build/bin/ivpost}"
+BUILD="$(cd "${1:-$ROOT/build}" && pwd)"
+IVPOST="$BUILD/bin/ivpost"
 C="$ROOT/fuzz/corpus"
 WORK="$(mktemp -d "${TMPDIR:-/tmp}/ivpost_seeds.XXXXXX")"
 trap 'rm -rf "$WORK"' EXIT
@@ -28,11 +30,34 @@ cd "$ROOT"
 cp "$WORK/run/certificate.pt" "$C/certificate/tiny_unbounded.pt"
 cp "$WORK/run/round_0/certificate.pt" "$C/certificate/tiny_round0.pt"
 cp "$WORK/box/certificate.pt" "$C/certificate/tiny_box.pt"
+# The structured form of each (fuzz_certificate.cc): version, flags, metadata.
+for f in tiny_unbounded tiny_box; do
+  IVPOST_FUZZ_STRUCTURED_SEED="$C/certificate/structured_$f" \
+    "$BUILD/fuzz/fuzz_certificate_replay" "$C/certificate/$f.pt" >/dev/null 2>&1
+done
 # checkpoint: after round 2 and after round 1 (the box run: the same
 # dimensions and seed; its flow has support box, which loads into the
 # unbounded flow of fuzz_checkpoint's spec or is refused, both fine).
 cp "$WORK/run/checkpoint/state.pt" "$C/checkpoint/tiny_round2.pt"
 cp "$WORK/box/checkpoint/state.pt" "$C/checkpoint/tiny_box_round1.pt"
+
+# The structured form (fuzz_checkpoint.cc): a valid state after round 2 of 6
+# rows, the same with the seed taken from the input (42) and with r* float32.
+python3 - "$C/checkpoint" <<'EOF'
+import os, struct, sys
+def seed(flags, next_round, seed, rounds, condition):
+    rows = len(rounds)
+    b = bytes([0, flags]) + struct.pack("<qqBB", next_round, seed, rows, len(condition))
+    b += b"".join(struct.pack("<d", v) for v in condition)
+    b += b"".join(struct.pack("<f", 0.1 * i - 0.3) for i in range(rows * 2))  # theta
+    b += b"".join(struct.pack("<f", 0.05 * i) for i in range(rows * 2))  # x
+    b += b"".join(struct.pack("<q", r) for r in rounds)
+    return b
+out = sys.argv[1]
+open(os.path.join(out, "structured_round2"), "wb").write(seed(0, 2, 0, [0, 0, 0, 1, 1, 1], [0.1, -0.2]))
+open(os.path.join(out, "structured_seed42"), "wb").write(seed(2, 2, 42, [0, 0, 0, 1, 1, 1], [0.1, -0.2]))
+open(os.path.join(out, "structured_float_condition"), "wb").write(seed(8, 1, 0, [0, 0], [0.5, 0.5]))
+EOF
 
 # csv: what ivpost writes (metrics, simulations, training, samples cut to 20 rows).
 cp "$WORK/run/metrics.csv" "$C/csv/metrics.csv"

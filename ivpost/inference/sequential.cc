@@ -196,6 +196,11 @@ void SequentialInference::LoadCheckpoint(const std::string& path) {
   if (!version.isInt() || version.toInt() != kCheckpointVersion) {
     throw std::runtime_error(path + ": unsupported checkpoint version");
   }
+  // Every member is checked before any state changes, so that a bad file gets
+  // one message naming it and leaves this object as it was (fuzz_checkpoint).
+  if (!seed.isInt() || !next_round.isInt() || next_round.toInt() < 0) {
+    throw std::runtime_error(path + ": checkpoint seed and next_round must be integers >= 0");
+  }
   if (static_cast<uint64_t>(seed.toInt()) != options_.seed) {
     throw std::runtime_error(path + ": checkpoint was written with seed " +
                              std::to_string(seed.toInt()) + ", the spec says " +
@@ -205,15 +210,31 @@ void SequentialInference::LoadCheckpoint(const std::string& path) {
       x.size(1) != data_.x_dim()) {
     throw std::runtime_error(path + ": checkpoint dimensions do not match the spec");
   }
+  const int64_t next = next_round.toInt();
+  if (condition.scalar_type() != at::kDouble || condition.dim() != 1 ||
+      condition.numel() != (next > 0 ? data_.x_dim() : 0)) {
+    throw std::runtime_error(path + ": checkpoint r* does not match the spec (expected " +
+                             std::to_string(data_.x_dim()) + " float64 values)");
+  }
+  if (round.dim() != 1 || at::isFloatingType(round.scalar_type()) ||
+      round.size(0) != theta.size(0) || x.size(0) != theta.size(0)) {
+    throw std::runtime_error(path + ": checkpoint theta, x and round do not have one row each");
+  }
   // Simulator outputs may be NaN/inf (failed simulations are data); r* and
   // the weights may not.
   io::RequireFinite(condition, path, "checkpoint tensor", "condition");
   io::RequireFinite(theta, path, "checkpoint tensor", "theta");
-  Dataset restored(data_.theta_dim(), data_.x_dim());
-  // Rebuild through Append so the validity mask is recomputed, not trusted.
   const at::Tensor rounds = round.to(at::kLong);
-  const int64_t max_round = rounds.numel() ? rounds.max().item<int64_t>() : -1;
-  for (int64_t k = 0; k <= max_round; ++k) {
+  if (rounds.numel() && (rounds.min().item<int64_t>() < 0 || rounds.max().item<int64_t>() >= next)) {
+    throw std::runtime_error(path + ": checkpoint holds rows from rounds outside 0.." +
+                             std::to_string(next - 1));
+  }
+  Dataset restored(data_.theta_dim(), data_.x_dim());
+  // Rebuild through Append so the validity mask is recomputed, not trusted;
+  // round by round over the rounds present (a missing round appends nothing).
+  const at::Tensor present = std::get<0>(at::_unique(rounds, /*sorted=*/true));
+  for (int64_t i = 0; i < present.numel(); ++i) {
+    const int64_t k = present[i].item<int64_t>();
     const at::Tensor idx = at::nonzero(rounds.eq(k)).flatten();
     restored.Append(theta.index_select(0, idx), x.index_select(0, idx), k);
   }
@@ -232,7 +253,7 @@ void SequentialInference::LoadCheckpoint(const std::string& path) {
     io::RequireFinite(b.value(), path, "flow buffer", b.key());
   }
   data_ = std::move(restored);
-  next_round_ = next_round.toInt();
+  next_round_ = next;
   condition_.assign(condition.data_ptr<double>(), condition.data_ptr<double>() + condition.numel());
   trainer_.set_standardized(next_round_ > 0);
 }

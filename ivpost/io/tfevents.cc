@@ -116,7 +116,8 @@ struct Reader {
   }
   std::string Bytes() {
     const uint64_t n = Varint();
-    if (pos + n > s.size()) throw std::runtime_error("truncated length-delimited field");
+    // n is read from the file: compared so that pos + n cannot wrap around.
+    if (n > s.size() - pos) throw std::runtime_error("truncated length-delimited field");
     std::string out = s.substr(pos, n);
     pos += n;
     return out;
@@ -397,7 +398,10 @@ std::vector<std::string> ReadRecords(const std::string& path) {
     const uint32_t len_crc = static_cast<uint32_t>(r.LE(4));
     if (MaskCrc(Crc32c(all.data() + pos, 8)) != len_crc)
       throw std::runtime_error(where + ": bad length CRC");
-    if (pos + 12 + n + 4 > all.size()) throw std::runtime_error(where + ": truncated data");
+    // pos + 12 <= all.size() here; n is read from the file, so it is compared
+    // with what is left rather than added (pos + 12 + n + 4 can wrap around).
+    if (all.size() - pos - 12 < 4 || n > all.size() - pos - 16)
+      throw std::runtime_error(where + ": truncated data");
     const std::string data = all.substr(pos + 12, n);
     Reader f{all, pos + 12 + n};
     const uint32_t data_crc = static_cast<uint32_t>(f.LE(4));
