@@ -98,12 +98,14 @@ void CheckHeaderForWriting(const std::vector<std::string>& header) {
   for (size_t i = 0; i < header.size(); ++i) {
     const std::string& name = header[i];
     const bool bad = name.empty() || name.find_first_of(",\"\r\n") != std::string::npos ||
-                     Trim(name) != name || (i == 0 && name[0] == '#');
+                     Trim(name) != name ||
+                     // The reader drops a UTF-8 BOM that opens the file (fuzz_csv).
+                     (i == 0 && (name[0] == '#' || name.compare(0, 3, "\xEF\xBB\xBF") == 0));
     if (bad) {
       throw std::invalid_argument(
           "CSV header name " + Quoted(name) + " (column " + std::to_string(i + 1) +
           ") would not read back: names must be non-empty, without ',', '\"', "
-          "line breaks, surrounding blanks or a leading '#'");
+          "line breaks, surrounding blanks or a leading '#' or byte-order mark");
     }
     for (size_t k = 0; k < i; ++k) {
       if (header[k] == name) {

@@ -61,7 +61,7 @@ class CsvChunkReader {
 /// non-finite values are written nan, inf, -inf. Throws std::invalid_argument when
 /// the tensor is not 2-D floating point, when header.size() != columns, or for a
 /// header name that would not read back (empty, duplicate, or holding ',', '"',
-/// a line break, surrounding blanks, or a leading '#').
+/// a line break, surrounding blanks, or a leading '#' or UTF-8 byte-order mark).
 std::string FormatCsv(const std::vector<std::string>& header, const at::Tensor& values);
 
 /// FormatCsv's rows alone, without the header line (the same checks on `values`).
