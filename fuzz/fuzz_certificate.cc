@@ -42,8 +42,8 @@ void WriteStructured(ivpost::fuzz::ByteReader in, const std::string& path) {
   const int64_t version = static_cast<int8_t>(in.U8());
   const uint8_t flags = in.U8();
   torch::serialize::OutputArchive archive;
-  archive.write("format",
-                c10::IValue(std::string(flags & 0x01 ? "ivpost-certificat" : "ivpost-certificate")));
+  archive.write("format", c10::IValue(std::string(flags & 0x01 ? "ivpost-certificat"
+                                                               : "ivpost-certificate")));
   archive.write("format_version", c10::IValue(version));
   archive.write("metadata", c10::IValue(in.Rest()));
   if (!(flags & 0x02)) {

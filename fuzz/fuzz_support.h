@@ -43,10 +43,10 @@ struct MessageRules {
 inline void CheckMessage(const std::exception& e, const MessageRules& rules) {
   const std::string what = e.what() ? e.what() : "";
   if (what.empty()) Broken("an error says what is wrong (empty what())", what);
-  if (rules.one_line && what.find('\n') != std::string::npos)
-    Broken("the error is one line", what);
+  if (rules.one_line && what.find('\n') != std::string::npos) Broken("the error is one line", what);
   bool prefixed = rules.prefixes.empty();
-  for (const std::string& p : rules.prefixes) prefixed = prefixed || what.compare(0, p.size(), p) == 0;
+  for (const std::string& p : rules.prefixes)
+    prefixed = prefixed || what.compare(0, p.size(), p) == 0;
   if (!prefixed) {
     std::string list;
     for (const std::string& p : rules.prefixes) list += (list.empty() ? "'" : " or '") + p + "'";
@@ -76,9 +76,9 @@ class ScratchDir {
  public:
   ScratchDir() {
     std::error_code ec;
-    std::filesystem::path base =
-        std::filesystem::is_directory("/dev/shm", ec) ? "/dev/shm"
-                                                       : std::filesystem::temp_directory_path();
+    std::filesystem::path base = std::filesystem::is_directory("/dev/shm", ec)
+                                     ? "/dev/shm"
+                                     : std::filesystem::temp_directory_path();
     dir_ = base / ("ivpost_fuzz." + std::to_string(::getpid()));
     std::filesystem::create_directories(dir_);
   }

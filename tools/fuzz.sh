@@ -65,7 +65,8 @@ run_one() {
   [ -f "$ROOT/fuzz/$t.dict" ] && extra+=("-dict=$ROOT/fuzz/$t.dict")
   [ -d "$ROOT/fuzz/regressions/$t" ] && extra+=("$ROOT/fuzz/regressions/$t")
   # From the repository root: the spec seeds name policies/ and assets/ relative to it.
-  (cd "$ROOT" && OMP_NUM_THREADS=1 "$BUILD/fuzz/fuzz_$t" -max_total_time="$TIME" \
+  (cd "$ROOT" && OMP_NUM_THREADS=1 LSAN_OPTIONS="suppressions=$ROOT/fuzz/lsan.supp" \
+     "$BUILD/fuzz/fuzz_$t" -max_total_time="$TIME" \
      -rss_limit_mb=2048 -timeout=10 -print_final_stats=1 -artifact_prefix="$dir/artifacts/" \
      "$dir/corpus" "${extra[@]}") >"$dir.log" 2>&1
 }

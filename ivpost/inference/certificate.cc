@@ -138,7 +138,8 @@ void SaveCertificate(const Certificate& certificate, const std::string& path) {
   io::SaveVerifiedArchive(archive, path);
 }
 
-Certificate LoadCertificate(const std::string& path) {
+// The whole loader; LoadCertificate adds the path to yaml-cpp's own errors.
+static Certificate ReadCertificate(const std::string& path) {
   if (!std::filesystem::exists(path))
     throw std::runtime_error(path + ": certificate file not found");
   // Checks the integrity record (io/verified_archive.h) before anything is parsed.
@@ -240,6 +241,17 @@ Certificate LoadCertificate(const std::string& path) {
   c.flow->eval();
   RequireFiniteContents(c, path);
   return c;
+}
+
+Certificate LoadCertificate(const std::string& path) {
+  try {
+    return ReadCertificate(path);
+  } catch (const YAML::Exception& e) {
+    // Get() names a missing key or a wrong type; a node of the wrong kind (a
+    // map where a sequence belongs) throws from yaml-cpp's own accessors, and
+    // its message would not name the file (fuzz_certificate).
+    throw std::runtime_error(path + ": certificate metadata is malformed: " + e.what());
+  }
 }
 
 }  // namespace ivpost::inference

@@ -225,7 +225,8 @@ void SequentialInference::LoadCheckpoint(const std::string& path) {
   io::RequireFinite(condition, path, "checkpoint tensor", "condition");
   io::RequireFinite(theta, path, "checkpoint tensor", "theta");
   const at::Tensor rounds = round.to(at::kLong);
-  if (rounds.numel() && (rounds.min().item<int64_t>() < 0 || rounds.max().item<int64_t>() >= next)) {
+  if (rounds.numel() &&
+      (rounds.min().item<int64_t>() < 0 || rounds.max().item<int64_t>() >= next)) {
     throw std::runtime_error(path + ": checkpoint holds rows from rounds outside 0.." +
                              std::to_string(next - 1));
   }
