@@ -35,7 +35,12 @@ foreach(target IN LISTS IVPOST_FUZZ_TARGETS)
   if(IVPOST_BUILD_TESTS)
     # Every seed and every kept crash input must end in success or a clean
     # error. A libFuzzer binary given folders and -runs=0 runs each file once.
-    set(dirs ${CMAKE_CURRENT_SOURCE_DIR}/corpus/${target} ${CMAKE_CURRENT_SOURCE_DIR}/regressions/${target})
+    # libFuzzer refuses a folder that does not exist, so a target's
+    # regressions folder is named once it exists (rerun cmake after creating one).
+    set(dirs ${CMAKE_CURRENT_SOURCE_DIR}/corpus/${target})
+    if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/regressions/${target})
+      list(APPEND dirs ${CMAKE_CURRENT_SOURCE_DIR}/regressions/${target})
+    endif()
     if(IVPOST_FUZZ)
       add_test(NAME FuzzRegressions.${target} COMMAND ${exe} -runs=0 -rss_limit_mb=2048 ${dirs})
     else()
