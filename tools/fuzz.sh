@@ -65,7 +65,12 @@ run_one() {
   [ -f "$ROOT/fuzz/$t.dict" ] && extra+=("-dict=$ROOT/fuzz/$t.dict")
   [ -d "$ROOT/fuzz/regressions/$t" ] && extra+=("$ROOT/fuzz/regressions/$t")
   # From the repository root: the spec seeds name policies/ and assets/ relative to it.
+  # allocator_may_return_null: an allocation the machine cannot serve throws
+  # std::bad_alloc, as without ASan (libtorch's unpickler trusts a length read
+  # from the file; the loaders turn bad_alloc into a clean error). Allocations
+  # over 2 GB that succeed are still reported (-malloc_limit_mb = -rss_limit_mb).
   (cd "$ROOT" && OMP_NUM_THREADS=1 LSAN_OPTIONS="suppressions=$ROOT/fuzz/lsan.supp" \
+     ASAN_OPTIONS="allocator_may_return_null=1" \
      "$BUILD/fuzz/fuzz_$t" -max_total_time="$TIME" \
      -rss_limit_mb=2048 -timeout=10 -print_final_stats=1 -artifact_prefix="$dir/artifacts/" \
      "$dir/corpus" "${extra[@]}") >"$dir.log" 2>&1

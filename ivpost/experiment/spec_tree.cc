@@ -2,6 +2,7 @@
 // emitter of resolved_yaml (spec_tree.h).
 #include "ivpost/experiment/spec_tree.h"
 
+#include <yaml-cpp/eventhandler.h>
 #include <yaml-cpp/yaml.h>
 
 #include <algorithm>
@@ -174,18 +175,78 @@ Doc FromYaml(const YAML::Node& n, const Origin& here, const std::string& path, b
 }
 
 /// Parses one YAML document from `text`, naming `file` in errors.
+/// Counts the documents of a YAML stream as YAML::LoadAll finds them, and
+/// notes the line of the second one's root node. Not LoadAll itself: on some
+/// malformed input (a lone ",") yaml-cpp 0.7's parser reports an empty
+/// document again and again without consuming the token it cannot place, so
+/// LoadAll loops, and allocates, for ever (jbeder/yaml-cpp issue #1040, fixed
+/// in 0.8 by pull request #1319). Here a document that starts where the one
+/// before it started ends the stream (fuzz/regressions/spec).
+class DocumentCounter : public YAML::EventHandler {
+ public:
+  int64_t documents() const { return stalled_ ? documents_ - 1 : documents_; }
+  bool stalled() const { return stalled_; }
+  /// 1-based line of the second document's root node, or `fallback`.
+  int64_t second_line(int64_t fallback) const {
+    return second_line_ >= 0 ? second_line_ + 1 : fallback;
+  }
+
+  void OnDocumentStart(const YAML::Mark& mark) override {
+    if (documents_ > 0 && mark.pos == last_start_.pos) stalled_ = true;
+    last_start_ = mark;
+    ++documents_;
+    root_seen_ = false;
+  }
+  void OnDocumentEnd() override {}
+  void OnNull(const YAML::Mark& mark, YAML::anchor_t) override { Node(mark); }
+  void OnAlias(const YAML::Mark& mark, YAML::anchor_t) override { Node(mark); }
+  void OnScalar(const YAML::Mark& mark, const std::string&, YAML::anchor_t,
+                const std::string&) override {
+    Node(mark);
+  }
+  void OnSequenceStart(const YAML::Mark& mark, const std::string&, YAML::anchor_t,
+                       YAML::EmitterStyle::value) override {
+    Node(mark);
+  }
+  void OnSequenceEnd() override {}
+  void OnMapStart(const YAML::Mark& mark, const std::string&, YAML::anchor_t,
+                  YAML::EmitterStyle::value) override {
+    Node(mark);
+  }
+  void OnMapEnd() override {}
+
+ private:
+  void Node(const YAML::Mark& mark) {
+    if (documents_ == 2 && !root_seen_) second_line_ = mark.line;
+    root_seen_ = true;
+  }
+
+  int64_t documents_ = 0;
+  bool stalled_ = false;
+  bool root_seen_ = false;
+  YAML::Mark last_start_;
+  int64_t second_line_ = -1;
+};
+
 Doc ParseDocument(const std::string& text, const std::string& file, TreeBudget* budget) {
   std::vector<YAML::Node> docs;
+  DocumentCounter counter;
   try {
-    docs = YAML::LoadAll(text);
+    std::istringstream in(text);
+    YAML::Parser parser(in);
+    while (parser.HandleNextDocument(counter) && !counter.stalled()) {
+    }
+    // The first document as LoadAll would have built it (YAML::Load parses
+    // exactly that one).
+    if (counter.documents() > 0) docs.push_back(YAML::Load(text));
   } catch (const YAML::ParserException& e) {
     Fail({file, e.mark.line >= 0 ? e.mark.line + 1 : 1}, "", "YAML syntax error: " + e.msg);
   } catch (const YAML::Exception& e) {
     Fail({file, e.mark.line >= 0 ? e.mark.line + 1 : 1}, "", "YAML error: " + e.msg);
   }
-  if (docs.size() > 1) {
-    Fail({file, LineOf(docs[1], 1)}, "",
-         "expected one YAML document, found " + std::to_string(docs.size()));
+  if (counter.documents() > 1) {
+    Fail({file, counter.second_line(1)}, "",
+         "expected one YAML document, found " + std::to_string(counter.documents()));
   }
   if (docs.empty()) return Doc{Doc::Kind::kNull, "", true, {}, {}, {file, 1}, {file, 1}};
   Origin root{file, LineOf(docs[0], 1)};
