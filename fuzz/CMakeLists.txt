@@ -44,6 +44,12 @@ foreach(target IN LISTS IVPOST_FUZZ_TARGETS)
     if(IVPOST_FUZZ)
       add_test(NAME FuzzRegressions.${target} COMMAND ${exe} -runs=0 -rss_limit_mb=2048 ${dirs})
     else()
+      # fuzz/upstream: inputs that expose a bug of a dependency under ASan
+      # only (fuzz_support.h, RawTorchArchives); without ASan each must give
+      # a clean error too.
+      if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/upstream/${target})
+        list(APPEND dirs ${CMAKE_CURRENT_SOURCE_DIR}/upstream/${target})
+      endif()
       add_test(NAME FuzzRegressions.${target} COMMAND ${exe} ${dirs})
     endif()
     # From the source root, as tools/fuzz.sh runs them: the spec seeds name

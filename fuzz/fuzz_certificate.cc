@@ -83,6 +83,7 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     path = (ivpost::fuzz::Scratch().path() / "structured.pt").string();
     WriteStructured(ivpost::fuzz::ByteReader(data + 1, size - 1), path);
   } else {
+    if (!ivpost::fuzz::RawTorchArchives()) return 0;
     path = ivpost::fuzz::Scratch().Write(
         "certificate.pt", std::string_view(reinterpret_cast<const char*>(data), size));
     MaybeWriteStructuredSeed(path);

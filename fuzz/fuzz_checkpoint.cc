@@ -107,6 +107,7 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     path = (ivpost::fuzz::Scratch().path() / "structured.pt").string();
     WriteStructured(ivpost::fuzz::ByteReader(data + 1, size - 1), inference, path);
   } else {
+    if (!ivpost::fuzz::RawTorchArchives()) return 0;
     path = ivpost::fuzz::Scratch().Write(
         "state.pt", std::string_view(reinterpret_cast<const char*>(data), size));
   }

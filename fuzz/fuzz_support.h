@@ -142,6 +142,22 @@ class ByteReader {
   size_t pos_ = 0;
 };
 
+/// False when IVPOST_FUZZ_RAW_TORCH=0: the certificate and checkpoint harnesses
+/// then skip raw archives (only their structured inputs run). libtorch's
+/// unpickler allocates a string of a length read from the file before it checks
+/// that length (a 10 KB certificate asked for 31 GB); without ASan that is a
+/// std::bad_alloc the loaders turn into a clean error, but ASan's operator new
+/// reports it as a crash, which the fuzzer finds within a minute from the seeds.
+/// It is not ours to fix, so tools/fuzz.sh skips raw archives unless asked
+/// (--raw-torch); the input is kept in fuzz/upstream/certificate.
+inline bool RawTorchArchives() {
+  static const bool raw = [] {
+    const char* v = std::getenv("IVPOST_FUZZ_RAW_TORCH");
+    return v == nullptr || std::string(v) != "0";
+  }();
+  return raw;
+}
+
 /// The process's scratch folder.
 inline const ScratchDir& Scratch() {
   static const ScratchDir dir;

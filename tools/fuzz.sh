@@ -7,9 +7,11 @@
 # (-rss_limit_mb), printing the reproducer's path. fuzz/README.md explains
 # the harnesses and what counts as a bug.
 #
-# Usage: tools/fuzz.sh [--time S] [--jobs J] [TARGET...]
-#   --time S   seconds per fuzzer (default 60)
-#   --jobs J   fuzzers run at once (default 1; CI's 2 cores: see fuzz/README.md)
+# Usage: tools/fuzz.sh [--time S] [--jobs J] [--raw-torch] [TARGET...]
+#   --time S     seconds per fuzzer (default 60)
+#   --jobs J     fuzzers run at once (default 1; CI's 2 cores: see fuzz/README.md)
+#   --raw-torch  also mutate raw certificate/checkpoint archives (libtorch's
+#                unpickler then soon trips ASan; see fuzz/README.md)
 #   TARGET     spec csv certificate checkpoint command_protocol tfevents (default: all)
 # Environment: IVPOST_FUZZ_BUILD_DIR (default <repo>/build-fuzz), IVPOST_BUILD_JOBS
 # (compile jobs, default: nproc). ccache is used when installed (not required).
@@ -19,6 +21,7 @@ ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 ALL_TARGETS=(spec csv certificate checkpoint command_protocol tfevents)
 TIME=60
 JOBS=1
+RAW_TORCH=0
 TARGETS=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -26,7 +29,8 @@ while [ $# -gt 0 ]; do
     --time=*) TIME="${1#--time=}"; shift ;;
     --jobs) JOBS="$2"; shift 2 ;;
     --jobs=*) JOBS="${1#--jobs=}"; shift ;;
-    -h|--help) sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --raw-torch) RAW_TORCH=1; shift ;;
+    -h|--help) sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "tools/fuzz.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     *)
       if [[ " ${ALL_TARGETS[*]} " != *" $1 "* ]]; then
@@ -70,7 +74,7 @@ run_one() {
   # from the file; the loaders turn bad_alloc into a clean error). Allocations
   # over 2 GB that succeed are still reported (-malloc_limit_mb = -rss_limit_mb).
   (cd "$ROOT" && OMP_NUM_THREADS=1 LSAN_OPTIONS="suppressions=$ROOT/fuzz/lsan.supp" \
-     ASAN_OPTIONS="allocator_may_return_null=1" \
+     ASAN_OPTIONS="allocator_may_return_null=1" IVPOST_FUZZ_RAW_TORCH="$RAW_TORCH" \
      "$BUILD/fuzz/fuzz_$t" -max_total_time="$TIME" \
      -rss_limit_mb=2048 -timeout=10 -print_final_stats=1 -artifact_prefix="$dir/artifacts/" \
      "$dir/corpus" "${extra[@]}") >"$dir.log" 2>&1
