@@ -122,6 +122,15 @@ size_t RecordOffset(const std::string& bytes, const std::string& name) {
   return reader.getRecordOffset(name);
 }
 
+// A file as ivpost wrote it before integrity records: `path` (an upgraded file
+// under results/, which has the record but no data.pkl marker) without its
+// record.
+std::string Legacy(const fs::path& path) {
+  return Rewrite(ReadFile(path), [](const std::string& name, std::string&) {
+    return name != io::kIntegrityRecordName;
+  });
+}
+
 class Integrity : public ::testing::Test {
  protected:
   void SetUp() override {
@@ -181,8 +190,8 @@ TEST_F(Integrity, NoFlipAnywhereLoadsDifferentNumbers) {
 // An old file has no digest, so damage to a tensor's bytes goes unseen (the
 // warning says so); damage that torch notices is still one line, never an abort.
 TEST_F(Integrity, DamagedLegacyFilesGiveOneLineNeverAnAbort) {
-  const fs::path legacy = fs::path(IVPOST_SOURCE_DIR) / "results/fetchbox_push/certificate.pt";
-  const std::string bytes = ReadFile(legacy);
+  const std::string bytes =
+      Legacy(fs::path(IVPOST_SOURCE_DIR) / "results/fetchbox_push/certificate.pt");
   const fs::path bad = dir_ / "bad.pt";
   int refused = 0, loaded = 0;
   for (size_t at = 0; at < bytes.size(); at += 1021) {
@@ -271,9 +280,10 @@ std::string Csv(const std::string& out) {
 TEST_F(Integrity, LegacyFilesLoadWithAWarningAndUpgradeKeepsEveryByte) {
   const fs::path root = IVPOST_SOURCE_DIR;
   const fs::path cert = dir_ / "certificate.pt", ckpt = dir_ / "state.pt";
-  fs::copy_file(root / "results/fetchbox_push/certificate.pt", cert);
-  fs::copy_file(root / "results/fetchbox_push/checkpoint/state.pt", ckpt);
-  const std::string old_cert = ReadFile(cert), old_ckpt = ReadFile(ckpt);
+  const std::string old_cert = Legacy(root / "results/fetchbox_push/certificate.pt");
+  const std::string old_ckpt = Legacy(root / "results/fetchbox_push/checkpoint/state.pt");
+  WriteBytes(cert, old_cert);
+  WriteBytes(ckpt, old_ckpt);
   const std::string bin = IVPOST_BINARY;
 
   testing::ShellResult r = testing::Shell(bin + " sample " + cert.string() + " -n 5 --seed 2");
