@@ -73,11 +73,7 @@ void MaybeWriteStructuredSeed(const std::string& path) {
 }  // namespace
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
-  static const int init = [] {
-    at::set_num_threads(1);
-    return 0;
-  }();
-  (void)init;
+  ivpost::fuzz::OneTorchThread();
   std::string path;
   if (size > 0 && data[0] == 0) {
     path = (ivpost::fuzz::Scratch().path() / "structured.pt").string();

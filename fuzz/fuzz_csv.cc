@@ -62,11 +62,7 @@ void ExpectSame(const Outcome& a, const Outcome& b, const std::string& what) {
 }  // namespace
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
-  static const int init = [] {
-    at::set_num_threads(1);
-    return 0;
-  }();
-  (void)init;
+  ivpost::fuzz::OneTorchThread();
   const std::string text(reinterpret_cast<const char*>(data), size);
   const std::string path = ivpost::fuzz::Scratch().Write("input.csv", text);
   const ivpost::fuzz::MessageRules rules{/*one_line=*/true, /*prefixes=*/{path + ":"}};

@@ -10,6 +10,7 @@
 // (-timeout) or memory beyond -rss_limit_mb / -malloc_limit_mb.
 #pragma once
 
+#include <ATen/Parallel.h>
 #include <unistd.h>
 
 #include <cstdint>
@@ -156,6 +157,17 @@ inline bool RawTorchArchives() {
     return v == nullptr || std::string(v) != "0";
   }();
   return raw;
+}
+
+/// One torch intra-op thread, set on the first input: the harnesses run one
+/// input at a time, and LibTorch's uninstrumented OpenMP pool would only add
+/// noise to the sanitizers.
+inline void OneTorchThread() {
+  static const bool once = [] {
+    at::set_num_threads(1);
+    return true;
+  }();
+  (void)once;
 }
 
 /// The process's scratch folder.

@@ -22,6 +22,7 @@
 #include "ivpost/inference/certificate.h"
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/io/csv.h"
+#include "tests/small_certificate.h"
 
 namespace ivpost::inference {
 namespace {
@@ -60,22 +61,7 @@ fs::path TempDir(const std::string& name) {
 }
 
 Certificate MakeCertificate(bool box_support = false) {
-  Certificate c;
-  c.space = ParameterSpace({"mass", "width"}, {1.0, 0.02}, {20.0, 0.045});
-  c.flow_options = flows::MafOptions(2, 1).hidden(16).transforms(3).seed(4);
-  if (box_support) c.flow_options.support_low(c.space.low()).support_high(c.space.high());
-  c.flow = flows::Maf(c.flow_options);
-  InitializeFlowParameters(*c.flow, MakeGenerator(4, 0, Stream::kInit));
-  c.flow->FitStandardization(at::rand({50, 2}) * at::tensor(std::vector<float>{19.0f, 0.025f}) +
-                                 at::tensor(std::vector<float>{1.0f, 0.02f}),
-                             at::rand({50, 1}));
-  c.condition = {1.0};
-  c.context_names = {"reward"};
-  c.provenance.name = "unit";
-  c.provenance.spec_hash = "abc";
-  c.provenance.seed = 4;
-  c.provenance.rounds = 2;
-  return c;
+  return testing::SmallCertificate(box_support);
 }
 
 TEST(Certificate, RoundTripKeepsEverythingAndLogProbIsBitIdentical) {

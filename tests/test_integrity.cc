@@ -28,6 +28,7 @@
 #include "ivpost/rl/ddpg.h"
 #include "ivpost/rl/normalizer.h"
 #include "ivpost/util/sha256.h"
+#include "tests/small_certificate.h"
 #include "tests/test_support.h"
 
 namespace ivpost {
@@ -57,21 +58,7 @@ TEST(Sha256, MatchesTheFipsExampleVectors) {
   }
 }
 
-Certificate MakeCertificate() {
-  Certificate c;
-  c.space = inference::ParameterSpace({"mass", "width"}, {1.0, 0.02}, {20.0, 0.045});
-  c.flow_options = flows::MafOptions(2, 1).hidden(16).transforms(3).seed(4);
-  c.flow = flows::Maf(c.flow_options);
-  inference::InitializeFlowParameters(*c.flow,
-                                      inference::MakeGenerator(4, 0, inference::Stream::kInit));
-  c.flow->FitStandardization(at::rand({50, 2}) * at::tensor(std::vector<float>{19.0f, 0.025f}) +
-                                 at::tensor(std::vector<float>{1.0f, 0.02f}),
-                             at::rand({50, 1}));
-  c.condition = {1.0};
-  c.context_names = {"reward"};
-  c.provenance.name = "unit";
-  return c;
-}
+Certificate MakeCertificate() { return ::testing::SmallCertificate(); }
 
 void WriteBytes(const fs::path& p, const std::string& bytes) {
   std::ofstream(p, std::ios::binary) << bytes;
