@@ -16,6 +16,7 @@ option(IVPOST_BUILD_BENCHMARKS "Build the Google Benchmark binaries" ON)
 # holds every find_package call in one place.
 include(cmake/IvpostDependencies.cmake)
 include(cmake/IvpostFuzz.cmake)  # IVPOST_FUZZ: libFuzzer harnesses (fuzz/README.md)
+include(cmake/IvpostSanitizers.cmake)  # IVPOST_SANITIZE=address|thread
 
 add_subdirectory(ivpost)
 

@@ -39,6 +39,7 @@ ivpost_test(test_fetchbox test_fetchbox.cc)
 ivpost_test(test_selection test_selection.cc)
 ivpost_test(test_cli test_cli.cc)
 ivpost_test(test_integrity test_integrity.cc)
+ivpost_test(test_concurrency test_concurrency.cc)
 
 # Every repository path that README.md, docs/*.md and results/**/*.md cite exists.
 add_test(NAME DocPaths COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/check_doc_paths.py
