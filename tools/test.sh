@@ -38,11 +38,13 @@ fi
 
 supp="$PWD/tools/sanitizers"
 # halt_on_error: the first report fails the test (UBSan's checks are also
-# compiled with -fno-sanitize-recover). Set before the build too: ctest's test
-# discovery runs every test binary at build time.
-export ASAN_OPTIONS="halt_on_error=1:detect_leaks=1:check_initialization_order=1:suppressions=$supp/asan.supp"
-export LSAN_OPTIONS="suppressions=$supp/lsan.supp:print_suppressions=0"
-export UBSAN_OPTIONS="halt_on_error=1:print_stacktrace=1:suppressions=$supp/ubsan.supp"
+# compiled with -fno-sanitize-recover). exitcode 86 (TSan's own default is 66):
+# a report in an ivpost child process (tests/test_cli.cc runs the binary) must
+# not pass for the exit status 1 of an expected error. Set before the build
+# too: ctest's test discovery runs every test binary at build time.
+export ASAN_OPTIONS="halt_on_error=1:exitcode=86:detect_leaks=1:check_initialization_order=1:suppressions=$supp/asan.supp"
+export LSAN_OPTIONS="exitcode=86:suppressions=$supp/lsan.supp:print_suppressions=0"
+export UBSAN_OPTIONS="halt_on_error=1:exitcode=86:print_stacktrace=1:suppressions=$supp/ubsan.supp"
 export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1:suppressions=$supp/tsan.supp"
 # One thread inside LibTorch and OpenBLAS: their OpenMP pools (libgomp) are not
 # instrumented, so TSan cannot see their synchronisation. Our own threads
