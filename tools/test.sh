@@ -29,6 +29,8 @@ case "$sanitize" in
     ;;
 esac
 tools/install_deps.sh
+# Before OMP_NUM_THREADS is set below: nproc honours it.
+jobs="$(nproc)"
 # Clang by default, so that the libFuzzer harnesses can share this build; GCC
 # works as well (CC=gcc CXX=g++ tools/test.sh --sanitize=...). The compiler is
 # fixed when $dir is first configured: remove $dir to switch.
@@ -54,17 +56,17 @@ export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 cmake -S . -B "$dir" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DIVPOST_SANITIZE="$sanitize" \
   >/dev/null
 if [ "$sanitize" = address ]; then
-  cmake --build "$dir" -j "$(nproc)"
+  cmake --build "$dir" -j "$jobs"
   cd "$dir"
-  ctest --output-on-failure -j "$(nproc)" "$@"
+  ctest --output-on-failure -j "$jobs" "$@"
 else
   # Only the binaries of the concurrent parts, and in them only those tests
   # (HerTrainer.ReachLearnsSlow trains for minutes; its threads are the
   # EpisodeRunner's, tested alone).
-  cmake --build "$dir" -j "$(nproc)" --target test_rollout test_subprocess \
+  cmake --build "$dir" -j "$jobs" --target test_rollout test_subprocess \
     test_command_simulator test_rl test_fetchbox test_kitchen2d test_flows test_concurrency
   cd "$dir"
-  ctest --output-on-failure -j "$(nproc)" -R \
+  ctest --output-on-failure -j "$jobs" -R \
     '^(WorkerPool|LockstepEnvs|FetchRolloutPool|RunProcess|Subprocess|CommandSimulator|CommandExample|EpisodeRunner|Progress)\.|^FetchBox\.SameRewardsForAnyWorkerCount|^Kitchen2dSimulator\.|^FusedFlow\.ThreadsScope' \
     "$@"
 fi
