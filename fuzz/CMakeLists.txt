@@ -55,7 +55,7 @@ foreach(target IN LISTS IVPOST_FUZZ_TARGETS)
     # From the source root, as tools/fuzz.sh runs them: the spec seeds name
     # policies/ relative to it.
     set_tests_properties(FuzzRegressions.${target} PROPERTIES LABELS FuzzRegressions
-      ENVIRONMENT "OMP_NUM_THREADS=1;LSAN_OPTIONS=suppressions=${CMAKE_CURRENT_SOURCE_DIR}/lsan.supp;ASAN_OPTIONS=allocator_may_return_null=1"
+      ENVIRONMENT "OMP_NUM_THREADS=1;LSAN_OPTIONS=suppressions=${PROJECT_SOURCE_DIR}/tools/sanitizers/lsan.supp;ASAN_OPTIONS=allocator_may_return_null=1"
       TIMEOUT 300 WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
   endif()
 endforeach()

@@ -262,6 +262,24 @@ ivpost::inference::Certificate SaveSmallCertificate(const std::string& path) {
   return cert;
 }
 
+// a == b for texts of 1e5 lines, reported as the first line that differs:
+// GoogleTest's EXPECT_EQ diff of such strings takes memory quadratic in the
+// lines (it was killed at 24 GB).
+::testing::AssertionResult SameText(const std::string& a, const std::string& b) {
+  if (a == b) return ::testing::AssertionSuccess();
+  std::istringstream ia(a), ib(b);
+  std::string la, lb;
+  for (int64_t line = 1;; ++line) {
+    const bool ga = static_cast<bool>(std::getline(ia, la));
+    const bool gb = static_cast<bool>(std::getline(ib, lb));
+    if (!ga || !gb || la != lb) {
+      return ::testing::AssertionFailure()
+             << "line " << line << ": '" << (ga ? la : "<end>") << "' vs '" << (gb ? lb : "<end>")
+             << "' (" << a.size() << " vs " << b.size() << " bytes)";
+    }
+  }
+}
+
 // Issue 15 item 12: log-prob reads and writes in chunks (of 16384 rows), and
 // sample writes in chunks; both give the numbers of one batch, on stdout and
 // in --out alike. The row counts span several chunks and end inside one.
@@ -289,11 +307,11 @@ TEST(CommandLine, LogProbAndSampleStreamInChunks) {
     if (normalize) args.push_back("--normalize");
     const Result to_stdout = Ivpost(args);
     ASSERT_EQ(to_stdout.code, 0) << to_stdout.err;
-    EXPECT_EQ(to_stdout.out, ivpost::io::FormatCsv({"log_prob"}, want));
+    EXPECT_TRUE(SameText(to_stdout.out, ivpost::io::FormatCsv({"log_prob"}, want)));
     args.insert(args.end(), {"--out", out_path});
     const Result to_file = Ivpost(args);
     ASSERT_EQ(to_file.code, 0) << to_file.err;
-    EXPECT_EQ(ReadFile(out_path), to_stdout.out);
+    EXPECT_TRUE(SameText(ReadFile(out_path), to_stdout.out));
     EXPECT_NE(to_file.err.find("wrote " + std::to_string(n) + " rows to " + out_path),
               std::string::npos)
         << to_file.err;
@@ -327,7 +345,7 @@ TEST(CommandLine, LogProbAndSampleStreamInChunks) {
       ivpost::inference::MakeGenerator(4, 0, ivpost::inference::Stream::kSampling));
   const Result sampled = Ivpost({"sample", cert_path, "-n", std::to_string(m), "--seed", "4"});
   ASSERT_EQ(sampled.code, 0) << sampled.err;
-  EXPECT_EQ(sampled.out, ivpost::io::FormatCsv({"a", "b"}, draws));
+  EXPECT_TRUE(SameText(sampled.out, ivpost::io::FormatCsv({"a", "b"}, draws)));
   fs::remove_all(dir);
 }
 

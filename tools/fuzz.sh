@@ -73,7 +73,7 @@ run_one() {
   # std::bad_alloc, as without ASan (libtorch's unpickler trusts a length read
   # from the file; the loaders turn bad_alloc into a clean error). Allocations
   # over 2 GB that succeed are still reported (-malloc_limit_mb = -rss_limit_mb).
-  (cd "$ROOT" && OMP_NUM_THREADS=1 LSAN_OPTIONS="suppressions=$ROOT/fuzz/lsan.supp" \
+  (cd "$ROOT" && OMP_NUM_THREADS=1 LSAN_OPTIONS="suppressions=$ROOT/tools/sanitizers/lsan.supp" \
      ASAN_OPTIONS="allocator_may_return_null=1" IVPOST_FUZZ_RAW_TORCH="$RAW_TORCH" \
      "$BUILD/fuzz/fuzz_$t" -max_total_time="$TIME" \
      -rss_limit_mb=2048 -timeout=10 -print_final_stats=1 -artifact_prefix="$dir/artifacts/" \
