@@ -37,8 +37,9 @@ using Clock = std::chrono::steady_clock;
 
 // The command simulator: records its PID and starts a grandchild (a shell
 // that ignores SIGTERM, so that only SIGKILL ends it) whose PID it records
-// too, then answers from (seed, row) alone. From the global row SLOW_FROM_ROW
-// on it touches DIR/slow and hangs.
+// too, then answers from (seed, row) alone, each batch after PAUSE_PER_BATCH
+// seconds (so that a round takes a while on any machine). From the global row
+// SLOW_FROM_ROW on it touches DIR/slow and hangs.
 constexpr const char* kSimulator = R"(import os, random, subprocess, sys, time
 d = sys.argv[1]
 with open(os.path.join(d, "pids"), "a") as f:
@@ -51,6 +52,7 @@ with open(os.path.join(d, "pids"), "a") as f:
 seed = int(os.environ["IVPOST_SEED"])
 row = int(os.environ["IVPOST_FIRST_ROW"])
 slow_from = int(os.environ.get("SLOW_FROM_ROW", "-1"))
+pause = float(os.environ.get("PAUSE_PER_BATCH", "0"))
 while True:
     header = sys.stdin.readline()
     if not header:
@@ -59,6 +61,7 @@ while True:
     if 0 <= slow_from <= row + len(rows) - 1:
         open(os.path.join(d, "slow"), "w").close()
         time.sleep(1000)
+    time.sleep(pause)
     out = []
     for line in rows:
         a = float(line.split()[0])
@@ -163,7 +166,7 @@ class Signals : public ::testing::Test {
     options.stdin_mode = util::Stream::kNull;
     options.stdout_mode = util::Stream::kInherit;
     options.stderr_mode = util::Stream::kInherit;
-    options.env = {{"SLOW_FROM_ROW", std::to_string(slow_from)}};
+    options.env = {{"SLOW_FROM_ROW", std::to_string(slow_from)}, {"PAUSE_PER_BATCH", "0.05"}};
     fs::remove(dir / "slow");
     return util::Subprocess::Start({"/bin/sh", "-c", cmd}, options);
   }
@@ -304,7 +307,7 @@ TEST_F(Signals, InterruptsAtAnyMomentReportWhatTheCheckpointHolds) {
   const std::regex saved("has rounds? 1?\\.?\\.?([0-9]+) saved");
   int expect_next = 0;  // rounds the last line said were saved; -1: run from scratch
   int interrupts = 0;
-  for (int attempt = 0; attempt < 10; ++attempt) {
+  for (int attempt = 0; attempt < 20; ++attempt) {
     const bool resume = expect_next > 0;
     const std::vector<std::string> args =
         resume ? std::vector<std::string>{"run", "--resume", run_.string()}
@@ -317,7 +320,14 @@ TEST_F(Signals, InterruptsAtAnyMomentReportWhatTheCheckpointHolds) {
                 std::string::npos)
           << "attempt " << attempt << ": " << r.output;
     }
-    if (r.code == 0) break;
+    if (r.code == 0 && interrupts >= 3) break;
+    if (r.code == 0) {
+      // A fast machine finished the run within the delay: start a new one, so
+      // that the test sees its interrupts whatever the machine's speed.
+      fs::remove_all(run_);
+      expect_next = 0;
+      continue;
+    }
     ASSERT_EQ(r.code, 128 + sig) << "attempt " << attempt << ": " << r.output;
     ++interrupts;
     EXPECT_EQ(Lines(r.output, "interrupted").size(), LastLine(r.output).size() + 1) << r.output;
