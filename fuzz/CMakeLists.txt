@@ -46,8 +46,9 @@ foreach(target IN LISTS IVPOST_FUZZ_TARGETS)
     else()
       # fuzz/upstream: inputs that expose a bug of a dependency under ASan
       # only (fuzz_support.h, RawTorchArchives); without ASan each must give
-      # a clean error too.
-      if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/upstream/${target})
+      # a clean error too. Not under IVPOST_SANITIZE=address either: ASan's
+      # operator new reports the 31 GB request instead of throwing bad_alloc.
+      if(NOT IVPOST_SANITIZE STREQUAL "address" AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/upstream/${target})
         list(APPEND dirs ${CMAKE_CURRENT_SOURCE_DIR}/upstream/${target})
       endif()
       add_test(NAME FuzzRegressions.${target} COMMAND ${exe} ${dirs})
