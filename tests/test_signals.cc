@@ -356,24 +356,15 @@ TEST_F(Signals, InterruptsAtAnyMomentReportWhatTheCheckpointHolds) {
 
 TEST_F(Signals, SimulateStopsItsSimulatorAndSaysOnlyThatItWasInterrupted) {
   std::ofstream(dir_ / "theta.csv") << "a\n0.1\n0.2\n";
-  const Outcome r = Interrupt({"simulate", (dir_ / "spec.yaml").string(), "--theta",
-                               (dir_ / "theta.csv").string(), "--out", (dir_ / "x.csv").string()},
-                              SIGINT, 0);
-  EXPECT_EQ(r.code, 130) << r.output;
-  EXPECT_EQ(LastLine(r.output), "ivpost: interrupted by SIGINT") << r.output;
-  EXPECT_FALSE(fs::exists(dir_ / "x.csv"));
-  ExpectNothingLeft();
-}
-
-// A closed terminal sends SIGHUP: handled as SIGTERM is, exit 129.
-TEST_F(Signals, SighupFromAClosedTerminalStopsTheChildrenToo) {
-  std::ofstream(dir_ / "theta.csv") << "a\n0.1\n0.2\n";
-  const Outcome r = Interrupt({"simulate", (dir_ / "spec.yaml").string(), "--theta",
-                               (dir_ / "theta.csv").string(), "--out", (dir_ / "x.csv").string()},
-                              SIGHUP, 0);
-  EXPECT_EQ(r.code, 129) << r.output;
-  EXPECT_EQ(LastLine(r.output), "ivpost: interrupted by SIGHUP") << r.output;
-  EXPECT_FALSE(fs::exists(dir_ / "x.csv"));
+  // SIGHUP (a closed terminal) is handled as SIGTERM is: exit 129.
+  for (const auto& [sig, name] : {std::pair{SIGINT, "SIGINT"}, std::pair{SIGHUP, "SIGHUP"}}) {
+    const Outcome r = Interrupt({"simulate", (dir_ / "spec.yaml").string(), "--theta",
+                                 (dir_ / "theta.csv").string(), "--out", (dir_ / "x.csv").string()},
+                                sig, 0);
+    EXPECT_EQ(r.code, 128 + sig) << r.output;
+    EXPECT_EQ(LastLine(r.output), std::string("ivpost: interrupted by ") + name) << r.output;
+    EXPECT_FALSE(fs::exists(dir_ / "x.csv"));
+  }
   ExpectNothingLeft();
 }
 
