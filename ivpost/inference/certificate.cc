@@ -15,6 +15,8 @@ namespace {
 
 constexpr const char* kFormatTag = "ivpost-certificate";
 
+std::string FirstLine(const std::string& text) { return text.substr(0, text.find('\n')); }
+
 std::string MetadataYaml(const Certificate& c) {
   YAML::Emitter out;
   out << YAML::BeginMap;
@@ -226,7 +228,24 @@ static Certificate ReadCertificate(const std::string& path) {
     c.calibration.prior_success_rate = Get<double>(k, "prior_success_rate", path);
     c.calibration.prior_simulations = Get<int64_t>(k, "prior_simulations", path);
   }
-  c.flow = flows::Maf(c.flow_options);
+  // The spec's bounds (experiment/spec.cc: transforms and hidden >= 1, blocks
+  // >= 0); a zero width made LibTorch's Linear throw a multi-line c10::Error
+  // (found by fuzz_certificate, fuzz/regressions/certificate/zero_hidden).
+  const auto& fo = c.flow_options;
+  if (fo.hidden() < 1 || fo.transforms() < 1 || fo.blocks() < 0) {
+    throw std::runtime_error(
+        path + ": certificate metadata flow has hidden " + std::to_string(fo.hidden()) +
+        ", transforms " + std::to_string(fo.transforms()) + ", blocks " +
+        std::to_string(fo.blocks()) + "; expected hidden >= 1, transforms >= 1, blocks >= 0");
+  }
+  try {
+    c.flow = flows::Maf(c.flow_options);
+  } catch (const c10::Error& e) {
+    throw std::runtime_error(
+        path + ": certificate flow options are invalid: " + FirstLine(e.what_without_backtrace()));
+  } catch (const std::bad_alloc&) {
+    throw std::runtime_error(path + ": certificate flow options ask for more memory than there is");
+  }
   try {
     torch::serialize::InputArchive flow_archive;
     archive.read("flow", flow_archive);
