@@ -335,6 +335,18 @@ TEST_F(Signals, InterruptsAtAnyMomentReportWhatTheCheckpointHolds) {
     std::smatch m;
     const std::string last = LastLine(r.output);
     if (std::getenv("SIGNALS_VERBOSE")) std::fprintf(stderr, "%s\n", last.c_str());
+    if (last.find(';') == std::string::npos) {
+      // No run note: the signal came after the run had ended (every round
+      // saved, the note gone, the process about to exit 0) or in the instant
+      // between taking the lock and registering the note (nothing changed).
+      const fs::path metrics = run_ / "metrics.csv";
+      if (fs::exists(metrics) && io::ReadCsv(metrics.string()).values.size(0) == kRounds) {
+        if (interrupts >= 3) break;
+        fs::remove_all(run_);
+        expect_next = 0;
+      }
+      continue;
+    }
     if (std::regex_search(last, m, saved)) {
       expect_next = std::stoi(m[1]);
     } else {
