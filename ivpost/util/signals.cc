@@ -22,6 +22,17 @@
 namespace ivpost::util {
 namespace {
 
+// Removes the (id, value) entry with this id from a registry of notes or hooks.
+template <typename Registry>
+void EraseId(Registry& entries, uint64_t id) {
+  for (auto it = entries.begin(); it != entries.end(); ++it) {
+    if (it->first == id) {
+      entries.erase(it);
+      return;
+    }
+  }
+}
+
 // Process-wide and never destroyed: the watcher may run while main's static
 // destructors do.
 struct State {
@@ -190,13 +201,7 @@ InterruptNote::InterruptNote(std::function<std::string()> text) {
 
 InterruptNote::~InterruptNote() {
   std::lock_guard<std::mutex> lock(S().mu);
-  auto& notes = S().notes;
-  for (auto it = notes.begin(); it != notes.end(); ++it) {
-    if (it->first == id_) {
-      notes.erase(it);
-      break;
-    }
-  }
+  EraseId(S().notes, id_);
 }
 
 InterruptHook::InterruptHook(std::function<void(const std::string&)> hook) {
@@ -207,13 +212,7 @@ InterruptHook::InterruptHook(std::function<void(const std::string&)> hook) {
 
 InterruptHook::~InterruptHook() {
   std::lock_guard<std::mutex> lock(S().mu);
-  auto& hooks = S().hooks;
-  for (auto it = hooks.begin(); it != hooks.end(); ++it) {
-    if (it->first == id_) {
-      hooks.erase(it);
-      break;
-    }
-  }
+  EraseId(S().hooks, id_);
 }
 
 CommitSection::CommitSection() {
