@@ -7,9 +7,11 @@
 # (-rss_limit_mb), printing the reproducer's path. fuzz/README.md explains
 # the harnesses and what counts as a bug.
 #
-# Usage: tools/fuzz.sh [--time S] [--jobs J] [--raw-torch] [TARGET...]
+# Usage: tools/fuzz.sh [--time S] [--jobs J] [--seed N] [--raw-torch] [TARGET...]
 #   --time S     seconds per fuzzer (default 60)
 #   --jobs J     fuzzers run at once (default 1; CI's 2 cores: see fuzz/README.md)
+#   --seed N     libFuzzer's random seed (default: a new one each run); CI fixes
+#                it so that a red run replays the same mutations
 #   --raw-torch  also mutate raw certificate/checkpoint archives (libtorch's
 #                unpickler then soon trips ASan; see fuzz/README.md)
 #   TARGET     spec csv certificate checkpoint command_protocol tfevents (default: all)
@@ -20,6 +22,7 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 ALL_TARGETS=(spec csv certificate checkpoint command_protocol tfevents)
 TIME=60
+SEED=0
 JOBS=1
 RAW_TORCH=0
 TARGETS=()
@@ -28,9 +31,11 @@ while [ $# -gt 0 ]; do
     --time) TIME="$2"; shift 2 ;;
     --time=*) TIME="${1#--time=}"; shift ;;
     --jobs) JOBS="$2"; shift 2 ;;
+    --seed) SEED="$2"; shift 2 ;;
+    --seed=*) SEED="${1#--seed=}"; shift ;;
     --jobs=*) JOBS="${1#--jobs=}"; shift ;;
     --raw-torch) RAW_TORCH=1; shift ;;
-    -h|--help) sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,20p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "tools/fuzz.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     *)
       if [[ " ${ALL_TARGETS[*]} " != *" $1 "* ]]; then
@@ -42,6 +47,7 @@ done
 [ ${#TARGETS[@]} -gt 0 ] || TARGETS=("${ALL_TARGETS[@]}")
 [[ "$TIME" =~ ^[0-9]+$ && "$TIME" -ge 1 ]] || { echo "tools/fuzz.sh: --time takes whole seconds >= 1" >&2; exit 2; }
 [[ "$JOBS" =~ ^[0-9]+$ && "$JOBS" -ge 1 ]] || { echo "tools/fuzz.sh: --jobs takes a count >= 1" >&2; exit 2; }
+[[ "$SEED" =~ ^[0-9]+$ ]] || { echo "tools/fuzz.sh: --seed takes a whole number (0: a new one each run)" >&2; exit 2; }
 command -v clang++ >/dev/null || { echo "tools/fuzz.sh: clang++ not found (apt-get install clang libclang-rt-14-dev)" >&2; exit 1; }
 
 BUILD="${IVPOST_FUZZ_BUILD_DIR:-$ROOT/build-fuzz}"
@@ -75,7 +81,7 @@ run_one() {
   # over 2 GB that succeed are still reported (-malloc_limit_mb = -rss_limit_mb).
   (cd "$ROOT" && OMP_NUM_THREADS=1 LSAN_OPTIONS="suppressions=$ROOT/tools/sanitizers/lsan.supp" \
      ASAN_OPTIONS="allocator_may_return_null=1" IVPOST_FUZZ_RAW_TORCH="$RAW_TORCH" \
-     "$BUILD/fuzz/fuzz_$t" -max_total_time="$TIME" \
+     "$BUILD/fuzz/fuzz_$t" -max_total_time="$TIME" -seed="$SEED" \
      -rss_limit_mb=2048 -timeout=10 -print_final_stats=1 -artifact_prefix="$dir/artifacts/" \
      "$dir/corpus" "${extra[@]}") >"$dir.log" 2>&1
 }
