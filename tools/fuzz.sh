@@ -35,7 +35,7 @@ while [ $# -gt 0 ]; do
     --seed=*) SEED="${1#--seed=}"; shift ;;
     --jobs=*) JOBS="${1#--jobs=}"; shift ;;
     --raw-torch) RAW_TORCH=1; shift ;;
-    -h|--help) sed -n '2,20p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "tools/fuzz.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     *)
       if [[ " ${ALL_TARGETS[*]} " != *" $1 "* ]]; then
