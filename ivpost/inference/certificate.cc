@@ -15,8 +15,6 @@ namespace {
 
 constexpr const char* kFormatTag = "ivpost-certificate";
 
-std::string FirstLine(const std::string& text) { return text.substr(0, text.find('\n')); }
-
 std::string MetadataYaml(const Certificate& c) {
   YAML::Emitter out;
   out << YAML::BeginMap;
@@ -241,8 +239,8 @@ static Certificate ReadCertificate(const std::string& path) {
   try {
     c.flow = flows::Maf(c.flow_options);
   } catch (const c10::Error& e) {
-    throw std::runtime_error(
-        path + ": certificate flow options are invalid: " + FirstLine(e.what_without_backtrace()));
+    throw std::runtime_error(path +
+                             ": certificate flow options are invalid: " + io::ErrorFirstLine(e));
   } catch (const std::bad_alloc&) {
     throw std::runtime_error(path + ": certificate flow options ask for more memory than there is");
   }

@@ -50,14 +50,6 @@ class BytesAdapter final : public caffe2::serialize::ReadAdapterInterface {
   std::string_view bytes_;
 };
 
-std::string FirstLine(const std::exception& e) {
-  const auto* c10 = dynamic_cast<const c10::Error*>(&e);
-  std::string s = c10 ? c10->what_without_backtrace() : e.what();
-  s = s.substr(0, s.find('\n'));
-  if (s.size() > 200) s = s.substr(0, 200) + "...";
-  return s;
-}
-
 std::string ReadFile(const std::string& path) {
   std::ifstream in(path, std::ios::binary);
   if (!in) throw std::runtime_error(path + ": cannot read: " + std::strerror(errno));
@@ -149,7 +141,7 @@ Record Check(const std::string& path, std::string_view bytes, const std::string&
   } catch (const std::runtime_error&) {
     throw;  // ours, naming the path (c10::Error is no std::runtime_error)
   } catch (const std::exception& e) {  // c10::Error, std::bad_alloc from a bogus size
-    throw std::runtime_error(path + ": corrupt: unreadable archive (" + FirstLine(e) + ")");
+    throw std::runtime_error(path + ": corrupt: unreadable archive (" + ErrorFirstLine(e) + ")");
   }
 }
 
@@ -225,6 +217,14 @@ void SaveVerifiedZip(const std::string& path, const std::function<void(std::ostr
   });
 }
 
+std::string ErrorFirstLine(const std::exception& e) {
+  const auto* c10 = dynamic_cast<const c10::Error*>(&e);
+  std::string s = c10 ? c10->what_without_backtrace() : e.what();
+  s = s.substr(0, s.find('\n'));
+  if (s.size() > 200) s = s.substr(0, 200) + "...";
+  return s;
+}
+
 void SaveVerifiedArchive(torch::serialize::OutputArchive& archive, const std::string& path) {
   archive.write(kIntegrityRecordName, c10::IValue(kIntegrityFormatVersion));
   SaveVerifiedZip(path, [&](std::ostream& out) { archive.save_to(out); });
@@ -244,7 +244,7 @@ LoadedArchive LoadVerifiedArchive(const std::string& path, const std::string& no
   try {
     out.archive.load_from(bytes.data(), bytes.size());
   } catch (const std::exception& e) {
-    throw std::runtime_error(path + ": corrupt: unreadable archive (" + FirstLine(e) + ")");
+    throw std::runtime_error(path + ": corrupt: unreadable archive (" + ErrorFirstLine(e) + ")");
   }
   out.verified = record.present;
   if (!out.verified) {
@@ -264,7 +264,7 @@ UpgradeResult UpgradeArchive(const std::string& path) {
     torch::serialize::InputArchive archive;
     archive.load_from(bytes.data(), bytes.size());
   } catch (const std::exception& e) {
-    throw std::runtime_error(path + ": corrupt: unreadable archive (" + FirstLine(e) + ")");
+    throw std::runtime_error(path + ": corrupt: unreadable archive (" + ErrorFirstLine(e) + ")");
   }
   std::string upgraded;
   try {
@@ -275,7 +275,7 @@ UpgradeResult UpgradeArchive(const std::string& path) {
   } catch (const std::runtime_error&) {
     throw;
   } catch (const std::exception& e) {
-    throw std::runtime_error(path + ": corrupt: unreadable archive (" + FirstLine(e) + ")");
+    throw std::runtime_error(path + ": corrupt: unreadable archive (" + ErrorFirstLine(e) + ")");
   }
   util::AtomicWriteBytes(path, upgraded);
   return UpgradeResult::kUpgraded;

@@ -38,6 +38,10 @@
 
 namespace ivpost::io {
 
+/// The first line of an error's message, without a c10::Error's backtrace, at
+/// most 200 characters: for one-line errors that quote LibTorch.
+std::string ErrorFirstLine(const std::exception& e);
+
 /// The integrity record's version (its first line); loaders refuse newer ones.
 constexpr int64_t kIntegrityFormatVersion = 1;
 
