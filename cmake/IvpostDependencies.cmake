@@ -16,3 +16,19 @@ endif()
 # Torch's exported flags add -D_GLIBCXX_USE_CXX11_ABI; keep them on every target
 # that includes torch headers through the ivpost_base interface (ivpost/CMakeLists.txt).
 string(REPLACE " " ";" IVPOST_TORCH_CXX_FLAGS "${TORCH_CXX_FLAGS}")
+
+# MPI (libopenmpi-dev; docs/distributed.md): optional. On by default where
+# FindMPI finds it; -DIVPOST_MPI=OFF builds the one-process ivpost (the
+# sanitizer and fuzzing builds do, so both builds stay tested).
+option(IVPOST_MPI "Build with MPI where it is found (mpirun -np K ivpost ...)" ON)
+set(IVPOST_WITH_MPI OFF)
+if(IVPOST_MPI)
+  set(MPI_CXX_SKIP_MPICXX ON)  # the C API only: no libmpi_cxx (the removed C++ bindings)
+  find_package(MPI COMPONENTS CXX)
+  if(MPI_CXX_FOUND)
+    set(IVPOST_WITH_MPI ON)
+    message(STATUS "ivpost: building with MPI ${MPI_CXX_VERSION} (${MPI_CXX_LIBRARIES})")
+  else()
+    message(STATUS "ivpost: MPI not found; building without it (install libopenmpi-dev for mpirun)")
+  endif()
+endif()

@@ -19,6 +19,10 @@ set(IVPOST_IO_SOURCES
   io/tfevents.cc
   io/verified_archive.cc
 )
+# dist/comm.cc, the only file that includes mpi.h, is compiled apart (below);
+# the rest of the layer builds on it.
+set(IVPOST_DIST_SOURCES
+)
 set(IVPOST_FLOWS_SOURCES
   flows/fast_math.cc
   flows/fused_adam.cc
@@ -145,13 +149,31 @@ endfunction()
 # The layer order, bottom first; each line must match its row of the table.
 ivpost_layer(util)
 ivpost_layer(io util)
+ivpost_layer(dist util io)
 ivpost_layer(flows util io)
-ivpost_layer(inference util io flows)
+ivpost_layer(inference util io dist flows)
 ivpost_layer(policies util io)
 ivpost_layer(envs util io inference policies)
-ivpost_layer(rl util io policies envs)
-ivpost_layer(selection util io inference)
-ivpost_layer(experiment util io flows inference policies envs rl selection)
+ivpost_layer(rl util io dist policies envs)
+ivpost_layer(selection util io dist inference)
+ivpost_layer(experiment util io dist flows inference policies envs rl selection)
+
+# MPI (docs/distributed.md): dist/comm.cc alone sees mpi.h, in an object
+# library without the precompiled header, so MPI's compile flags reach no other
+# target (as with Box2D above); ivpost_dist gets its objects and MPI's library
+# files. Without MPI the same file builds the one-rank version.
+add_library(ivpost_dist_comm OBJECT dist/comm.cc)
+target_include_directories(ivpost_dist_comm PRIVATE ${PROJECT_SOURCE_DIR})
+target_compile_options(ivpost_dist_comm PRIVATE ${IVPOST_TORCH_CXX_FLAGS} ${IVPOST_WARNINGS})
+target_link_libraries(ivpost_dist_comm PRIVATE ${TORCH_LIBRARIES})
+if(IVPOST_WITH_MPI)
+  target_include_directories(ivpost_dist_comm SYSTEM PRIVATE ${MPI_CXX_INCLUDE_DIRS})
+  target_compile_definitions(ivpost_dist_comm PRIVATE IVPOST_WITH_MPI=1)
+  target_link_libraries(ivpost_dist PUBLIC ${MPI_CXX_LIBRARIES})
+else()
+  target_compile_definitions(ivpost_dist_comm PRIVATE IVPOST_WITH_MPI=0)
+endif()
+target_sources(ivpost_dist PRIVATE $<TARGET_OBJECTS:ivpost_dist_comm>)
 
 # Third-party code per layer.
 target_link_libraries(ivpost_io PUBLIC nlohmann_json::nlohmann_json)  # io/json.h
@@ -181,12 +203,12 @@ set_source_files_properties(flows/fast_math.cc flows/fused_adam.cc flows/fused_f
 
 # Every layer at once, for the tests and tools that want the whole library.
 add_library(ivpost_core INTERFACE)
-target_link_libraries(ivpost_core INTERFACE ivpost_util ivpost_io ivpost_flows ivpost_inference ivpost_policies
+target_link_libraries(ivpost_core INTERFACE ivpost_util ivpost_io ivpost_dist ivpost_flows ivpost_inference ivpost_policies
   ivpost_envs ivpost_rl ivpost_selection ivpost_experiment)
 
 # The top layer: the `ivpost` command.
 add_executable(ivpost ${IVPOST_CLI_SOURCES})
-target_link_libraries(ivpost PRIVATE ivpost_base ivpost_util ivpost_io ivpost_flows ivpost_inference ivpost_policies
+target_link_libraries(ivpost PRIVATE ivpost_base ivpost_util ivpost_io ivpost_dist ivpost_flows ivpost_inference ivpost_policies
   ivpost_envs ivpost_rl ivpost_selection ivpost_experiment CLI11::CLI11)
 # `ivpost --version`: the commit this tree was configured at ("unknown" outside git).
 execute_process(COMMAND git rev-parse --short HEAD WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}

@@ -18,6 +18,7 @@ PACKAGES=(
   python3-yaml
   python3-protobuf protobuf-compiler   # the independent TensorBoard event-file check (tools/check_tfevents.py)
   clang-format            # tools/check_format.sh (.ci/run); Debian's 14 for bookworm
+  libopenmpi-dev openmpi-bin   # optional MPI (mpirun -np K ivpost ...; docs/distributed.md)
   clang libclang-rt-14-dev   # tools/test.sh --sanitize=... and tools/fuzz.sh: ASan, UBSan, TSan, libFuzzer
 )
 

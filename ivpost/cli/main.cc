@@ -11,12 +11,14 @@
 #include <filesystem>
 #include <iostream>
 #include <map>
+#include <set>
 #include <memory>
 #include <string>
 #include <vector>
 
 #include "ivpost/cli/commands.h"
 #include "ivpost/cli/version.h"
+#include "ivpost/dist/comm.h"
 #include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
 #include "ivpost/experiment/her_spec.h"
 #include "ivpost/experiment/report.h"
@@ -740,6 +742,23 @@ int main(int argc, char** argv) {
   LeafCommand(&app, &path);
   // Data errors keep their old prefix, the first word of the command.
   const std::string command = path.substr(0, path.find(' '));
+  // Under mpirun or srun (docs/distributed.md): the commands that spread over
+  // ranks start MPI; the others refuse to run K times side by side.
+  static const std::set<std::string> kOverRanks = {"run", "her train", "select-experiment",
+                                                   "bench mpi"};
+  if (ivpost::dist::LaunchedSize() > 1 && kOverRanks.count(path) == 0) {
+    std::cerr << "ivpost " << path << ": runs in one process; start it without mpirun (the "
+              << "commands that run over MPI ranks: run, her train, select-experiment, bench mpi)\n";
+    return 2;
+  }
+  if (kOverRanks.count(path) != 0) {
+    try {
+      ivpost::dist::Init(&argc, &argv);
+    } catch (const std::exception& e) {
+      std::cerr << "ivpost " << path << ": " << e.what() << "\n";
+      return 2;
+    }
+  }
   ivpost::io::SetupLogging();
   // An error caused by an interrupt (a simulator the watcher stopped) is not
   // reported: ParkIfInterrupted waits for the watcher to end the process.
@@ -760,5 +779,11 @@ int main(int argc, char** argv) {
     code = 1;
   }
   ivpost::util::FinishInterruptHandling();
+  if (ivpost::dist::Active()) {
+    // A rank that failed while the others wait for it would leave them
+    // waiting: an error on any rank ends the job (after its line above).
+    if (code != 0 && ivpost::dist::Size() > 1) ivpost::dist::Abort(code);
+    ivpost::dist::Finalize();
+  }
   return code;
 }
