@@ -45,6 +45,7 @@ set(IVPOST_INFERENCE_SOURCES
   inference/sequential.cc
   inference/certificate.cc
   inference/certificate_export.cc
+  inference/distributed_simulator.cc
 )
 set(IVPOST_POLICIES_SOURCES
   policies/torchscript_policy.cc
@@ -94,6 +95,7 @@ set(IVPOST_EXPERIMENT_SOURCES
   experiment/run.cc
   experiment/report.cc
   experiment/simulate.cc
+  experiment/distributed.cc
 )
 set(IVPOST_CLI_SOURCES
   cli/main.cc

@@ -20,6 +20,7 @@
 #include "ivpost/cli/version.h"
 #include "ivpost/dist/comm.h"
 #include "ivpost/envs/kitchen2d/kitchen2d_simulator.h"
+#include "ivpost/experiment/distributed.h"
 #include "ivpost/experiment/her_spec.h"
 #include "ivpost/experiment/report.h"
 #include "ivpost/experiment/run.h"
@@ -28,6 +29,7 @@
 #include "ivpost/experiment/task_selection.h"
 #include "ivpost/inference/certificate.h"
 #include "ivpost/inference/certificate_export.h"
+#include "ivpost/inference/distributed_simulator.h"
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/io/csv.h"
 #include "ivpost/io/json.h"
@@ -763,8 +765,12 @@ int main(int argc, char** argv) {
   // An error caused by an interrupt (a simulator the watcher stopped) is not
   // reported: ParkIfInterrupted waits for the watcher to end the process.
   int code = 0;
+  // Ranks 1..K-1 of the commands whose simulations spread over ranks only
+  // simulate; rank 0 runs the command (docs/distributed.md).
+  const bool serving = ivpost::dist::Size() > 1 && ivpost::dist::Rank() != 0 &&
+                       (path == "run" || path == "select-experiment");
   try {
-    code = action();
+    code = serving ? ivpost::experiment::ServeExperimentRanks() : action();
   } catch (const UsageError& e) {
     ivpost::util::ParkIfInterrupted();
     std::cerr << "ivpost " << path << ": " << e.what() << "\n";
@@ -780,9 +786,15 @@ int main(int argc, char** argv) {
   }
   ivpost::util::FinishInterruptHandling();
   if (ivpost::dist::Active()) {
-    // A rank that failed while the others wait for it would leave them
-    // waiting: an error on any rank ends the job (after its line above).
-    if (code != 0 && ivpost::dist::Size() > 1) ivpost::dist::Abort(code);
+    // Rank 0 releases the serving ranks, done or failed. A rank that failed
+    // while others wait for it, or serving ranks that do not answer, would
+    // leave the job waiting: then every rank ends now (after the line above).
+    const bool dispensing = path == "run" || path == "select-experiment";
+    const bool released = ivpost::inference::ReleaseServingRanks();
+    const bool lockstep = !dispensing;  // her train, bench mpi: every rank in each collective
+    if (!released || (code != 0 && (serving || lockstep) && ivpost::dist::Size() > 1)) {
+      ivpost::dist::Abort(code != 0 ? code : 1);
+    }
     ivpost::dist::Finalize();
   }
   return code;

@@ -20,6 +20,7 @@
 #include <sstream>
 
 #include "ivpost/envs/registry.h"
+#include "ivpost/experiment/distributed.h"
 #include "ivpost/experiment/report.h"
 #include "ivpost/inference/certificate.h"
 #include "ivpost/inference/random_streams.h"
@@ -529,8 +530,9 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
                              "' requested but this LibTorch build has no CUDA");
   }
   const inference::ParameterSpace space = SpaceOf(spec);
+  // Over MPI ranks, a DistributedSimulator: the other ranks simulate chunks.
   std::unique_ptr<inference::Simulator> simulator =
-      envs::MakeSimulator(spec.simulator, space.dim(), SpecDir(spec));
+      MakeRankedSimulator(spec, space.dim(), SpecDir(spec));
   inference::SequentialInference inference(space, *simulator, spec.flow, spec.inference, device);
 
   std::vector<std::vector<double>> previous_rows;
