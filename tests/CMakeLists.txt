@@ -47,3 +47,19 @@ add_test(NAME DocPaths COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/chec
 
 # The layer table of docs/architecture.md against every include and ivpost_layer() line.
 add_test(NAME Layers COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/check_layers.py ${PROJECT_SOURCE_DIR})
+
+# Tests that start `mpirun -np 2` (docs/distributed.md): label mpi, one at a
+# time (each takes both cores), with a deadline so that a hang fails.
+function(ivpost_mpi_test name)
+  add_executable(${name} ${ARGN})
+  target_link_libraries(${name} PRIVATE ivpost_core GTest::gtest GTest::gtest_main)
+  target_precompile_headers(${name} REUSE_FROM ivpost_pch)
+  target_compile_definitions(${name} PRIVATE
+    IVPOST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+    IVPOST_BINARY="$<TARGET_FILE:ivpost>")
+  add_dependencies(${name} ivpost)
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60
+    PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" LABELS mpi TIMEOUT 400 RUN_SERIAL TRUE)
+endfunction()
+
+ivpost_mpi_test(test_mpi_run test_mpi_run.cc)

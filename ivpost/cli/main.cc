@@ -11,8 +11,8 @@
 #include <filesystem>
 #include <iostream>
 #include <map>
-#include <set>
 #include <memory>
+#include <set>
 #include <string>
 #include <vector>
 
@@ -174,6 +174,21 @@ void AddContext(CLI::App* cmd, std::vector<double>* context) {
 
 // Each command's options live in one struct, shared by the parser and the action.
 
+/// --chunk-rows and --rank-timeout: how rank 0 hands out rows under mpirun
+/// (docs/distributed.md); set for the process before the command runs.
+void AddRankOptions(CLI::App* cmd) {
+  auto o = std::make_shared<inference::DistributedOptions>();
+  cmd->add_option("--chunk-rows", o->chunk_rows,
+                  "under mpirun: rows per chunk handed to a rank (default: ceil(B / (8 K)))")
+      ->check(Between(1, 1 << 20));
+  cmd->add_option("--rank-timeout", o->rank_timeout_s,
+                  "under mpirun: seconds a rank holding rows may stay silent before it is "
+                  "declared lost")
+      ->check(CLI::Range(1.0, 86400.0))
+      ->default_val(30);
+  cmd->parse_complete_callback([o] { experiment::SetDistributedOptions(*o); });
+}
+
 void AddRun(CLI::App* app, Action* action) {
   struct Options {
     std::string spec, out, resume;
@@ -188,6 +203,7 @@ void AddRun(CLI::App* app, Action* action) {
       ->type_name("RUN_DIR");
   cmd->add_option("--resume", o->resume, "continue the run in RUN_DIR (no SPEC, no --set)")
       ->type_name("RUN_DIR");
+  AddRankOptions(cmd);
   cmd->callback([o, action] {
     *action = [o] {
       if (!o->resume.empty()) {
@@ -488,6 +504,7 @@ void AddSelectExperiment(CLI::App* app, Action* action) {
   CLI::App* cmd = app->add_subcommand("select-experiment", "the paper's task-selection experiment");
   cmd->add_option("SPEC", o->spec, "task-selection spec (YAML)")->required();
   AddOverrides(cmd, &o->overrides);
+  AddRankOptions(cmd);
   cmd->callback([o, action] {
     *action = [o] {
       const experiment::TaskSelectionOutcome out =
@@ -749,8 +766,9 @@ int main(int argc, char** argv) {
   static const std::set<std::string> kOverRanks = {"run", "her train", "select-experiment",
                                                    "bench mpi"};
   if (ivpost::dist::LaunchedSize() > 1 && kOverRanks.count(path) == 0) {
-    std::cerr << "ivpost " << path << ": runs in one process; start it without mpirun (the "
-              << "commands that run over MPI ranks: run, her train, select-experiment, bench mpi)\n";
+    std::cerr
+        << "ivpost " << path << ": runs in one process; start it without mpirun (the "
+        << "commands that run over MPI ranks: run, her train, select-experiment, bench mpi)\n";
     return 2;
   }
   if (kOverRanks.count(path) != 0) {
@@ -769,6 +787,10 @@ int main(int argc, char** argv) {
   // simulate; rank 0 runs the command (docs/distributed.md).
   const bool serving = ivpost::dist::Size() > 1 && ivpost::dist::Rank() != 0 &&
                        (path == "run" || path == "select-experiment");
+  if (serving) {
+    ivpost::util::SetInterruptSilent(true);  // rank 0's line says what is saved
+    spdlog::set_level(spdlog::level::warn);  // rank 0 logs the run
+  }
   try {
     code = serving ? ivpost::experiment::ServeExperimentRanks() : action();
   } catch (const UsageError& e) {
@@ -793,6 +815,8 @@ int main(int argc, char** argv) {
     const bool released = ivpost::inference::ReleaseServingRanks();
     const bool lockstep = !dispensing;  // her train, bench mpi: every rank in each collective
     if (!released || (code != 0 && (serving || lockstep) && ivpost::dist::Size() > 1)) {
+      // MPI_Abort ends this rank with SIGTERM too: the line above is the last word.
+      ivpost::util::SetInterruptSilent(true);
       ivpost::dist::Abort(code != 0 ? code : 1);
     }
     ivpost::dist::Finalize();

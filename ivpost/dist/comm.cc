@@ -180,8 +180,7 @@ void Broadcast(std::string* bytes, int root) {
   if (S().rank != root) bytes->assign(static_cast<size_t>(n), '\0');
   for (int64_t off = 0; off < n; off += kMaxPiece) {
     const int piece = static_cast<int>(std::min(kMaxPiece, n - off));
-    Check(MPI_Bcast(bytes->data() + off, piece, MPI_BYTE, root, MPI_COMM_WORLD), "MPI_Bcast",
-          root);
+    Check(MPI_Bcast(bytes->data() + off, piece, MPI_BYTE, root, MPI_COMM_WORLD), "MPI_Bcast", root);
   }
 #else
   (void)bytes;
@@ -308,8 +307,7 @@ void Send(int dest, int tag, const std::string& bytes) {
     throw CommError("dist::Send: a message of " + std::to_string(bytes.size()) +
                     " bytes is over 2 GiB");
   }
-  Check(MPI_Send(bytes.data(), static_cast<int>(bytes.size()), MPI_BYTE, dest, tag,
-                 MPI_COMM_WORLD),
+  Check(MPI_Send(bytes.data(), static_cast<int>(bytes.size()), MPI_BYTE, dest, tag, MPI_COMM_WORLD),
         "MPI_Send", dest);
   S().traffic.messages_sent += 1;
   S().traffic.bytes_sent += static_cast<int64_t>(bytes.size());
@@ -336,9 +334,9 @@ std::optional<Message> TryReceive(int source, int tag) {
   m.source = status.MPI_SOURCE;
   m.tag = status.MPI_TAG;
   m.bytes.assign(static_cast<size_t>(count), '\0');
-  Check(MPI_Recv(m.bytes.data(), count, MPI_BYTE, m.source, m.tag, MPI_COMM_WORLD,
-                 MPI_STATUS_IGNORE),
-        "MPI_Recv", m.source);
+  Check(
+      MPI_Recv(m.bytes.data(), count, MPI_BYTE, m.source, m.tag, MPI_COMM_WORLD, MPI_STATUS_IGNORE),
+      "MPI_Recv", m.source);
   S().traffic.messages_received += 1;
   S().traffic.bytes_received += count;
   return m;

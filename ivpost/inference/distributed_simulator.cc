@@ -80,8 +80,7 @@ void AppendFloats(std::string* out, const at::Tensor& t) {
 
 at::Tensor ReadFloats(const std::string& in, size_t off, int64_t rows, int64_t cols,
                       const char* what) {
-  if (rows < 0 || cols < 0 ||
-      in.size() - off != static_cast<size_t>(rows * cols) * sizeof(float)) {
+  if (rows < 0 || cols < 0 || in.size() - off != static_cast<size_t>(rows * cols) * sizeof(float)) {
     throw dist::CommError(std::string("distributed simulation: a ") + what +
                           " message of the wrong size");
   }
@@ -111,6 +110,12 @@ std::map<int, std::map<int64_t, bool>>& RecipesSent() {
 bool& Released() {
   static bool released = false;
   return released;
+}
+
+// Ranks declared lost: ReleaseServingRanks does not wait for them.
+bool& AnyLost() {
+  static bool lost = false;
+  return lost;
 }
 
 std::string Rows(int64_t first, int64_t rows) {
@@ -155,8 +160,8 @@ at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const Batc
   const at::Tensor theta = theta_in.to(at::kFloat).contiguous();
   const int64_t b = theta.size(0), d = theta.dim() == 2 ? theta.size(1) : 0;
   const int64_t c = local_->output_dim();
-  const int ranks = options_.active_ranks > 0 ? std::min(options_.active_ranks, dist::Size())
-                                              : dist::Size();
+  const int ranks =
+      options_.active_ranks > 0 ? std::min(options_.active_ranks, dist::Size()) : dist::Size();
   DistributedRoundStats stats;
   stats.rows = b;
   if (ranks <= 1 || b == 0) {
@@ -187,7 +192,8 @@ at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const Batc
   };
   const auto chunk_text = [&](int64_t id) {
     const int64_t first = id * chunk, rows = std::min(chunk, b - first);
-    return "round " + std::to_string(batch.round) + " " + Rows(batch.first_row + first, rows);
+    // Rounds as the run's lines count them (from 1); rows as the CSVs do (from 0).
+    return "round " + std::to_string(batch.round + 1) + " " + Rows(batch.first_row + first, rows);
   };
   const auto set_held = [&](int rank, const std::string& what) {
     const std::lock_guard<std::mutex> lock(status_->mu);
@@ -282,8 +288,8 @@ at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const Batc
       if (m) {
         const int r = m->source;
         if (r <= 0 || r >= ranks) {
-          throw dist::CommError("distributed simulation: a message from rank " +
-                                std::to_string(r) + ", which takes no part");
+          throw dist::CommError("distributed simulation: a message from rank " + std::to_string(r) +
+                                ", which takes no part");
         }
         heard[static_cast<size_t>(r)] = Clock::now();
         stats.bytes_received += static_cast<int64_t>(m->bytes.size());
@@ -312,12 +318,10 @@ at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const Batc
           const auto id = Read<int64_t>(m->bytes, &off, "error");
           held[static_cast<size_t>(r)] = -1;
           set_held(r, "");
-          fail("rank " + std::to_string(r) + ", " + chunk_text(id) + ": " +
-               m->bytes.substr(off));
+          fail("rank " + std::to_string(r) + ", " + chunk_text(id) + ": " + m->bytes.substr(off));
         } else if (m->tag != kHeartbeat) {
           throw dist::CommError("distributed simulation: rank " + std::to_string(r) +
-                                " sent an unexpected message (tag " + std::to_string(m->tag) +
-                                ")");
+                                " sent an unexpected message (tag " + std::to_string(m->tag) + ")");
         }
         dispatch += Since(t0);
         sleep_us = 50;
@@ -326,9 +330,10 @@ at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const Batc
       for (int r = 1; r < ranks; ++r) {
         if (held[r] >= 0 && Since(heard[r]) > options_.rank_timeout_s) {
           fail("rank " + std::to_string(r) + " sent nothing for " +
-               std::to_string(static_cast<int>(options_.rank_timeout_s)) +
-               " s while it held " + chunk_text(held[r]) + " (lost)");
+               std::to_string(static_cast<int>(options_.rank_timeout_s)) + " s while it held " +
+               chunk_text(held[r]) + " (lost)");
           held[r] = -1;  // given up: its late answer is dropped by ReleaseServingRanks
+          AnyLost() = true;
           set_held(r, "");
         }
       }
@@ -436,6 +441,7 @@ bool ReleaseServingRanks(double timeout_s) {
   if (Released() || !dist::Active() || dist::Size() == 1 || dist::Rank() != 0) return true;
   Released() = true;
   for (int r = 1; r < dist::Size(); ++r) dist::Send(r, kStop, "");
+  if (AnyLost()) return false;  // a lost rank would not answer: end the job
   int pending = dist::Size() - 1;
   const auto t0 = Clock::now();
   while (pending > 0) {

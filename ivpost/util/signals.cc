@@ -39,6 +39,7 @@ struct State {
   std::mutex mu;  // guards everything below but the gate
   bool interrupted = false;
   bool finishing = false;
+  bool silent = false;  // SetInterruptSilent
   std::string program = "ivpost";
   uint64_t next_id = 1;
   std::vector<std::pair<uint64_t, std::function<std::string()>>> notes;
@@ -84,17 +85,18 @@ void PrintLine(int fd, const std::string& line) {
 
 [[noreturn]] void HandleInterrupt(int sig) {
   State& s = S();
-  bool finishing = false;
+  bool finishing = false, silent = false;
   std::string line;
   {
     std::lock_guard<std::mutex> lock(s.mu);
     s.interrupted = true;
     finishing = s.finishing;
+    silent = s.silent;
     line = s.program + ": interrupted by " + SignalName(sig);
   }
   if (finishing) {  // main is returning: its notes and hooks may be gone
     TerminateAllChildren(kChildGraceSeconds);
-    PrintLine(STDERR_FILENO, line);
+    if (!silent) PrintLine(STDERR_FILENO, line);
     ::_exit(128 + sig);
   }
 
@@ -141,7 +143,7 @@ void PrintLine(int fd, const std::string& line) {
   TerminateAllChildren(kChildGraceSeconds);
 
   // (7)
-  PrintLine(err, line);
+  if (!silent) PrintLine(err, line);
   ::_exit(128 + sig);
 }
 
@@ -173,6 +175,11 @@ void StartInterruptWatcher(const std::string& program) {
   // get the default mask back (util::Subprocess::Start).
   pthread_sigmask(SIG_BLOCK, &set, nullptr);
   std::thread(Watch, set).detach();
+}
+
+void SetInterruptSilent(bool silent) {
+  std::lock_guard<std::mutex> lock(S().mu);
+  S().silent = silent;
 }
 
 bool Interrupted() {

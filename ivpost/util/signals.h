@@ -39,6 +39,11 @@ namespace ivpost::util {
 /// process has one thread. `program` starts the line ("ivpost").
 void StartInterruptWatcher(const std::string& program);
 
+/// Everything as described above but no line on stderr (the serving ranks of
+/// an MPI job: rank 0's line says what is saved; K copies of the bare line
+/// would bury it).
+void SetInterruptSilent(bool silent);
+
 /// True once the watcher has taken SIGINT or SIGTERM.
 bool Interrupted();
 
