@@ -195,24 +195,15 @@ TEST_F(MpiRun, TwoRanksGiveTheFilesOfOneProcess) {
 TEST_F(MpiRun, FetchBoxOverTwoRanksGivesTheFilesOfOneProcess) {
   // Two small rounds of the paper's push experiment, one env worker per rank.
   const std::vector<std::string> args = {
-      "run",
-      std::string(IVPOST_SOURCE_DIR) + "/experiments/fetchbox_push_small.yaml",
-      "--out",
-      "run",
-      "--set",
-      "inference.rounds=2",
-      "--set",
-      "inference.simulations_per_round=8",
-      "--set",
-      "simulator.workers=1",
-      "--set",
-      "inference.training.max_epochs=3",
-      "--set",
-      "inference.training.batch_size=8",
-      "--set",
-      "inference.training.atoms=4",
-      "--set",
-      "inference.flow.support=box"};  // an untrained unbounded flow leaks: slow sampling
+      "run",   std::string(IVPOST_SOURCE_DIR) + "/experiments/fetchbox_push_small.yaml",
+      "--out", "run",
+      "--set", "inference.rounds=2",
+      "--set", "inference.simulations_per_round=8",
+      "--set", "simulator.workers=1",
+      "--set", "inference.training.max_epochs=3",
+      "--set", "inference.training.batch_size=8",
+      "--set", "inference.training.atoms=4",
+      "--set", "inference.flow.support=box"};  // an untrained unbounded flow leaks: slow sampling
   const Outcome a = Run(0, "one", args);
   ASSERT_EQ(a.code, 0) << a.output;
   const Outcome b = Run(2, "two", args);
@@ -278,9 +269,8 @@ TEST_F(MpiRun, FailingSimulatorOnAnotherRankNamesRankRoundAndRows) {
 }
 
 TEST_F(MpiRun, SilentRankIsDeclaredLostAfterTheTimeout) {
-  util::Subprocess p =
-      Start(2, "l", {"run", "../spec.yaml", "--out", "run", "--rank-timeout", "2"},
-            {{"SLOW_FROM_ROW", "80"}, {"PAUSE_PER_BATCH", "0.02"}});
+  util::Subprocess p = Start(2, "l", {"run", "../spec.yaml", "--out", "run", "--rank-timeout", "2"},
+                             {{"SLOW_FROM_ROW", "80"}, {"PAUSE_PER_BATCH", "0.02"}});
   const pid_t rank1 = WaitForSlowRank(p);
   ASSERT_GT(rank1, 0) << testing::ReadFile(dir_ / "l" / "out.txt");
   const auto stopped = Clock::now();
@@ -298,11 +288,24 @@ TEST_F(MpiRun, SilentRankIsDeclaredLostAfterTheTimeout) {
 
 TEST(MpiRefusal, OtherCommandsRefuseToRunUnderMpirun) {
   if (Mpirun().empty()) GTEST_SKIP() << "mpirun is not installed (openmpi-bin)";
-  const testing::ShellResult r = testing::Shell(
-      Mpirun() + " --allow-run-as-root --oversubscribe -np 2 " + IVPOST_BINARY +
-      " validate " + IVPOST_SOURCE_DIR + "/experiments/throw.yaml");
+  const testing::ShellResult r =
+      testing::Shell(Mpirun() + " --allow-run-as-root --oversubscribe -np 2 " + IVPOST_BINARY +
+                     " validate " + IVPOST_SOURCE_DIR + "/experiments/throw.yaml");
   EXPECT_NE(r.code, 0);
   EXPECT_NE(r.out.find("ivpost validate: runs in one process; start it without mpirun"),
+            std::string::npos)
+      << r.out;
+}
+
+TEST(MpiRefusal, BuildWithoutMpiRefusesToRunAsOneOfSeveralRanks) {
+  if (dist::BuiltWithMpi()) GTEST_SKIP() << "this build has MPI (the sanitizer builds have none)";
+  if (Mpirun().empty()) GTEST_SKIP() << "mpirun is not installed (openmpi-bin)";
+  const testing::ShellResult r = testing::Shell(
+      Mpirun() + " --allow-run-as-root --oversubscribe -np 2 " + IVPOST_BINARY + " run " +
+      IVPOST_SOURCE_DIR + "/experiments/throw.yaml --out /nonexistent/never");
+  EXPECT_NE(r.code, 0);
+  EXPECT_NE(r.out.find("ivpost run: started as one of 2 MPI ranks, but this ivpost was built "
+                       "without MPI"),
             std::string::npos)
       << r.out;
 }

@@ -53,8 +53,11 @@ export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1:suppressions=$supp/
 # (WorkerPool, the fused flow's chunk pool, the stderr reader) are unaffected.
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 
+# Without MPI: OpenMPI's own threads and shared-memory transport are not
+# instrumented (false reports), and the sanitizer builds are thereby the
+# project's tested build without MPI (docs/distributed.md); the MPI tests skip.
 cmake -S . -B "$dir" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DIVPOST_SANITIZE="$sanitize" \
-  >/dev/null
+  -DIVPOST_MPI=OFF >/dev/null
 if [ "$sanitize" = address ]; then
   cmake --build "$dir" -j "$jobs"
   cd "$dir"
