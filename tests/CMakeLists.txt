@@ -41,6 +41,18 @@ ivpost_test(test_cli test_cli.cc)
 ivpost_test(test_integrity test_integrity.cc)
 ivpost_test(test_concurrency test_concurrency.cc)
 
+# HER training over real `mpirun -np 2` ranks (skipped in a build without MPI);
+# labelled so that sanitizer stages can leave it out (ctest -LE mpi).
+add_executable(test_her_mpi test_her_mpi.cc)
+target_link_libraries(test_her_mpi PRIVATE ivpost_core GTest::gtest GTest::gtest_main)
+target_precompile_headers(test_her_mpi REUSE_FROM ivpost_pch)
+target_compile_definitions(test_her_mpi PRIVATE
+  IVPOST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+  IVPOST_BINARY="$<TARGET_FILE:ivpost>")
+add_dependencies(test_her_mpi ivpost)
+gtest_discover_tests(test_her_mpi DISCOVERY_TIMEOUT 60
+  PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" TIMEOUT 120 LABELS mpi)
+
 # Every repository path that README.md, docs/*.md and results/**/*.md cite exists.
 add_test(NAME DocPaths COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/check_doc_paths.py
          --root ${PROJECT_SOURCE_DIR})

@@ -534,6 +534,7 @@ void AddHer(CLI::App* app, Action* action) {
     *action = [o] {
       const rl::HerConfig config = experiment::LoadHerSpec(o->spec, o->overrides);
       const rl::TrainResult r = rl::HerTrainer(config).Train(o->fresh);
+      if (!ivpost::dist::IsRoot()) return 0;  // over MPI ranks, rank 0 reports
       if (!r.history.empty()) {
         const rl::EpochRecord& last = r.history.back();
         std::cout << "epochs " << last.epoch << ", env steps " << last.env_steps

@@ -82,7 +82,7 @@ rl::HerConfig ValidateHer(const Doc& root, const std::string& path) {
              {"epochs", "cycles", "batches", "rollouts_per_cycle", "batch_size", "buffer_episodes",
               "replay_k", "noise_eps", "random_eps", "test_rollouts", "normalizer_samples",
               "stop_success", "stop_epochs", "resume_refill_episodes", "grasped_start",
-              "grasped_start_from_epoch"});
+              "grasped_start_from_epoch", "stand_ins"});
     auto integer = [&](const char* key, int64_t* out, int64_t min) {
       if (const Doc* v = d->Find(key)) *out = GetInt(*v, std::string("her.") + key, min);
     };
@@ -120,6 +120,24 @@ rl::HerConfig ValidateHer(const Doc& root, const std::string& path) {
       Fail(
           d->origin, "her.buffer_episodes",
           "must hold at least one cycle's rollouts (" + std::to_string(o.rollouts_per_cycle) + ")");
+    }
+    integer("stand_ins", &o.stand_ins, 1);
+    if (o.stand_ins > 1) {
+      // Every stand-in gets an equal share, so the learner is the same for any
+      // spread of the stand-ins over MPI ranks (docs/her.md, "Over MPI ranks").
+      const Doc* s = d->Find("stand_ins");
+      const std::string n = std::to_string(o.stand_ins);
+      auto shared = [&](const char* key, int64_t value) {
+        if (value % o.stand_ins != 0) {
+          Fail(s->origin, "her.stand_ins",
+               n + " stand-ins cannot share her." + key + " = " + std::to_string(value) +
+                   " equally (it must be a multiple of stand_ins)");
+        }
+      };
+      shared("rollouts_per_cycle", o.rollouts_per_cycle);
+      shared("batch_size", o.batch_size);
+      shared("buffer_episodes", o.buffer_episodes);
+      if (o.normalizer_samples > 0) shared("normalizer_samples", o.normalizer_samples);
     }
   }
   const Doc& out = Require(root, "", "output", "a map with training_dir (and policy)");

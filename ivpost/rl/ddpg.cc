@@ -74,6 +74,19 @@ void DdpgAgent::UpdateNormalizers(const Transitions& t) {
   g_norm_.Update(g.data_ptr<float>(), g.size(0));
 }
 
+std::pair<Moments, Moments> DdpgAgent::NormalizerMoments(const Transitions& t) const {
+  const double c = options_.clip_obs;
+  at::Tensor o = t.obs.clamp(-c, c).contiguous();
+  at::Tensor g = t.g.clamp(-c, c).contiguous();
+  return {Moments::Of(o.data_ptr<float>(), o.size(0), o.size(1)),
+          Moments::Of(g.data_ptr<float>(), g.size(0), g.size(1))};
+}
+
+void DdpgAgent::AddNormalizerMoments(const Moments& obs, const Moments& goal) {
+  o_norm_.Add(obs);
+  g_norm_.Add(goal);
+}
+
 UpdateStats DdpgAgent::Update(const Transitions& t) {
   const double max_a = options_.max_action;
   const at::Tensor x = Inputs(t.obs, t.g);
@@ -101,6 +114,7 @@ UpdateStats DdpgAgent::Update(const Transitions& t) {
   const at::Tensor actor_loss = -q_pi.mean() + options_.action_l2 * (pi / max_a).pow(2).mean();
   actor_optim_->zero_grad();
   actor_loss.backward();
+  if (reducer_) reducer_(actor_);
   actor_optim_->step();
   SetRequiresGrad(critic_, true);
 
@@ -109,6 +123,7 @@ UpdateStats DdpgAgent::Update(const Transitions& t) {
   const at::Tensor critic_loss = (y - q).pow(2).mean();
   critic_optim_->zero_grad();
   critic_loss.backward();
+  if (reducer_) reducer_(critic_);
   critic_optim_->step();
 
   stats.actor_loss = actor_loss.item<double>();

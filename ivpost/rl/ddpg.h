@@ -8,8 +8,10 @@
 #include <ATen/ATen.h>
 #include <torch/optim/adam.h>
 
+#include <functional>
 #include <memory>
 #include <string>
+#include <utility>
 
 #include "ivpost/policies/torchscript_policy.h"
 #include "ivpost/rl/her_config.h"
@@ -35,8 +37,20 @@ class DdpgAgent {
 
   /// Adds HER-relabelled transitions to the normalisers (clipped like the inputs).
   void UpdateNormalizers(const Transitions& t);
+  /// The clipped inputs' moments (obs, goal) of `t`, for a normaliser update
+  /// that is combined over stand-ins and ranks before it is added.
+  std::pair<Moments, Moments> NormalizerMoments(const Transitions& t) const;
+  /// Adds moments from NormalizerMoments to the normalisers.
+  void AddNormalizerMoments(const Moments& obs, const Moments& goal);
   /// One actor step and one critic step on the minibatch.
   UpdateStats Update(const Transitions& t);
+
+  /// Called with the network (actor, then critic) between each backward pass
+  /// and its Adam step: the gradients of the network's parameters are the mean
+  /// over this process's rows, and the reducer may replace them (over MPI
+  /// ranks: their average, her_trainer.cc). None (the default): no call.
+  using GradientReducer = std::function<void(Mlp& network)>;
+  void set_gradient_reducer(GradientReducer reducer) { reducer_ = std::move(reducer); }
   /// target <- polyak * target + (1 - polyak) * online, both networks.
   void SoftUpdateTargets();
 
@@ -61,6 +75,7 @@ class DdpgAgent {
   Normalizer o_norm_, g_norm_;
   Mlp actor_, critic_, actor_target_, critic_target_;
   std::unique_ptr<torch::optim::Adam> actor_optim_, critic_optim_;
+  GradientReducer reducer_;
 };
 
 }  // namespace ivpost::rl

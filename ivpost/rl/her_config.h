@@ -33,6 +33,12 @@ struct HerOptions {
   /// rollouts and batch 256N reproduces an N-worker run (docs/her.md, TD issue #19).
   int64_t rollouts_per_cycle = 2;
   int64_t batch_size = 256;
+  /// Stand-ins S: the learner of S workers (TD / baselines MPI workers), each
+  /// with rollouts_per_cycle / S episodes per cycle, its own replay buffer of
+  /// buffer_episodes / S episodes, minibatches of batch_size / S rows and
+  /// normaliser samples of its own episodes. Spread over the MPI ranks of
+  /// `mpirun -np K` (K must divide S); 1 keeps one buffer (docs/her.md).
+  int64_t stand_ins = 1;
   int64_t buffer_episodes = 20000;  ///< 1e6 transitions / 50 steps
   double replay_k = 4.0;            ///< future_p = 1 - 1 / (1 + k) = 0.8
   double noise_eps = 0.2;           ///< Gaussian exploration noise * max_action

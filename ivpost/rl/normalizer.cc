@@ -28,6 +28,36 @@ void Normalizer::Update(const float* rows, int64_t n) {
   Recompute();
 }
 
+Moments Moments::Of(const float* rows, int64_t n, int64_t size) {
+  Moments m;
+  m.sum.assign(size, 0.0);
+  m.sumsq.assign(size, 0.0);
+  for (int64_t r = 0; r < n; ++r) {
+    const float* row = rows + r * size;
+    for (int64_t j = 0; j < size; ++j) {
+      const double v = row[j];
+      m.sum[j] += v;
+      m.sumsq[j] += v * v;
+    }
+  }
+  m.count = static_cast<double>(n);
+  return m;
+}
+
+void Normalizer::Add(const Moments& m) {
+  if (static_cast<int64_t>(m.sum.size()) != size_ || static_cast<int64_t>(m.sumsq.size()) != size_) {
+    throw std::invalid_argument("Normalizer::Add: moments of size " +
+                                std::to_string(m.sum.size()) + ", expected " +
+                                std::to_string(size_));
+  }
+  for (int64_t j = 0; j < size_; ++j) {
+    sum_[j] += m.sum[j];
+    sumsq_[j] += m.sumsq[j];
+  }
+  count_ += m.count;
+  Recompute();
+}
+
 void Normalizer::Recompute() {
   mean_ = at::empty({size_}, at::kFloat);
   std_ = at::empty({size_}, at::kFloat);

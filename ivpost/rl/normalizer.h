@@ -19,6 +19,18 @@ class OutputArchive;
 
 namespace ivpost::rl {
 
+/// The sufficient statistics of some rows: per-column sums and sums of squares
+/// (float64) and the row count. A stand-in's contribution to the normaliser
+/// (her_trainer.cc): gathered from every rank and added in stand-in order, so
+/// the statistics do not depend on how the stand-ins are spread over ranks.
+struct Moments {
+  std::vector<double> sum, sumsq;
+  double count = 0;
+
+  /// The moments of n rows of `size` values (row-major), summed from zero in row order.
+  static Moments Of(const float* rows, int64_t n, int64_t size);
+};
+
 class Normalizer {
  public:
   Normalizer(int64_t size, double eps = 0.01, double clip_range = 5.0);
@@ -26,6 +38,9 @@ class Normalizer {
   /// Adds n rows of `size` values (row-major) to the running sums, then
   /// recomputes mean and std.
   void Update(const float* rows, int64_t n);
+  /// Adds moments (Moments::Of) to the running sums, then recomputes mean and std.
+  /// Throws std::invalid_argument for moments of another size.
+  void Add(const Moments& m);
   /// [B, size] float32 -> normalised and clipped, same shape.
   at::Tensor Normalize(const at::Tensor& v) const;
 

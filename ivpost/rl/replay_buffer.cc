@@ -31,6 +31,28 @@ double EpisodeBatch::SuccessRate() const {
   return static_cast<double>(s) / static_cast<double>(n);
 }
 
+EpisodeBatch EpisodeBatch::Slice(int64_t begin, int64_t count) const {
+  if (begin < 0 || count < 0 || begin + count > n) {
+    throw std::out_of_range("EpisodeBatch::Slice: episodes [" + std::to_string(begin) + ", " +
+                            std::to_string(begin + count) + ") of " + std::to_string(n));
+  }
+  EpisodeBatch out;
+  out.n = count;
+  out.T = T;
+  out.obs_dim = obs_dim;
+  out.goal_dim = goal_dim;
+  out.action_dim = action_dim;
+  auto part = [&](const std::vector<float>& v, int64_t per) {
+    return std::vector<float>(v.begin() + begin * per, v.begin() + (begin + count) * per);
+  };
+  out.obs = part(obs, (T + 1) * obs_dim);
+  out.ag = part(ag, (T + 1) * goal_dim);
+  out.g = part(g, T * goal_dim);
+  out.actions = part(actions, T * action_dim);
+  out.success.assign(success.begin() + begin, success.begin() + begin + count);
+  return out;
+}
+
 int64_t FutureIndex(int64_t t, int64_t T, double u) {
   // TD her.py: future_offset = (uniform * (T - t)).astype(int); future_t = t + 1 + offset.
   const int64_t offset = static_cast<int64_t>(std::floor(u * static_cast<double>(T - t)));

@@ -24,6 +24,8 @@ struct EpisodeBatch {
 
   void Resize(int64_t n_, int64_t T_, int64_t obs_dim_, int64_t goal_dim_, int64_t action_dim_);
   double SuccessRate() const;
+  /// Episodes [begin, begin + count) as a batch of their own (a stand-in's share).
+  EpisodeBatch Slice(int64_t begin, int64_t count) const;
 };
 
 /// A sampled minibatch (float32 tensors, un-normalised).

@@ -1,0 +1,229 @@
+// `mpirun -np K ivpost her train SPEC` (docs/her.md, "Over MPI ranks"): K
+// ranks holding S/K stand-ins each are the learner of S stand-ins in one
+// process. Real mpirun runs of the ivpost binary on a tiny Push spec: the
+// normaliser statistics bit-identical, the networks equal up to the summation
+// order of the gradient Allreduce, the counters and success rates equal;
+// resume under another rank count; stand-ins that do not split over the ranks.
+#include <gtest/gtest.h>
+#include <torch/serialize/input-archive.h>
+#include <unistd.h>
+
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "ivpost/dist/comm.h"
+#include "ivpost/envs/fetch/fetch_env.h"
+#include "ivpost/experiment/her_spec.h"
+#include "ivpost/experiment/spec.h"
+#include "ivpost/io/verified_archive.h"
+#include "ivpost/rl/ddpg.h"
+#include "ivpost/util/subprocess.h"
+
+namespace ivpost {
+namespace {
+
+namespace fs = std::filesystem;
+
+std::string FindOnPath(const std::string& name) {
+  const char* path = std::getenv("PATH");
+  if (path == nullptr) return "";
+  std::stringstream ss(path);
+  std::string dir;
+  while (std::getline(ss, dir, ':')) {
+    const fs::path p = fs::path(dir.empty() ? "." : dir) / name;
+    if (::access(p.c_str(), X_OK) == 0) return p.string();
+  }
+  return "";
+}
+
+class HerMpi : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    if (!dist::BuiltWithMpi()) GTEST_SKIP() << "this build has no MPI (CMake option IVPOST_MPI)";
+    mpirun_ = FindOnPath("mpirun");
+    if (mpirun_.empty()) GTEST_SKIP() << "mpirun is not on PATH (Debian: openmpi-bin)";
+    dir_ = fs::temp_directory_path() / ("ivpost_test_her_mpi_" + std::to_string(::getpid()));
+    fs::remove_all(dir_);
+    fs::create_directories(dir_);
+  }
+  void TearDown() override {
+    if (!dir_.empty()) fs::remove_all(dir_);
+  }
+
+  /// `ivpost her train` of the tiny spec into `name`, under mpirun -np `ranks`
+  /// (1: without mpirun), with `extra` overrides.
+  util::ProcessResult Train(int ranks, const std::string& name,
+                            const std::vector<std::string>& extra = {}) {
+    std::vector<std::string> argv;
+    if (ranks > 1) {
+      argv = {mpirun_, "--allow-run-as-root", "--oversubscribe", "-np", std::to_string(ranks)};
+    }
+    const std::string out = (dir_ / name).string();
+    for (const std::string& a :
+         {std::string(IVPOST_BINARY), std::string("her"), std::string("train"),
+          std::string(IVPOST_SOURCE_DIR) + "/experiments/her_push.yaml"}) {
+      argv.push_back(a);
+    }
+    std::vector<std::string> sets = {"her.epochs=1",
+                                     "her.cycles=2",
+                                     "her.batches=2",
+                                     "her.rollouts_per_cycle=4",
+                                     "her.stand_ins=2",
+                                     "her.batch_size=64",
+                                     "her.test_rollouts=4",
+                                     "her.buffer_episodes=8",
+                                     "her.stop_success=0",
+                                     "her.resume_refill_episodes=4",
+                                     "workers=1",
+                                     "threads=1",
+                                     "output.training_dir=" + out,
+                                     "output.policy=" + out + "/policy.pt",
+                                     "output.final_eval_episodes=0"};
+    sets.insert(sets.end(), extra.begin(), extra.end());
+    for (const std::string& s : sets) {
+      argv.push_back("--set");
+      argv.push_back(s);
+    }
+    util::RunOptions options;
+    options.timeout_s = 120;
+    options.env = {{"OMP_NUM_THREADS", "1"}};
+    return util::RunProcess(argv, options);
+  }
+
+  std::string mpirun_;
+  fs::path dir_;
+};
+
+/// metrics.csv as columns by header name (text values, compared exactly).
+std::map<std::string, std::vector<std::string>> Metrics(const fs::path& training_dir) {
+  std::ifstream in(training_dir / "metrics.csv");
+  std::map<std::string, std::vector<std::string>> cols;
+  std::vector<std::string> header;
+  std::string line;
+  auto split = [](const std::string& l) {
+    std::vector<std::string> v;
+    std::stringstream ss(l);
+    std::string cell;
+    while (std::getline(ss, cell, ',')) v.push_back(cell);
+    return v;
+  };
+  if (!std::getline(in, line)) return cols;
+  header = split(line);
+  while (std::getline(in, line)) {
+    const auto v = split(line);
+    for (size_t k = 0; k < header.size() && k < v.size(); ++k) cols[header[k]].push_back(v[k]);
+  }
+  return cols;
+}
+
+/// The agent of training_dir/state.pt.
+std::unique_ptr<rl::DdpgAgent> LoadAgent(const fs::path& training_dir) {
+  auto agent = std::make_unique<rl::DdpgAgent>(envs::fetch::kObsDim, envs::fetch::kGoalDim,
+                                               envs::fetch::kActionDim, rl::DdpgOptions{}, 1);
+  auto archive = io::LoadVerifiedArchive((training_dir / "state.pt").string(), "no state").archive;
+  agent->Load(archive);
+  return agent;
+}
+
+/// The largest |a - b| / (max |b| + 1e-6) over a network's parameters.
+double RelativeDifference(rl::Mlp& a, rl::Mlp& b) {
+  double worst = 0;
+  auto pa = a->parameters(), pb = b->parameters();
+  for (size_t i = 0; i < pa.size(); ++i) {
+    const double diff = (pa[i] - pb[i]).abs().max().item<double>();
+    const double scale = pb[i].abs().max().item<double>() + 1e-6;
+    worst = std::max(worst, diff / scale);
+  }
+  return worst;
+}
+
+TEST_F(HerMpi, TwoRanksAreTwoStandInsInOneProcess) {
+  const util::ProcessResult one = Train(1, "one");
+  ASSERT_TRUE(one.ok()) << one.Describe() << "\n" << one.stderr_text;
+  const util::ProcessResult two = Train(2, "two");
+  ASSERT_TRUE(two.ok()) << two.Describe() << "\n" << two.stderr_text;
+
+  const auto m1 = Metrics(dir_ / "one"), m2 = Metrics(dir_ / "two");
+  for (const char* col : {"epoch", "env_steps", "episodes", "updates", "success_rate",
+                          "train_success"}) {
+    ASSERT_EQ(m1.count(col), 1u) << col;
+    EXPECT_EQ(m1.at(col), m2.at(col)) << col;
+  }
+  auto a1 = LoadAgent(dir_ / "one"), a2 = LoadAgent(dir_ / "two");
+  // The normaliser statistics are added per stand-in in stand-in order: bit-identical.
+  EXPECT_TRUE(at::equal(a1->o_norm().mean(), a2->o_norm().mean()));
+  EXPECT_TRUE(at::equal(a1->o_norm().std(), a2->o_norm().std()));
+  EXPECT_TRUE(at::equal(a1->g_norm().mean(), a2->g_norm().mean()));
+  EXPECT_TRUE(at::equal(a1->g_norm().std(), a2->g_norm().std()));
+  EXPECT_EQ(a1->o_norm().count(), a2->o_norm().count());
+  // The gradients agree up to float summation order (one matmul over 64 rows
+  // vs two of 32 and an Allreduce), so the networks after 4 Adam steps agree
+  // closely but not bitwise.
+  EXPECT_LT(RelativeDifference(a1->actor(), a2->actor()), 1e-4);
+  EXPECT_LT(RelativeDifference(a1->critic(), a2->critic()), 1e-4);
+  EXPECT_LT(RelativeDifference(a1->critic_target(), a2->critic_target()), 1e-4);
+  // Rank 0 alone writes: one log, one events file, the policy.
+  EXPECT_TRUE(fs::exists(dir_ / "two" / "policy.pt"));
+  int events = 0;
+  for (const auto& e : fs::directory_iterator(dir_ / "two")) {
+    if (e.path().filename().string().rfind("events.out.tfevents", 0) == 0) ++events;
+  }
+  EXPECT_EQ(events, 1);
+  // stdout: one summary line (rank 0's), not one per rank.
+  EXPECT_EQ(std::count(two.stdout_text.begin(), two.stdout_text.end(), '\n'),
+            std::count(one.stdout_text.begin(), one.stdout_text.end(), '\n'))
+      << two.stdout_text;
+}
+
+TEST_F(HerMpi, ResumesUnderAnotherRankCount) {
+  const util::ProcessResult first = Train(2, "run");
+  ASSERT_TRUE(first.ok()) << first.Describe() << "\n" << first.stderr_text;
+  const util::ProcessResult second = Train(1, "run", {"her.epochs=2"});
+  ASSERT_TRUE(second.ok()) << second.Describe() << "\n" << second.stderr_text;
+  const util::ProcessResult third = Train(2, "run", {"her.epochs=3"});
+  ASSERT_TRUE(third.ok()) << third.Describe() << "\n" << third.stderr_text;
+  const auto m = Metrics(dir_ / "run");
+  ASSERT_EQ(m.count("epoch"), 1u);
+  EXPECT_EQ(m.at("epoch"), (std::vector<std::string>{"1", "2", "3"}));
+  EXPECT_EQ(m.at("updates"), (std::vector<std::string>{"4", "8", "12"}));
+  EXPECT_EQ(m.at("episodes"), (std::vector<std::string>{"8", "16", "24"}));
+  EXPECT_NE(third.stderr_text.find("resuming"), std::string::npos) << third.stderr_text;
+}
+
+TEST_F(HerMpi, StandInsThatDoNotSplitOverTheRanksAreRefused) {
+  const util::ProcessResult r = Train(2, "bad", {"her.stand_ins=1"});
+  EXPECT_FALSE(r.ok());
+  EXPECT_NE(r.stderr_text.find("her_push.yaml: her.stand_ins: 1 stand-ins cannot be spread "
+                               "evenly over 2 MPI ranks"),
+            std::string::npos)
+      << r.stderr_text;
+  EXPECT_FALSE(fs::exists(dir_ / "bad" / "state.pt"));
+}
+
+// The spec's checks need no MPI.
+TEST(HerStandIns, SharesMustSplitEvenly) {
+  const std::string spec =
+      "name: s\ntask: push\nher:\n  rollouts_per_cycle: 4\n  batch_size: 64\n"
+      "  buffer_episodes: 16\n  stand_ins: 2\noutput:\n  training_dir: /tmp/x\n";
+  EXPECT_EQ(experiment::ParseHerSpec(spec, "s.yaml").her.stand_ins, 2);
+  EXPECT_EQ(experiment::ParseHerSpec("name: s\ntask: push\noutput:\n  training_dir: /tmp/x\n",
+                                     "s.yaml")
+                .her.stand_ins,
+            1);
+  try {
+    experiment::ParseHerSpec(spec, "s.yaml", {"her.stand_ins=3", "her.rollouts_per_cycle=6"});
+    FAIL() << "batch_size 64 over 3 stand-ins was accepted";
+  } catch (const experiment::SpecError& e) {
+    EXPECT_NE(std::string(e.what()).find("her.stand_ins: 3 stand-ins cannot share her.batch_size = 64 equally"),
+              std::string::npos)
+        << e.what();
+  }
+}
+
+}  // namespace
+}  // namespace ivpost
