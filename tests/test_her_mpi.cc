@@ -143,9 +143,16 @@ double RelativeDifference(rl::Mlp& a, rl::Mlp& b) {
 }
 
 TEST_F(HerMpi, TwoRanksAreTwoStandInsInOneProcess) {
-  const util::ProcessResult one = Train(1, "one");
+  // One cycle: its episodes come from the initial actor, identical on every
+  // rank, so the normalisers see the same samples; from the second cycle on the
+  // actors differ in the last bits (the updates below) and so may the episodes.
+  // Four stand-ins, two per rank: each rank also splits its own episodes and
+  // concatenates its own minibatch rows.
+  const std::vector<std::string> one_cycle = {"her.cycles=1", "her.batches=4",
+                                              "her.stand_ins=4"};
+  const util::ProcessResult one = Train(1, "one", one_cycle);
   ASSERT_TRUE(one.ok()) << one.Describe() << "\n" << one.stderr_text;
-  const util::ProcessResult two = Train(2, "two");
+  const util::ProcessResult two = Train(2, "two", one_cycle);
   ASSERT_TRUE(two.ok()) << two.Describe() << "\n" << two.stderr_text;
 
   const auto m1 = Metrics(dir_ / "one"), m2 = Metrics(dir_ / "two");
@@ -161,9 +168,9 @@ TEST_F(HerMpi, TwoRanksAreTwoStandInsInOneProcess) {
   EXPECT_TRUE(at::equal(a1->g_norm().mean(), a2->g_norm().mean()));
   EXPECT_TRUE(at::equal(a1->g_norm().std(), a2->g_norm().std()));
   EXPECT_EQ(a1->o_norm().count(), a2->o_norm().count());
-  // The gradients agree up to float summation order (one matmul over 64 rows
-  // vs two of 32 and an Allreduce), so the networks after 4 Adam steps agree
-  // closely but not bitwise.
+  // The same minibatches; the gradients agree up to float summation order (one
+  // matmul over 64 rows vs two of 32 and an Allreduce), so the networks after 4
+  // Adam steps agree closely (~2e-6 relative here) but not bitwise.
   EXPECT_LT(RelativeDifference(a1->actor(), a2->actor()), 1e-4);
   EXPECT_LT(RelativeDifference(a1->critic(), a2->critic()), 1e-4);
   EXPECT_LT(RelativeDifference(a1->critic_target(), a2->critic_target()), 1e-4);
@@ -192,6 +199,7 @@ TEST_F(HerMpi, ResumesUnderAnotherRankCount) {
   EXPECT_EQ(m.at("epoch"), (std::vector<std::string>{"1", "2", "3"}));
   EXPECT_EQ(m.at("updates"), (std::vector<std::string>{"4", "8", "12"}));
   EXPECT_EQ(m.at("episodes"), (std::vector<std::string>{"8", "16", "24"}));
+  EXPECT_NE(second.stderr_text.find("resuming"), std::string::npos) << second.stderr_text;
   EXPECT_NE(third.stderr_text.find("resuming"), std::string::npos) << third.stderr_text;
 }
 

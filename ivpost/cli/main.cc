@@ -813,7 +813,8 @@ int main(int argc, char** argv) {
     // while others wait for it, or serving ranks that do not answer, would
     // leave the job waiting: then every rank ends now (after the line above).
     const bool dispensing = path == "run" || path == "select-experiment";
-    const bool released = ivpost::inference::ReleaseServingRanks();
+    // her train has no serving ranks to release: all its ranks run the loop.
+    const bool released = path == "her train" || ivpost::inference::ReleaseServingRanks();
     const bool lockstep = !dispensing;  // her train, bench mpi: every rank in each collective
     if (!released || (code != 0 && (serving || lockstep) && ivpost::dist::Size() > 1)) {
       // MPI_Abort ends this rank with SIGTERM too: the line above is the last word.
