@@ -15,6 +15,11 @@ her:
   batches: 40
   rollouts_per_cycle: 32
   batch_size: 4096
+  # The 16 workers as stand-ins (docs/her.md, "Over MPI ranks"): 2 rollouts,
+  # batch 256 and 1250 buffered episodes each, TD's per-worker setting; the
+  # same learner in one process or under `mpirun -np 2|4|8|16`. Epochs 1-36
+  # were trained before stand-ins existed (one buffer, one batch of 4096).
+  stand_ins: 16
   test_rollouts: 100
   stop_success: 0.9
   stop_epochs: 3

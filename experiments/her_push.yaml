@@ -14,6 +14,11 @@ her:
   batches: 40
   rollouts_per_cycle: 16
   batch_size: 2048
+  # The 8 workers as stand-ins (docs/her.md, "Over MPI ranks"): 2 rollouts,
+  # batch 256 and 2500 buffered episodes each, TD's per-worker setting; the
+  # same learner in one process or under `mpirun -np 2|4|8`. The shipped policy
+  # was trained before stand-ins existed (one buffer, one batch of 2048).
+  stand_ins: 8
   test_rollouts: 100
   stop_success: 0.95
   stop_epochs: 3
