@@ -148,16 +148,15 @@ TEST_F(HerMpi, TwoRanksAreTwoStandInsInOneProcess) {
   // actors differ in the last bits (the updates below) and so may the episodes.
   // Four stand-ins, two per rank: each rank also splits its own episodes and
   // concatenates its own minibatch rows.
-  const std::vector<std::string> one_cycle = {"her.cycles=1", "her.batches=4",
-                                              "her.stand_ins=4"};
+  const std::vector<std::string> one_cycle = {"her.cycles=1", "her.batches=4", "her.stand_ins=4"};
   const util::ProcessResult one = Train(1, "one", one_cycle);
   ASSERT_TRUE(one.ok()) << one.Describe() << "\n" << one.stderr_text;
   const util::ProcessResult two = Train(2, "two", one_cycle);
   ASSERT_TRUE(two.ok()) << two.Describe() << "\n" << two.stderr_text;
 
   const auto m1 = Metrics(dir_ / "one"), m2 = Metrics(dir_ / "two");
-  for (const char* col : {"epoch", "env_steps", "episodes", "updates", "success_rate",
-                          "train_success"}) {
+  for (const char* col :
+       {"epoch", "env_steps", "episodes", "updates", "success_rate", "train_success"}) {
     ASSERT_EQ(m1.count(col), 1u) << col;
     EXPECT_EQ(m1.at(col), m2.at(col)) << col;
   }
@@ -219,15 +218,16 @@ TEST(HerStandIns, SharesMustSplitEvenly) {
       "name: s\ntask: push\nher:\n  rollouts_per_cycle: 4\n  batch_size: 64\n"
       "  buffer_episodes: 16\n  stand_ins: 2\noutput:\n  training_dir: /tmp/x\n";
   EXPECT_EQ(experiment::ParseHerSpec(spec, "s.yaml").her.stand_ins, 2);
-  EXPECT_EQ(experiment::ParseHerSpec("name: s\ntask: push\noutput:\n  training_dir: /tmp/x\n",
-                                     "s.yaml")
-                .her.stand_ins,
-            1);
+  EXPECT_EQ(
+      experiment::ParseHerSpec("name: s\ntask: push\noutput:\n  training_dir: /tmp/x\n", "s.yaml")
+          .her.stand_ins,
+      1);
   try {
     experiment::ParseHerSpec(spec, "s.yaml", {"her.stand_ins=3", "her.rollouts_per_cycle=6"});
     FAIL() << "batch_size 64 over 3 stand-ins was accepted";
   } catch (const experiment::SpecError& e) {
-    EXPECT_NE(std::string(e.what()).find("her.stand_ins: 3 stand-ins cannot share her.batch_size = 64 equally"),
+    EXPECT_NE(std::string(e.what()).find(
+                  "her.stand_ins: 3 stand-ins cannot share her.batch_size = 64 equally"),
               std::string::npos)
         << e.what();
   }

@@ -87,7 +87,8 @@ Moments ReadMoments(const std::string& in, size_t* pos) {
   std::memcpy(&n, in.data() + *pos, sizeof n);
   *pos += sizeof n;
   const size_t bytes = sizeof(double) * (2 * static_cast<size_t>(n) + 1);
-  if (n < 0 || *pos + bytes > in.size()) throw std::runtime_error("her: truncated normaliser moments");
+  if (n < 0 || *pos + bytes > in.size())
+    throw std::runtime_error("her: truncated normaliser moments");
   const char* p = in.data() + *pos;
   m.sum.resize(n);
   m.sumsq.resize(n);
@@ -200,9 +201,8 @@ int64_t ReadInt(torch::serialize::InputArchive& a, const std::string& key,
 }
 
 /// Reads a state written by WriteState; `path` names it in errors.
-void ReadState(torch::serialize::InputArchive& archive, const std::string& path,
-               const HerConfig& c, DdpgAgent* agent, Counters* n,
-               std::vector<EpochRecord>* history) {
+void ReadState(torch::serialize::InputArchive& archive, const std::string& path, const HerConfig& c,
+               DdpgAgent* agent, Counters* n, std::vector<EpochRecord>* history) {
   if (ReadInt(archive, "version", path) != kStateVersion) {
     throw std::runtime_error(path + ": unsupported checkpoint version");
   }
@@ -337,9 +337,8 @@ TrainResult HerTrainer::Train(bool fresh) {
   EpisodeRunner explore(model, c.task, h.rollouts_per_cycle / K, c.workers, c.puck);
   // Every stand-in evaluates its share of test_rollouts in runs of the same
   // size whatever K, so that the actor sees the same batches.
-  EpisodeRunner evaluator(model, c.task,
-                          std::min<int64_t>((h.test_rollouts + S - 1) / S, 100), c.workers,
-                          c.puck);
+  EpisodeRunner evaluator(model, c.task, std::min<int64_t>((h.test_rollouts + S - 1) / S, 100),
+                          c.workers, c.puck);
 
   TrainResult result;
   Counters n;
@@ -389,7 +388,8 @@ TrainResult HerTrainer::Train(bool fresh) {
     std::vector<at::Tensor> parts;
     for (size_t k = 0; k + 1 < bounds.size(); ++k) {
       const int64_t m = bounds[k + 1] - bounds[k];
-      if (m > 0) parts.push_back(agent.Act(obs.narrow(0, bounds[k], m), goal.narrow(0, bounds[k], m)));
+      if (m > 0)
+        parts.push_back(agent.Act(obs.narrow(0, bounds[k], m), goal.narrow(0, bounds[k], m)));
     }
     return at::cat(parts, 0);
   };
@@ -397,8 +397,8 @@ TrainResult HerTrainer::Train(bool fresh) {
   // with probability random_eps the whole action is replaced by U(-max, max)^4.
   auto explore_act = [&](uint64_t first_episode, uint64_t noise_key, uint64_t random_key,
                          std::vector<int64_t> bounds) -> BatchActFn {
-    return [&, first_episode, noise_key, random_key, bounds](
-               const at::Tensor& obs, const at::Tensor& goal, int64_t t) {
+    return [&, first_episode, noise_key, random_key, bounds](const at::Tensor& obs,
+                                                             const at::Tensor& goal, int64_t t) {
       at::Tensor a = act_by_stand_in(obs, goal, bounds).contiguous();
       float* p = a.data_ptr<float>();
       const int64_t rows = a.size(0), ad = a.size(1);
@@ -453,8 +453,7 @@ TrainResult HerTrainer::Train(bool fresh) {
     for (int64_t j = 0; j < local; ++j) {
       shares[j].first = first + static_cast<uint64_t>(lo + bounds[j]);
       if (hi <= lo) continue;
-      shares[j].episodes =
-          local == 1 ? batch : batch.Slice(bounds[j], bounds[j + 1] - bounds[j]);
+      shares[j].episodes = local == 1 ? batch : batch.Slice(bounds[j], bounds[j + 1] - bounds[j]);
     }
     return shares;
   };
@@ -540,9 +539,8 @@ TrainResult HerTrainer::Train(bool fresh) {
         std::string mine;
         for (int64_t j = 0; j < local; ++j) {
           const auto [mo, mg] = agent.NormalizerMoments(ReplayBuffer::SampleFrom(
-              shares[j].episodes, norm_samples / S,
-              StreamKey(c.seed, kNormStream, shares[j].first), buffers[j].future_p(),
-              fetch::kDistanceThreshold));
+              shares[j].episodes, norm_samples / S, StreamKey(c.seed, kNormStream, shares[j].first),
+              buffers[j].future_p(), fetch::kDistanceThreshold));
           AppendMoments(&mine, mo);
           AppendMoments(&mine, mg);
         }

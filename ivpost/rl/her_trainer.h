@@ -9,6 +9,12 @@
 // rewritten atomically after every epoch. A later `ivpost her train` with the
 // same spec resumes from state.pt on any machine; the replay buffer is not
 // saved (it would be ~100 MB) and is refilled with the current policy first.
+//
+// Stand-ins and MPI ranks (docs/her.md, "Over MPI ranks"): her.stand_ins S
+// workers, each with its own rollouts, replay buffer and minibatch rows; under
+// `mpirun -np K` every rank runs Train on S/K of them, gradients averaged over
+// the ranks before each Adam step, normaliser moments added in stand-in order;
+// rank 0 alone reads and writes training_dir.
 #pragma once
 
 #include <cstdint>
@@ -33,7 +39,10 @@ class HerTrainer {
   explicit HerTrainer(HerConfig config);
   /// Trains to `epochs` (or the stop rule), resuming from training_dir/state.pt
   /// unless `fresh`. Throws std::runtime_error naming the file for a checkpoint
-  /// that does not match the spec (task, network shape).
+  /// that does not match the spec (task, network shape), or naming the spec
+  /// when the MPI rank count does not divide her.stand_ins. Over MPI ranks every
+  /// rank must call it; each returns the same history, and only rank 0's
+  /// result has the exported policy.
   TrainResult Train(bool fresh = false);
 
  private:

@@ -45,10 +45,10 @@ Moments Moments::Of(const float* rows, int64_t n, int64_t size) {
 }
 
 void Normalizer::Add(const Moments& m) {
-  if (static_cast<int64_t>(m.sum.size()) != size_ || static_cast<int64_t>(m.sumsq.size()) != size_) {
-    throw std::invalid_argument("Normalizer::Add: moments of size " +
-                                std::to_string(m.sum.size()) + ", expected " +
-                                std::to_string(size_));
+  if (static_cast<int64_t>(m.sum.size()) != size_ ||
+      static_cast<int64_t>(m.sumsq.size()) != size_) {
+    throw std::invalid_argument("Normalizer::Add: moments of size " + std::to_string(m.sum.size()) +
+                                ", expected " + std::to_string(size_));
   }
   for (int64_t j = 0; j < size_; ++j) {
     sum_[j] += m.sum[j];
