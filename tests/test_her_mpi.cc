@@ -22,6 +22,8 @@
 #include "ivpost/experiment/spec.h"
 #include "ivpost/io/verified_archive.h"
 #include "ivpost/rl/ddpg.h"
+#include "ivpost/rl/normalizer.h"
+#include "ivpost/rl/replay_buffer.h"
 #include "ivpost/util/subprocess.h"
 
 namespace ivpost {
@@ -210,6 +212,74 @@ TEST_F(HerMpi, StandInsThatDoNotSplitOverTheRanksAreRefused) {
             std::string::npos)
       << r.stderr_text;
   EXPECT_FALSE(fs::exists(dir_ / "bad" / "state.pt"));
+}
+
+// The pieces the ranks combine, in one process.
+TEST(HerStandIns, MomentsAddedInOrderAreTheNormalizersOwnUpdate) {
+  const at::Tensor rows = at::randn({40, 5}, at::kFloat) * 3 + 1;
+  const float* p = rows.data_ptr<float>();
+  rl::Normalizer whole(5), split(5), again(5);
+  whole.Update(p, 40);
+  // One contribution from zero sums is the normaliser's own update, bit for bit.
+  split.Add(rl::Moments::Of(p, 40, 5));
+  EXPECT_TRUE(at::equal(whole.mean(), split.mean()));
+  EXPECT_TRUE(at::equal(whole.std(), split.std()));
+  // Stand-ins' moments added in a fixed order: the same statistics however they were made.
+  const rl::Moments a = rl::Moments::Of(p, 15, 5), b = rl::Moments::Of(p + 15 * 5, 25, 5);
+  rl::Normalizer first(5);
+  first.Add(a);
+  first.Add(b);
+  again.Add(rl::Moments::Of(p, 15, 5));
+  again.Add(rl::Moments::Of(p + 15 * 5, 25, 5));
+  EXPECT_TRUE(at::equal(first.mean(), again.mean()));
+  EXPECT_TRUE(at::equal(first.std(), again.std()));
+  EXPECT_EQ(first.count(), whole.count());
+  EXPECT_TRUE(at::allclose(first.mean(), whole.mean(), 1e-6, 1e-6));
+  EXPECT_THROW(first.Add(rl::Moments::Of(p, 2, 4)), std::invalid_argument);
+}
+
+TEST(HerStandIns, SliceKeepsTheEpisodes) {
+  rl::EpisodeBatch b;
+  b.Resize(3, 2, 2, 1, 1);
+  for (size_t i = 0; i < b.obs.size(); ++i) b.obs[i] = static_cast<float>(i);
+  b.success = {0, 1, 1};
+  const rl::EpisodeBatch s = b.Slice(1, 2);
+  EXPECT_EQ(s.n, 2);
+  EXPECT_EQ(s.obs.front(), 6.f);  // episode 1: (T + 1) * obs_dim = 6 values each
+  EXPECT_EQ(s.obs.size(), 12u);
+  EXPECT_EQ(s.success, (std::vector<uint8_t>{1, 1}));
+  EXPECT_THROW(b.Slice(2, 2), std::out_of_range);
+}
+
+TEST(HerStandIns, GradientReducerRunsBetweenBackwardAndStep) {
+  rl::DdpgOptions o;
+  o.hidden = 16;
+  o.layers = 2;
+  rl::DdpgAgent agent(envs::fetch::kObsDim, envs::fetch::kGoalDim, envs::fetch::kActionDim, o, 5);
+  rl::Transitions t;
+  t.obs = at::randn({8, envs::fetch::kObsDim});
+  t.obs_next = at::randn({8, envs::fetch::kObsDim});
+  t.g = at::randn({8, envs::fetch::kGoalDim});
+  t.actions = at::rand({8, envs::fetch::kActionDim}) * 2 - 1;
+  t.reward = -at::ones({8, 1});
+  std::vector<at::Tensor> before;
+  for (auto& p : agent.actor()->parameters()) before.push_back(p.detach().clone());
+  for (auto& p : agent.critic()->parameters()) before.push_back(p.detach().clone());
+  int calls = 0;
+  // Zero gradients: Adam's first step is then zero, so nothing may move.
+  agent.set_gradient_reducer([&](rl::Mlp& net) {
+    EXPECT_EQ(calls == 0 ? agent.actor().get() : agent.critic().get(), net.get());
+    ++calls;
+    for (auto& p : net->parameters()) {
+      ASSERT_TRUE(p.grad().defined());
+      p.grad().zero_();
+    }
+  });
+  agent.Update(t);
+  EXPECT_EQ(calls, 2);
+  size_t i = 0;
+  for (auto& p : agent.actor()->parameters()) EXPECT_TRUE(at::equal(p, before[i++]));
+  for (auto& p : agent.critic()->parameters()) EXPECT_TRUE(at::equal(p, before[i++]));
 }
 
 // The spec's checks need no MPI.
