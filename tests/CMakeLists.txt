@@ -2,7 +2,7 @@ include(GoogleTest)
 
 # ivpost_test(<name> <source>...): one gtest binary per area, discovered by ctest.
 # Oracle tests that train flows are named *Slow (ctest -E Slow skips them).
-function(ivpost_test name)
+function(ivpost_test_binary name)
   add_executable(${name} ${ARGN})
   target_link_libraries(${name} PRIVATE ivpost_core GTest::gtest GTest::gtest_main)
   target_precompile_headers(${name} REUSE_FROM ivpost_pch)
@@ -10,8 +10,21 @@ function(ivpost_test name)
     IVPOST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
     IVPOST_BINARY="$<TARGET_FILE:ivpost>")
   add_dependencies(${name} ivpost)
+endfunction()
+
+function(ivpost_test name)
+  ivpost_test_binary(${name} ${ARGN})
   gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60
     PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1")
+endfunction()
+
+# Tests that start `mpirun -np 2` (docs/distributed.md; they skip in a build
+# without MPI): label mpi, one at a time (each takes both cores), with a
+# deadline so that a hang fails.
+function(ivpost_mpi_test name)
+  ivpost_test_binary(${name} ${ARGN})
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60
+    PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" LABELS mpi TIMEOUT 400 RUN_SERIAL TRUE)
 endfunction()
 
 ivpost_test(test_flows test_flows.cc)
@@ -40,18 +53,8 @@ ivpost_test(test_selection test_selection.cc)
 ivpost_test(test_cli test_cli.cc)
 ivpost_test(test_integrity test_integrity.cc)
 ivpost_test(test_concurrency test_concurrency.cc)
-
-# HER training over real `mpirun -np 2` ranks (skipped in a build without MPI);
-# labelled so that sanitizer stages can leave it out (ctest -LE mpi).
-add_executable(test_her_mpi test_her_mpi.cc)
-target_link_libraries(test_her_mpi PRIVATE ivpost_core GTest::gtest GTest::gtest_main)
-target_precompile_headers(test_her_mpi REUSE_FROM ivpost_pch)
-target_compile_definitions(test_her_mpi PRIVATE
-  IVPOST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
-  IVPOST_BINARY="$<TARGET_FILE:ivpost>")
-add_dependencies(test_her_mpi ivpost)
-gtest_discover_tests(test_her_mpi DISCOVERY_TIMEOUT 60
-  PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" TIMEOUT 120 LABELS mpi)
+ivpost_mpi_test(test_mpi_run test_mpi_run.cc)
+ivpost_mpi_test(test_her_mpi test_her_mpi.cc)
 
 # Every repository path that README.md, docs/*.md and results/**/*.md cite exists.
 add_test(NAME DocPaths COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/check_doc_paths.py
@@ -59,19 +62,3 @@ add_test(NAME DocPaths COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/chec
 
 # The layer table of docs/architecture.md against every include and ivpost_layer() line.
 add_test(NAME Layers COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/check_layers.py ${PROJECT_SOURCE_DIR})
-
-# Tests that start `mpirun -np 2` (docs/distributed.md): label mpi, one at a
-# time (each takes both cores), with a deadline so that a hang fails.
-function(ivpost_mpi_test name)
-  add_executable(${name} ${ARGN})
-  target_link_libraries(${name} PRIVATE ivpost_core GTest::gtest GTest::gtest_main)
-  target_precompile_headers(${name} REUSE_FROM ivpost_pch)
-  target_compile_definitions(${name} PRIVATE
-    IVPOST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
-    IVPOST_BINARY="$<TARGET_FILE:ivpost>")
-  add_dependencies(${name} ivpost)
-  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60
-    PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" LABELS mpi TIMEOUT 400 RUN_SERIAL TRUE)
-endfunction()
-
-ivpost_mpi_test(test_mpi_run test_mpi_run.cc)
