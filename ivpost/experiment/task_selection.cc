@@ -12,7 +12,7 @@
 #include <sstream>
 
 #include "ivpost/envs/fetchbox/fetchbox.h"
-#include "ivpost/envs/registry.h"
+#include "ivpost/experiment/distributed.h"
 #include "ivpost/experiment/report.h"
 #include "ivpost/experiment/run.h"
 #include "ivpost/inference/certificate.h"
@@ -237,10 +237,14 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
                                  " to train it again, or point output.certificates elsewhere");
       }
       candidates.emplace_back(policy.name, std::move(cert));
-      envs::SimulatorSpec sim = spec.simulator;
-      sim.parameter_names = subset.parameters;
-      sims.push_back(envs::MakeSimulator(sim, static_cast<int64_t>(subset.parameters.size()),
-                                         fs::path(policy.spec).parent_path().string()));
+      // The trials' rollouts, over the MPI ranks when there are several
+      // (experiment/distributed.h). `spec`'s parameters are the subset's
+      // (ParametersOverride), so its simulator maps them already, and with
+      // run.cc's spec directory the recipe is the certificate run's own: a
+      // serving rank reuses the simulator it built for that run.
+      sims.push_back(
+          MakeRankedSimulator(spec, static_cast<int64_t>(subset.parameters.size()),
+                              fs::absolute(fs::path(policy.spec)).parent_path().string()));
     }
     std::vector<inference::Simulator*> raw;
     for (auto& s : sims) raw.push_back(s.get());

@@ -1,0 +1,85 @@
+// `ivpost select-experiment` over MPI ranks (issue 14, docs/selection.md, "Over
+// MPI ranks"): the same toy experiment in one process and under a real
+// `mpirun -np 2` gives the same files, certificates included. Rank 0 trains
+// every certificate and hands out the rows of each round and of the trials'
+// rollouts in chunks (inference/distributed_simulator.h); since every draw is
+// keyed by (seed, global row), the chunking must change no number.
+#include <gtest/gtest.h>
+#include <unistd.h>
+
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+#include <string>
+
+#include "ivpost/dist/comm.h"
+#include "test_support.h"
+
+namespace ivpost {
+namespace {
+
+namespace fs = std::filesystem;
+
+/// mpirun's path on PATH, "" when there is none.
+std::string FindMpirun() {
+  const char* path = std::getenv("PATH");
+  std::stringstream dirs(path ? path : "");
+  std::string dir;
+  while (std::getline(dirs, dir, ':')) {
+    const fs::path p = fs::path(dir.empty() ? "." : dir) / "mpirun";
+    std::error_code ec;
+    if (fs::is_regular_file(p, ec) && ::access(p.c_str(), X_OK) == 0) return p.string();
+  }
+  return "";
+}
+
+// <d>/ts.yaml: two FetchBox certificates (push and pick-and-place) of two
+// rounds of 24 simulations over {x, y, half_height}, then 12 trials with the
+// belief_rollouts reference on 2 draws: every kind of batch the experiment
+// sends over the ranks, at a size that keeps the test within seconds.
+void WriteToySpec(const fs::path& d) {
+  const std::string dir = std::string(IVPOST_SOURCE_DIR) + "/experiments/";
+  const std::string small =
+      "inference.rounds=2, inference.simulations_per_round=24, simulator.workers=1, "
+      "\"inference.training={max_epochs: 10, combined_loss: true}\"";
+  std::ofstream(d / "ts.yaml")
+      << "name: ts\nseed: 3\ntrials: 12\nbelief: {samples: 40, rollouts: 2}\npolicies:\n"
+      << "  - {name: push, spec: " << dir << "fetchbox_push.yaml, set: [" << small << "]}\n"
+      << "  - {name: pickplace, spec: " << dir << "fetchbox_pickplace.yaml, set: [" << small
+      << "]}\n"
+      << "subsets:\n  - {name: s0_h, parameters: [x, y, half_height]}\n";
+}
+
+TEST(SelectionOverRanks, TwoRanksGiveTheFilesOfOneProcess) {
+  if (!dist::BuiltWithMpi()) GTEST_SKIP() << "built without MPI (IVPOST_MPI=OFF)";
+  const std::string mpirun = FindMpirun();
+  if (mpirun.empty()) GTEST_SKIP() << "no mpirun on PATH (Debian: openmpi-bin)";
+  const fs::path d = testing::TempDir("selmpi", "ranks");
+  WriteToySpec(d);
+  const std::string command = std::string(IVPOST_BINARY) + " select-experiment " +
+                              (d / "ts.yaml").string() + " --set output.dir=";
+  const testing::ShellResult one = testing::Shell("timeout 100 " + command + (d / "one").string());
+  ASSERT_EQ(one.code, 0) << one.out;
+  const testing::ShellResult two =
+      testing::Shell("timeout 100 " + mpirun + " --allow-run-as-root --oversubscribe -np 2 " +
+                     command + (d / "two").string());
+  ASSERT_EQ(two.code, 0) << two.out;
+  // The selection's own files byte for byte; then everything, certificates
+  // and their runs too, with the clocks left out (tools/compare_runs.py).
+  for (const char* f : {"results.csv", "results.md", "comparisons.csv", "trials_s0_h.csv"}) {
+    const std::string a = testing::ReadFile(d / "one" / f), b = testing::ReadFile(d / "two" / f);
+    EXPECT_FALSE(a.empty()) << f;
+    EXPECT_EQ(a, b) << f;
+  }
+  if (testing::PythonHasTorch()) {
+    const testing::ShellResult compare = testing::Shell(
+        std::string(testing::kPython) + " " + IVPOST_SOURCE_DIR + "/tools/compare_runs.py " +
+        (d / "one").string() + " " + (d / "two").string());
+    EXPECT_EQ(compare.code, 0) << compare.out;
+  }
+  fs::remove_all(d);
+}
+
+}  // namespace
+}  // namespace ivpost
