@@ -1,9 +1,11 @@
 // `ivpost select-experiment` over MPI ranks (issue 14, docs/selection.md, "Over
 // MPI ranks"): the same toy experiment in one process and under a real
-// `mpirun -np 2` gives the same files, certificates included. Rank 0 trains
-// every certificate and hands out the rows of each round and of the trials'
-// rollouts in chunks (inference/distributed_simulator.h); since every draw is
-// keyed by (seed, global row), the chunking must change no number.
+// `mpirun -np 2` gives the same files, certificates included. Under mpirun the
+// certificates go round-robin to the ranks (rank 1 trains the second), and
+// rank 0 hands out the rows of the trials' rollouts in chunks
+// (inference/distributed_simulator.h); since every draw is keyed by (seed,
+// global row), neither may change a number. A rank whose certificate fails
+// stops the job with rank 0's line naming it.
 #include <gtest/gtest.h>
 #include <unistd.h>
 
@@ -65,6 +67,8 @@ TEST(SelectionOverRanks, TwoRanksGiveTheFilesOfOneProcess) {
       testing::Shell("timeout 100 " + mpirun + " --allow-run-as-root --oversubscribe -np 2 " +
                      command + (d / "two").string());
   ASSERT_EQ(two.code, 0) << two.out;
+  EXPECT_NE(two.out.find("s0_h / pickplace: running"), std::string::npos) << two.out;
+  EXPECT_NE(two.out.find("on rank 1 of 2"), std::string::npos) << two.out;
   // The selection's own files byte for byte; then everything, certificates
   // and their runs too, with the clocks left out (tools/compare_runs.py).
   for (const char* f : {"results.csv", "results.md", "comparisons.csv", "trials_s0_h.csv"}) {
@@ -78,6 +82,27 @@ TEST(SelectionOverRanks, TwoRanksGiveTheFilesOfOneProcess) {
         (d / "one").string() + " " + (d / "two").string());
     EXPECT_EQ(compare.code, 0) << compare.out;
   }
+  fs::remove_all(d);
+}
+
+TEST(SelectionOverRanks, AFailedCertificateOnRankOneStopsTheJobNamingTheRank) {
+  if (!dist::BuiltWithMpi()) GTEST_SKIP() << "built without MPI (IVPOST_MPI=OFF)";
+  const std::string mpirun = FindMpirun();
+  if (mpirun.empty()) GTEST_SKIP() << "no mpirun on PATH (Debian: openmpi-bin)";
+  const fs::path d = testing::TempDir("selmpi", "fails");
+  WriteToySpec(d);
+  // The second certificate's run directory is a file: its run (on rank 1)
+  // cannot start.
+  fs::create_directories(d / "out" / "certificates" / "s0_h");
+  std::ofstream(d / "out" / "certificates" / "s0_h" / "pickplace") << "not a directory\n";
+  const testing::ShellResult r =
+      testing::Shell("timeout 100 " + mpirun + " --allow-run-as-root --oversubscribe -np 2 " +
+                     IVPOST_BINARY + " select-experiment " + (d / "ts.yaml").string() +
+                     " --set output.dir=" + (d / "out").string());
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find("ivpost select-experiment: rank 1: "), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("pickplace"), std::string::npos) << r.out;
+  EXPECT_FALSE(fs::exists(d / "out" / "results.csv"));
   fs::remove_all(d);
 }
 

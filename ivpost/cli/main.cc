@@ -507,6 +507,11 @@ void AddSelectExperiment(CLI::App* app, Action* action) {
   AddRankOptions(cmd);
   cmd->callback([o, action] {
     *action = [o] {
+      // Under mpirun, ranks 1..K-1 run their share of the certificates, then serve.
+      if (dist::Rank() != 0) {
+        return experiment::ServeTaskSelectionRanks(
+            experiment::LoadTaskSelectionSpec(o->spec, o->overrides));
+      }
       const experiment::TaskSelectionOutcome out =
           experiment::RunTaskSelection(experiment::LoadTaskSelectionSpec(o->spec, o->overrides));
       std::cout << out.table << "\n" << out.csv_path << "\n" << out.table_path << "\n";
@@ -785,7 +790,9 @@ int main(int argc, char** argv) {
   // reported: ParkIfInterrupted waits for the watcher to end the process.
   int code = 0;
   // Ranks 1..K-1 of the commands whose simulations spread over ranks only
-  // simulate; rank 0 runs the command (docs/distributed.md).
+  // simulate; rank 0 runs the command (docs/distributed.md). select-experiment's
+  // first run their share of the certificates (its action calls
+  // ServeTaskSelectionRanks).
   const bool serving = ivpost::dist::Size() > 1 && ivpost::dist::Rank() != 0 &&
                        (path == "run" || path == "select-experiment");
   if (serving) {
@@ -793,7 +800,7 @@ int main(int argc, char** argv) {
     spdlog::set_level(spdlog::level::warn);  // rank 0 logs the run
   }
   try {
-    code = serving ? ivpost::experiment::ServeExperimentRanks() : action();
+    code = serving && path == "run" ? ivpost::experiment::ServeExperimentRanks() : action();
   } catch (const UsageError& e) {
     ivpost::util::ParkIfInterrupted();
     std::cerr << "ivpost " << path << ": " << e.what() << "\n";

@@ -6,11 +6,15 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <exception>
 #include <filesystem>
 #include <map>
 #include <memory>
 #include <sstream>
 
+#include <c10/util/Exception.h>
+
+#include "ivpost/dist/comm.h"
 #include "ivpost/envs/fetchbox/fetchbox.h"
 #include "ivpost/experiment/distributed.h"
 #include "ivpost/experiment/report.h"
@@ -179,12 +183,136 @@ std::string CertificateMismatch(const inference::Certificate& c, const Experimen
   return out;
 }
 
+/// One certificate of the experiment: a (subset, policy) pair, the spec that
+/// trains it and its run directory.
+struct CertificateJob {
+  size_t subset = 0, policy = 0;
+  ExperimentSpec spec;
+  fs::path run_dir;
+};
+
+fs::path CertificateRoot(const TaskSelectionSpec& t) {
+  return t.certificates_dir.empty() ? fs::path(t.output_dir) / "certificates"
+                                    : fs::path(t.certificates_dir);
+}
+
+/// Every certificate, subset by subset and policy by policy within a subset.
+std::vector<CertificateJob> CertificateJobs(const TaskSelectionSpec& t) {
+  std::vector<CertificateJob> jobs;
+  for (size_t s = 0; s < t.subsets.size(); ++s) {
+    for (size_t p = 0; p < t.policies.size(); ++p) {
+      const SelectionPolicySpec& policy = t.policies[p];
+      const ExperimentSpec base = LoadSpec(policy.spec, policy.overrides);
+      std::vector<std::string> overrides = policy.overrides;
+      overrides.push_back(ParametersOverride(base, t.subsets[s].parameters));
+      jobs.push_back({s, p, LoadSpec(policy.spec, overrides),
+                      CertificateRoot(t) / t.subsets[s].name / policy.name});
+    }
+  }
+  return jobs;
+}
+
+/// A run that finished: its certificate and its checkpoint exist.
+bool Finished(const fs::path& run_dir) {
+  return fs::exists(run_dir / "certificate.pt") && fs::exists(run_dir / "checkpoint" / "state.pt");
+}
+
+/// The one-line text of an exception (c10's without its backtrace).
+std::string ErrorText(const std::exception& e) {
+  if (const auto* c = dynamic_cast<const c10::Error*>(&e)) return c->what_without_backtrace();
+  return e.what();
+}
+
+/// Runs the certificates that have not finished. In a job of K > 1 ranks,
+/// whole certificates per rank: the i-th to run goes to rank i mod K, which
+/// simulates its rows itself (docs/selection.md, "Over MPI ranks", measures
+/// why this beats splitting every round's rollouts: the flow training of a
+/// round is serial). Which certificates are to run is decided on rank 0 and
+/// broadcast, so that no rank mistakes a run another rank is writing for one
+/// to reuse. Every rank must call it, with `jobs` from CertificateJobs or,
+/// where that threw, with `failed` (so that no rank waits for one that will
+/// never come). Returns on every rank once every rank is done. A failure on
+/// this rank is rethrown as it was; one on another rank throws "rank R: <its
+/// error>".
+void RunCertificates(const TaskSelectionSpec& t, const std::vector<CertificateJob>& jobs,
+                     std::exception_ptr failed = nullptr) {
+  const int ranks = dist::Size(), rank = dist::Rank();
+  if (failed && ranks == 1) std::rethrow_exception(failed);
+  std::string to_run(jobs.size(), '0');
+  if (dist::IsRoot() && !failed) {
+    for (size_t j = 0; j < jobs.size(); ++j) {
+      const CertificateJob& job = jobs[j];
+      if (Finished(job.run_dir)) {
+        spdlog::info("task selection: {} / {}: reusing {}", t.subsets[job.subset].name,
+                     t.policies[job.policy].name, (job.run_dir / "certificate.pt").string());
+      } else {
+        to_run[j] = '1';
+      }
+    }
+  }
+  dist::Broadcast(&to_run);
+  // This rank's certificates simulate on this rank alone (active_ranks 1):
+  // the other ranks are busy with their own.
+  const inference::DistributedOptions shared = GetDistributedOptions();
+  inference::DistributedOptions alone = shared;
+  alone.active_ranks = 1;
+  SetDistributedOptions(alone);
+  int64_t n = 0;
+  for (size_t j = 0; j < jobs.size() && to_run.size() == jobs.size() && !failed; ++j) {
+    if (to_run[j] != '1' || n++ % ranks != rank) continue;
+    const CertificateJob& job = jobs[j];
+    const SelectionSubsetSpec& subset = t.subsets[job.subset];
+    spdlog::info("task selection: {} / {}: running {} over {} parameters{}", subset.name,
+                 t.policies[job.policy].name, t.policies[job.policy].spec,
+                 subset.parameters.size(),
+                 ranks > 1 ? " on rank " + std::to_string(rank) + " of " + std::to_string(ranks)
+                           : "");
+    try {
+      RunExperiment(job.spec, job.run_dir.string());
+    } catch (const std::exception&) {
+      failed = std::current_exception();
+    }
+  }
+  SetDistributedOptions(shared);
+  if (ranks == 1) {
+    if (failed) std::rethrow_exception(failed);
+    return;
+  }
+  std::string error;
+  if (failed) {
+    try {
+      std::rethrow_exception(failed);
+    } catch (const std::exception& e) {
+      error = ErrorText(e);
+    }
+  }
+  const std::vector<std::string> errors = dist::Allgather(error);
+  if (failed) std::rethrow_exception(failed);
+  for (int r = 0; r < static_cast<int>(errors.size()); ++r) {
+    if (!errors[r].empty()) {
+      throw std::runtime_error("rank " + std::to_string(r) + ": " + errors[r]);
+    }
+  }
+}
+
+/// CertificateJobs, then RunCertificates with what it threw, if anything.
+std::vector<CertificateJob> PrepareCertificates(const TaskSelectionSpec& t) {
+  std::vector<CertificateJob> jobs;
+  std::exception_ptr failed;
+  try {
+    jobs = CertificateJobs(t);
+  } catch (const std::exception&) {
+    failed = std::current_exception();
+  }
+  RunCertificates(t, jobs, failed);
+  return jobs;
+}
+
 }  // namespace
 
 TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
   const fs::path out_dir = fs::path(t.output_dir);
-  const fs::path cert_root =
-      t.certificates_dir.empty() ? out_dir / "certificates" : fs::path(t.certificates_dir);
+  const fs::path cert_root = CertificateRoot(t);
   fs::create_directories(out_dir);
   // On SIGINT or SIGTERM (util/signals.h), after the note of the run in
   // progress, if any: a run that finished is reused, one stopped part-way is
@@ -208,24 +336,17 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
       attainable;  // the same, of the belief_rollouts gap
   std::map<std::string, std::vector<PolicyCalibration>> calibration;  // subset -> per policy
 
-  for (const auto& subset : t.subsets) {
+  const std::vector<CertificateJob> jobs = PrepareCertificates(t);
+
+  for (size_t s = 0; s < t.subsets.size(); ++s) {
+    const SelectionSubsetSpec& subset = t.subsets[s];
     std::vector<selection::Candidate> candidates;
     std::vector<std::unique_ptr<inference::Simulator>> sims;
-    for (const auto& policy : t.policies) {
-      const ExperimentSpec base = LoadSpec(policy.spec, policy.overrides);
-      std::vector<std::string> overrides = policy.overrides;
-      overrides.push_back(ParametersOverride(base, subset.parameters));
-      const ExperimentSpec spec = LoadSpec(policy.spec, overrides);
-      const fs::path run_dir = cert_root / subset.name / policy.name;
-      const fs::path cert_path = run_dir / "certificate.pt";
-      if (fs::exists(cert_path) && fs::exists(run_dir / "checkpoint" / "state.pt")) {
-        spdlog::info("task selection: {} / {}: reusing {}", subset.name, policy.name,
-                     cert_path.string());
-      } else {
-        spdlog::info("task selection: {} / {}: running {} over {} parameters", subset.name,
-                     policy.name, policy.spec, subset.parameters.size());
-        RunExperiment(spec, run_dir.string());
-      }
+    for (const CertificateJob& job : jobs) {
+      if (job.subset != s) continue;
+      const SelectionPolicySpec& policy = t.policies[job.policy];
+      const ExperimentSpec& spec = job.spec;
+      const fs::path cert_path = job.run_dir / "certificate.pt";
       inference::Certificate cert = inference::LoadCertificate(cert_path.string());
       // A certificate is reused only for the model it was trained as: one left
       // by other settings (say, an unbounded flow when the policy's set now
@@ -233,7 +354,8 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
       if (const std::string why = CertificateMismatch(cert, spec); !why.empty()) {
         throw std::runtime_error(cert_path.string() +
                                  ": not the certificate this experiment asks for " + subset.name +
-                                 " / " + policy.name + ": " + why + "; delete " + run_dir.string() +
+                                 " / " + policy.name + ": " + why + "; delete " +
+                                 job.run_dir.string() +
                                  " to train it again, or point output.certificates elsewhere");
       }
       candidates.emplace_back(policy.name, std::move(cert));
@@ -241,7 +363,7 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
       // (experiment/distributed.h). `spec`'s parameters are the subset's
       // (ParametersOverride), so its simulator maps them already, and with
       // run.cc's spec directory the recipe is the certificate run's own: a
-      // serving rank reuses the simulator it built for that run.
+      // serving rank that trained it reuses its simulator.
       sims.push_back(
           MakeRankedSimulator(spec, static_cast<int64_t>(subset.parameters.size()),
                               fs::absolute(fs::path(policy.spec)).parent_path().string()));
@@ -427,6 +549,15 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
                  script);
   }
   return out;
+}
+
+int ServeTaskSelectionRanks(const TaskSelectionSpec& t) {
+  try {
+    PrepareCertificates(t);
+  } catch (const std::exception&) {
+    // Rank 0 reports it (the same line) and releases this rank.
+  }
+  return ServeExperimentRanks();
 }
 
 }  // namespace ivpost::experiment

@@ -51,6 +51,16 @@ struct TaskSelectionOutcome {
 /// Runs (or reuses) the certificates and the trials of every subset. The
 /// parameter ranges of a subset come from the policy spec's own parameter list
 /// when it names the parameter, otherwise from the FetchBox paper ranges.
+/// Under `mpirun -np K` (K > 1) this is rank 0's part (docs/selection.md, "Over
+/// MPI ranks"): the certificates to run go round-robin to the ranks, whole
+/// certificates per rank, then the trials' rollouts are split over the ranks;
+/// the files are those of one process.
 TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& spec);
+
+/// Ranks 1..K-1 of `mpirun -np K ivpost select-experiment`: run this rank's
+/// share of the certificates, then simulate the trials' rollouts for rank 0
+/// until it releases the ranks. A failure here is reported by rank 0.
+/// Returns ServeExperimentRanks' exit code.
+int ServeTaskSelectionRanks(const TaskSelectionSpec& spec);
 
 }  // namespace ivpost::experiment
