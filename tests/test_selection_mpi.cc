@@ -1,8 +1,9 @@
 // `ivpost select-experiment` over MPI ranks (issue 14, docs/selection.md, "Over
 // MPI ranks"): the same toy experiment in one process and under a real
 // `mpirun -np 2` gives the same files, certificates included. Under mpirun the
-// certificates go round-robin to the ranks (rank 1 trains the second), and
-// rank 0 hands out the rows of the trials' rollouts in chunks
+// certificates go round-robin to the ranks (rank 1 trains the second; a lone
+// certificate runs on rank 0 with its rollouts split), and rank 0 hands out
+// the rows of the trials' rollouts in chunks
 // (inference/distributed_simulator.h); since every draw is keyed by (seed,
 // global row), neither may change a number. A rank whose certificate fails
 // stops the job with rank 0's line naming it.
@@ -67,8 +68,21 @@ TEST(SelectionOverRanks, TwoRanksGiveTheFilesOfOneProcess) {
       testing::Shell("timeout 100 " + mpirun + " --allow-run-as-root --oversubscribe -np 2 " +
                      command + (d / "two").string());
   ASSERT_EQ(two.code, 0) << two.out;
+  EXPECT_NE(two.out.find("2 certificates to run over 2 ranks: whole certificates per rank"),
+            std::string::npos)
+      << two.out;
   EXPECT_NE(two.out.find("s0_h / pickplace: running"), std::string::npos) << two.out;
   EXPECT_NE(two.out.find("on rank 1 of 2"), std::string::npos) << two.out;
+  // One certificate left to run: rank 0 runs it with its rollouts split
+  // (WholeCertificatesPerRank), to the same numbers.
+  fs::remove_all(d / "two" / "certificates" / "s0_h" / "pickplace");
+  const testing::ShellResult again =
+      testing::Shell("timeout 100 " + mpirun + " --allow-run-as-root --oversubscribe -np 2 " +
+                     command + (d / "two").string());
+  ASSERT_EQ(again.code, 0) << again.out;
+  EXPECT_NE(again.out.find("1 certificates to run over 2 ranks: on rank 0, rollouts split"),
+            std::string::npos)
+      << again.out;
   // The selection's own files byte for byte; then everything, certificates
   // and their runs too, with the clocks left out (tools/compare_runs.py).
   for (const char* f : {"results.csv", "results.md", "comparisons.csv", "trials_s0_h.csv"}) {

@@ -1,5 +1,6 @@
 #include "ivpost/experiment/task_selection.h"
 
+#include <c10/util/Exception.h>
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
@@ -11,8 +12,6 @@
 #include <map>
 #include <memory>
 #include <sstream>
-
-#include <c10/util/Exception.h>
 
 #include "ivpost/dist/comm.h"
 #include "ivpost/envs/fetchbox/fetchbox.h"
@@ -223,13 +222,29 @@ std::string ErrorText(const std::exception& e) {
   return e.what();
 }
 
+/// The share of a certificate run that does not spread over ranks (rank 0's
+/// flow training, proposal and summary between the rounds' simulations):
+/// 0.33 over the twelve paper-size certificates of results/task_selection/
+/// (their metrics.csv, docs/selection.md, "Over MPI ranks").
+constexpr double kSerialShare = 1.0 / 3;
+
+/// Whether `n` certificates of about equal cost t finish sooner whole per rank
+/// (round-robin: ceil(n / K) t) than one after the other with each round's
+/// rollouts split over the K ranks (Amdahl: n (s + (1 - s) / K) t).
+bool WholeCertificatesPerRank(int64_t n, int ranks) {
+  if (ranks <= 1 || n < 1) return false;
+  const double whole = static_cast<double>((n + ranks - 1) / ranks);
+  return whole < static_cast<double>(n) * (kSerialShare + (1 - kSerialShare) / ranks);
+}
+
 /// Runs the certificates that have not finished. In a job of K > 1 ranks,
-/// whole certificates per rank: the i-th to run goes to rank i mod K, which
-/// simulates its rows itself (docs/selection.md, "Over MPI ranks", measures
-/// why this beats splitting every round's rollouts: the flow training of a
-/// round is serial). Which certificates are to run is decided on rank 0 and
-/// broadcast, so that no rank mistakes a run another rank is writing for one
-/// to reuse. Every rank must call it, with `jobs` from CertificateJobs or,
+/// either whole certificates per rank (the i-th to run goes to rank i mod K,
+/// which simulates its rows itself) or, when WholeCertificatesPerRank says
+/// that is slower (one certificate to run, say), every certificate on rank 0
+/// with its rollouts split over the ranks while the others go on to serve.
+/// Which certificates are to run is decided on rank 0 and broadcast, so that
+/// no rank mistakes a run another rank is writing for one to reuse, and so
+/// every rank makes the same choice. Every rank must call it, with `jobs` from CertificateJobs or,
 /// where that threw, with `failed` (so that no rank waits for one that will
 /// never come). Returns on every rank once every rank is done. A failure on
 /// this rank is rethrown as it was; one on another rank throws "rank R: <its
@@ -251,22 +266,27 @@ void RunCertificates(const TaskSelectionSpec& t, const std::vector<CertificateJo
     }
   }
   dist::Broadcast(&to_run);
-  // This rank's certificates simulate on this rank alone (active_ranks 1):
-  // the other ranks are busy with their own.
+  const bool whole = WholeCertificatesPerRank(std::count(to_run.begin(), to_run.end(), '1'), ranks);
+  if (ranks > 1 && !whole && rank != 0) return;  // to serve rank 0's rollouts
+  if (ranks > 1 && dist::IsRoot()) {
+    spdlog::info("task selection: {} certificates to run over {} ranks: {}",
+                 std::count(to_run.begin(), to_run.end(), '1'), ranks,
+                 whole ? "whole certificates per rank" : "on rank 0, rollouts split");
+  }
+  // Whole certificates per rank simulate on their rank alone (active_ranks
+  // 1): the other ranks are busy with their own.
   const inference::DistributedOptions shared = GetDistributedOptions();
   inference::DistributedOptions alone = shared;
   alone.active_ranks = 1;
-  SetDistributedOptions(alone);
+  if (whole) SetDistributedOptions(alone);
   int64_t n = 0;
   for (size_t j = 0; j < jobs.size() && to_run.size() == jobs.size() && !failed; ++j) {
-    if (to_run[j] != '1' || n++ % ranks != rank) continue;
+    if (to_run[j] != '1' || (whole && n++ % ranks != rank)) continue;
     const CertificateJob& job = jobs[j];
     const SelectionSubsetSpec& subset = t.subsets[job.subset];
     spdlog::info("task selection: {} / {}: running {} over {} parameters{}", subset.name,
-                 t.policies[job.policy].name, t.policies[job.policy].spec,
-                 subset.parameters.size(),
-                 ranks > 1 ? " on rank " + std::to_string(rank) + " of " + std::to_string(ranks)
-                           : "");
+                 t.policies[job.policy].name, t.policies[job.policy].spec, subset.parameters.size(),
+                 whole ? " on rank " + std::to_string(rank) + " of " + std::to_string(ranks) : "");
     try {
       RunExperiment(job.spec, job.run_dir.string());
     } catch (const std::exception&) {
@@ -274,7 +294,7 @@ void RunCertificates(const TaskSelectionSpec& t, const std::vector<CertificateJo
     }
   }
   SetDistributedOptions(shared);
-  if (ranks == 1) {
+  if (!whole) {
     if (failed) std::rethrow_exception(failed);
     return;
   }
@@ -352,11 +372,10 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
       // by other settings (say, an unbounded flow when the policy's set now
       // asks for box support) would silently answer for the wrong model.
       if (const std::string why = CertificateMismatch(cert, spec); !why.empty()) {
-        throw std::runtime_error(cert_path.string() +
-                                 ": not the certificate this experiment asks for " + subset.name +
-                                 " / " + policy.name + ": " + why + "; delete " +
-                                 job.run_dir.string() +
-                                 " to train it again, or point output.certificates elsewhere");
+        throw std::runtime_error(
+            cert_path.string() + ": not the certificate this experiment asks for " + subset.name +
+            " / " + policy.name + ": " + why + "; delete " + job.run_dir.string() +
+            " to train it again, or point output.certificates elsewhere");
       }
       candidates.emplace_back(policy.name, std::move(cert));
       // The trials' rollouts, over the MPI ranks when there are several
