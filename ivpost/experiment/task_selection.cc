@@ -222,6 +222,11 @@ std::string ErrorText(const std::exception& e) {
   return e.what();
 }
 
+/// Message tag of "this rank's certificates are done" (rank r -> 0: its error,
+/// empty when none), apart from the simulation protocol's 101-107
+/// (inference/distributed_simulator.cc).
+constexpr int kCertificatesDoneTag = 121;
+
 /// The share of a certificate run that does not spread over ranks (rank 0's
 /// flow training, proposal and summary between the rounds' simulations):
 /// 0.33 over the twelve paper-size certificates of results/task_selection/
@@ -244,11 +249,12 @@ bool WholeCertificatesPerRank(int64_t n, int ranks) {
 /// with its rollouts split over the ranks while the others go on to serve.
 /// Which certificates are to run is decided on rank 0 and broadcast, so that
 /// no rank mistakes a run another rank is writing for one to reuse, and so
-/// every rank makes the same choice. Every rank must call it, with `jobs` from CertificateJobs or,
-/// where that threw, with `failed` (so that no rank waits for one that will
-/// never come). Returns on every rank once every rank is done. A failure on
-/// this rank is rethrown as it was; one on another rank throws "rank R: <its
-/// error>".
+/// every rank makes the same choice. Every rank must call it, with `jobs`
+/// from CertificateJobs or, where that threw, with `failed` (so that no rank
+/// waits for one that will never come); ranks 1..K-1 then serve rank 0's
+/// simulations. Returns on rank 0 once every rank is done, on the others
+/// once their own certificates are. A failure on this rank is rethrown as it
+/// was; on rank 0, one on another rank throws "rank R: <its error>".
 void RunCertificates(const TaskSelectionSpec& t, const std::vector<CertificateJob>& jobs,
                      std::exception_ptr failed = nullptr) {
   const int ranks = dist::Size(), rank = dist::Rank();
@@ -306,9 +312,20 @@ void RunCertificates(const TaskSelectionSpec& t, const std::vector<CertificateJo
       error = ErrorText(e);
     }
   }
-  const std::vector<std::string> errors = dist::Allgather(error);
+  // Each rank's outcome goes to rank 0 as a message that rank 0 waits for
+  // sleeping, not through a collective: OpenMPI's collectives poll in a busy
+  // loop (dist/comm.h), so a rank done early would take a core from the ranks
+  // still training. Rank 0 drains every rank's message before it throws, so
+  // none is left for the simulation protocol to trip on.
+  if (rank != 0) {
+    dist::Send(0, kCertificatesDoneTag, error);
+    if (failed) std::rethrow_exception(failed);
+    return;
+  }
+  std::vector<std::string> errors(static_cast<size_t>(ranks));
+  for (int r = 1; r < ranks; ++r) errors[r] = dist::Receive(r, kCertificatesDoneTag)->bytes;
   if (failed) std::rethrow_exception(failed);
-  for (int r = 0; r < static_cast<int>(errors.size()); ++r) {
+  for (int r = 1; r < ranks; ++r) {
     if (!errors[r].empty()) {
       throw std::runtime_error("rank " + std::to_string(r) + ": " + errors[r]);
     }
