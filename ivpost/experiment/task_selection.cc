@@ -399,7 +399,7 @@ TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& t) {
       // (experiment/distributed.h). `spec`'s parameters are the subset's
       // (ParametersOverride), so its simulator maps them already, and with
       // run.cc's spec directory the recipe is the certificate run's own: a
-      // serving rank that trained it reuses its simulator.
+      // rank that served that run's rollouts reuses the simulator it built.
       sims.push_back(
           MakeRankedSimulator(spec, static_cast<int64_t>(subset.parameters.size()),
                               fs::absolute(fs::path(policy.spec)).parent_path().string()));

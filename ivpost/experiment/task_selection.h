@@ -53,8 +53,10 @@ struct TaskSelectionOutcome {
 /// when it names the parameter, otherwise from the FetchBox paper ranges.
 /// Under `mpirun -np K` (K > 1) this is rank 0's part (docs/selection.md, "Over
 /// MPI ranks"): the certificates to run go round-robin to the ranks, whole
-/// certificates per rank, then the trials' rollouts are split over the ranks;
-/// the files are those of one process.
+/// certificates per rank (or, where Amdahl's law says that is slower, as for
+/// a lone certificate, all on rank 0 with their rollouts split over the
+/// ranks), then the trials' rollouts are split over the ranks; the files are
+/// those of one process.
 TaskSelectionOutcome RunTaskSelection(const TaskSelectionSpec& spec);
 
 /// Ranks 1..K-1 of `mpirun -np K ivpost select-experiment`: run this rank's
