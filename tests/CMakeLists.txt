@@ -73,4 +73,4 @@ target_compile_definitions(test_selection_mpi PRIVATE
   IVPOST_BINARY="$<TARGET_FILE:ivpost>")
 add_dependencies(test_selection_mpi ivpost)
 gtest_discover_tests(test_selection_mpi DISCOVERY_TIMEOUT 60
-  PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" LABELS mpi TIMEOUT 240)
+  PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" LABELS mpi TIMEOUT 240 RUN_SERIAL TRUE)

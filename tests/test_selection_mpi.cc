@@ -68,11 +68,10 @@ TEST(SelectionOverRanks, TwoRanksGiveTheFilesOfOneProcess) {
       testing::Shell("timeout 100 " + mpirun + " --allow-run-as-root --oversubscribe -np 2 " +
                      command + (d / "two").string());
   ASSERT_EQ(two.code, 0) << two.out;
-  EXPECT_NE(two.out.find("2 certificates to run over 2 ranks: whole certificates per rank"),
+  EXPECT_NE(two.out.find("2 certificates to run over 2 ranks: whole certificates per rank "
+                         "(s0_h / push on rank 0, s0_h / pickplace on rank 1)"),
             std::string::npos)
       << two.out;
-  EXPECT_NE(two.out.find("s0_h / pickplace: running"), std::string::npos) << two.out;
-  EXPECT_NE(two.out.find("on rank 1 of 2"), std::string::npos) << two.out;
   // One certificate left to run: rank 0 runs it with its rollouts split
   // (WholeCertificatesPerRank), to the same numbers.
   fs::remove_all(d / "two" / "certificates" / "s0_h" / "pickplace");

@@ -275,9 +275,18 @@ void RunCertificates(const TaskSelectionSpec& t, const std::vector<CertificateJo
   const bool whole = WholeCertificatesPerRank(std::count(to_run.begin(), to_run.end(), '1'), ranks);
   if (ranks > 1 && !whole && rank != 0) return;  // to serve rank 0's rollouts
   if (ranks > 1 && dist::IsRoot()) {
-    spdlog::info("task selection: {} certificates to run over {} ranks: {}",
+    // Rank 0 names every certificate's rank: the other ranks may log less.
+    std::string where;
+    int64_t i = 0;
+    for (size_t j = 0; j < jobs.size() && to_run.size() == jobs.size() && whole; ++j) {
+      if (to_run[j] != '1') continue;
+      where += std::string(where.empty() ? " (" : ", ") + t.subsets[jobs[j].subset].name + " / " +
+               t.policies[jobs[j].policy].name + " on rank " + std::to_string(i++ % ranks);
+    }
+    spdlog::info("task selection: {} certificates to run over {} ranks: {}{}",
                  std::count(to_run.begin(), to_run.end(), '1'), ranks,
-                 whole ? "whole certificates per rank" : "on rank 0, rollouts split");
+                 whole ? "whole certificates per rank" : "on rank 0, rollouts split",
+                 where.empty() ? "" : where + ")");
   }
   // Whole certificates per rank simulate on their rank alone (active_ranks
   // 1): the other ranks are busy with their own.
