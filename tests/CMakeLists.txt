@@ -55,6 +55,7 @@ ivpost_test(test_integrity test_integrity.cc)
 ivpost_test(test_concurrency test_concurrency.cc)
 ivpost_mpi_test(test_mpi_run test_mpi_run.cc)
 ivpost_mpi_test(test_her_mpi test_her_mpi.cc)
+ivpost_mpi_test(test_selection_mpi test_selection_mpi.cc)
 
 # Every repository path that README.md, docs/*.md and results/**/*.md cite exists.
 add_test(NAME DocPaths COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/check_doc_paths.py
@@ -62,15 +63,3 @@ add_test(NAME DocPaths COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/chec
 
 # The layer table of docs/architecture.md against every include and ivpost_layer() line.
 add_test(NAME Layers COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/check_layers.py ${PROJECT_SOURCE_DIR})
-
-# select-experiment under a real `mpirun -np 2` against one process (docs/selection.md,
-# "Over MPI ranks"); skips itself without MPI. ctest -L mpi runs the MPI tests.
-add_executable(test_selection_mpi test_selection_mpi.cc)
-target_link_libraries(test_selection_mpi PRIVATE ivpost_core GTest::gtest GTest::gtest_main)
-target_precompile_headers(test_selection_mpi REUSE_FROM ivpost_pch)
-target_compile_definitions(test_selection_mpi PRIVATE
-  IVPOST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
-  IVPOST_BINARY="$<TARGET_FILE:ivpost>")
-add_dependencies(test_selection_mpi ivpost)
-gtest_discover_tests(test_selection_mpi DISCOVERY_TIMEOUT 60
-  PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" LABELS mpi TIMEOUT 240 RUN_SERIAL TRUE)

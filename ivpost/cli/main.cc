@@ -795,7 +795,7 @@ int main(int argc, char** argv) {
   // ServeTaskSelectionRanks).
   const bool serving = ivpost::dist::Size() > 1 && ivpost::dist::Rank() != 0 &&
                        (path == "run" || path == "select-experiment");
-  if (serving) {
+  if (serving && path == "run") {
     ivpost::util::SetInterruptSilent(true);  // rank 0's line says what is saved
     spdlog::set_level(spdlog::level::warn);  // rank 0 logs the run
   }

@@ -602,6 +602,9 @@ int ServeTaskSelectionRanks(const TaskSelectionSpec& t) {
   } catch (const std::exception&) {
     // Rank 0 reports it (the same line) and releases this rank.
   }
+  // From here on this rank only simulates: rank 0's line and log say it all.
+  util::SetInterruptSilent(true);
+  spdlog::set_level(spdlog::level::warn);
   return ServeExperimentRanks();
 }
 
