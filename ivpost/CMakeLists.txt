@@ -104,6 +104,7 @@ set(IVPOST_CLI_SOURCES
   cli/bench_memory.cc
   cli/bench_her.cc
   cli/bench_rollout.cc
+  cli/bench_mpi.cc
   cli/version.cc
   cli/upgrade.cc
 )

@@ -45,11 +45,12 @@ CLI::Validator ThreadCount();
 void AddIntList(CLI::App* cmd, const std::string& name, std::vector<int64_t>* values,
                 const std::string& description, int64_t max = std::numeric_limits<int64_t>::max());
 
-/// Declares `bench apt|pour|her|rollout` under `bench`.
+/// Declares `bench apt|pour|her|rollout|mpi` under `bench`.
 void AddBenchApt(CLI::App* bench, Action* action);
 void AddBenchPour(CLI::App* bench, Action* action);
 void AddBenchHer(CLI::App* bench, Action* action);
 void AddBenchRollout(CLI::App* bench, Action* action);
+void AddBenchMpi(CLI::App* bench, Action* action);
 
 /// Declares `upgrade FILE...` (cli/upgrade.cc): adds the integrity record to old files.
 void AddUpgrade(CLI::App* app, Action* action);

@@ -653,6 +653,7 @@ void AddBench(CLI::App* app, Action* action) {
   AddBenchPour(bench, action);
   AddBenchHer(bench, action);
   AddBenchRollout(bench, action);
+  AddBenchMpi(bench, action);  // cli/bench_mpi.cc
 }
 
 /// "bench apt": the chain of subcommands the parser reached (empty: none).
@@ -794,13 +795,15 @@ int main(int argc, char** argv) {
   // first run their share of the certificates (its action calls
   // ServeTaskSelectionRanks).
   const bool serving = ivpost::dist::Size() > 1 && ivpost::dist::Rank() != 0 &&
-                       (path == "run" || path == "select-experiment");
-  if (serving && path == "run") {
+                       (path == "run" || path == "select-experiment" || path == "bench mpi");
+  if (serving && (path == "run" || path == "bench mpi")) {
     ivpost::util::SetInterruptSilent(true);  // rank 0's line says what is saved
     spdlog::set_level(spdlog::level::warn);  // rank 0 logs the run
   }
   try {
-    code = serving && path == "run" ? ivpost::experiment::ServeExperimentRanks() : action();
+    // select-experiment's action serves itself, after its share of the certificates.
+    code = serving && path != "select-experiment" ? ivpost::experiment::ServeExperimentRanks()
+                                                  : action();
   } catch (const UsageError& e) {
     ivpost::util::ParkIfInterrupted();
     std::cerr << "ivpost " << path << ": " << e.what() << "\n";
@@ -819,10 +822,10 @@ int main(int argc, char** argv) {
     // Rank 0 releases the serving ranks, done or failed. A rank that failed
     // while others wait for it, or serving ranks that do not answer, would
     // leave the job waiting: then every rank ends now (after the line above).
-    const bool dispensing = path == "run" || path == "select-experiment";
+    const bool dispensing = path == "run" || path == "select-experiment" || path == "bench mpi";
     // her train has no serving ranks to release: all its ranks run the loop.
     const bool released = path == "her train" || ivpost::inference::ReleaseServingRanks();
-    const bool lockstep = !dispensing;  // her train, bench mpi: every rank in each collective
+    const bool lockstep = !dispensing;  // her train: every rank in each collective
     if (!released || (code != 0 && (serving || lockstep) && ivpost::dist::Size() > 1)) {
       // MPI_Abort ends this rank with SIGTERM too: the line above is the last word.
       ivpost::util::SetInterruptSilent(true);
