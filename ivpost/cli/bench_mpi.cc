@@ -16,6 +16,8 @@
 #include <ATen/Parallel.h>
 #include <unistd.h>
 
+#include <spdlog/spdlog.h>
+
 #include <CLI/CLI.hpp>
 #include <algorithm>
 #include <cmath>
@@ -34,6 +36,7 @@
 #include "ivpost/experiment/spec.h"
 #include "ivpost/inference/distributed_simulator.h"
 #include "ivpost/io/json.h"
+#include "ivpost/io/log.h"
 #include "ivpost/util/random.h"
 #include "ivpost/util/timer.h"
 
@@ -48,7 +51,7 @@ struct MpiBenchConfig {
   int64_t rows = 0;  // 0: the target's default
   int64_t repeats = 3;
   int64_t chunk_rows = 0;  // 0: DistributedSimulator's default, ceil(B / (8 K))
-  int64_t pings = 20;
+  int64_t pings = 30;
   uint64_t seed = 1;
   std::vector<std::string> what{"kitchen2d", "fetchbox"};
   std::string policy;
@@ -160,7 +163,6 @@ struct Measured {
   int64_t rows = 0, dim = 0, ranks = 1, rounds = 0, simulations = 0;
   std::vector<double> one_s, all_s;  // wall s per batch, per repeat
   std::vector<double> row_s;         // the profile: wall s of each row alone
-  std::vector<double> row_x;         // its x[0]
   // K ranks, medians over the repeats (rank 0's view).
   double chunks = 0, remote_chunks = 0, chunk_rows = 0;
   double bytes_sent = 0, bytes_received = 0, messages_sent = 0, messages_received = 0;
@@ -197,9 +199,8 @@ Measured Measure(const Target& target, const MpiBenchConfig& cfg) {
   for (int64_t i = 0; i < m.rows; ++i) {
     info.first_row = i;
     const auto t0 = Clock::now();
-    const at::Tensor x = one->simulate(theta.slice(0, i, i + 1), info);
+    one->simulate(theta.slice(0, i, i + 1), info);
     m.row_s.push_back(SecondsSince(t0));
-    m.row_x.push_back(x.numel() > 0 ? x.flatten()[0].item<double>() : 0.0);
   }
   info.first_row = 0;
   if (dist_all != nullptr) {
@@ -281,6 +282,9 @@ PingResult Ping(int64_t rows, const MpiBenchConfig& cfg) {
   return p;
 }
 
+// A Kitchen2D row that took longer ran the pour (its start pose and sweep were feasible), s.
+constexpr double kRanThePour = 0.01;
+
 // The projection (docs/distributed.md, "Projection"): a round of B rows over K
 // ranks, chunks of c = ceil(B / (8 K)) rows, n = ceil(B / c) chunks.
 struct Scenario {
@@ -326,10 +330,12 @@ std::vector<Scenario> Scenarios(const Measured& m) {
   out.push_back({m.target.what + " (prior draws)", m.simulations, m.rounds, mu, overhead,
                  Max(m.row_s)});
   if (m.target.what == "kitchen2d") {
-    // Later rounds propose mostly feasible pours (x > -1): the profile's feasible rows.
+    // Later rounds propose mostly feasible pours: the profile's rows that ran
+    // the pour (an infeasible one returns in ~0.1 ms; x alone cannot tell, a
+    // pour that spills everything also gives x = -1 in float).
     std::vector<double> feasible;
-    for (size_t i = 0; i < m.row_s.size(); ++i) {
-      if (m.row_x[i] > -1.0) feasible.push_back(m.row_s[i]);
+    for (double s : m.row_s) {
+      if (s > kRanThePour) feasible.push_back(s);
     }
     if (!feasible.empty()) {
       out.push_back({"kitchen2d (feasible pours only)", m.simulations, m.rounds, Mean(feasible),
@@ -355,6 +361,15 @@ int BenchMpi(const MpiBenchConfig& cfg) {
     }
   }
   const bool text = !cfg.json;
+  // The simulators log a line per call; the profile makes hundreds.
+  const auto logger = io::Logger();
+  const auto level = logger->level();
+  logger->set_level(spdlog::level::warn);
+  struct Restore {
+    std::shared_ptr<spdlog::logger> logger;
+    spdlog::level::level_enum level;
+    ~Restore() { logger->set_level(level); }
+  } restore{logger, level};
   if (text) {
     std::printf("ivpost bench mpi: %d rank(s), one env worker per rank, %u hardware threads\n", k,
                 std::thread::hardware_concurrency());
@@ -412,12 +427,12 @@ int BenchMpi(const MpiBenchConfig& cfg) {
     double service_s = m.remote_chunks > 0 ? m.dispatch_s / m.remote_chunks : 0.0;
     if (service_s == 0 && !pings.empty()) service_s = pings.front().dispatch_per_chunk_s;
     int64_t feasible = 0;
-    for (double x : m.row_x) feasible += x > -1.0 ? 1 : 0;
+    for (double s : m.row_s) feasible += s > kRanThePour ? 1 : 0;
     if (text) {
       std::printf("  per row alone (rank 0, %lld calls): mean %.4f s, sd %.4f, max %.4f",
                   static_cast<long long>(m.rows), Mean(m.row_s), Std(m.row_s), Max(m.row_s));
       if (t.what == "kitchen2d") {
-        std::printf("; %lld of %lld feasible (x > -1)", static_cast<long long>(feasible),
+        std::printf("; %lld of %lld ran the pour (> 10 ms)", static_cast<long long>(feasible),
                     static_cast<long long>(m.rows));
       }
       std::printf("\n  1 rank:  %.2f s per batch (median of %s), %.2f simulations/s\n", one,
