@@ -297,7 +297,8 @@ struct Scenario {
 
 struct Projected {
   int64_t ranks = 0, chunk = 0, chunks = 0;
-  double round_s = 0, one_rank_s = 0, work_s = 0, dispenser_s = 0, tail_s = 0;
+  double work_s = 0, dispenser_s = 0, slowest_chunk_s = 0;
+  double low_s = 0, high_s = 0, one_rank_s = 0;
   bool dispenser_bound = false;
 };
 
@@ -309,16 +310,20 @@ Projected Project(const Scenario& sc, int64_t k, double message_s, double servic
   p.chunks = (b + p.chunk - 1) / p.chunk;
   const double c = static_cast<double>(p.chunk), n = static_cast<double>(p.chunks);
   const double chunk_compute = c * sc.mu + sc.overhead;
-  // Every rank takes a chunk when it is done with one: n chunks of compute +
-  // message each, shared by K ranks.
+  // Every rank takes a chunk when it is done with one: n chunks of compute and
+  // one round trip each, shared by K ranks.
   p.work_s = n * (chunk_compute + message_s) / static_cast<double>(k);
-  // Rank 0 serves one chunk at a time.
+  // Rank 0 serves one chunk at a time: it hands out at most 1 / s chunks per
+  // second, and K - 1 ranks ask for (K - 1) / (chunk compute + L).
   p.dispenser_s = n * service_s;
   p.dispenser_bound = static_cast<double>(k - 1) * service_s > chunk_compute + message_s;
-  // The last chunk ends at most one chunk after the work runs out; the slowest
-  // is a chunk holding the slowest row.
-  p.tail_s = (c - 1) * sc.mu + sc.overhead + sc.slowest;
-  p.round_s = std::max(p.work_s, p.dispenser_s) + p.tail_s;
+  // A chunk is not split: the round lasts at least its slowest chunk (one
+  // holding the slowest row measured), and ends at most one chunk after the
+  // work runs out.
+  p.slowest_chunk_s = (c - 1) * sc.mu + sc.overhead + sc.slowest;
+  const double balanced = std::max(p.work_s, p.dispenser_s);
+  p.low_s = std::max(balanced, p.slowest_chunk_s);
+  p.high_s = balanced + p.slowest_chunk_s;
   p.one_rank_s = static_cast<double>(b) * sc.mu + sc.overhead;
   return p;
 }
@@ -383,7 +388,7 @@ int BenchMpi(const MpiBenchConfig& cfg) {
   // The message cost first: it needs only microseconds of simulation.
   std::vector<PingResult> pings;
   if (k > 1) {
-    for (int64_t rows : {int64_t{1}, int64_t{4096}}) pings.push_back(Ping(rows, cfg));
+    for (int64_t rows : {int64_t{1}, int64_t{64}, int64_t{4096}}) pings.push_back(Ping(rows, cfg));
     if (text) {
       std::printf("  chunk round trip rank 0 -> rank r -> rank 0, linear_gaussian (us of compute):\n");
       for (const PingResult& p : pings) {
@@ -481,8 +486,8 @@ int BenchMpi(const MpiBenchConfig& cfg) {
     for (const Scenario& sc0 : Scenarios(m)) {
       if (text) {
         std::printf(
-            "  projection, %s: %.4f s per row batched, %.4f s per call, slowest row %.3f s, "
-            "message %.3f ms, rank 0 %.3f ms per chunk\n",
+            "  projection, %s: mu %.4f s per row, o %.4f s per call, slowest row %.3f s, "
+            "L %.3f ms, s %.3f ms per chunk\n",
             sc0.name.c_str(), sc0.mu, sc0.overhead, sc0.slowest, 1e3 * message_s,
             1e3 * service_s);
       }
@@ -491,25 +496,30 @@ int BenchMpi(const MpiBenchConfig& cfg) {
         here.batch = m.rows;
         const Projected p = Project(here, k, message_s, service_s);
         if (text) {
-          std::printf("    model at this job's %d ranks, B = %lld: %.2f s per batch (measured %.2f)\n",
-                      k, static_cast<long long>(m.rows), p.round_s, all);
+          std::printf(
+              "    the model at this job's %d ranks, B = %lld: %.2f..%.2f s per batch (measured "
+              "%.2f)\n",
+              k, static_cast<long long>(m.rows), p.low_s, p.high_s, all);
         }
       }
       if (text) {
-        std::printf("    B = %lld, %lld rounds: %6s %6s %7s %10s %10s %10s %10s %9s %11s\n",
-                    static_cast<long long>(sc0.batch), static_cast<long long>(sc0.rounds), "ranks",
-                    "chunk", "chunks", "work s", "rank0 s", "tail s", "round s", "speed-up",
-                    "all rounds");
+        std::printf("    B = %lld, %lld rounds (1 rank: %.1f s per round)\n",
+                    static_cast<long long>(sc0.batch), static_cast<long long>(sc0.rounds),
+                    static_cast<double>(sc0.batch) * sc0.mu + sc0.overhead);
+        std::printf("    %6s %6s %7s %9s %9s %10s %17s %15s %17s\n", "ranks", "chunk", "chunks",
+                    "work s", "rank0 s", "slowest s", "round s", "speed-up", "all rounds s");
       }
       for (int64_t kk : {int64_t{16}, int64_t{64}, int64_t{256}}) {
         const Projected p = Project(sc0, kk, message_s, service_s);
         if (text) {
-          std::printf("    %33s %6lld %6lld %7lld %10.2f %10.3f %10.2f %10.2f %8.1fx %10.0f s%s\n",
-                      "", static_cast<long long>(kk), static_cast<long long>(p.chunk),
-                      static_cast<long long>(p.chunks), p.work_s, p.dispenser_s, p.tail_s,
-                      p.round_s, p.one_rank_s / p.round_s,
-                      p.round_s * static_cast<double>(sc0.rounds),
-                      p.dispenser_bound ? " (dispenser-bound)" : "");
+          std::printf(
+              "    %6lld %6lld %7lld %9.2f %9.3f %10.2f %8.2f..%-8.2f %6.1f..%-6.1fx %8.0f..%-8.0f%s\n",
+              static_cast<long long>(kk), static_cast<long long>(p.chunk),
+              static_cast<long long>(p.chunks), p.work_s, p.dispenser_s, p.slowest_chunk_s,
+              p.low_s, p.high_s, p.one_rank_s / p.high_s, p.one_rank_s / p.low_s,
+              p.low_s * static_cast<double>(sc0.rounds),
+              p.high_s * static_cast<double>(sc0.rounds),
+              p.dispenser_bound ? " dispenser-bound" : "");
         }
         jproj.push_back({{"scenario", sc0.name},
                          {"batch", sc0.batch},
@@ -524,8 +534,9 @@ int BenchMpi(const MpiBenchConfig& cfg) {
                          {"chunks", p.chunks},
                          {"work_s", p.work_s},
                          {"dispenser_s", p.dispenser_s},
-                         {"tail_s", p.tail_s},
-                         {"round_s", p.round_s},
+                         {"slowest_chunk_s", p.slowest_chunk_s},
+                         {"round_low_s", p.low_s},
+                         {"round_high_s", p.high_s},
                          {"one_rank_round_s", p.one_rank_s},
                          {"dispenser_bound", p.dispenser_bound}});
       }
@@ -534,10 +545,12 @@ int BenchMpi(const MpiBenchConfig& cfg) {
   }
   if (text) {
     std::printf(
-        "\n  model: c = ceil(B / 8K), n = ceil(B / c); round = max(n (c mu + o + L) / K, n s) + "
-        "(c - 1) mu + o + slowest\n"
-        "  (mu: s per row batched, o: s per call, L: chunk round trip, s: rank 0 per chunk); a "
-        "projection, not a measurement\n");
+        "\n  model (docs/distributed.md): c = ceil(B / 8K), n = ceil(B / c), W = n (c mu + o + L) "
+        "/ K, D = n s,\n"
+        "  S = (c - 1) mu + o + slowest row; round between max(W, D, S) and max(W, D) + S\n"
+        "  (mu: s per row in one call, o: s per call beyond its rows, L: chunk round trip, s: "
+        "rank 0's s per chunk).\n"
+        "  A projection from this machine's figures, not a measurement.\n");
   } else {
     out["targets"] = jtargets;
     out["projection"] = jproj;
