@@ -14,9 +14,8 @@
 // (cli/main.cc). Figures are printed, never asserted.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
-#include <unistd.h>
-
 #include <spdlog/spdlog.h>
+#include <unistd.h>
 
 #include <CLI/CLI.hpp>
 #include <algorithm>
@@ -63,7 +62,8 @@ struct Target {
   int64_t default_rows;
 };
 
-// The paper's specs. Default rows: about 30 s of one core per 1-rank batch.
+// The paper's specs. Default rows: a 1-rank batch of ~30 s (Kitchen2D) or ~5 s (FetchBox)
+// of one core.
 const std::vector<Target>& Targets() {
   static const std::vector<Target> targets = {
       {"kitchen2d", "experiments/kitchen2d_pour.yaml", "Kitchen2D pours", 24},
@@ -116,6 +116,17 @@ double Max(const std::vector<double>& v) {
   return v.empty() ? 0 : *std::max_element(v.begin(), v.end());
 }
 
+// "2.09x 1.95x": ratios.
+std::string Ratios(const std::vector<double>& v) {
+  std::string s;
+  char buf[32];
+  for (double x : v) {
+    std::snprintf(buf, sizeof(buf), "%.2fx", x);
+    s += (s.empty() ? "" : " ") + std::string(buf);
+  }
+  return s;
+}
+
 // "1.23 1.25 1.31": seconds of each repeat.
 std::string Seconds(const std::vector<double>& v) {
   std::string s;
@@ -130,15 +141,15 @@ std::string Seconds(const std::vector<double>& v) {
 // A simulator of `spec` as `ivpost run` makes it, with `active_ranks` ranks
 // taking part and `chunk_rows` rows per chunk.
 std::unique_ptr<inference::Simulator> MakeSimulator(const experiment::ExperimentSpec& spec,
-                                                    const std::string& spec_dir,
-                                                    int active_ranks, int64_t chunk_rows) {
+                                                    const std::string& spec_dir, int active_ranks,
+                                                    int64_t chunk_rows) {
   const inference::DistributedOptions saved = experiment::GetDistributedOptions();
   inference::DistributedOptions options = saved;
   options.active_ranks = active_ranks;
   options.chunk_rows = chunk_rows;
   experiment::SetDistributedOptions(options);
-  auto sim = experiment::MakeRankedSimulator(
-      spec, static_cast<int64_t>(spec.parameters.size()), spec_dir);
+  auto sim =
+      experiment::MakeRankedSimulator(spec, static_cast<int64_t>(spec.parameters.size()), spec_dir);
   experiment::SetDistributedOptions(saved);
   return sim;
 }
@@ -152,7 +163,8 @@ at::Tensor PriorDraws(const experiment::ExperimentSpec& spec, int64_t rows, uint
     for (int64_t j = 0; j < d; ++j) {
       const auto& ps = spec.parameters[static_cast<size_t>(j)];
       p[i * d + j] = static_cast<float>(
-          ps.low + (ps.high - ps.low) * util::CounterUniform(seed, static_cast<uint64_t>(i * d + j)));
+          ps.low +
+          (ps.high - ps.low) * util::CounterUniform(seed, static_cast<uint64_t>(i * d + j)));
     }
   }
   return theta;
@@ -162,6 +174,8 @@ struct Measured {
   Target target;
   int64_t rows = 0, dim = 0, ranks = 1, rounds = 0, simulations = 0;
   std::vector<double> one_s, all_s;  // wall s per batch, per repeat
+  std::vector<double> chunked_s;     // 1 rank, the K-rank run's chunks one after another
+  int64_t chunk = 0;                 // rows per chunk of the K-rank run
   std::vector<double> row_s;         // the profile: wall s of each row alone
   // K ranks, medians over the repeats (rank 0's view).
   double chunks = 0, remote_chunks = 0, chunk_rows = 0;
@@ -208,12 +222,28 @@ Measured Measure(const Target& target, const MpiBenchConfig& cfg) {
     all->simulate(theta.slice(0, 0, std::min<int64_t>(m.rows, 2 * m.ranks)), info);
   }
 
+  // The K-rank run's chunk size (DistributedSimulator's rule), for the
+  // 1-rank pass over the same chunks: it tells the ranks' share of the
+  // speed-up from the chunking's (a FetchBox call of 8 rows is not 1/16 of
+  // one of 128).
+  m.chunk = cfg.chunk_rows > 0 ? cfg.chunk_rows
+                               : std::max<int64_t>(1, (m.rows + 8 * m.ranks - 1) / (8 * m.ranks));
   std::vector<double> chunks, remote, bytes_s, bytes_r, msg_s, msg_r, dispatch, chunk_rows;
   for (int64_t r = 0; r < cfg.repeats; ++r) {
     auto t0 = Clock::now();
     const at::Tensor x1 = one->simulate(theta, info);
     m.one_s.push_back(SecondsSince(t0));
     if (dist_all == nullptr) continue;
+    t0 = Clock::now();
+    at::Tensor xc = at::empty_like(x1);
+    for (int64_t a = 0; a < m.rows; a += m.chunk) {
+      const int64_t b = std::min(m.rows, a + m.chunk);
+      inference::BatchInfo ci = info;
+      ci.first_row = a;
+      xc.slice(0, a, b).copy_(one->simulate(theta.slice(0, a, b), ci));
+    }
+    m.chunked_s.push_back(SecondsSince(t0));
+    m.identical = m.identical && at::equal(x1, xc);
     const dist::Traffic before = dist::CountedTraffic();
     t0 = Clock::now();
     const at::Tensor xk = all->simulate(theta, info);
@@ -290,9 +320,8 @@ constexpr double kRanThePour = 0.01;
 struct Scenario {
   std::string name;
   int64_t batch = 0, rounds = 0;
-  double mu = 0;        // s per row inside a batched call (one worker)
-  double overhead = 0;  // s per simulate call beyond its rows
-  double slowest = 0;   // s of the slowest row measured
+  double mu = 0;       // s of compute per row (the profile: rows alone, one worker)
+  double slowest = 0;  // s of the slowest row measured
 };
 
 struct Projected {
@@ -309,7 +338,7 @@ Projected Project(const Scenario& sc, int64_t k, double message_s, double servic
   p.chunk = std::max<int64_t>(1, (b + 8 * k - 1) / (8 * k));
   p.chunks = (b + p.chunk - 1) / p.chunk;
   const double c = static_cast<double>(p.chunk), n = static_cast<double>(p.chunks);
-  const double chunk_compute = c * sc.mu + sc.overhead;
+  const double chunk_compute = c * sc.mu;
   // Every rank takes a chunk when it is done with one: n chunks of compute and
   // one round trip each, shared by K ranks.
   p.work_s = n * (chunk_compute + message_s) / static_cast<double>(k);
@@ -320,20 +349,20 @@ Projected Project(const Scenario& sc, int64_t k, double message_s, double servic
   // A chunk is not split: the round lasts at least its slowest chunk (one
   // holding the slowest row measured), and ends at most one chunk after the
   // work runs out.
-  p.slowest_chunk_s = (c - 1) * sc.mu + sc.overhead + sc.slowest;
+  p.slowest_chunk_s = (c - 1) * sc.mu + sc.slowest;
   const double balanced = std::max(p.work_s, p.dispenser_s);
   p.low_s = std::max(balanced, p.slowest_chunk_s);
   p.high_s = balanced + p.slowest_chunk_s;
-  p.one_rank_s = static_cast<double>(b) * sc.mu + sc.overhead;
+  p.one_rank_s = static_cast<double>(b) * sc.mu;
   return p;
 }
 
+// At 16..256 ranks the paper's rounds go in chunks of 1-4 rows: the cost of a
+// row alone (the profile) is the figure that carries over.
 std::vector<Scenario> Scenarios(const Measured& m) {
-  const double mu = Median(m.one_s) / static_cast<double>(m.rows);
-  const double overhead = std::max(0.0, Mean(m.row_s) - mu);
   std::vector<Scenario> out;
-  out.push_back({m.target.what + " (prior draws)", m.simulations, m.rounds, mu, overhead,
-                 Max(m.row_s)});
+  out.push_back(
+      {m.target.what + " (prior draws)", m.simulations, m.rounds, Mean(m.row_s), Max(m.row_s)});
   if (m.target.what == "kitchen2d") {
     // Later rounds propose mostly feasible pours: the profile's rows that ran
     // the pour (an infeasible one returns in ~0.1 ms; x alone cannot tell, a
@@ -344,7 +373,7 @@ std::vector<Scenario> Scenarios(const Measured& m) {
     }
     if (!feasible.empty()) {
       out.push_back({"kitchen2d (feasible pours only)", m.simulations, m.rounds, Mean(feasible),
-                     0.0, Max(feasible)});
+                     Max(feasible)});
     }
   }
   return out;
@@ -390,14 +419,14 @@ int BenchMpi(const MpiBenchConfig& cfg) {
   if (k > 1) {
     for (int64_t rows : {int64_t{1}, int64_t{64}, int64_t{4096}}) pings.push_back(Ping(rows, cfg));
     if (text) {
-      std::printf("  chunk round trip rank 0 -> rank r -> rank 0, linear_gaussian (us of compute):\n");
+      std::printf(
+          "  chunk round trip rank 0 -> rank r -> rank 0, linear_gaussian (us of compute):\n");
       for (const PingResult& p : pings) {
         std::printf(
             "    %5lld rows (%7lld bytes both ways): median %.3f ms, max %.3f ms over %lld; rank "
             "0 busy %.3f ms per chunk\n",
-            static_cast<long long>(p.rows), static_cast<long long>(p.bytes),
-            1e3 * p.round_trip_s, 1e3 * p.max_s, static_cast<long long>(p.samples),
-            1e3 * p.dispatch_per_chunk_s);
+            static_cast<long long>(p.rows), static_cast<long long>(p.bytes), 1e3 * p.round_trip_s,
+            1e3 * p.max_s, static_cast<long long>(p.samples), 1e3 * p.dispatch_per_chunk_s);
       }
       std::fflush(stdout);
     }
@@ -427,7 +456,13 @@ int BenchMpi(const MpiBenchConfig& cfg) {
       std::fflush(stdout);
     }
     const Measured m = Measure(t, cfg);
-    const double one = Median(m.one_s), all = Median(m.all_s);
+    const double one = Median(m.one_s), all = Median(m.all_s), chunked = Median(m.chunked_s);
+    // Each repeat's pair (they ran one after the other, under the same load).
+    std::vector<double> pair_one, pair_chunked;
+    for (size_t i = 0; i < m.all_s.size(); ++i) {
+      pair_one.push_back(m.one_s[i] / m.all_s[i]);
+      pair_chunked.push_back(m.chunked_s[i] / m.all_s[i]);
+    }
     const double rows = static_cast<double>(m.rows);
     double service_s = m.remote_chunks > 0 ? m.dispatch_s / m.remote_chunks : 0.0;
     if (service_s == 0 && !pings.empty()) service_s = pings.front().dispatch_per_chunk_s;
@@ -445,8 +480,16 @@ int BenchMpi(const MpiBenchConfig& cfg) {
       if (k > 1) {
         std::printf("  %d ranks: %.2f s per batch (median of %s), %.2f simulations/s\n", k, all,
                     Seconds(m.all_s).c_str(), rows / all);
-        std::printf("  ratio %d ranks / 1 rank: %.2fx (target >= 1.8x at 2 ranks); x identical: %s\n",
-                    k, one / all, m.identical ? "yes" : "NO");
+        std::printf(
+            "  1 rank, the same %lld-row chunks one after another: %.2f s per batch (median of "
+            "%s), %.2f simulations/s\n",
+            static_cast<long long>(m.chunk), chunked, Seconds(m.chunked_s).c_str(), rows / chunked);
+        std::printf(
+            "  ratio %d ranks / 1 rank: %.2fx against one call, %.2fx against the same chunks "
+            "(medians; each repeat's pair: %s and %s; target >= 1.8x at 2 ranks); x identical: "
+            "%s\n",
+            k, one / all, chunked / all, Ratios(pair_one).c_str(), Ratios(pair_chunked).c_str(),
+            m.identical ? "yes" : "NO");
         std::printf(
             "  per round, rank 0: %.0f chunks of %.0f rows (%.0f to other ranks), sent %.0f "
             "messages / %.0f bytes, received %.0f / %.0f; busy with messages %.3f ms (%.3f ms per "
@@ -463,12 +506,15 @@ int BenchMpi(const MpiBenchConfig& cfg) {
                    {"one_rank_s", m.one_s},
                    {"k_ranks_s", m.all_s},
                    {"one_rank_sims_per_s", rows / one},
+                   {"one_rank_chunked_s", m.chunked_s},
+                   {"chunk", m.chunk},
                    {"row_mean_s", Mean(m.row_s)},
                    {"row_sd_s", Std(m.row_s)},
                    {"row_max_s", Max(m.row_s)}};
     if (k > 1) {
       jt["k_ranks_sims_per_s"] = rows / all;
       jt["ratio"] = one / all;
+      jt["ratio_same_chunks"] = chunked / all;
       jt["identical"] = m.identical;
       jt["chunks"] = m.chunks;
       jt["chunk_rows"] = m.chunk_rows;
@@ -486,10 +532,9 @@ int BenchMpi(const MpiBenchConfig& cfg) {
     for (const Scenario& sc0 : Scenarios(m)) {
       if (text) {
         std::printf(
-            "  projection, %s: mu %.4f s per row, o %.4f s per call, slowest row %.3f s, "
-            "L %.3f ms, s %.3f ms per chunk\n",
-            sc0.name.c_str(), sc0.mu, sc0.overhead, sc0.slowest, 1e3 * message_s,
-            1e3 * service_s);
+            "  projection, %s: mu %.4f s per row, slowest row %.3f s, L %.3f ms, s %.3f ms per "
+            "chunk\n",
+            sc0.name.c_str(), sc0.mu, sc0.slowest, 1e3 * message_s, 1e3 * service_s);
       }
       if (k > 1 && sc0.name.find("prior") != std::string::npos) {
         Scenario here = sc0;
@@ -505,27 +550,28 @@ int BenchMpi(const MpiBenchConfig& cfg) {
       if (text) {
         std::printf("    B = %lld, %lld rounds (1 rank: %.1f s per round)\n",
                     static_cast<long long>(sc0.batch), static_cast<long long>(sc0.rounds),
-                    static_cast<double>(sc0.batch) * sc0.mu + sc0.overhead);
-        std::printf("    %6s %6s %7s %9s %9s %10s %17s %15s %17s\n", "ranks", "chunk", "chunks",
+                    static_cast<double>(sc0.batch) * sc0.mu);
+        std::printf("    %6s %6s %7s %9s %9s %10s %-17s %-15s %-15s\n", "ranks", "chunk", "chunks",
                     "work s", "rank0 s", "slowest s", "round s", "speed-up", "all rounds s");
       }
       for (int64_t kk : {int64_t{16}, int64_t{64}, int64_t{256}}) {
         const Projected p = Project(sc0, kk, message_s, service_s);
         if (text) {
-          std::printf(
-              "    %6lld %6lld %7lld %9.2f %9.3f %10.2f %8.2f..%-8.2f %6.1f..%-6.1fx %8.0f..%-8.0f%s\n",
-              static_cast<long long>(kk), static_cast<long long>(p.chunk),
-              static_cast<long long>(p.chunks), p.work_s, p.dispenser_s, p.slowest_chunk_s,
-              p.low_s, p.high_s, p.one_rank_s / p.high_s, p.one_rank_s / p.low_s,
-              p.low_s * static_cast<double>(sc0.rounds),
-              p.high_s * static_cast<double>(sc0.rounds),
-              p.dispenser_bound ? " dispenser-bound" : "");
+          char round[48], speed[48], total[48];
+          std::snprintf(round, sizeof(round), "%.2f..%.2f", p.low_s, p.high_s);
+          std::snprintf(speed, sizeof(speed), "%.1f..%.1fx", p.one_rank_s / p.high_s,
+                        p.one_rank_s / p.low_s);
+          std::snprintf(total, sizeof(total), "%.0f..%.0f", p.low_s * double(sc0.rounds),
+                        p.high_s * double(sc0.rounds));
+          std::printf("    %6lld %6lld %7lld %9.2f %9.3f %10.2f %-17s %-15s %s%s\n",
+                      static_cast<long long>(kk), static_cast<long long>(p.chunk),
+                      static_cast<long long>(p.chunks), p.work_s, p.dispenser_s, p.slowest_chunk_s,
+                      round, speed, total, p.dispenser_bound ? " dispenser-bound" : "");
         }
         jproj.push_back({{"scenario", sc0.name},
                          {"batch", sc0.batch},
                          {"rounds", sc0.rounds},
                          {"row_s", sc0.mu},
-                         {"call_overhead_s", sc0.overhead},
                          {"slowest_row_s", sc0.slowest},
                          {"message_s", message_s},
                          {"rank0_per_chunk_s", service_s},
@@ -545,11 +591,11 @@ int BenchMpi(const MpiBenchConfig& cfg) {
   }
   if (text) {
     std::printf(
-        "\n  model (docs/distributed.md): c = ceil(B / 8K), n = ceil(B / c), W = n (c mu + o + L) "
-        "/ K, D = n s,\n"
-        "  S = (c - 1) mu + o + slowest row; round between max(W, D, S) and max(W, D) + S\n"
-        "  (mu: s per row in one call, o: s per call beyond its rows, L: chunk round trip, s: "
-        "rank 0's s per chunk).\n"
+        "\n  model (docs/distributed.md): c = ceil(B / 8K), n = ceil(B / c), W = n (c mu + L) / K, "
+        "D = n s,\n"
+        "  S = (c - 1) mu + slowest row; round between max(W, D, S) and max(W, D) + S; 1 rank: B "
+        "mu\n"
+        "  (mu: s per row alone, L: chunk round trip, s: rank 0's s per chunk).\n"
         "  A projection from this machine's figures, not a measurement.\n");
   } else {
     out["targets"] = jtargets;
