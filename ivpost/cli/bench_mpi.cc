@@ -535,6 +535,7 @@ int BenchMpi(const MpiBenchConfig& cfg) {
             "  projection, %s: mu %.4f s per row, slowest row %.3f s, L %.3f ms, s %.3f ms per "
             "chunk\n",
             sc0.name.c_str(), sc0.mu, sc0.slowest, 1e3 * message_s, 1e3 * service_s);
+        if (k == 1) std::printf("    (one process: L and s not measured, taken as 0)\n");
       }
       if (k > 1 && sc0.name.find("prior") != std::string::npos) {
         Scenario here = sc0;
@@ -613,7 +614,8 @@ void AddBenchMpi(CLI::App* bench, Action* action) {
       "mpi", "simulations/s at 1 and K MPI ranks, message cost, projection (docs/distributed.md)");
   cmd->add_option("--rows", o->rows, "prior draws per batch (default: kitchen2d 24, fetchbox 128)")
       ->check(AtLeast(1));
-  cmd->add_option("--repeats", o->repeats, "1-rank / K-rank measurements, alternating")
+  cmd->add_option("--repeats", o->repeats,
+                  "measurements of each kind per target, one after the other")
       ->check(AtLeast(1))
       ->capture_default_str();
   cmd->add_option("--chunk-rows", o->chunk_rows, "rows per chunk (0: ceil(B / 8K))")
