@@ -6,12 +6,13 @@
 //
 //   mpirun --allow-run-as-root --oversubscribe -np 2 build/bin/ivpost bench mpi
 //
-// Both measurements run in the same job on the same theta (prior draws): the
-// 1-rank one is a DistributedSimulator with active_ranks = 1 (rank 0's own
-// simulator, one call for the whole batch, as `ivpost run` in one process), the
-// K-rank one hands out chunks to every rank; they alternate, and the medians
-// over the repeats are compared. Ranks 1..K-1 serve as in `ivpost run`
-// (cli/main.cc). Figures are printed, never asserted.
+// The measurements run in the same job on the same theta (prior draws): 1 rank
+// is a DistributedSimulator with active_ranks = 1 (rank 0's own simulator, one
+// call for the whole batch, as `ivpost run` in one process), then the same
+// simulator over the K-rank run's chunks one after another (the chunking's own
+// effect), then K ranks, chunks handed out to every rank; they repeat in turn,
+// and the medians and each repeat's ratios are printed. Ranks 1..K-1 serve as
+// in `ivpost run` (cli/main.cc). Figures are printed, never asserted.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <spdlog/spdlog.h>
