@@ -92,7 +92,8 @@ TEST(CommandLine, HelpExitsZeroForEveryCommand) {
                                                           {"bench", "apt"},
                                                           {"bench", "pour"},
                                                           {"bench", "her"},
-                                                          {"bench", "rollout"}};
+                                                          {"bench", "rollout"},
+                                                          {"bench", "mpi"}};
   for (std::vector<std::string> args : commands) {
     std::string name = "ivpost";
     for (const auto& a : args) name += " " + a;

@@ -1,5 +1,6 @@
 #include "ivpost/experiment/distributed.h"
 
+#include <ATen/Parallel.h>
 #include <yaml-cpp/yaml.h>
 
 #include "ivpost/dist/comm.h"
@@ -37,6 +38,9 @@ std::unique_ptr<inference::Simulator> FromRecipe(const std::string& recipe) {
   envs::SimulatorSpec sim = spec.simulator;
   const auto names = r["parameter_names"].as<std::vector<std::string>>();
   if (!names.empty()) sim.parameter_names = names;
+  // The spec's torch threads, as rank 0's run sets them (a policy's forward
+  // passes inside FetchBox run on them).
+  at::set_num_threads(static_cast<int>(spec.threads));
   return envs::MakeSimulator(sim, r["dim"].as<int64_t>(), r["spec_dir"].as<std::string>());
 }
 
