@@ -110,7 +110,7 @@ TEST(CommandLine, HelpExitsZeroForEveryCommand) {
     EXPECT_NE(top.out.find(std::string("  ") + c + " "), std::string::npos) << c << "\n" << top.out;
   }
   const Result bench = Ivpost({"bench", "--help"});
-  for (const char* c : {"apt", "pour", "her", "rollout"}) {
+  for (const char* c : {"apt", "pour", "her", "rollout", "mpi"}) {
     EXPECT_NE(bench.out.find(std::string("  ") + c + " "), std::string::npos) << c << "\n"
                                                                               << bench.out;
   }
