@@ -7,18 +7,20 @@ threads: 1
 workers: 2
 task: pickplace
 her:
-  # The shipped policy: 36 epochs (2.88M env steps), stopped there for time at
-  # 0.84 over 1000 evaluation episodes (docs/her.md); TD's curve keeps rising
-  # to ~0.9 by epoch 33-35 of its own run, so more epochs should help.
-  epochs: 36
+  # The shipped policy: 40 epochs (3.2M env steps). Epochs 1-36 were stopped
+  # for time at 0.82-0.84 over 1000 episodes; the run resumed with
+  # `--set her.epochs=80`, and the stop rule below ended it after epoch 40
+  # (evaluations 0.90, 0.91, 0.90): 0.910 over 1000 fresh episodes (docs/her.md).
+  epochs: 40
   cycles: 50
   batches: 40
   rollouts_per_cycle: 32
   batch_size: 4096
   # The 16 workers as stand-ins (docs/her.md, "Over MPI ranks"): 2 rollouts,
   # batch 256 and 1250 buffered episodes each, TD's per-worker setting; the
-  # same learner in one process or under `mpirun -np 2|4|8|16`. Epochs 1-36
-  # were trained before stand-ins existed (one buffer, one batch of 4096).
+  # same learner in one process or under `mpirun -np 2|4|8|16`. Epochs 1-39
+  # were trained in one process before stand-ins existed (one buffer, one
+  # batch of 4096); epoch 40 over 2 MPI ranks with 16 stand-ins.
   stand_ins: 16
   test_rollouts: 100
   stop_success: 0.9
