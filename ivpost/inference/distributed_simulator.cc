@@ -270,18 +270,18 @@ at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const Batc
     for (;;) {
       bool busy_remote = false;
       for (int r = 1; r < ranks; ++r) busy_remote = busy_remote || held[r] >= 0;
-      bool local_running;
+      bool local_failed;
       {
         const std::lock_guard<std::mutex> lock(mu);
-        local_running = local_error == nullptr && !(stop || next >= n_chunks);
+        local_failed = local_error != nullptr;
       }
       const int64_t done_rows = local_done_rows.load() + remote_done_rows;
       if (batch.progress && done_rows != reported) {
         batch.progress(done_rows);
         reported = done_rows;
       }
-      if (!busy_remote && (done_rows == b || !failure.empty() || local_error != nullptr)) break;
-      (void)local_running;
+      // Done, or failed: then only the chunks other ranks still hold are awaited.
+      if (!busy_remote && (done_rows == b || !failure.empty() || local_failed)) break;
 
       const auto t0 = Clock::now();
       std::optional<dist::Message> m = dist::TryReceive(dist::kAnySource, dist::kAnyTag);
