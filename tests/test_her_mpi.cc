@@ -25,29 +25,18 @@
 #include "ivpost/rl/normalizer.h"
 #include "ivpost/rl/replay_buffer.h"
 #include "ivpost/util/subprocess.h"
+#include "tests/test_support.h"
 
 namespace ivpost {
 namespace {
 
 namespace fs = std::filesystem;
 
-std::string FindOnPath(const std::string& name) {
-  const char* path = std::getenv("PATH");
-  if (path == nullptr) return "";
-  std::stringstream ss(path);
-  std::string dir;
-  while (std::getline(ss, dir, ':')) {
-    const fs::path p = fs::path(dir.empty() ? "." : dir) / name;
-    if (::access(p.c_str(), X_OK) == 0) return p.string();
-  }
-  return "";
-}
-
 class HerMpi : public ::testing::Test {
  protected:
   void SetUp() override {
     if (!dist::BuiltWithMpi()) GTEST_SKIP() << "this build has no MPI (CMake option IVPOST_MPI)";
-    mpirun_ = FindOnPath("mpirun");
+    mpirun_ = testing::FindMpirun();
     if (mpirun_.empty()) GTEST_SKIP() << "mpirun is not on PATH (Debian: openmpi-bin)";
     dir_ = fs::temp_directory_path() / ("ivpost_test_her_mpi_" + std::to_string(::getpid()));
     fs::remove_all(dir_);

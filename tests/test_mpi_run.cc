@@ -29,6 +29,7 @@ using Clock = std::chrono::steady_clock;
 // SLOW_RANK, from the global row SLOW_FROM_ROW on, it writes the PID of its
 // ivpost (its parent) to DIR/slow and hangs; from FAIL_FROM_ROW on it answers
 // garbage. PAUSE_PER_BATCH slows every batch, so that a round takes a while.
+// A hung simulator ends once its ivpost is gone (its parent changes).
 constexpr const char* kSimulator = R"(import os, random, sys, time
 d = sys.argv[1]
 rank = os.environ.get("OMPI_COMM_WORLD_RANK", "0")
@@ -38,6 +39,11 @@ slow_from = int(os.environ.get("SLOW_FROM_ROW", "-1"))
 fail_from = int(os.environ.get("FAIL_FROM_ROW", "-1"))
 slow_rank = os.environ.get("SLOW_RANK", "1")
 pause = float(os.environ.get("PAUSE_PER_BATCH", "0"))
+def hang():
+    parent = os.getppid()
+    while os.getppid() == parent:
+        time.sleep(0.1)
+    sys.exit(0)
 while True:
     header = sys.stdin.readline()
     if not header:
@@ -48,11 +54,11 @@ while True:
         with open(os.path.join(d, "slow.tmp"), "w") as f:
             f.write(f"{os.getppid()}\n")
         os.rename(os.path.join(d, "slow.tmp"), os.path.join(d, "slow"))
-        time.sleep(1000)
+        hang()
     if rank == slow_rank and 0 <= fail_from <= last:
         sys.stdout.write("not a number\n")
         sys.stdout.flush()
-        time.sleep(1000)
+        hang()
     time.sleep(pause)
     out = []
     for line in rows:
@@ -72,19 +78,11 @@ struct Outcome {
   double seconds = 0;
 };
 
-std::string Mpirun() {
-  for (const char* dir : {"/usr/bin", "/usr/local/bin"}) {
-    const fs::path p = fs::path(dir) / "mpirun";
-    if (fs::exists(p)) return p.string();
-  }
-  return "";
-}
-
 class MpiRun : public ::testing::Test {
  protected:
   void SetUp() override {
     if (!dist::BuiltWithMpi()) GTEST_SKIP() << "this build has no MPI (IVPOST_MPI off)";
-    if (Mpirun().empty()) GTEST_SKIP() << "mpirun is not installed (openmpi-bin)";
+    if (testing::FindMpirun().empty()) GTEST_SKIP() << "mpirun is not installed (openmpi-bin)";
     // The simulators' grandchildren come to this process, not to init.
     ::prctl(PR_SET_CHILD_SUBREAPER, 1);
     ::setenv("IVPOST_TOOLS_DIR", "/nonexistent/no_tools", 1);  // no plots: faster
@@ -100,10 +98,10 @@ class MpiRun : public ::testing::Test {
   }
   void TearDown() override {
     if (dir_.empty()) return;
-    // The hung simulator of a killed rank is this process's now (subreaper).
-    testing::Shell("pkill -9 -f 'sim.py " + dir_.string() + "'");
-    while (::waitpid(-1, nullptr, WNOHANG) > 0) {
-    }
+    // The hung simulator of a killed rank is this process's now (subreaper);
+    // it ends within 0.1 s of losing its ivpost: reap it.
+    for (int i = 0; i < 50 && ::waitpid(-1, nullptr, WNOHANG) >= 0; ++i)
+      std::this_thread::sleep_for(std::chrono::milliseconds(20));
     fs::remove_all(dir_);
   }
 
@@ -115,7 +113,8 @@ class MpiRun : public ::testing::Test {
     fs::create_directories(dir_ / where);
     std::string cmd = "cd " + (dir_ / where).string() + " && exec ";
     if (ranks > 0) {
-      cmd += Mpirun() + " --allow-run-as-root --oversubscribe -np " + std::to_string(ranks) + " ";
+      cmd += testing::FindMpirun() + " --allow-run-as-root --oversubscribe -np " +
+             std::to_string(ranks) + " ";
     }
     cmd += IVPOST_BINARY;
     for (const auto& a : args) cmd += " " + a;
@@ -287,10 +286,10 @@ TEST_F(MpiRun, SilentRankIsDeclaredLostAfterTheTimeout) {
 }
 
 TEST(MpiRefusal, OtherCommandsRefuseToRunUnderMpirun) {
-  if (Mpirun().empty()) GTEST_SKIP() << "mpirun is not installed (openmpi-bin)";
+  if (testing::FindMpirun().empty()) GTEST_SKIP() << "mpirun is not installed (openmpi-bin)";
   const testing::ShellResult r =
-      testing::Shell(Mpirun() + " --allow-run-as-root --oversubscribe -np 2 " + IVPOST_BINARY +
-                     " validate " + IVPOST_SOURCE_DIR + "/experiments/throw.yaml");
+      testing::Shell(testing::FindMpirun() + " --allow-run-as-root --oversubscribe -np 2 " +
+                     IVPOST_BINARY + " validate " + IVPOST_SOURCE_DIR + "/experiments/throw.yaml");
   EXPECT_NE(r.code, 0);
   EXPECT_NE(r.out.find("ivpost validate: runs in one process; start it without mpirun"),
             std::string::npos)
@@ -299,10 +298,10 @@ TEST(MpiRefusal, OtherCommandsRefuseToRunUnderMpirun) {
 
 TEST(MpiRefusal, BuildWithoutMpiRefusesToRunAsOneOfSeveralRanks) {
   if (dist::BuiltWithMpi()) GTEST_SKIP() << "this build has MPI (the sanitizer builds have none)";
-  if (Mpirun().empty()) GTEST_SKIP() << "mpirun is not installed (openmpi-bin)";
+  if (testing::FindMpirun().empty()) GTEST_SKIP() << "mpirun is not installed (openmpi-bin)";
   const testing::ShellResult r = testing::Shell(
-      Mpirun() + " --allow-run-as-root --oversubscribe -np 2 " + IVPOST_BINARY + " run " +
-      IVPOST_SOURCE_DIR + "/experiments/throw.yaml --out /nonexistent/never");
+      testing::FindMpirun() + " --allow-run-as-root --oversubscribe -np 2 " + IVPOST_BINARY +
+      " run " + IVPOST_SOURCE_DIR + "/experiments/throw.yaml --out /nonexistent/never");
   EXPECT_NE(r.code, 0);
   EXPECT_NE(r.out.find("ivpost run: started as one of 2 MPI ranks, but this ivpost was built "
                        "without MPI"),

@@ -24,19 +24,6 @@ namespace {
 
 namespace fs = std::filesystem;
 
-/// mpirun's path on PATH, "" when there is none.
-std::string FindMpirun() {
-  const char* path = std::getenv("PATH");
-  std::stringstream dirs(path ? path : "");
-  std::string dir;
-  while (std::getline(dirs, dir, ':')) {
-    const fs::path p = fs::path(dir.empty() ? "." : dir) / "mpirun";
-    std::error_code ec;
-    if (fs::is_regular_file(p, ec) && ::access(p.c_str(), X_OK) == 0) return p.string();
-  }
-  return "";
-}
-
 // <d>/ts.yaml: two FetchBox certificates (push and pick-and-place) of two
 // rounds of 24 simulations over {x, y, half_height}, then 12 trials with the
 // belief_rollouts reference on 2 draws: every kind of batch the experiment
@@ -56,7 +43,7 @@ void WriteToySpec(const fs::path& d) {
 
 TEST(SelectionOverRanks, TwoRanksGiveTheFilesOfOneProcess) {
   if (!dist::BuiltWithMpi()) GTEST_SKIP() << "built without MPI (IVPOST_MPI=OFF)";
-  const std::string mpirun = FindMpirun();
+  const std::string mpirun = testing::FindMpirun();
   if (mpirun.empty()) GTEST_SKIP() << "no mpirun on PATH (Debian: openmpi-bin)";
   const fs::path d = testing::TempDir("selmpi", "ranks");
   WriteToySpec(d);
@@ -100,7 +87,7 @@ TEST(SelectionOverRanks, TwoRanksGiveTheFilesOfOneProcess) {
 
 TEST(SelectionOverRanks, AFailedCertificateOnRankOneStopsTheJobNamingTheRank) {
   if (!dist::BuiltWithMpi()) GTEST_SKIP() << "built without MPI (IVPOST_MPI=OFF)";
-  const std::string mpirun = FindMpirun();
+  const std::string mpirun = testing::FindMpirun();
   if (mpirun.empty()) GTEST_SKIP() << "no mpirun on PATH (Debian: openmpi-bin)";
   const fs::path d = testing::TempDir("selmpi", "fails");
   WriteToySpec(d);

@@ -9,6 +9,7 @@
 #include <array>
 #include <cerrno>
 #include <cstdio>
+#include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <sstream>
@@ -51,6 +52,21 @@ inline bool PythonHasTorch() {
   static const bool ok = std::filesystem::exists(kPython) &&
                          Shell(std::string(kPython) + " -c 'import torch, numpy'").code == 0;
   return ok;
+}
+
+/// mpirun's path on PATH (Debian: openmpi-bin), "" when there is none: the
+/// MPI tests skip without it.
+inline std::string FindMpirun() {
+  namespace fs = std::filesystem;
+  const char* path = std::getenv("PATH");
+  std::stringstream dirs(path ? path : "");
+  std::string dir;
+  while (std::getline(dirs, dir, ':')) {
+    const fs::path p = fs::path(dir.empty() ? "." : dir) / "mpirun";
+    std::error_code ec;
+    if (fs::is_regular_file(p, ec) && ::access(p.c_str(), X_OK) == 0) return p.string();
+  }
+  return "";
 }
 
 /// The whole file as bytes ("" when it cannot be opened).

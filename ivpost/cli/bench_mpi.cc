@@ -117,23 +117,13 @@ double Max(const std::vector<double>& v) {
   return v.empty() ? 0 : *std::max_element(v.begin(), v.end());
 }
 
-// "2.09x 1.95x": ratios.
-std::string Ratios(const std::vector<double>& v) {
+// Each value with `format`, space-separated: "2.09x 1.95x" (ratios, "%.2fx"),
+// "1.23 1.25" (seconds of each repeat, "%.2f").
+std::string Joined(const std::vector<double>& v, const char* format) {
   std::string s;
   char buf[32];
   for (double x : v) {
-    std::snprintf(buf, sizeof(buf), "%.2fx", x);
-    s += (s.empty() ? "" : " ") + std::string(buf);
-  }
-  return s;
-}
-
-// "1.23 1.25 1.31": seconds of each repeat.
-std::string Seconds(const std::vector<double>& v) {
-  std::string s;
-  char buf[32];
-  for (double x : v) {
-    std::snprintf(buf, sizeof(buf), "%.2f", x);
+    std::snprintf(buf, sizeof(buf), format, x);
     s += (s.empty() ? "" : " ") + std::string(buf);
   }
   return s;
@@ -477,20 +467,21 @@ int BenchMpi(const MpiBenchConfig& cfg) {
                     static_cast<long long>(m.rows));
       }
       std::printf("\n  1 rank:  %.2f s per batch (median of %s), %.2f simulations/s\n", one,
-                  Seconds(m.one_s).c_str(), rows / one);
+                  Joined(m.one_s, "%.2f").c_str(), rows / one);
       if (k > 1) {
         std::printf("  %d ranks: %.2f s per batch (median of %s), %.2f simulations/s\n", k, all,
-                    Seconds(m.all_s).c_str(), rows / all);
+                    Joined(m.all_s, "%.2f").c_str(), rows / all);
         std::printf(
             "  1 rank, the same %lld-row chunks one after another: %.2f s per batch (median of "
             "%s), %.2f simulations/s\n",
-            static_cast<long long>(m.chunk), chunked, Seconds(m.chunked_s).c_str(), rows / chunked);
+            static_cast<long long>(m.chunk), chunked, Joined(m.chunked_s, "%.2f").c_str(),
+            rows / chunked);
         std::printf(
             "  ratio %d ranks / 1 rank: %.2fx against one call, %.2fx against the same chunks "
             "(medians; each repeat's pair: %s and %s; target >= 1.8x at 2 ranks); x identical: "
             "%s\n",
-            k, one / all, chunked / all, Ratios(pair_one).c_str(), Ratios(pair_chunked).c_str(),
-            m.identical ? "yes" : "NO");
+            k, one / all, chunked / all, Joined(pair_one, "%.2fx").c_str(),
+            Joined(pair_chunked, "%.2fx").c_str(), m.identical ? "yes" : "NO");
         std::printf(
             "  per round, rank 0: %.0f chunks of %.0f rows (%.0f to other ranks), sent %.0f "
             "messages / %.0f bytes, received %.0f / %.0f; busy with messages %.3f ms (%.3f ms per "

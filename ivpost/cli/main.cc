@@ -794,8 +794,9 @@ int main(int argc, char** argv) {
   // simulate; rank 0 runs the command (docs/distributed.md). select-experiment's
   // first run their share of the certificates (its action calls
   // ServeTaskSelectionRanks).
-  const bool serving = ivpost::dist::Size() > 1 && ivpost::dist::Rank() != 0 &&
-                       (path == "run" || path == "select-experiment" || path == "bench mpi");
+  // The others (her train) run in lockstep: every rank in each collective.
+  const bool dispensing = path == "run" || path == "select-experiment" || path == "bench mpi";
+  const bool serving = ivpost::dist::Size() > 1 && ivpost::dist::Rank() != 0 && dispensing;
   if (serving && (path == "run" || path == "bench mpi")) {
     ivpost::util::SetInterruptSilent(true);  // rank 0's line says what is saved
     spdlog::set_level(spdlog::level::warn);  // rank 0 logs the run
@@ -822,11 +823,9 @@ int main(int argc, char** argv) {
     // Rank 0 releases the serving ranks, done or failed. A rank that failed
     // while others wait for it, or serving ranks that do not answer, would
     // leave the job waiting: then every rank ends now (after the line above).
-    const bool dispensing = path == "run" || path == "select-experiment" || path == "bench mpi";
-    // her train has no serving ranks to release: all its ranks run the loop.
-    const bool released = path == "her train" || ivpost::inference::ReleaseServingRanks();
-    const bool lockstep = !dispensing;  // her train: every rank in each collective
-    if (!released || (code != 0 && (serving || lockstep) && ivpost::dist::Size() > 1)) {
+    // A lockstep command has no serving ranks to release.
+    const bool released = !dispensing || ivpost::inference::ReleaseServingRanks();
+    if (!released || (code != 0 && (serving || !dispensing) && ivpost::dist::Size() > 1)) {
       // MPI_Abort ends this rank with SIGTERM too: the line above is the last word.
       ivpost::util::SetInterruptSilent(true);
       ivpost::dist::Abort(code != 0 ? code : 1);

@@ -8,6 +8,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <thread>
+#include <type_traits>
 
 #if IVPOST_WITH_MPI
 #include <mpi.h>
@@ -204,35 +205,25 @@ void AllreduceSum(at::Tensor& t) {
 #endif
 }
 
-double AllreduceSum(double value) {
+namespace {
+// One scalar combined over the ranks with `op` (the MPI datatype and op as ints
+// so that the no-MPI build needs no MPI names).
+template <typename T>
+T AllreduceScalar(T value, [[maybe_unused]] bool max) {
 #if IVPOST_WITH_MPI
   if (S().size == 1) return value;
-  const CollectiveTimer timer(sizeof(double));
-  Check(MPI_Allreduce(MPI_IN_PLACE, &value, 1, MPI_DOUBLE, MPI_SUM, MPI_COMM_WORLD),
+  const CollectiveTimer timer(sizeof(T));
+  const MPI_Datatype type = std::is_same_v<T, double> ? MPI_DOUBLE : MPI_INT64_T;
+  Check(MPI_Allreduce(MPI_IN_PLACE, &value, 1, type, max ? MPI_MAX : MPI_SUM, MPI_COMM_WORLD),
         "MPI_Allreduce");
 #endif
   return value;
 }
+}  // namespace
 
-int64_t AllreduceSum(int64_t value) {
-#if IVPOST_WITH_MPI
-  if (S().size == 1) return value;
-  const CollectiveTimer timer(sizeof(int64_t));
-  Check(MPI_Allreduce(MPI_IN_PLACE, &value, 1, MPI_INT64_T, MPI_SUM, MPI_COMM_WORLD),
-        "MPI_Allreduce");
-#endif
-  return value;
-}
-
-double AllreduceMax(double value) {
-#if IVPOST_WITH_MPI
-  if (S().size == 1) return value;
-  const CollectiveTimer timer(sizeof(double));
-  Check(MPI_Allreduce(MPI_IN_PLACE, &value, 1, MPI_DOUBLE, MPI_MAX, MPI_COMM_WORLD),
-        "MPI_Allreduce");
-#endif
-  return value;
-}
+double AllreduceSum(double value) { return AllreduceScalar(value, /*max=*/false); }
+int64_t AllreduceSum(int64_t value) { return AllreduceScalar(value, /*max=*/false); }
+double AllreduceMax(double value) { return AllreduceScalar(value, /*max=*/true); }
 
 std::vector<std::string> Allgather(const std::string& bytes) {
 #if IVPOST_WITH_MPI
