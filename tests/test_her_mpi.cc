@@ -12,6 +12,7 @@
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <iostream>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -160,7 +161,10 @@ TEST_F(HerMpi, TwoRanksAreTwoStandInsInOneProcess) {
   EXPECT_EQ(a1->o_norm().count(), a2->o_norm().count());
   // The same minibatches; the gradients agree up to float summation order (one
   // matmul over 64 rows vs two of 32 and an Allreduce), so the networks after 4
-  // Adam steps agree closely (~2e-6 relative here) but not bitwise.
+  // Adam steps agree closely (~2e-6 relative here, printed) but not bitwise.
+  std::cout << "2 ranks vs 1 process, largest relative parameter difference: actor "
+            << RelativeDifference(a1->actor(), a2->actor()) << ", critic "
+            << RelativeDifference(a1->critic(), a2->critic()) << "\n";
   EXPECT_LT(RelativeDifference(a1->actor(), a2->actor()), 1e-4);
   EXPECT_LT(RelativeDifference(a1->critic(), a2->critic()), 1e-4);
   EXPECT_LT(RelativeDifference(a1->critic_target(), a2->critic_target()), 1e-4);
