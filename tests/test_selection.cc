@@ -17,6 +17,7 @@
 #include "ivpost/inference/apt_trainer.h"
 #include "ivpost/inference/certificate.h"
 #include "ivpost/inference/random_streams.h"
+#include "ivpost/inference/sequential.h"
 #include "ivpost/selection/explain.h"
 #include "ivpost/selection/selection.h"
 #include "ivpost/selection/trials.h"
@@ -338,11 +339,11 @@ namespace {
 // <d>/ts.yaml: a task-selection spec at toy size, two push certificates (the
 // same policy, two seeds) of one round of 30 simulations over one subset.
 void WriteToySpec(const std::filesystem::path& d, int trials, int samples,
-                  const std::string& subset, const std::filesystem::path& out) {
+                  const std::string& subset, const std::filesystem::path& out, int rounds = 1) {
   const std::string fetchbox = std::string(IVPOST_SOURCE_DIR) + "/experiments/fetchbox_push.yaml";
-  const std::string small =
-      "inference.rounds=1, inference.simulations_per_round=30, "
-      "\"inference.training={max_epochs: 20, combined_loss: true}\"";
+  const std::string small = "inference.rounds=" + std::to_string(rounds) +
+                            ", inference.simulations_per_round=30, "
+                            "\"inference.training={max_epochs: 20, combined_loss: true}\"";
   std::ofstream(d / "ts.yaml") << "name: ts\nseed: 3\ntrials: " << trials
                                << "\nbelief: {samples: " << samples << "}\npolicies:\n"
                                << "  - {name: a, spec: " << fetchbox << ", set: [" << small
@@ -481,6 +482,82 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
 // tools/selection_width_sweep.py: one run per width on one set of
 // certificates (trained once, into the spec's own output dir), then the sweep
 // table and plot; a second call reuses every width.
+std::string ReadFile(const std::filesystem::path& p) {
+  std::ifstream in(p, std::ios::binary);
+  return std::string((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+}
+
+void WriteFile(const std::filesystem::path& p, const std::string& text) {
+  std::ofstream(p, std::ios::binary) << text;
+}
+
+// A certificate run that stopped part way through (the job was killed, or its
+// time ran out) has a certificate.pt too, rewritten after every round: a
+// second call continues it from its checkpoint instead of taking it for
+// finished, and the table is the one of an uninterrupted call.
+TEST(TaskSelectionExperiment, ContinuesACertificateRunThatStoppedPartWay) {
+  const std::filesystem::path d = testing::TempDir("sel", "continue");
+  const std::string subset = "{name: s0, parameters: [x, y]}";
+  std::filesystem::create_directories(d / "whole");
+  WriteToySpec(d / "whole", 6, 30, subset, d / "whole" / "out", /*rounds=*/2);
+  const TaskSelectionOutcome whole =
+      RunTaskSelection(LoadTaskSelectionSpec((d / "whole" / "ts.yaml").string()));
+
+  // Round 1 of 2 saved: a 1-round run whose spec.yaml and run.yaml then say
+  // 2 rounds is, file for file, a 2-round run stopped after its first round.
+  WriteToySpec(d, 6, 30, subset, d / "out", /*rounds=*/1);
+  RunTaskSelection(LoadTaskSelectionSpec((d / "ts.yaml").string()));
+  for (const char* policy : {"a", "b"}) {
+    const auto run = d / "out" / "certificates" / "s0" / policy;
+    for (const char* f : {"spec.yaml", "run.yaml"}) {
+      std::string text = ReadFile(run / f);
+      const std::string one = "rounds: 1\n";
+      for (size_t at = text.find(one); at != std::string::npos; at = text.find(one, at + 1))
+        text.replace(at, one.size(), "rounds: 2\n");
+      WriteFile(run / f, text);
+    }
+    ASSERT_EQ(ReadFile(run / "spec.yaml"),
+              ReadFile(d / "whole" / "out" / "certificates" / "s0" / policy / "spec.yaml"));
+    EXPECT_EQ(inference::SequentialInference::SavedRounds((run / "checkpoint/state.pt").string()),
+              1);
+  }
+  WriteToySpec(d, 6, 30, subset, d / "out", /*rounds=*/2);
+  const TaskSelectionSpec spec = LoadTaskSelectionSpec((d / "ts.yaml").string());
+
+  // An unfinished run of another spec is refused, not continued or redone.
+  const auto b_spec = d / "out" / "certificates" / "s0" / "b" / "spec.yaml";
+  const std::string b_text = ReadFile(b_spec);
+  WriteFile(b_spec, "name: another\n" + b_text);
+  try {
+    RunTaskSelection(spec);
+    ADD_FAILURE() << "continued a run of another spec";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("s0/b/spec.yaml: an unfinished run (1 of 2 rounds saved) "
+                                         "of another spec than the one this experiment asks for "
+                                         "s0 / b"),
+              std::string::npos)
+        << e.what();
+  }
+  WriteFile(b_spec, b_text);
+
+  const TaskSelectionOutcome continued = RunTaskSelection(spec);
+  for (const char* policy : {"a", "b"}) {
+    const auto run = d / "out" / "certificates" / "s0" / policy;
+    EXPECT_EQ(inference::SequentialInference::SavedRounds((run / "checkpoint/state.pt").string()),
+              2);
+    // The same flow, weight for weight, as the uninterrupted run's.
+    const inference::Certificate got =
+        inference::LoadCertificate((run / "certificate.pt").string());
+    const inference::Certificate want = inference::LoadCertificate(
+        (d / "whole" / "out" / "certificates" / "s0" / policy / "certificate.pt").string());
+    EXPECT_EQ(got.provenance.simulations, want.provenance.simulations);
+    const auto got_p = got.flow->parameters(), want_p = want.flow->parameters();
+    ASSERT_EQ(got_p.size(), want_p.size());
+    for (size_t i = 0; i < got_p.size(); ++i) EXPECT_TRUE(at::equal(got_p[i], want_p[i])) << i;
+  }
+  EXPECT_EQ(continued.table, whole.table);
+}
+
 TEST(TaskSelectionExperiment, WidthSweepToolRunsEachWidthOnTheSameCertificates) {
   if (!std::filesystem::exists(testing::kPython) ||
       testing::Shell(std::string(testing::kPython) + " -c 'import yaml, matplotlib'").code != 0) {

@@ -9,6 +9,8 @@
 #include <cstdlib>
 #include <exception>
 #include <filesystem>
+#include <fstream>
+#include <iterator>
 #include <map>
 #include <memory>
 #include <sstream>
@@ -19,6 +21,7 @@
 #include "ivpost/experiment/report.h"
 #include "ivpost/experiment/run.h"
 #include "ivpost/inference/certificate.h"
+#include "ivpost/inference/sequential.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/paths.h"
 #include "ivpost/util/signals.h"
@@ -211,9 +214,47 @@ std::vector<CertificateJob> CertificateJobs(const TaskSelectionSpec& t) {
   return jobs;
 }
 
-/// A run that finished: its certificate and its checkpoint exist.
-bool Finished(const fs::path& run_dir) {
-  return fs::exists(run_dir / "certificate.pt") && fs::exists(run_dir / "checkpoint" / "state.pt");
+/// The rounds a certificate's run directory has saved: 0 when it has no
+/// checkpoint. Its certificate.pt is rewritten after every round
+/// (experiment/run.cc), so a run stopped part way through has one too; only
+/// the checkpoint says how far it got.
+int64_t SavedRounds(const fs::path& run_dir) {
+  const fs::path checkpoint = run_dir / "checkpoint" / "state.pt";
+  if (!fs::exists(checkpoint)) return 0;
+  return inference::SequentialInference::SavedRounds(checkpoint.string());
+}
+
+/// A run that finished: its certificate exists and its checkpoint holds every
+/// round its spec asks for.
+bool Finished(const CertificateJob& job) {
+  return fs::exists(job.run_dir / "certificate.pt") &&
+         SavedRounds(job.run_dir) >= job.spec.inference.rounds;
+}
+
+/// Trains job's certificate: from round 1, or, where an earlier call stopped
+/// part way through (killed, or the job's time ran out), from where its
+/// checkpoint left off, provided it is a run of the same spec.
+void RunCertificate(const TaskSelectionSpec& t, const CertificateJob& job) {
+  const int64_t saved = SavedRounds(job.run_dir);
+  if (saved == 0) {
+    RunExperiment(job.spec, job.run_dir.string());
+    return;
+  }
+  const fs::path spec_yaml = job.run_dir / "spec.yaml";
+  std::ifstream in(spec_yaml, std::ios::binary);
+  const std::string on_disk((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  if (on_disk != job.spec.resolved_yaml) {
+    throw std::runtime_error(spec_yaml.string() + ": an unfinished run (" + std::to_string(saved) +
+                             " of " + std::to_string(job.spec.inference.rounds) +
+                             " rounds saved) of another spec than the one this experiment asks "
+                             "for " +
+                             t.subsets[job.subset].name + " / " + t.policies[job.policy].name +
+                             "; remove " + job.run_dir.string() + " to train it again");
+  }
+  spdlog::info("task selection: {} / {}: continuing {} after round {} of {}",
+               t.subsets[job.subset].name, t.policies[job.policy].name, job.run_dir.string(), saved,
+               job.spec.inference.rounds);
+  ResumeExperiment(job.run_dir.string());
 }
 
 /// The one-line text of an exception (c10's without its backtrace).
@@ -261,14 +302,20 @@ void RunCertificates(const TaskSelectionSpec& t, const std::vector<CertificateJo
   if (failed && ranks == 1) std::rethrow_exception(failed);
   std::string to_run(jobs.size(), '0');
   if (dist::IsRoot() && !failed) {
-    for (size_t j = 0; j < jobs.size(); ++j) {
-      const CertificateJob& job = jobs[j];
-      if (Finished(job.run_dir)) {
-        spdlog::info("task selection: {} / {}: reusing {}", t.subsets[job.subset].name,
-                     t.policies[job.policy].name, (job.run_dir / "certificate.pt").string());
-      } else {
-        to_run[j] = '1';
+    try {
+      for (size_t j = 0; j < jobs.size(); ++j) {
+        const CertificateJob& job = jobs[j];
+        if (Finished(job)) {
+          spdlog::info("task selection: {} / {}: reusing {}", t.subsets[job.subset].name,
+                       t.policies[job.policy].name, (job.run_dir / "certificate.pt").string());
+        } else {
+          to_run[j] = '1';
+        }
       }
+    } catch (const std::exception&) {  // an unreadable checkpoint: run nothing, release the ranks
+      if (ranks == 1) throw;
+      failed = std::current_exception();
+      to_run.assign(jobs.size(), '0');
     }
   }
   dist::Broadcast(&to_run);
@@ -303,7 +350,7 @@ void RunCertificates(const TaskSelectionSpec& t, const std::vector<CertificateJo
                  t.policies[job.policy].name, t.policies[job.policy].spec, subset.parameters.size(),
                  whole ? " on rank " + std::to_string(rank) + " of " + std::to_string(ranks) : "");
     try {
-      RunExperiment(job.spec, job.run_dir.string());
+      RunCertificate(t, job);
     } catch (const std::exception&) {
       failed = std::current_exception();
     }

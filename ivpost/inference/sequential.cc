@@ -175,6 +175,25 @@ void SequentialInference::SaveCheckpoint(const std::string& path) const {
   io::SaveVerifiedArchive(archive, path);
 }
 
+int64_t SequentialInference::SavedRounds(const std::string& path) {
+  torch::serialize::InputArchive archive =
+      io::LoadVerifiedArchive(path, "not a readable ivpost checkpoint").archive;
+  c10::IValue version, next_round;
+  try {
+    archive.read("version", version);
+    archive.read("next_round", next_round);
+  } catch (const std::exception&) {
+    throw std::runtime_error(path + ": not a readable ivpost checkpoint");
+  }
+  if (!version.isInt() || version.toInt() != kCheckpointVersion) {
+    throw std::runtime_error(path + ": unsupported checkpoint version");
+  }
+  if (!next_round.isInt() || next_round.toInt() < 0) {
+    throw std::runtime_error(path + ": checkpoint next_round must be an integer >= 0");
+  }
+  return next_round.toInt();
+}
+
 void SequentialInference::LoadCheckpoint(const std::string& path) {
   // Checks the integrity record (io/verified_archive.h) before anything is parsed.
   torch::serialize::InputArchive archive =

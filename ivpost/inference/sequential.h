@@ -72,6 +72,9 @@ class SequentialInference {
   /// written atomically). Restore checks that dimensions match.
   void SaveCheckpoint(const std::string& path) const;
   void LoadCheckpoint(const std::string& path);
+  /// The rounds a checkpoint file holds (its next_round), read without
+  /// restoring anything: whether a run directory's run is complete.
+  static int64_t SavedRounds(const std::string& path);
 
   int64_t next_round() const { return next_round_; }
   const Dataset& data() const { return data_; }
