@@ -11,6 +11,7 @@
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <sstream>
 
 #include "ivpost/experiment/spec.h"
 #include "ivpost/experiment/task_selection.h"
@@ -200,8 +201,28 @@ TEST(Explain, FindsWhereTheCertificateConcentrates) {
   EXPECT_NEAR(regions[0].success[9], std::min(1.0, regions[0].ratio[9] * 0.2), 1e-12);
   const std::string text = FormatRegions(regions, 0.2);
   EXPECT_NE(text.find("most favourable [0.2, 0.3]"), std::string::npos) << text;
-  EXPECT_NE(RegionsCsv(regions).find("parameter,bin,low,high,posterior_mass,ratio,success\nx,0,"),
+  const std::string csv = RegionsCsv(regions);
+  EXPECT_NE(csv.find("parameter,bin,low,high,posterior_mass,ratio,success\nx,0,"),
             std::string::npos);
+  // Every number as the shortest text that reads back exactly: bin 1's
+  // edges are the doubles nearest 0.1 and 0.2, written "0.1,0.2", not
+  // 0.10000000000000001,0.20000000000000001.
+  EXPECT_NE(csv.find("\nx,1,0.1,0.2,"), std::string::npos) << csv;
+  std::istringstream lines(csv);
+  std::string line;
+  std::getline(lines, line);
+  for (int64_t n = 0; std::getline(lines, line); ++n) {
+    SCOPED_TRACE(line);
+    std::vector<std::string> fields;
+    std::stringstream fs(line);
+    for (std::string f; std::getline(fs, f, ',');) fields.push_back(f);
+    ASSERT_EQ(fields.size(), 7u);
+    const ParameterRegions& r = regions[static_cast<size_t>(n / 10)];
+    const size_t b = static_cast<size_t>(n % 10);
+    EXPECT_EQ(std::stod(fields[2]), r.edges[b]);
+    EXPECT_EQ(std::stod(fields[4]), r.posterior_mass[b]);
+    EXPECT_EQ(std::stod(fields[6]), r.success[b]);
+  }
 }
 
 // A policy that succeeds exactly where x is on its side of 0.5: the

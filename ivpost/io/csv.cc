@@ -212,6 +212,12 @@ class LineParser {
 
 }  // namespace
 
+std::string FormatNumber(double v) {
+  std::string out;
+  AppendNumber(&out, v);
+  return out;
+}
+
 CsvTable ParseCsv(const std::string& text, const std::string& name_for_errors) {
   LineParser parser(name_for_errors);
   std::vector<double> values;

@@ -67,6 +67,11 @@ std::string FormatCsv(const std::vector<std::string>& header, const at::Tensor& 
 /// FormatCsv's rows alone, without the header line (the same checks on `values`).
 std::string FormatCsvRows(const at::Tensor& values);
 
+/// One number as FormatCsv writes a float64 cell: the shortest text that reads
+/// back to exactly `v` (0.1 is "0.1", not 0.10000000000000001), whole numbers
+/// in plain digits, nan, inf, -inf. For CSV written field by field.
+std::string FormatNumber(double v);
+
 /// Writes a CSV file a chunk of rows at a time: the file holds exactly the text
 /// FormatCsv(header, all rows) would give, written atomically like WriteCsv (to
 /// <target>.tmp.<pid>, fsync, rename on Commit; a symlink's target is replaced;

@@ -1,11 +1,13 @@
 #include "ivpost/selection/explain.h"
 
 #include <algorithm>
+#include <cmath>
 #include <cstdio>
 #include <sstream>
 #include <stdexcept>
 
 #include "ivpost/inference/random_streams.h"
+#include "ivpost/io/csv.h"
 
 namespace ivpost::selection {
 
@@ -79,11 +81,11 @@ std::string RegionsCsv(const std::vector<ParameterRegions>& regions) {
   o << "parameter,bin,low,high,posterior_mass,ratio,success\n";
   for (const auto& r : regions) {
     for (size_t b = 0; b < r.ratio.size(); ++b) {
-      char line[256];
-      std::snprintf(line, sizeof(line), "%s,%zu,%.17g,%.17g,%.17g,%.17g,%s\n", r.name.c_str(), b,
-                    r.edges[b], r.edges[b + 1], r.posterior_mass[b], r.ratio[b],
-                    r.success.empty() ? "nan" : std::to_string(r.success[b]).c_str());
-      o << line;
+      // Shortest round-trip text (io::FormatNumber), as every CSV ivpost writes.
+      o << r.name << ',' << b << ',' << io::FormatNumber(r.edges[b]) << ','
+        << io::FormatNumber(r.edges[b + 1]) << ',' << io::FormatNumber(r.posterior_mass[b]) << ','
+        << io::FormatNumber(r.ratio[b]) << ','
+        << io::FormatNumber(r.success.empty() ? std::nan("") : r.success[b]) << '\n';
     }
   }
   return o.str();
