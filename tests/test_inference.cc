@@ -9,6 +9,7 @@
 #include <fstream>
 
 #include "ivpost/inference/dataset.h"
+#include "ivpost/inference/distributed_simulator.h"
 #include "ivpost/inference/parameter_space.h"
 #include "ivpost/inference/posterior.h"
 
@@ -150,6 +151,47 @@ TEST(Posterior, WarnsAtLowAcceptanceAndGivesUpWithAClearError) {
     EXPECT_NE(std::string(e.what()).find("leaked"), std::string::npos) << e.what();
   }
   spdlog::set_default_logger(previous);
+}
+
+// The chunks a DistributedSimulator hands out (docs/distributed.md): they
+// cover the batch once, in order; fixed chunks have the asked-for size;
+// factoring's stages halve what is left, so chunks shrink to one row.
+TEST(ChunkStarts, CoverTheBatchAndFactoringShrinksToOneRow) {
+  const auto sizes = [](const std::vector<int64_t>& starts) {
+    std::vector<int64_t> out;
+    for (size_t i = 0; i + 1 < starts.size(); ++i) out.push_back(starts[i + 1] - starts[i]);
+    return out;
+  };
+  EXPECT_EQ(sizes(ChunkStarts(128, 2)),
+            (std::vector<int64_t>{32, 32, 16, 16, 8, 8, 4, 4, 2, 2, 1, 1, 1, 1}));
+  EXPECT_EQ(sizes(ChunkStarts(24, 2)), (std::vector<int64_t>{6, 6, 3, 3, 2, 2, 1, 1}));
+  EXPECT_EQ(sizes(ChunkStarts(10, 2, 4)), (std::vector<int64_t>{4, 4, 2}));
+  EXPECT_EQ(ChunkStarts(0, 2), (std::vector<int64_t>{0}));
+  EXPECT_EQ(sizes(ChunkStarts(3, 16)), (std::vector<int64_t>{1, 1, 1}));
+  for (int ranks : {1, 2, 3, 16, 256}) {
+    for (int64_t rows : {1, 2, 7, 24, 96, 300, 500, 17000}) {
+      SCOPED_TRACE(std::to_string(rows) + " rows over " + std::to_string(ranks) + " ranks");
+      const std::vector<int64_t> starts = ChunkStarts(rows, ranks);
+      ASSERT_GE(starts.size(), 2u);
+      EXPECT_EQ(starts.front(), 0);
+      EXPECT_EQ(starts.back(), rows);
+      const std::vector<int64_t> s = sizes(starts);
+      for (size_t i = 0; i < s.size(); ++i) {
+        ASSERT_GE(s[i], 1);
+        if (i > 0) EXPECT_LE(s[i], s[i - 1]) << "chunks only shrink";
+      }
+      EXPECT_EQ(s.back(), 1);
+      // The first chunk is about half of the batch's share per rank.
+      EXPECT_EQ(s.front(), std::max<int64_t>(1, (rows + 2 * ranks - 1) / (2 * ranks)));
+      // About K log2(B / K) chunks, far fewer than one per row for large batches.
+      const double bound =
+          ranks * (std::log2(std::max(1.0, static_cast<double>(rows) / ranks)) + 2) + ranks;
+      EXPECT_LE(static_cast<double>(s.size()), std::max(bound, static_cast<double>(rows)));
+      if (rows >= 300 && ranks <= 16) EXPECT_LE(static_cast<double>(s.size()), bound);
+    }
+  }
+  EXPECT_THROW(ChunkStarts(10, 0), std::invalid_argument);
+  EXPECT_THROW(ChunkStarts(-1, 2), std::invalid_argument);
 }
 
 }  // namespace

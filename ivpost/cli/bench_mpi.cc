@@ -50,7 +50,7 @@ using util::SecondsSince;
 struct MpiBenchConfig {
   int64_t rows = 0;  // 0: the target's default
   int64_t repeats = 3;
-  int64_t chunk_rows = 0;  // 0: DistributedSimulator's default, ceil(B / (8 K))
+  int64_t chunk_rows = 0;  // 0: DistributedSimulator's default, factoring (ChunkStarts)
   int64_t pings = 30;
   uint64_t seed = 1;
   std::vector<std::string> what{"kitchen2d", "fetchbox"};
@@ -161,15 +161,29 @@ at::Tensor PriorDraws(const experiment::ExperimentSpec& spec, int64_t rows, uint
   return theta;
 }
 
+// The rows of each chunk of a ChunkStarts plan.
+std::vector<int64_t> ChunkRows(const std::vector<int64_t>& starts) {
+  std::vector<int64_t> rows;
+  for (size_t i = 0; i + 1 < starts.size(); ++i) rows.push_back(starts[i + 1] - starts[i]);
+  return rows;
+}
+
+// "32, 32, 16, ..., 1": the rows of each chunk, in the order they are handed out.
+std::string JoinedRows(const std::vector<int64_t>& starts) {
+  std::string out;
+  for (int64_t r : ChunkRows(starts)) out += (out.empty() ? "" : ", ") + std::to_string(r);
+  return out;
+}
+
 struct Measured {
   Target target;
   int64_t rows = 0, dim = 0, ranks = 1, rounds = 0, simulations = 0;
   std::vector<double> one_s, all_s;  // wall s per batch, per repeat
   std::vector<double> chunked_s;     // 1 rank, the K-rank run's chunks one after another
-  int64_t chunk = 0;                 // rows per chunk of the K-rank run
+  std::vector<int64_t> starts;       // the K-rank run's chunks (ChunkStarts)
   std::vector<double> row_s;         // the profile: wall s of each row alone
   // K ranks, medians over the repeats (rank 0's view).
-  double chunks = 0, remote_chunks = 0, chunk_rows = 0;
+  double chunks = 0, remote_chunks = 0;
   double bytes_sent = 0, bytes_received = 0, messages_sent = 0, messages_received = 0;
   double dispatch_s = 0;
   bool identical = true;
@@ -213,13 +227,11 @@ Measured Measure(const Target& target, const MpiBenchConfig& cfg) {
     all->simulate(theta.slice(0, 0, std::min<int64_t>(m.rows, 2 * m.ranks)), info);
   }
 
-  // The K-rank run's chunk size (DistributedSimulator's rule), for the
-  // 1-rank pass over the same chunks: it tells the ranks' share of the
-  // speed-up from the chunking's (a FetchBox call of 8 rows is not 1/16 of
-  // one of 128).
-  m.chunk = cfg.chunk_rows > 0 ? cfg.chunk_rows
-                               : std::max<int64_t>(1, (m.rows + 8 * m.ranks - 1) / (8 * m.ranks));
-  std::vector<double> chunks, remote, bytes_s, bytes_r, msg_s, msg_r, dispatch, chunk_rows;
+  // The K-rank run's chunks (DistributedSimulator's rule), for the 1-rank
+  // pass over the same chunks: it tells the ranks' share of the speed-up from
+  // the chunking's (a FetchBox call of 8 rows is not 1/16 of one of 128).
+  m.starts = inference::ChunkStarts(m.rows, static_cast<int>(m.ranks), cfg.chunk_rows);
+  std::vector<double> chunks, remote, bytes_s, bytes_r, msg_s, msg_r, dispatch;
   for (int64_t r = 0; r < cfg.repeats; ++r) {
     auto t0 = Clock::now();
     const at::Tensor x1 = one->simulate(theta, info);
@@ -227,8 +239,8 @@ Measured Measure(const Target& target, const MpiBenchConfig& cfg) {
     if (dist_all == nullptr) continue;
     t0 = Clock::now();
     at::Tensor xc = at::empty_like(x1);
-    for (int64_t a = 0; a < m.rows; a += m.chunk) {
-      const int64_t b = std::min(m.rows, a + m.chunk);
+    for (size_t i = 0; i + 1 < m.starts.size(); ++i) {
+      const int64_t a = m.starts[i], b = m.starts[i + 1];
       inference::BatchInfo ci = info;
       ci.first_row = a;
       xc.slice(0, a, b).copy_(one->simulate(theta.slice(0, a, b), ci));
@@ -241,10 +253,8 @@ Measured Measure(const Target& target, const MpiBenchConfig& cfg) {
     m.all_s.push_back(SecondsSince(t0));
     const dist::Traffic after = dist::CountedTraffic();
     const inference::DistributedRoundStats& s = dist_all->last_stats();
-    const double c = s.chunks > 0 ? std::ceil(static_cast<double>(s.rows) / s.chunks) : 0;
     chunks.push_back(static_cast<double>(s.chunks));
-    chunk_rows.push_back(c);
-    remote.push_back(c > 0 ? std::ceil(static_cast<double>(s.rows - s.local_rows) / c) : 0);
+    remote.push_back(static_cast<double>(s.remote_chunks));
     bytes_s.push_back(static_cast<double>(s.bytes_sent));
     bytes_r.push_back(static_cast<double>(s.bytes_received));
     msg_s.push_back(static_cast<double>(after.messages_sent - before.messages_sent));
@@ -254,7 +264,6 @@ Measured Measure(const Target& target, const MpiBenchConfig& cfg) {
   }
   m.chunks = Median(chunks);
   m.remote_chunks = Median(remote);
-  m.chunk_rows = Median(chunk_rows);
   m.bytes_sent = Median(bytes_s);
   m.bytes_received = Median(bytes_r);
   m.messages_sent = Median(msg_s);
@@ -307,7 +316,7 @@ PingResult Ping(int64_t rows, const MpiBenchConfig& cfg) {
 constexpr double kRanThePour = 0.01;
 
 // The projection (docs/distributed.md, "Projection"): a round of B rows over K
-// ranks, chunks of c = ceil(B / (8 K)) rows, n = ceil(B / c) chunks.
+// ranks in DistributedSimulator's chunks (ChunkStarts: factoring by default).
 struct Scenario {
   std::string name;
   int64_t batch = 0, rounds = 0;
@@ -316,34 +325,47 @@ struct Scenario {
 };
 
 struct Projected {
-  int64_t ranks = 0, chunk = 0, chunks = 0;
-  double work_s = 0, dispenser_s = 0, slowest_chunk_s = 0;
+  int64_t ranks = 0, chunks = 0;
+  int64_t largest_chunk = 0, tail_chunk = 0;  // rows: the first stage's, the last K's
+  double work_s = 0, dispenser_s = 0, largest_chunk_s = 0, tail_chunk_s = 0;
   double low_s = 0, high_s = 0, one_rank_s = 0;
   bool dispenser_bound = false;
 };
 
-Projected Project(const Scenario& sc, int64_t k, double message_s, double service_s) {
+Projected Project(const Scenario& sc, int64_t k, int64_t chunk_rows, double message_s,
+                  double service_s) {
   Projected p;
   p.ranks = k;
   const int64_t b = sc.batch;
-  p.chunk = std::max<int64_t>(1, (b + 8 * k - 1) / (8 * k));
-  p.chunks = (b + p.chunk - 1) / p.chunk;
-  const double c = static_cast<double>(p.chunk), n = static_cast<double>(p.chunks);
-  const double chunk_compute = c * sc.mu;
-  // Every rank takes a chunk when it is done with one: n chunks of compute and
-  // one round trip each, shared by K ranks.
-  p.work_s = n * (chunk_compute + message_s) / static_cast<double>(k);
+  const std::vector<int64_t> rows =
+      ChunkRows(inference::ChunkStarts(b, static_cast<int>(k), chunk_rows));
+  p.chunks = static_cast<int64_t>(rows.size());
+  int64_t smallest = rows.empty() ? 0 : rows.front();
+  for (size_t i = 0; i < rows.size(); ++i) {
+    p.largest_chunk = std::max(p.largest_chunk, rows[i]);
+    smallest = std::min(smallest, rows[i]);
+    if (i + static_cast<size_t>(k) >= rows.size()) p.tail_chunk = std::max(p.tail_chunk, rows[i]);
+  }
+  const double n = static_cast<double>(p.chunks);
+  // Every rank takes a chunk when it is done with one: B rows of compute and
+  // one round trip per chunk, shared by K ranks.
+  p.work_s = (static_cast<double>(b) * sc.mu + n * message_s) / static_cast<double>(k);
   // Rank 0 serves one chunk at a time: it hands out at most 1 / s chunks per
-  // second, and K - 1 ranks ask for (K - 1) / (chunk compute + L).
+  // second, and K - 1 ranks on the smallest chunks ask for (K - 1) / (chunk
+  // compute + L).
   p.dispenser_s = n * service_s;
-  p.dispenser_bound = static_cast<double>(k - 1) * service_s > chunk_compute + message_s;
-  // A chunk is not split: the round lasts at least its slowest chunk (one
-  // holding the slowest row measured), and ends at most one chunk after the
-  // work runs out.
-  p.slowest_chunk_s = (c - 1) * sc.mu + sc.slowest;
+  p.dispenser_bound =
+      static_cast<double>(k - 1) * service_s > static_cast<double>(smallest) * sc.mu + message_s;
+  // A chunk is not split: the round lasts at least its largest chunk (with the
+  // slowest row measured in it). The chunks handed out last decide how long
+  // the round goes on after the work runs out: with rows of about their mean
+  // cost the early, large chunks end together, and one of the last K chunks,
+  // holding the slowest row, is still running at worst.
+  p.largest_chunk_s = static_cast<double>(p.largest_chunk - 1) * sc.mu + sc.slowest;
+  p.tail_chunk_s = static_cast<double>(p.tail_chunk - 1) * sc.mu + sc.slowest;
   const double balanced = std::max(p.work_s, p.dispenser_s);
-  p.low_s = std::max(balanced, p.slowest_chunk_s);
-  p.high_s = balanced + p.slowest_chunk_s;
+  p.low_s = std::max(balanced, p.largest_chunk_s);
+  p.high_s = std::max(p.low_s, balanced + p.tail_chunk_s);
   p.one_rank_s = static_cast<double>(b) * sc.mu;
   return p;
 }
@@ -472,10 +494,9 @@ int BenchMpi(const MpiBenchConfig& cfg) {
         std::printf("  %d ranks: %.2f s per batch (median of %s), %.2f simulations/s\n", k, all,
                     Joined(m.all_s, "%.2f").c_str(), rows / all);
         std::printf(
-            "  1 rank, the same %lld-row chunks one after another: %.2f s per batch (median of "
+            "  1 rank, the same chunks one after another: %.2f s per batch (median of "
             "%s), %.2f simulations/s\n",
-            static_cast<long long>(m.chunk), chunked, Joined(m.chunked_s, "%.2f").c_str(),
-            rows / chunked);
+            chunked, Joined(m.chunked_s, "%.2f").c_str(), rows / chunked);
         std::printf(
             "  ratio %d ranks / 1 rank: %.2fx against one call, %.2fx against the same chunks "
             "(medians; each repeat's pair: %s and %s; target >= 1.8x at 2 ranks); x identical: "
@@ -483,10 +504,10 @@ int BenchMpi(const MpiBenchConfig& cfg) {
             k, one / all, chunked / all, Joined(pair_one, "%.2fx").c_str(),
             Joined(pair_chunked, "%.2fx").c_str(), m.identical ? "yes" : "NO");
         std::printf(
-            "  per round, rank 0: %.0f chunks of %.0f rows (%.0f to other ranks), sent %.0f "
+            "  per round, rank 0: %.0f chunks of %s rows (%.0f to other ranks), sent %.0f "
             "messages / %.0f bytes, received %.0f / %.0f; busy with messages %.3f ms (%.3f ms per "
             "remote chunk)\n",
-            m.chunks, m.chunk_rows, m.remote_chunks, m.messages_sent, m.bytes_sent,
+            m.chunks, JoinedRows(m.starts).c_str(), m.remote_chunks, m.messages_sent, m.bytes_sent,
             m.messages_received, m.bytes_received, 1e3 * m.dispatch_s, 1e3 * service_s);
       }
       std::fflush(stdout);
@@ -499,7 +520,7 @@ int BenchMpi(const MpiBenchConfig& cfg) {
                    {"k_ranks_s", m.all_s},
                    {"one_rank_sims_per_s", rows / one},
                    {"one_rank_chunked_s", m.chunked_s},
-                   {"chunk", m.chunk},
+                   {"chunk_rows", ChunkRows(m.starts)},
                    {"row_mean_s", Mean(m.row_s)},
                    {"row_sd_s", Std(m.row_s)},
                    {"row_max_s", Max(m.row_s)}};
@@ -509,7 +530,6 @@ int BenchMpi(const MpiBenchConfig& cfg) {
       jt["ratio_same_chunks"] = chunked / all;
       jt["identical"] = m.identical;
       jt["chunks"] = m.chunks;
-      jt["chunk_rows"] = m.chunk_rows;
       jt["remote_chunks"] = m.remote_chunks;
       jt["messages_sent"] = m.messages_sent;
       jt["bytes_sent"] = m.bytes_sent;
@@ -532,7 +552,7 @@ int BenchMpi(const MpiBenchConfig& cfg) {
       if (k > 1 && sc0.name.find("prior") != std::string::npos) {
         Scenario here = sc0;
         here.batch = m.rows;
-        const Projected p = Project(here, k, message_s, service_s);
+        const Projected p = Project(here, k, cfg.chunk_rows, message_s, service_s);
         if (text) {
           std::printf(
               "    the model at this job's %d ranks, B = %lld: %.2f..%.2f s per batch (measured "
@@ -544,22 +564,25 @@ int BenchMpi(const MpiBenchConfig& cfg) {
         std::printf("    B = %lld, %lld rounds (1 rank: %.1f s per round)\n",
                     static_cast<long long>(sc0.batch), static_cast<long long>(sc0.rounds),
                     static_cast<double>(sc0.batch) * sc0.mu);
-        std::printf("    %6s %6s %7s %9s %9s %10s %-17s %-15s %-15s\n", "ranks", "chunk", "chunks",
-                    "work s", "rank0 s", "slowest s", "round s", "speed-up", "all rounds s");
+        std::printf("    %6s %7s %11s %9s %9s %10s %8s %-17s %-15s %-15s\n", "ranks", "chunks",
+                    "rows", "work s", "rank0 s", "largest s", "tail s", "round s", "speed-up",
+                    "all rounds s");
       }
       for (int64_t kk : {int64_t{16}, int64_t{64}, int64_t{256}}) {
-        const Projected p = Project(sc0, kk, message_s, service_s);
+        const Projected p = Project(sc0, kk, cfg.chunk_rows, message_s, service_s);
         if (text) {
-          char round[48], speed[48], total[48];
+          char round[48], speed[48], total[48], rows[48];
+          std::snprintf(rows, sizeof(rows), "%lld..%lld", static_cast<long long>(p.largest_chunk),
+                        static_cast<long long>(p.tail_chunk));
           std::snprintf(round, sizeof(round), "%.2f..%.2f", p.low_s, p.high_s);
           std::snprintf(speed, sizeof(speed), "%.1f..%.1fx", p.one_rank_s / p.high_s,
                         p.one_rank_s / p.low_s);
           std::snprintf(total, sizeof(total), "%.0f..%.0f", p.low_s * double(sc0.rounds),
                         p.high_s * double(sc0.rounds));
-          std::printf("    %6lld %6lld %7lld %9.2f %9.3f %10.2f %-17s %-15s %s%s\n",
-                      static_cast<long long>(kk), static_cast<long long>(p.chunk),
-                      static_cast<long long>(p.chunks), p.work_s, p.dispenser_s, p.slowest_chunk_s,
-                      round, speed, total, p.dispenser_bound ? " dispenser-bound" : "");
+          std::printf("    %6lld %7lld %11s %9.2f %9.3f %10.2f %8.2f %-17s %-15s %s%s\n",
+                      static_cast<long long>(kk), static_cast<long long>(p.chunks), rows, p.work_s,
+                      p.dispenser_s, p.largest_chunk_s, p.tail_chunk_s, round, speed, total,
+                      p.dispenser_bound ? " dispenser-bound" : "");
         }
         jproj.push_back({{"scenario", sc0.name},
                          {"batch", sc0.batch},
@@ -569,11 +592,13 @@ int BenchMpi(const MpiBenchConfig& cfg) {
                          {"message_s", message_s},
                          {"rank0_per_chunk_s", service_s},
                          {"ranks", kk},
-                         {"chunk_rows", p.chunk},
                          {"chunks", p.chunks},
+                         {"largest_chunk_rows", p.largest_chunk},
+                         {"tail_chunk_rows", p.tail_chunk},
                          {"work_s", p.work_s},
                          {"dispenser_s", p.dispenser_s},
-                         {"slowest_chunk_s", p.slowest_chunk_s},
+                         {"largest_chunk_s", p.largest_chunk_s},
+                         {"tail_chunk_s", p.tail_chunk_s},
                          {"round_low_s", p.low_s},
                          {"round_high_s", p.high_s},
                          {"one_rank_round_s", p.one_rank_s},
@@ -584,10 +609,11 @@ int BenchMpi(const MpiBenchConfig& cfg) {
   }
   if (text) {
     std::printf(
-        "\n  model (docs/distributed.md): c = ceil(B / 8K), n = ceil(B / c), W = n (c mu + L) / K, "
-        "D = n s,\n"
-        "  S = (c - 1) mu + slowest row; round between max(W, D, S) and max(W, D) + S; 1 rank: B "
-        "mu\n"
+        "\n  model (docs/distributed.md): n chunks (rows: the largest, c1, .. the largest of the "
+        "last K, ct),\n"
+        "  W = (B mu + n L) / K, D = n s, S1 = (c1 - 1) mu + slowest row, St = (ct - 1) mu + "
+        "slowest row;\n"
+        "  round between max(W, D, S1) and max(W, D) + St; 1 rank: B mu\n"
         "  (mu: s per row alone, L: chunk round trip, s: rank 0's s per chunk).\n"
         "  A projection from this machine's figures, not a measurement.\n");
   } else {
@@ -610,7 +636,7 @@ void AddBenchMpi(CLI::App* bench, Action* action) {
                   "measurements of each kind per target, one after the other")
       ->check(AtLeast(1))
       ->capture_default_str();
-  cmd->add_option("--chunk-rows", o->chunk_rows, "rows per chunk (0: ceil(B / 8K))")
+  cmd->add_option("--chunk-rows", o->chunk_rows, "rows per chunk (0: factoring)")
       ->check(AtLeast(0))
       ->capture_default_str();
   cmd->add_option("--pings", o->pings, "round trips timed per message size")

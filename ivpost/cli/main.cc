@@ -179,7 +179,8 @@ void AddContext(CLI::App* cmd, std::vector<double>* context) {
 void AddRankOptions(CLI::App* cmd) {
   auto o = std::make_shared<inference::DistributedOptions>();
   cmd->add_option("--chunk-rows", o->chunk_rows,
-                  "under mpirun: rows per chunk handed to a rank (default: ceil(B / (8 K)))")
+                  "under mpirun: rows per chunk handed to a rank (default: chunks that shrink "
+                  "as the round runs out, from B / 2K rows to 1)")
       ->check(Between(1, 1 << 20));
   cmd->add_option("--rank-timeout", o->rank_timeout_s,
                   "under mpirun: seconds a rank holding rows may stay silent before it is "

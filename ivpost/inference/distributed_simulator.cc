@@ -11,6 +11,7 @@
 #include <future>
 #include <map>
 #include <mutex>
+#include <stdexcept>
 #include <thread>
 #include <vector>
 
@@ -153,6 +154,30 @@ DistributedSimulator::DistributedSimulator(std::unique_ptr<Simulator> local, std
   });
 }
 
+std::vector<int64_t> ChunkStarts(int64_t rows, int ranks, int64_t chunk_rows) {
+  if (rows < 0 || ranks < 1 || chunk_rows < 0) {
+    throw std::invalid_argument("ChunkStarts: rows >= 0, ranks >= 1 and chunk_rows >= 0");
+  }
+  std::vector<int64_t> starts{0};
+  if (chunk_rows > 0) {
+    for (int64_t a = chunk_rows; a < rows; a += chunk_rows) starts.push_back(a);
+  } else {
+    // Factoring with the authors' factor 2: a stage hands out half of what is
+    // left, in `ranks` equal chunks.
+    int64_t at = 0;
+    while (at < rows) {
+      const int64_t left = rows - at;
+      const int64_t size = std::max<int64_t>(1, (left + 2 * ranks - 1) / (2 * ranks));
+      for (int r = 0; r < ranks && at < rows; ++r) {
+        at = std::min(rows, at + size);
+        if (at < rows) starts.push_back(at);
+      }
+    }
+  }
+  if (rows > 0) starts.push_back(rows);
+  return starts;
+}
+
 DistributedSimulator::~DistributedSimulator() = default;
 
 at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const BatchInfo& batch) {
@@ -172,11 +197,18 @@ at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const Batc
     last_ = stats;
     return x;
   }
-  const int64_t chunk = options_.chunk_rows > 0
-                            ? options_.chunk_rows
-                            : std::max<int64_t>(1, (b + 8 * ranks - 1) / (8 * ranks));
-  const int64_t n_chunks = (b + chunk - 1) / chunk;
+  const std::vector<int64_t> starts = ChunkStarts(b, ranks, options_.chunk_rows);
+  const int64_t n_chunks = static_cast<int64_t>(starts.size()) - 1;
+  const auto first_of = [&](int64_t id) { return starts[static_cast<size_t>(id)]; };
+  const auto rows_of = [&](int64_t id) {
+    return starts[static_cast<size_t>(id) + 1] - starts[static_cast<size_t>(id)];
+  };
   stats.chunks = n_chunks;
+  stats.largest_chunk = stats.smallest_chunk = rows_of(0);
+  for (int64_t id = 1; id < n_chunks; ++id) {
+    stats.largest_chunk = std::max(stats.largest_chunk, rows_of(id));
+    stats.smallest_chunk = std::min(stats.smallest_chunk, rows_of(id));
+  }
   at::Tensor x = at::empty({b, c}, at::kFloat);
 
   std::mutex mu;  // next, failure
@@ -191,9 +223,10 @@ at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const Batc
     return next++;
   };
   const auto chunk_text = [&](int64_t id) {
-    const int64_t first = id * chunk, rows = std::min(chunk, b - first);
     // Rounds as the run's lines count them (from 1); rows as the CSVs do (from 0).
-    return "round " + std::to_string(batch.round + 1) + " " + Rows(batch.first_row + first, rows);
+    const std::string round = "round " + std::to_string(batch.round + 1) + " ";
+    if (id < 0 || id >= n_chunks) return round + "chunk " + std::to_string(id) + " (no such chunk)";
+    return round + Rows(batch.first_row + first_of(id), rows_of(id));
   };
   const auto set_held = [&](int rank, const std::string& what) {
     const std::lock_guard<std::mutex> lock(status_->mu);
@@ -207,7 +240,7 @@ at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const Batc
   // Rank 0's own share, on a second thread: the main thread answers the ranks.
   std::thread local_thread([&] {
     for (int64_t id; (id = take()) >= 0;) {
-      const int64_t first = id * chunk, rows = std::min(chunk, b - first);
+      const int64_t first = first_of(id), rows = rows_of(id);
       BatchInfo info;
       info.seed = batch.seed;
       info.round = batch.round;
@@ -244,7 +277,7 @@ at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const Batc
       stats.bytes_sent += static_cast<int64_t>(m.size());
       RecipesSent()[rank][recipe_id_] = true;
     }
-    const int64_t first = id * chunk, rows = std::min(chunk, b - first);
+    const int64_t first = first_of(id), rows = rows_of(id);
     const ChunkHeader h{recipe_id_, batch.seed, batch.round, batch.first_row + first, id, rows, d};
     std::string m;
     Append(&m, h);
@@ -300,7 +333,12 @@ at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const Batc
             throw dist::CommError("distributed simulation: rank " + std::to_string(r) +
                                   " returned a chunk it did not hold");
           }
-          const int64_t first = h.chunk_id * chunk, rows = std::min(chunk, b - first);
+          if (h.chunk_id < 0 || h.chunk_id >= n_chunks) {
+            throw dist::CommError("distributed simulation: rank " + std::to_string(r) +
+                                  " returned chunk " + std::to_string(h.chunk_id) + " of " +
+                                  std::to_string(n_chunks));
+          }
+          const int64_t first = first_of(h.chunk_id), rows = rows_of(h.chunk_id);
           if (h.rows != rows || h.cols != c) {
             throw SimulatorError("rank " + std::to_string(r) + ": " + local_->name() +
                                  " simulator returned x of the wrong shape in " +
@@ -308,6 +346,7 @@ at::Tensor DistributedSimulator::simulate(const at::Tensor& theta_in, const Batc
           }
           x.slice(0, first, first + rows).copy_(ReadFloats(m->bytes, off, rows, c, "result"));
           remote_done_rows += rows;
+          stats.remote_chunks += 1;
           held[static_cast<size_t>(r)] = -1;
           set_held(r, "");
           if (failure.empty()) {

@@ -12,7 +12,9 @@
 // (an infeasible pour returns at once, a full one takes seconds), so K fixed
 // slices would leave ranks idle while the slowest finishes. Each rank (rank 0
 // too, on a second thread) takes the next chunk when it is done with one, so
-// a round ends at most about one chunk's time after the work runs out.
+// a round ends at most about one chunk's time after the work runs out; the
+// default chunks shrink as the batch runs out (ChunkStarts), so that chunk is
+// a row or two.
 //
 // Numbers do not depend on the rank count or the chunking: a chunk of rows
 // [a, b) of a batch is simulated as theta[a:b] with first_row + a, and every
@@ -23,6 +25,7 @@
 #include <functional>
 #include <memory>
 #include <string>
+#include <vector>
 
 #include "ivpost/inference/simulator.h"
 
@@ -33,9 +36,8 @@ class InterruptNote;
 namespace ivpost::inference {
 
 struct DistributedOptions {
-  /// Rows per chunk; 0 chooses ceil(B / (8 K)) for a batch of B rows over K
-  /// ranks (at most 8 chunks per rank per round: small enough to balance, few
-  /// enough that the ~0.1 ms a chunk costs rank 0 stays negligible).
+  /// Rows per chunk; 0 chooses chunks that shrink as the batch runs out
+  /// (factoring, ChunkStarts).
   int64_t chunk_rows = 0;
   /// A rank that holds rows and has sent nothing (a busy rank sends a
   /// heartbeat every second) for this long is declared lost, seconds.
@@ -45,12 +47,26 @@ struct DistributedOptions {
   int active_ranks = 0;
 };
 
+/// Where each chunk of a batch of `rows` rows over `ranks` ranks starts, then
+/// `rows`: chunk i is rows [starts[i], starts[i + 1]). `chunk_rows` > 0 gives
+/// chunks of that many rows (the last one shorter). 0 gives factoring
+/// (Hummel, Schonberg & Flynn, "Factoring: a method for scheduling parallel
+/// loops", CACM 35(8), 1992): stages of `ranks` chunks of ceil(R / (2 ranks))
+/// rows each, R the rows left when the stage begins. Each stage hands out
+/// about half of what is left, so the first chunks are large (few messages,
+/// large simulator calls) and the last ones a row each, whatever the batch:
+/// the round ends at most about one row's time after the work runs out.
+/// About ranks x log2(rows / ranks) chunks.
+std::vector<int64_t> ChunkStarts(int64_t rows, int ranks, int64_t chunk_rows = 0);
+
 /// What one simulate() call moved, for `ivpost bench mpi` and the logs.
 struct DistributedRoundStats {
   int64_t rows = 0, chunks = 0, local_rows = 0;
-  int64_t bytes_sent = 0, bytes_received = 0;  ///< rank 0's messages (theta out, x in)
-  double seconds = 0;                          ///< wall time of the call
-  double dispatch_seconds = 0;                 ///< rank 0's main thread busy with messages
+  int64_t remote_chunks = 0;                      ///< chunks simulated on the other ranks
+  int64_t largest_chunk = 0, smallest_chunk = 0;  ///< rows
+  int64_t bytes_sent = 0, bytes_received = 0;     ///< rank 0's messages (theta out, x in)
+  double seconds = 0;                             ///< wall time of the call
+  double dispatch_seconds = 0;                    ///< rank 0's main thread busy with messages
 };
 
 /// Rank 0's side: simulate() splits the batch into chunks, simulates them on
