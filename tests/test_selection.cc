@@ -579,6 +579,52 @@ TEST(TaskSelectionExperiment, ContinuesACertificateRunThatStoppedPartWay) {
   EXPECT_EQ(continued.table, whole.table);
 }
 
+// tools/compare_policies.py: two runs of one spec and seed that differ in
+// their policy, compared object by object on the prior round.
+TEST(ComparePoliciesTool, PairsTheObjectsAndRefusesRunsOfOtherObjects) {
+  if (!std::filesystem::exists(testing::kPython) ||
+      testing::Shell(std::string(testing::kPython) + " -c 'import yaml'").code != 0) {
+    GTEST_SKIP() << "needs /usr/bin/python3 with python3-yaml";
+  }
+  const std::filesystem::path d = testing::TempDir("sel", "compare_policies");
+  const std::string spec =
+      "name: t\nparameters:\n  - {name: x, low: 0, high: 1}\n  - {name: m, low: 1, high: 3}\n"
+      "inference:\n  condition: {value: [1.0]}\n";
+  // Eight objects; A succeeds on rows 0-4, B on rows 3-7: both 2, A only 3, B only 3.
+  const auto write_run = [&](const std::string& name, int from, int to, double shift) {
+    std::filesystem::create_directories(d / name / "round_0");
+    WriteFile(d / name / "spec.yaml", spec);
+    std::string csv = "x,m,reward\n";
+    for (int i = 0; i < 8; ++i) {
+      csv += std::to_string(i / 8.0 + shift) + "," + std::to_string(1 + i / 4.0) + "," +
+             (i >= from && i <= to ? "1" : "0") + "\n";
+    }
+    WriteFile(d / name / "round_0" / "simulations.csv", csv);
+  };
+  write_run("a", 0, 4, 0);
+  write_run("b", 3, 7, 0);
+  write_run("other", 3, 7, 0.01);
+  const std::string tool =
+      std::string(testing::kPython) + " " + IVPOST_SOURCE_DIR + "/tools/compare_policies.py ";
+  const testing::ShellResult r =
+      testing::Shell(tool + (d / "a").string() + " " + (d / "b").string() + " --bins 2");
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("8 objects"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("both 2, A only 3, B only 3, neither 0"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("McNemar z = (A only - B only) / sqrt(A only + B only) = 0.00"),
+            std::string::npos)
+      << r.out;
+  // x in [0, 0.5): rows 0-3, A 4 of 4, B 1 of 4; [0.5, 1]: rows 4-7, A 1, B 4.
+  EXPECT_NE(r.out.find("| x | [0, 0.5], [0.5, 1] | 1.00, 0.25 | 0.25, 1.00 | 4, 4 |"),
+            std::string::npos)
+      << r.out;
+  const testing::ShellResult bad =
+      testing::Shell(tool + (d / "a").string() + " " + (d / "other").string());
+  EXPECT_EQ(bad.code, 1) << bad.out;
+  EXPECT_NE(bad.out.find("row 0: x is 0.0 in"), std::string::npos) << bad.out;
+  EXPECT_NE(bad.out.find("not the same objects"), std::string::npos) << bad.out;
+}
+
 TEST(TaskSelectionExperiment, WidthSweepToolRunsEachWidthOnTheSameCertificates) {
   if (!std::filesystem::exists(testing::kPython) ||
       testing::Shell(std::string(testing::kPython) + " -c 'import yaml, matplotlib'").code != 0) {
