@@ -17,8 +17,11 @@ option(IVPOST_BUILD_BENCHMARKS "Build the Google Benchmark binaries" ON)
 include(cmake/IvpostDependencies.cmake)
 include(cmake/IvpostFuzz.cmake)  # IVPOST_FUZZ: libFuzzer harnesses (fuzz/README.md)
 include(cmake/IvpostSanitizers.cmake)  # IVPOST_SANITIZE=address|thread
+include(GNUInstallDirs)
 
 add_subdirectory(ivpost)
+# cmake --install, find_package(ivpost) and cpack -G DEB (docs/library.md).
+include(cmake/IvpostInstall.cmake)
 
 if(IVPOST_BUILD_TESTS)
   enable_testing()

@@ -113,7 +113,8 @@ set(IVPOST_CLI_SOURCES
 # it, so its definitions must be the same everywhere the header is reused) and
 # threads.
 add_library(ivpost_base INTERFACE)
-target_include_directories(ivpost_base INTERFACE ${PROJECT_SOURCE_DIR})
+target_include_directories(ivpost_base INTERFACE $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}>
+  $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
 target_link_libraries(ivpost_base INTERFACE ${TORCH_LIBRARIES} spdlog::spdlog Threads::Threads)
 target_compile_options(ivpost_base INTERFACE ${IVPOST_TORCH_CXX_FLAGS})
 set(IVPOST_WARNINGS -Wall -Wextra -Wno-unused-parameter)
@@ -190,10 +191,13 @@ target_link_libraries(ivpost_envs PRIVATE $<TARGET_LINKER_FILE:box2d::box2d> ZLI
 target_link_libraries(ivpost_selection PUBLIC yaml-cpp)
 target_link_libraries(ivpost_experiment PUBLIC yaml-cpp)
 
-# assets/ and tools/ are found in the source tree unless IVPOST_ASSETS_DIR or
-# IVPOST_TOOLS_DIR says otherwise (util/paths.cc).
-set_source_files_properties(util/paths.cc PROPERTIES
-  COMPILE_DEFINITIONS "IVPOST_SOURCE_DIR=\"${PROJECT_SOURCE_DIR}\"")
+# assets/ and tools/: IVPOST_ASSETS_DIR / IVPOST_TOOLS_DIR, else beside the
+# executable (an installed copy, cmake/IvpostInstall.cmake), else the source
+# tree, else the configured install prefix (util/paths.cc).
+file(RELATIVE_PATH IVPOST_DATA_FROM_BIN ${CMAKE_INSTALL_FULL_BINDIR}
+  ${CMAKE_INSTALL_FULL_DATADIR}/ivpost)
+set_source_files_properties(util/paths.cc PROPERTIES COMPILE_DEFINITIONS
+  "IVPOST_SOURCE_DIR=\"${PROJECT_SOURCE_DIR}\";IVPOST_DATA_FROM_BIN=\"${IVPOST_DATA_FROM_BIN}\";IVPOST_INSTALL_DATA_DIR=\"${CMAKE_INSTALL_FULL_DATADIR}/ivpost\"")
 
 # The fast elementwise kernels are written so that GCC vectorises them; they are
 # the only code compiled with AVX2/FMA or AVX-512 (target attributes, no -m

@@ -7,6 +7,8 @@
 #include <CLI/Version.hpp>
 #include <nlohmann/json.hpp>
 
+#include "ivpost/util/paths.h"
+
 #ifndef IVPOST_VERSION
 #define IVPOST_VERSION "unknown"
 #endif
@@ -32,7 +34,10 @@ std::string VersionText() {
          " (b2_version; package " + IVPOST_BOX2D_PACKAGE_VERSION + ")\n" + "CLI11 " +
          CLI11_VERSION + ", nlohmann-json " +
          dotted(NLOHMANN_JSON_VERSION_MAJOR, NLOHMANN_JSON_VERSION_MINOR,
-                NLOHMANN_JSON_VERSION_PATCH);
+                NLOHMANN_JSON_VERSION_PATCH) +
+         // Where this binary looks for them (util/paths.h): the source tree for
+         // a build-tree binary, <prefix>/share/ivpost for an installed one.
+         "\nassets " + util::AssetsDir() + "\ntools " + util::ToolsDir();
 }
 
 }  // namespace ivpost::cli
