@@ -63,3 +63,13 @@ add_test(NAME DocPaths COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/chec
 
 # The layer table of docs/architecture.md against every include and ivpost_layer() line.
 add_test(NAME Layers COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/check_layers.py ${PROJECT_SOURCE_DIR})
+
+# cmake --install into a temporary prefix, examples/consumer built against it
+# as an outside project and run, and cpack -G DEB checked (tests/test_install.sh,
+# docs/library.md). Not in the sanitizer or fuzzing builds: their -fsanitize
+# flags are the tree's own and would not reach the outside project.
+if(IVPOST_SANITIZE STREQUAL "" AND NOT IVPOST_FUZZ)
+  add_test(NAME Install COMMAND bash ${PROJECT_SOURCE_DIR}/tests/test_install.sh
+           ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR} ${CMAKE_CXX_COMPILER})
+  set_tests_properties(Install PROPERTIES LABELS install TIMEOUT 600)
+endif()

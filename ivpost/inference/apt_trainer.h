@@ -24,6 +24,12 @@
 #include "ivpost/inference/options.h"
 #include "ivpost/inference/parameter_space.h"
 
+// Named by pointer below; a declaration keeps the header self-contained (an
+// installed header is compiled without the tree's precompiled header).
+namespace torch::optim {
+class Optimizer;
+}  // namespace torch::optim
+
 namespace ivpost::inference {
 
 struct EpochRecord {
