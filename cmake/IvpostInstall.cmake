@@ -105,4 +105,7 @@ if(IVPOST_WITH_MPI)
   list(APPEND IVPOST_DEB_DEPENDS "libopenmpi-dev" "openmpi-bin")
 endif()
 string(JOIN ", " CPACK_DEBIAN_PACKAGE_DEPENDS ${IVPOST_DEB_DEPENDS})
+# And the run-time libraries bin/ivpost links, as dpkg-shlibdeps (dpkg-dev,
+# which build-essential brings) reads them from the binary.
+set(CPACK_DEBIAN_PACKAGE_SHLIBDEPS ON)
 include(CPack)

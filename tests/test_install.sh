@@ -88,6 +88,10 @@ for pkg in libtorch-dev libyaml-cpp-dev libspdlog-dev libmujoco-dev libbox2d-dev
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" ||
     fail "Depends names $pkg, which this build did not use (not installed)"
 done
+# dpkg-shlibdeps' part: the binary's run-time libraries.
+for pkg in libstdc++6 libtorch1.13; do
+  grep -q "\(^\|, \)$pkg\b" <<<"$depends" || fail "Depends lacks $pkg (dpkg-shlibdeps): $depends"
+done
 contents="$(dpkg-deb -c "$deb")"
 for f in ./usr/bin/ivpost ./usr/include/ivpost/inference/certificate.h \
   ./usr/lib/cmake/ivpost/ivpostConfig.cmake ./usr/lib/libivpost_experiment.a \
