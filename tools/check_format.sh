@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Fails if any C++ file under ivpost/, tests/ or fuzz/ differs from what clang-format
+# Fails if any C++ file under ivpost/, tests/, fuzz/ or examples/ differs from what clang-format
 # (the committed .clang-format: Google style, 100 columns) makes of it.
 # tools/check_format.sh --fix rewrites them in place instead.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-mapfile -t files < <(git ls-files 'ivpost/*.cc' 'ivpost/*.h' 'tests/*.cc' 'tests/*.h' 'fuzz/*.cc' 'fuzz/*.h')
+mapfile -t files < <(git ls-files 'ivpost/*.cc' 'ivpost/*.h' 'tests/*.cc' 'tests/*.h' 'fuzz/*.cc' 'fuzz/*.h' 'examples/*.cc')
 if [ "${1:-}" = "--fix" ]; then
   clang-format -i "${files[@]}"
   exit 0

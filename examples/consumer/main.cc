@@ -5,12 +5,12 @@
 //   consumer CERTIFICATE.pt SPEC.yaml OUT_DIR
 //
 // Prints one line per step; exits 1 with the error on any failure.
+#include <ATen/core/Tensor.h>
+
 #include <cstdio>
 #include <exception>
 #include <stdexcept>
 #include <string>
-
-#include <ATen/core/Tensor.h>
 
 #include "ivpost/experiment/run.h"
 #include "ivpost/experiment/spec.h"
