@@ -66,9 +66,11 @@ IVPOST_TOOLS_DIR="$p/share/ivpost/tools" OMP_NUM_THREADS=1 "$tmp/consumer/consum
   "$source/results/fetchbox_push/certificate.pt" "$source/examples/consumer/tiny.yaml" \
   "$tmp/out" >"$tmp/run.log" 2>&1 || { cat "$tmp/run.log"; fail "running the consumer"; }
 cat "$tmp/run.log" | grep -v '^\['
-for line in "certificate: 1000 samples of 6 parameters, all inside the prior box: yes" \
+# The certificate's parameter count is the FetchBox push run's (results/ may be
+# regenerated); the tiny experiment's is the spec's.
+for line in "certificate: 1000 samples of [0-9]* parameters, all inside the prior box: yes" \
   "experiment: 1000 samples of 2 parameters, all inside the prior box: yes" "consumer: ok"; do
-  grep -qxF "$line" "$tmp/run.log" || fail "the consumer did not print '$line'"
+  grep -qx "$line" "$tmp/run.log" || fail "the consumer did not print '$line'"
 done
 expect_file "$tmp/out/run/certificate.pt"
 expect_file "$tmp/out/run/plots/marginals.png"
