@@ -503,11 +503,6 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
 // tools/selection_width_sweep.py: one run per width on one set of
 // certificates (trained once, into the spec's own output dir), then the sweep
 // table and plot; a second call reuses every width.
-std::string ReadFile(const std::filesystem::path& p) {
-  std::ifstream in(p, std::ios::binary);
-  return std::string((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
-}
-
 void WriteFile(const std::filesystem::path& p, const std::string& text) {
   std::ofstream(p, std::ios::binary) << text;
 }
@@ -531,14 +526,15 @@ TEST(TaskSelectionExperiment, ContinuesACertificateRunThatStoppedPartWay) {
   for (const char* policy : {"a", "b"}) {
     const auto run = d / "out" / "certificates" / "s0" / policy;
     for (const char* f : {"spec.yaml", "run.yaml"}) {
-      std::string text = ReadFile(run / f);
+      std::string text = testing::ReadFile(run / f);
       const std::string one = "rounds: 1\n";
       for (size_t at = text.find(one); at != std::string::npos; at = text.find(one, at + 1))
         text.replace(at, one.size(), "rounds: 2\n");
       WriteFile(run / f, text);
     }
-    ASSERT_EQ(ReadFile(run / "spec.yaml"),
-              ReadFile(d / "whole" / "out" / "certificates" / "s0" / policy / "spec.yaml"));
+    ASSERT_EQ(
+        testing::ReadFile(run / "spec.yaml"),
+        testing::ReadFile(d / "whole" / "out" / "certificates" / "s0" / policy / "spec.yaml"));
     EXPECT_EQ(inference::SequentialInference::SavedRounds((run / "checkpoint/state.pt").string()),
               1);
   }
@@ -547,7 +543,7 @@ TEST(TaskSelectionExperiment, ContinuesACertificateRunThatStoppedPartWay) {
 
   // An unfinished run of another spec is refused, not continued or redone.
   const auto b_spec = d / "out" / "certificates" / "s0" / "b" / "spec.yaml";
-  const std::string b_text = ReadFile(b_spec);
+  const std::string b_text = testing::ReadFile(b_spec);
   WriteFile(b_spec, "name: another\n" + b_text);
   try {
     RunTaskSelection(spec);

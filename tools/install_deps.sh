@@ -6,6 +6,7 @@ set -euo pipefail
 
 PACKAGES=(
   build-essential cmake ninja-build pkg-config
+  dpkg-dev                # dpkg-shlibdeps for cpack -G DEB (ctest Install); build-essential pulls it in too
   git                     # tools/check_format.sh and tools/check_doc_paths.py list the tracked files
   libtorch-dev            # LibTorch 1.13 (CPU)
   libopenblas0-openmp     # without it torch uses the reference BLAS: ~20x slower dense layers

@@ -148,7 +148,7 @@ void CheckNewRunDir(const fs::path& dir, const ExperimentSpec& spec) {
   if (EmptyButLock(dir)) return;
   const bool is_run = fs::exists(dir / "spec.yaml");
   const bool checkpointed = fs::exists(dir / "checkpoint" / "state.pt");
-  if (is_run && !checkpointed && ReadText(dir / "spec.yaml") == spec.resolved_yaml) return;
+  if (is_run && !checkpointed && IsRunOfSpec(dir.string(), spec)) return;
   if (is_run && checkpointed) {
     throw std::runtime_error(dir.string() +
                              ": already holds a run; continue it with: ivpost run --resume " +
@@ -661,6 +661,10 @@ RunOutcome RunExperiment(const ExperimentSpec& spec, const std::string& run_dir_
   util::AtomicWriteText((fs::path(run_dir) / "run.yaml").string(),
                         std::string(info.c_str()) + "\n");
   return Execute(spec, run_dir, /*resume=*/false, &saved_rounds);
+}
+
+bool IsRunOfSpec(const std::string& run_dir, const ExperimentSpec& spec) {
+  return ReadText(fs::path(run_dir) / "spec.yaml") == spec.resolved_yaml;
 }
 
 RunOutcome ResumeExperiment(const std::string& run_dir) {

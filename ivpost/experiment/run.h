@@ -25,6 +25,10 @@ RunOutcome RunExperiment(const ExperimentSpec& spec, const std::string& run_dir 
 /// Continues a run from RUN_DIR/checkpoint/state.pt with RUN_DIR/spec.yaml.
 RunOutcome ResumeExperiment(const std::string& run_dir);
 
+/// Whether `run_dir` holds a run of `spec`: its spec.yaml is spec's resolved
+/// YAML, byte for byte (what `ivpost run` wrote when it started the run).
+bool IsRunOfSpec(const std::string& run_dir, const ExperimentSpec& spec);
+
 /// The spec's parameters as a ParameterSpace (names and ranges, in order).
 inference::ParameterSpace SpaceOf(const ExperimentSpec& spec);
 

@@ -9,8 +9,6 @@
 #include <cstdlib>
 #include <exception>
 #include <filesystem>
-#include <fstream>
-#include <iterator>
 #include <map>
 #include <memory>
 #include <sstream>
@@ -240,12 +238,10 @@ void RunCertificate(const TaskSelectionSpec& t, const CertificateJob& job) {
     RunExperiment(job.spec, job.run_dir.string());
     return;
   }
-  const fs::path spec_yaml = job.run_dir / "spec.yaml";
-  std::ifstream in(spec_yaml, std::ios::binary);
-  const std::string on_disk((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
-  if (on_disk != job.spec.resolved_yaml) {
-    throw std::runtime_error(spec_yaml.string() + ": an unfinished run (" + std::to_string(saved) +
-                             " of " + std::to_string(job.spec.inference.rounds) +
+  if (!IsRunOfSpec(job.run_dir.string(), job.spec)) {
+    throw std::runtime_error((job.run_dir / "spec.yaml").string() + ": an unfinished run (" +
+                             std::to_string(saved) + " of " +
+                             std::to_string(job.spec.inference.rounds) +
                              " rounds saved) of another spec than the one this experiment asks "
                              "for " +
                              t.subsets[job.subset].name + " / " + t.policies[job.policy].name +

@@ -1,3 +1,0 @@
-spec_path: /work/main/experiments/fetchbox_push.yaml
-created: 2026-12-15T03:31:40Z
-ivpost_version: 0.1.0

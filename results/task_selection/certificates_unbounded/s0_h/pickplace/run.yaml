@@ -1,3 +1,0 @@
-spec_path: /work/main/experiments/fetchbox_pickplace.yaml
-created: 2026-12-15T04:30:50Z
-ivpost_version: 0.1.0
