@@ -163,7 +163,7 @@ TEST(RunDirectory, EventFileHoldsTheDocumentedTagsWithValidCrcs) {
         " --expect-hparam name=tb --expect-hparam seed=2.0 --expect-hparam rounds=2.0"
         " --expect-hparam simulations=100.0 --expect-hparam parameters=a"
         " --expect-hparam flow=maf --expect-hparam flow_transforms=1.0"
-        " --expect-hparam flow_hidden=8.0 --expect-hparam support=unbounded"
+        " --expect-hparam flow_hidden=8.0 --expect-hparam support=box"
         " --expect-hparam loss=atomic --expect-hparam condition='fixed 0.5'"
         " --expect-hparam simulator=linear_gaussian --expect-hparam policy="
         " --expect-metric round/success_rate --expect-metric round/r_star_reward"

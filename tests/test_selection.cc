@@ -436,25 +436,27 @@ TEST(TaskSelectionExperiment, RunsThenReusesCertificatesAndWritesTheTable) {
   EXPECT_EQ(rows, 12);
 
   // Certificates of another model are refused, not reused: here the policies
-  // now ask for box support, and the ones on disk are unbounded.
+  // now ask for an unbounded flow, and the ones on disk are on the box (the
+  // default).
   const std::string fetchbox = std::string(IVPOST_SOURCE_DIR) + "/experiments/fetchbox_push.yaml";
-  const TaskSelectionSpec boxed = LoadTaskSelectionSpec(
+  const TaskSelectionSpec unbounded = LoadTaskSelectionSpec(
       (d / "ts.yaml").string(),
       {"policies=[{name: a, spec: " + fetchbox +
-           ", set: [inference.rounds=1, inference.flow.support=box, diagnostics.enabled=false]}, "
+           ", set: [inference.rounds=1, inference.flow.support=unbounded, "
+           "diagnostics.enabled=false]}, "
            "{name: b, spec: " +
            fetchbox +
-           ", set: [seed=5, inference.rounds=1, inference.flow.support=box, "
+           ", set: [seed=5, inference.rounds=1, inference.flow.support=unbounded, "
            "diagnostics.enabled=false]}]",
-       "output.dir=" + (d / "boxed").string(),
+       "output.dir=" + (d / "unbounded").string(),
        "output.certificates=" + (d / "out" / "certificates").string()});
   try {
-    RunTaskSelection(boxed);
+    RunTaskSelection(unbounded);
     ADD_FAILURE() << "reused certificates of another model";
   } catch (const std::runtime_error& e) {
     EXPECT_NE(std::string(e.what()).find(
                   "s0_h/a/certificate.pt: not the certificate this experiment asks for s0_h / a: "
-                  "its flow is unbounded, the spec's on the box"),
+                  "its flow is on the box, the spec's unbounded"),
               std::string::npos)
         << e.what();
   }

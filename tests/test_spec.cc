@@ -283,9 +283,28 @@ TEST(Spec, OmittedKeysTakeTheStructDefaults) {
   EXPECT_EQ(s.flow.hidden(), f.hidden());
   EXPECT_EQ(s.flow.blocks(), f.blocks());
   EXPECT_EQ(s.flow.batch_norm(), f.batch_norm());
-  EXPECT_FALSE(s.flow.bounded());  // sbi's MAF: unbounded
+  // Unlike sbi's MAF (and ivpost 0.1), the flow lives on the prior box, and
+  // the resolved spec a run records says so.
+  ASSERT_TRUE(s.flow.bounded());
+  EXPECT_EQ(s.flow.support_low(), std::vector<double>({s.parameters[0].low}));
+  EXPECT_EQ(s.flow.support_high(), std::vector<double>({s.parameters[0].high}));
+  EXPECT_NE(s.resolved_yaml.find("support: box"), std::string::npos) << s.resolved_yaml;
   EXPECT_EQ(s.flow.features(), 1);
   EXPECT_EQ(s.flow.context_features(), 1);  // identity: C = D
+}
+
+// A spec that a run recorded without a flow support is a run of ivpost 0.1,
+// whose flows were unbounded; a support it names is kept, and `--set` still
+// sets one on a spec file.
+TEST(Spec, ARecordedSpecWithoutASupportIsAnUnboundedRunOfIvpost01) {
+  const ExperimentSpec old = ParseRunSpec(kMin, "run/spec.yaml");
+  EXPECT_FALSE(old.flow.bounded());
+  EXPECT_NE(old.resolved_yaml.find("support: unbounded"), std::string::npos) << old.resolved_yaml;
+  const ExperimentSpec now = ParseSpec(kMin, "min.yaml");
+  EXPECT_TRUE(ParseRunSpec(now.resolved_yaml, "run/spec.yaml").flow.bounded());
+  EXPECT_EQ(ParseRunSpec(now.resolved_yaml, "run/spec.yaml").resolved_yaml, now.resolved_yaml);
+  EXPECT_FALSE(ParseSpec(kMin, "min.yaml", {"inference.flow.support=unbounded"}).flow.bounded());
+  EXPECT_EQ(std::string(kDefaultFlowSupport), "box");
 }
 
 TEST(Spec, ConditionRuleForms) {

@@ -327,7 +327,7 @@ ExperimentSpec LoadRunSpec(const std::string& spec_path, const std::string& run_
     const YAML::Node info = YAML::LoadFile(info_path.string());
     if (info["spec_path"]) original = info["spec_path"].as<std::string>();
   }
-  return ParseSpec(ReadText(spec_path), original);
+  return ParseRunSpec(ReadText(spec_path), original);
 }
 
 }  // namespace

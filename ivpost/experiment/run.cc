@@ -34,7 +34,7 @@
 #include "ivpost/util/signals.h"
 
 #ifndef IVPOST_VERSION
-#define IVPOST_VERSION "0.1.0"
+#define IVPOST_VERSION "0.2.0"
 #endif
 
 namespace ivpost::experiment {
@@ -247,6 +247,10 @@ YAML::Node At(const YAML::Node& root, const std::string& path) {
 // may be raised.
 YAML::Node ModelKeys(const std::string& resolved_yaml) {
   YAML::Node n = YAML::Clone(YAML::Load(resolved_yaml));
+  // A started_spec of ivpost 0.1 names no flow support: it was unbounded
+  // (kLegacyFlowSupport); specs parsed now always name theirs.
+  if (!n["inference"] || !n["inference"]["flow"] || !n["inference"]["flow"]["support"])
+    n["inference"]["flow"]["support"] = kLegacyFlowSupport;
   for (const char* k : {"name", "device", "threads", "output", "base", "diagnostics"}) n.remove(k);
   if (n["simulator"]) {
     n["simulator"].remove("workers");
@@ -802,7 +806,16 @@ RunOutcome RunExperiment(const ExperimentSpec& spec, const std::string& run_dir_
 }
 
 bool IsRunOfSpec(const std::string& run_dir, const ExperimentSpec& spec) {
-  return ReadText(fs::path(run_dir) / "spec.yaml") == spec.resolved_yaml;
+  const fs::path path = fs::path(run_dir) / "spec.yaml";
+  const std::string text = ReadText(path);
+  if (text == spec.resolved_yaml) return true;
+  // A run of ivpost 0.1 recorded no flow support (its flow was unbounded):
+  // compared with the support written in.
+  try {
+    return ParseRunSpec(text, path.string()).resolved_yaml == spec.resolved_yaml;
+  } catch (const SpecError&) {
+    return false;
+  }
 }
 
 RunOutcome ResumeExperiment(const std::string& run_dir) {
@@ -829,7 +842,7 @@ RunOutcome ResumeExperiment(const std::string& run_dir) {
       info["spec_path"] ? info["spec_path"].as<std::string>() : spec_path.string();
   ExperimentSpec spec;
   try {
-    spec = ParseSpec(ReadText(spec_path), original);
+    spec = ParseRunSpec(ReadText(spec_path), original);
   } catch (const SpecError& e) {
     std::string what = e.what();
     if (what.rfind(original, 0) == 0) what = spec_path.string() + what.substr(original.size());

@@ -332,9 +332,30 @@ ExperimentSpec Validate(const Doc& root, const std::string& path) {
   return spec;
 }
 
+// True when inference.flow.support can be added to `root` as a default: the
+// spec is a map whose inference and inference.flow, where present, are maps
+// without a support. (Where they are not, validation reports that instead.)
+bool LacksFlowSupport(const Doc& root) {
+  if (!root.IsMap() || root.keys.empty()) return false;  // an empty spec is refused as such
+  const Doc* i = root.Find("inference");
+  if (i == nullptr) return true;
+  if (!i->IsMap()) return false;
+  const Doc* f = i->Find("flow");
+  if (f == nullptr) return true;
+  return f->IsMap() && f->Find("support") == nullptr;
+}
+
+// `default_support` when the merged tree names no inference.flow.support,
+// written into the tree as a last override: the resolved spec a run records
+// then names its support, whatever the default of a later ivpost.
 ExperimentSpec Build(const std::string& text, const std::string& path,
-                     const std::vector<std::string>& overrides) {
-  const Doc root = MergedTree(text, path, overrides);
+                     const std::vector<std::string>& overrides, const char* default_support) {
+  Doc root = MergedTree(text, path, overrides);
+  if (LacksFlowSupport(root)) {
+    std::vector<std::string> with_default = overrides;
+    with_default.push_back(std::string("inference.flow.support=") + default_support);
+    root = MergedTree(text, path, with_default);
+  }
   ExperimentSpec spec = Validate(root, path);
   spec.source_path = path;
   spec.resolved_yaml = ResolvedYaml(root, path);
@@ -347,12 +368,16 @@ ExperimentSpec LoadSpec(const std::string& path, const std::vector<std::string>&
   std::string text, reason;
   if (!ReadText(path, &text, &reason))
     throw SpecError(OneLine(path + ": cannot read spec file: " + reason));
-  return Build(text, path, overrides);
+  return Build(text, path, overrides, kDefaultFlowSupport);
 }
 
 ExperimentSpec ParseSpec(const std::string& yaml_text, const std::string& path,
                          const std::vector<std::string>& overrides) {
-  return Build(yaml_text, path, overrides);
+  return Build(yaml_text, path, overrides, kDefaultFlowSupport);
+}
+
+ExperimentSpec ParseRunSpec(const std::string& yaml_text, const std::string& path) {
+  return Build(yaml_text, path, {}, kLegacyFlowSupport);
 }
 
 SpecKind DetectSpecKind(const std::string& path) {

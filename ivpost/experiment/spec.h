@@ -70,6 +70,19 @@ SpecKind DetectSpecKind(const std::string& path);
 ExperimentSpec ParseSpec(const std::string& yaml_text, const std::string& path,
                          const std::vector<std::string>& overrides = {});
 
+/// The flow support of a spec that names none (docs/specs.md, "Box support"):
+/// the prior is a uniform box, so the flow lives on it, with no mass to leak
+/// outside. ivpost 0.1 defaulted to sbi's unbounded flow instead, and the
+/// spec.yaml its runs recorded names no support; every spec parsed now records
+/// its support in `resolved_yaml`, so a recorded spec without one is a 0.1 run.
+inline constexpr const char* kDefaultFlowSupport = "box";
+inline constexpr const char* kLegacyFlowSupport = "unbounded";
+
+/// Parses a spec that a run directory recorded (its spec.yaml, or run.yaml's
+/// started_spec): as ParseSpec, but with no inference.flow.support it is an
+/// ivpost 0.1 run, whose flow is unbounded.
+ExperimentSpec ParseRunSpec(const std::string& yaml_text, const std::string& path);
+
 // ---- Added by the spec parser (spec.cc) ------------------------------------
 
 /// A stable 16-hex-digit hash (FNV-1a 64) of `spec.resolved_yaml`: equal for
