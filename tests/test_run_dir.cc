@@ -17,6 +17,7 @@
 #include <tuple>
 #include <vector>
 
+#include "ivpost/inference/certificate.h"
 #include "tests/test_support.h"
 
 namespace ivpost {
@@ -271,6 +272,33 @@ TEST_F(RunDir, ResumeRefusesAChangedModelKeyAndLetsRoundsRiseButNotFall) {
             std::string::npos)
       << r.output;
   EXPECT_EQ(r.output.find("3/1"), std::string::npos) << r.output;
+}
+
+// A run of ivpost 0.1 recorded no inference.flow.support (its flow was
+// unbounded, the default then): it resumes as unbounded although the default
+// is now box support, and its certificate stays unbounded.
+TEST_F(RunDir, ARunOfIvpost01WithoutASupportResumesUnbounded) {
+  const fs::path run = dir_ / "run";
+  ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string() +
+                   " --set inference.flow.support=unbounded")
+                .code,
+            0);
+  Edit(run / "spec.yaml", "    support: unbounded\n", "");
+  Edit(run / "run.yaml", "      support: unbounded\n", "");
+  Edit(run / "spec.yaml", "rounds: 1", "rounds: 2");
+  const Result r = Ivpost("run --resume " + run.string());
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("resuming " + run.string() + " at round 2/2"), std::string::npos)
+      << r.output;
+  EXPECT_FALSE(
+      inference::LoadCertificate((run / "certificate.pt").string()).flow->options().bounded());
+  // A new run of the same spec file is on the box.
+  ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + (dir_ / "new").string()).code, 0);
+  EXPECT_TRUE(inference::LoadCertificate((dir_ / "new" / "certificate.pt").string())
+                  .flow->options()
+                  .bounded());
+  EXPECT_NE(testing::ReadFile(dir_ / "new" / "spec.yaml").find("    support: box\n"),
+            std::string::npos);
 }
 
 TEST_F(RunDir, ABrokenRunSpecIsReportedUnderItsOwnPath) {
