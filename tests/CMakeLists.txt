@@ -1,15 +1,20 @@
 include(GoogleTest)
 
-# ivpost_test(<name> <source>...): one gtest binary per area, discovered by ctest.
-# Oracle tests that train flows are named *Slow (ctest -E Slow skips them).
+# ivpost_test(<name> [CLI] <source>...): one gtest binary per area, discovered
+# by ctest. Oracle tests that train flows are named *Slow (ctest -E Slow skips
+# them). CLI: the tests start the ivpost binary (IVPOST_BINARY), so they wait
+# for it; the others do not, and the TSan stage (tools/test.sh
+# --sanitize=thread) builds only the library for them.
 function(ivpost_test_binary name)
-  add_executable(${name} ${ARGN})
+  cmake_parse_arguments(PARSE_ARGV 1 arg "CLI" "" "")
+  add_executable(${name} ${arg_UNPARSED_ARGUMENTS})
   target_link_libraries(${name} PRIVATE ivpost_core GTest::gtest GTest::gtest_main)
   target_precompile_headers(${name} REUSE_FROM ivpost_pch)
-  target_compile_definitions(${name} PRIVATE
-    IVPOST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
-    IVPOST_BINARY="$<TARGET_FILE:ivpost>")
-  add_dependencies(${name} ivpost)
+  target_compile_definitions(${name} PRIVATE IVPOST_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+  if(arg_CLI)
+    target_compile_definitions(${name} PRIVATE IVPOST_BINARY="$<TARGET_FILE:ivpost>")
+    add_dependencies(${name} ivpost)
+  endif()
 endfunction()
 
 function(ivpost_test name)
@@ -30,8 +35,8 @@ endfunction()
 ivpost_test(test_flows test_flows.cc)
 ivpost_test(test_inference test_inference.cc)
 ivpost_test(test_apt test_apt.cc)
-ivpost_test(test_certificate test_certificate.cc)
-ivpost_test(test_certificate_export test_certificate_export.cc)
+ivpost_test(test_certificate CLI test_certificate.cc)
+ivpost_test(test_certificate_export CLI test_certificate_export.cc)
 ivpost_test(test_command_simulator test_command_simulator.cc)
 ivpost_test(test_subprocess test_subprocess.cc)
 ivpost_test(test_spec test_spec.cc)
@@ -41,24 +46,24 @@ ivpost_test(test_csv test_csv.cc)
 ivpost_test(test_rollout test_rollout.cc)
 ivpost_test(test_kitchen2d test_kitchen2d.cc)
 ivpost_test(test_tfevents test_tfevents.cc)
-ivpost_test(test_resume test_resume.cc)
-ivpost_test(test_run_dir test_run_dir.cc)
-ivpost_test(test_signals test_signals.cc)
+ivpost_test(test_resume CLI test_resume.cc)
+ivpost_test(test_run_dir CLI test_run_dir.cc)
+ivpost_test(test_signals CLI test_signals.cc)
 ivpost_test(test_apt_step test_apt_step.cc)
 ivpost_test(test_fetch_env test_fetch_env.cc)
 ivpost_test(test_policy test_policy.cc)
 ivpost_test(test_rl test_rl.cc)
 ivpost_test(test_fetchbox test_fetchbox.cc)
-ivpost_test(test_selection test_selection.cc)
-ivpost_test(test_compare test_compare.cc)
-ivpost_test(test_cli test_cli.cc)
-ivpost_test(test_integrity test_integrity.cc)
-ivpost_test(test_diagnose test_diagnose.cc)
+ivpost_test(test_selection CLI test_selection.cc)
+ivpost_test(test_compare CLI test_compare.cc)
+ivpost_test(test_cli CLI test_cli.cc)
+ivpost_test(test_integrity CLI test_integrity.cc)
+ivpost_test(test_diagnose CLI test_diagnose.cc)
 ivpost_test(test_concurrency test_concurrency.cc)
-ivpost_test(test_runs test_runs.cc)
-ivpost_mpi_test(test_mpi_run test_mpi_run.cc)
-ivpost_mpi_test(test_her_mpi test_her_mpi.cc)
-ivpost_mpi_test(test_selection_mpi test_selection_mpi.cc)
+ivpost_test(test_runs CLI test_runs.cc)
+ivpost_mpi_test(test_mpi_run CLI test_mpi_run.cc)
+ivpost_mpi_test(test_her_mpi CLI test_her_mpi.cc)
+ivpost_mpi_test(test_selection_mpi CLI test_selection_mpi.cc)
 
 # Every repository path that README.md, docs/*.md and results/**/*.md cite exists.
 add_test(NAME DocPaths COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tools/check_doc_paths.py

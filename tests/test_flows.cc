@@ -284,7 +284,8 @@ TEST(Maf, BoxSupportIsABijectionOntoTheBoxWithItsJacobian) {
 // face is that of the interior. This bias is what made the FetchBox
 // certificates' P(success | belief) low for beliefs near a face
 // (docs/selection.md, "Calibration").
-TEST(Maf, BoxSupportKeepsTheDensityUpToTheFacesWhereAnUnboundedFlowFallsShort) {
+// (MafSlow: it trains two flows, 76 s under ASan; ctest -E Slow skips it.)
+TEST(MafSlow, BoxSupportKeepsTheDensityUpToTheFacesWhereAnUnboundedFlowFallsShort) {
   const at::Tensor data = UniformOnTheBox(4000, 5);
   const at::Tensor ctx = at::zeros({4000, 1});
   auto fit = [&](Maf flow) {

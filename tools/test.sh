@@ -56,8 +56,14 @@ export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 # Without MPI: OpenMPI's own threads and shared-memory transport are not
 # instrumented (false reports), and the sanitizer builds are thereby the
 # project's tested build without MPI (docs/distributed.md); the MPI tests skip.
+# With Clang, the ASan build is also the libFuzzer build (IVPOST_FUZZ=ON,
+# cmake/IvpostFuzz.cmake: coverage instrumentation, -O1, the harnesses as
+# libFuzzer binaries), so that CI compiles the tree once for both:
+# IVPOST_FUZZ_BUILD_DIR=build-asan tools/fuzz.sh then builds nothing new.
+fuzz=OFF
+if [ "$sanitize" = address ] && [[ "${CXX:-}" == *clang* ]]; then fuzz=ON; fi
 cmake -S . -B "$dir" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DIVPOST_SANITIZE="$sanitize" \
-  -DIVPOST_MPI=OFF >/dev/null
+  -DIVPOST_MPI=OFF -DIVPOST_FUZZ="$fuzz" -DIVPOST_BUILD_TESTS=ON >/dev/null
 if [ "$sanitize" = address ]; then
   cmake --build "$dir" -j "$jobs"
   cd "$dir"
