@@ -36,6 +36,8 @@ set(IVPOST_FLOWS_SOURCES
   flows/fused/plan.cc
   flows/made.cc
   flows/maf.cc
+  flows/nsf.cc
+  flows/spline.cc
 )
 set(IVPOST_INFERENCE_SOURCES
   inference/parameter_space.cc
