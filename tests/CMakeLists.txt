@@ -33,6 +33,7 @@ function(ivpost_mpi_test name)
 endfunction()
 
 ivpost_test(test_flows test_flows.cc)
+ivpost_test(test_nsf test_nsf.cc)
 ivpost_test(test_inference test_inference.cc)
 ivpost_test(test_apt test_apt.cc)
 ivpost_test(test_certificate CLI test_certificate.cc)
