@@ -10,6 +10,7 @@
 #include <cmath>
 #include <cstdio>
 
+#include "ivpost/flows/fused_flow.h"
 #include "ivpost/flows/maf.h"
 #include "ivpost/flows/nsf.h"
 #include "ivpost/flows/spline.h"
@@ -408,26 +409,32 @@ TEST(Nsf, DISABLED_LinearGaussianFitAgainstMaf) {
 // a MAF of the same sizes. Run with --gtest_also_run_disabled_tests
 // --gtest_filter=*Timing*.
 TEST(Nsf, DISABLED_TimingAgainstMaf) {
-  const at::Tensor theta = at::randn({200, 4});
-  const at::Tensor ctx = at::randn({200, 1});
-  auto time = [&](auto& flow, const char* name) {
-    auto step = [&] {
-      flow->zero_grad();
-      flow->LogProb(theta, ctx).mean().backward();
+  for (int64_t batch : {200, 2000}) {
+    const at::Tensor theta = at::randn({batch, 4});
+    const at::Tensor ctx = at::randn({batch, 1});
+    auto time = [&](auto& flow, const char* name) {
+      auto step = [&] {
+        flow->zero_grad();
+        flow->LogProb(theta, ctx).mean().backward();
+      };
+      for (int i = 0; i < 20; ++i) step();
+      const int reps = 200;
+      const auto t0 = std::chrono::steady_clock::now();
+      for (int i = 0; i < reps; ++i) step();
+      const double ms =
+          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count() /
+          reps;
+      std::printf("%s forward+backward, batch %lld, D 4, C 1: %.3f ms\n", name,
+                  static_cast<long long>(batch), ms);
     };
-    for (int i = 0; i < 20; ++i) step();
-    const int reps = 200;
-    const auto t0 = std::chrono::steady_clock::now();
-    for (int i = 0; i < reps; ++i) step();
-    const double ms =
-        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count() /
-        reps;
-    std::printf("%s forward+backward, batch 200, D 4, C 1: %.3f ms\n", name, ms);
-  };
-  Nsf nsf(NsfOptions(4, 1));
-  Maf maf(MafOptions(4, 1));
-  time(nsf, "NSF");
-  time(maf, "MAF");
+    Nsf nsf(NsfOptions(4, 1));
+    Maf maf(MafOptions(4, 1));
+    time(nsf, "NSF");
+    time(maf, "MAF (fused CPU pass)");
+    detail::SetFusedFlowEnabled(false);
+    time(maf, "MAF (plain autograd ops)");
+    detail::SetFusedFlowEnabled(true);
+  }
 }
 
 }  // namespace
