@@ -5,10 +5,12 @@
 #include <gtest/gtest.h>
 #include <torch/autograd.h>
 #include <torch/optim/adam.h>
+#include <torch/serialize.h>
 
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <sstream>
 
 #include "ivpost/flows/fused_flow.h"
 #include "ivpost/flows/maf.h"
@@ -165,6 +167,20 @@ TEST(Nsf, InverseOfForwardIsIdentityAndLogDetMatchesTheAutogradJacobian) {
     auto [z, logdet] = flow->Forward(theta, ctx);
     const at::Tensor back = flow->Inverse(z, ctx);
     EXPECT_LT((back - theta).abs().max().item<double>(), 1e-4) << bounded;
+    if (!bounded) {
+      // Rows far outside the tail bound (|z-scored theta| ~ 20): identity
+      // tails in every layer for some coordinates, splines at extreme
+      // conditioner outputs for others. The round trip holds in z to float
+      // precision; in theta it is as good as the map's conditioning allows
+      // (rows whose Jacobian compresses by e^-11 lose about 3 digits).
+      const at::Tensor far = at::randn({16, 3}) * 35;
+      const at::Tensor far_ctx = ctx.narrow(0, 0, 16);
+      const at::Tensor far_z = flow->Forward(far, far_ctx).first;
+      const at::Tensor far_back = flow->Inverse(far_z, far_ctx);
+      const at::Tensor z_again = flow->Forward(far_back, far_ctx).first;
+      EXPECT_LT(((z_again - far_z).abs() / (1 + far_z.abs())).max().item<double>(), 1e-5);
+      EXPECT_LT(((far_back - far).abs() / (1 + far.abs())).max().item<double>(), 2e-2);
+    }
 
     // log|det dz/dtheta| against autograd's full Jacobian, row by row (rows
     // are independent).
@@ -317,6 +333,26 @@ TEST(Nsf, CloneAndResetParametersKeepTheLayout) {
   for (const auto& p : flow->named_parameters()) {
     if (p.key().rfind("lu_lower", 0) == 0) EXPECT_EQ(p.value().abs().sum().item<double>(), 0.0);
   }
+}
+
+TEST(Nsf, SaveLoadRoundTripIsBitIdentical) {
+  const NsfOptions options =
+      NsfOptions(3, 2).support_low({0.0, -1.0, 2.0}).support_high({1.0, 1.0, 9.0});
+  Nsf flow = MakeFlow(options);
+  auto inside = [&](int64_t n) {
+    return flow->support_low() + at::rand({n, 3}) * (flow->support_high() - flow->support_low());
+  };
+  flow->FitStandardization(inside(40), at::randn({40, 2}) + 5);
+  std::stringstream buffer;
+  torch::save(flow, buffer);
+  torch::manual_seed(123);  // other initial weights: everything comes from the file
+  Nsf loaded(options);
+  torch::load(loaded, buffer);
+  const at::Tensor theta = inside(30);
+  const at::Tensor ctx = at::randn({30, 2});
+  const at::Tensor lp = flow->LogProb(theta, ctx);
+  EXPECT_TRUE(at::isfinite(lp).all().item<bool>());
+  EXPECT_TRUE(at::equal(lp, loaded->LogProb(theta, ctx)));
 }
 
 // Single-round maximum likelihood (plain NLL, Adam, no early stopping) on
