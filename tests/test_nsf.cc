@@ -155,9 +155,12 @@ Nsf MakeFlow(NsfOptions options, uint64_t seed = 3) {
 }
 
 TEST(Nsf, InverseOfForwardIsIdentityAndLogDetMatchesTheAutogradJacobian) {
-  for (bool bounded : {false, true}) {
+  // Unbounded, box support, and coupling layers without the LU layers.
+  for (int variant = 0; variant < 3; ++variant) {
+    const bool bounded = variant == 1;
     NsfOptions options(3, 2);
     if (bounded) options.support_low({-1.0, 0.0, 2.0}).support_high({1.0, 5.0, 2.5});
+    if (variant == 2) options.lu_linear(false);
     Nsf flow = MakeFlow(options);
     at::Tensor theta = at::rand({64, 3});
     theta = bounded ? theta * (flow->support_high() - flow->support_low()) + flow->support_low()
@@ -166,7 +169,7 @@ TEST(Nsf, InverseOfForwardIsIdentityAndLogDetMatchesTheAutogradJacobian) {
     flow->FitStandardization(theta, ctx);
     auto [z, logdet] = flow->Forward(theta, ctx);
     const at::Tensor back = flow->Inverse(z, ctx);
-    EXPECT_LT((back - theta).abs().max().item<double>(), 1e-4) << bounded;
+    EXPECT_LT((back - theta).abs().max().item<double>(), 1e-4) << variant;
     if (!bounded) {
       // Rows far outside the tail bound (|z-scored theta| ~ 20): identity
       // tails in every layer for some coordinates, splines at extreme
@@ -193,7 +196,7 @@ TEST(Nsf, InverseOfForwardIsIdentityAndLogDetMatchesTheAutogradJacobian) {
       jac.select(1, i).copy_(g);
     }
     const at::Tensor expected = std::get<1>(at::linalg_slogdet(jac));
-    EXPECT_LT((ldr.to(at::kDouble) - expected).abs().max().item<double>(), 1e-3) << bounded;
+    EXPECT_LT((ldr.to(at::kDouble) - expected).abs().max().item<double>(), 1e-3) << variant;
     // The flow is far from the identity (the test would be weak otherwise).
     EXPECT_GT((ldr.to(at::kDouble) - ldr.mean().item<double>()).abs().max().item<double>(), 0.05);
   }
@@ -308,6 +311,8 @@ TEST(Nsf, ShapeErrorsAndBadOptionsAreRefused) {
   EXPECT_THROW(flow->LogProb(at::randn({4, 2}), at::randn({3, 3})), std::invalid_argument);
   EXPECT_THROW(flow->Sample(3, at::randn({2, 3}), at::detail::createCPUGenerator(1)),
                std::invalid_argument);
+  EXPECT_EQ(flow->Sample(0, at::randn({3}), at::detail::createCPUGenerator(1)).sizes(),
+            (std::vector<int64_t>{0, 2}));
   EXPECT_THROW(Nsf(NsfOptions(2, 1).bins(0)), std::invalid_argument);
   EXPECT_THROW(Nsf(NsfOptions(2, 1).tail_bound(0.0)), std::invalid_argument);
   EXPECT_THROW(Nsf(NsfOptions(2, 1).support_low({0.0, 1.0}).support_high({1.0, 1.0})),
@@ -408,7 +413,7 @@ LinearGaussianFit FitLinearGaussian(Flow flow, int64_t n, int epochs, double lr)
   return fit;
 }
 
-TEST(Nsf, MaximumLikelihoodRecoversAnAnalyticConditionalGaussian) {
+TEST(NsfSlow, SingleRoundMaximumLikelihoodRecoversAnAnalyticConditionalGaussian) {
   torch::manual_seed(0);
   const LinearGaussianFit fit =
       FitLinearGaussian(Nsf(NsfOptions(2, 2).transforms(3)), 10000, 20, 3e-3);
