@@ -99,8 +99,9 @@ std::pair<at::Tensor, at::Tensor> RationalQuadraticSpline(
   if (!inverse) {
     // The clamp only absorbs rounding of (x - x^k) / w_k at the bin edges.
     xi = ((v - x_k) / w_k).clamp(0.0, 1.0);
-    // Eq. (4): g(x) = y^k + h_k [s_k xi^2 + d^k xi (1 - xi)] / [s_k + (d^{k+1} + d^k - 2 s_k) xi (1
-    // - xi)].
+    // Sec. 3.1, the ratio alpha(xi) / beta(xi):
+    //   g(x) = y^k + h_k [s_k xi^2 + d^k xi (1 - xi)] / [s_k + (d^{k+1} + d^k - 2 s_k) xi (1 -
+    //   xi)].
     const at::Tensor xi_1m = xi * (1.0 - xi);
     outputs = y_k + h_k * (s_k * xi.square() + d_k * xi_1m) / (s_k + curvature * xi_1m);
   } else {
@@ -123,8 +124,9 @@ std::pair<at::Tensor, at::Tensor> RationalQuadraticSpline(
     xi = (2.0 * c / (-b - at::sqrt(discriminant))).clamp(0.0, 1.0);
     outputs = x_k + xi * w_k;
   }
-  // Eq. (5): g'(x) = s_k^2 [d^{k+1} xi^2 + 2 s_k xi (1 - xi) + d^k (1 - xi)^2]
-  //                  / [s_k + (d^{k+1} + d^k - 2 s_k) xi (1 - xi)]^2, both brackets > 0.
+  // Sec. 3.1, its derivative (both brackets > 0):
+  //   g'(x) = s_k^2 [d^{k+1} xi^2 + 2 s_k xi (1 - xi) + d^k (1 - xi)^2]
+  //           / [s_k + (d^{k+1} + d^k - 2 s_k) xi (1 - xi)]^2.
   const at::Tensor xi_1m = xi * (1.0 - xi);
   const at::Tensor numerator =
       s_k.square() * (d_k1 * xi.square() + 2.0 * s_k * xi_1m + d_k * (1.0 - xi).square());
