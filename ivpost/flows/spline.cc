@@ -100,8 +100,8 @@ std::pair<at::Tensor, at::Tensor> RationalQuadraticSpline(
     // The clamp only absorbs rounding of (x - x^k) / w_k at the bin edges.
     xi = ((v - x_k) / w_k).clamp(0.0, 1.0);
     // Sec. 3.1, the ratio alpha(xi) / beta(xi):
-    //   g(x) = y^k + h_k [s_k xi^2 + d^k xi (1 - xi)] / [s_k + (d^{k+1} + d^k - 2 s_k) xi (1 -
-    //   xi)].
+    //   g(x) = y^k + h_k [s_k xi^2 + d^k xi (1 - xi)]
+    //                / [s_k + (d^{k+1} + d^k - 2 s_k) xi (1 - xi)].
     const at::Tensor xi_1m = xi * (1.0 - xi);
     outputs = y_k + h_k * (s_k * xi.square() + d_k * xi_1m) / (s_k + curvature * xi_1m);
   } else {
