@@ -20,6 +20,7 @@
 #include "ivpost/experiment/run.h"
 #include "ivpost/inference/certificate.h"
 #include "ivpost/inference/sequential.h"
+#include "ivpost/io/csv.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/paths.h"
 #include "ivpost/util/signals.h"
@@ -30,11 +31,8 @@ namespace {
 
 namespace fs = std::filesystem;
 
-std::string Num(double v) {
-  char b[32];
-  std::snprintf(b, sizeof(b), "%.17g", v);
-  return b;
-}
+// The shortest text that reads back exactly (0.008, not 0.0080000000000000002).
+std::string Num(double v) { return io::FormatNumber(v); }
 
 /// `parameters=[...]` for the subset: ranges from the policy spec when it has
 /// the parameter, else the FetchBox paper ranges.
