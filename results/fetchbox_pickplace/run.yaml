@@ -1,6 +1,6 @@
 spec_path: /work/main/experiments/fetchbox_pickplace.yaml
-created: 2026-12-20T20:51:50Z
-ivpost_version: 0.1.0
+created: 2026-12-21T05:44:33Z
+ivpost_version: 0.2.0
 started_spec: |
   name: fetchbox_pickplace
   seed: 1
@@ -26,6 +26,8 @@ started_spec: |
       value: [1.0]
     training:
       combined_loss: true
+    flow:
+      support: box
   output:
     dir: runs
 

@@ -22,5 +22,7 @@ inference:
     value: [1.0]
   training:
     combined_loss: true
+  flow:
+    support: box
 output:
   dir: runs

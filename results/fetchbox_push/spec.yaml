@@ -10,7 +10,7 @@ parameters:
 simulator:
   type: fetchbox
   policy: ../policies/fetch_push.pt
-  workers: 2
+  workers: 1
   fetchbox:
     task: push
     settle_steps: 20
@@ -22,5 +22,7 @@ inference:
     value: [1.0]
   training:
     combined_loss: true
+  flow:
+    support: box
 output:
   dir: runs
