@@ -14,6 +14,7 @@
 #include "ivpost/flows/fast_math.h"
 #include "ivpost/flows/fused_flow.h"
 #include "ivpost/flows/maf.h"
+#include "ivpost/io/csv.h"
 
 namespace ivpost::flows {
 namespace {
@@ -550,6 +551,59 @@ TEST(FusedFlow, BatchNormUsesThePlainPathAndStillWorks) {
   const at::Tensor lp = flow->LogProb(theta, at::randn({40, 1}));
   lp.sum().backward();
   EXPECT_TRUE(at::isfinite(theta.grad()).all().item<bool>());
+}
+
+// A probe, not a check (docs/kitchen2d.md, "The paper run"): can a MAF with box
+// support represent the Kitchen2D posterior's gap between its two rel_x
+// branches? Fitted by maximum likelihood to the successful pours of the shipped
+// run (results/kitchen2d_pour, every round), a box-support and an unbounded flow
+// of the spec's size (5 transforms, 50 hidden), z-scored on the round-0 prior
+// draws as in a run, print the mass each puts at |rel_x| < 1.5, where no pour of
+// the run succeeded. Run with --gtest_also_run_disabled_tests.
+TEST(MafProbe, DISABLED_BoxSupportFitsTheKitchen2dSuccesses) {
+  const std::string run = std::string(IVPOST_SOURCE_DIR) + "/results/kitchen2d_pour";
+  std::vector<at::Tensor> successes;
+  int64_t dead_pours = 0;
+  for (int k = 0; k < 10; ++k) {
+    const io::CsvTable t = io::ReadCsv(run + "/round_" + std::to_string(k) + "/simulations.csv");
+    const at::Tensor theta = t.values.slice(1, 0, 4).to(at::kFloat);
+    const at::Tensor ok = t.values.select(1, 4) >= 1.718;
+    successes.push_back(theta.index({ok}));
+    dead_pours += (theta.select(1, 1).abs() < 1.5).sum().item<int64_t>();
+    EXPECT_EQ((ok & (theta.select(1, 1).abs() < 1.5)).sum().item<int64_t>(), 0);
+  }
+  const at::Tensor data = at::cat(successes);
+  const at::Tensor prior =
+      io::ReadCsv(run + "/round_0/simulations.csv").values.slice(1, 0, 4).to(at::kFloat);
+  std::printf("%ld successful pours; %ld pours at |rel_x| < 1.5, none successful\n",
+              static_cast<long>(data.size(0)), static_cast<long>(dead_pours));
+  const std::vector<double> low = {0, -10, 1, M_PI / 2}, high = {1, 10, 10, M_PI};
+  for (const bool box : {false, true}) {
+    at::manual_seed(2);
+    MafOptions o(4, 1);
+    o.hidden(50).transforms(5);
+    if (box) o.support_low(low).support_high(high);
+    Maf flow(o);
+    flow->FitStandardization(prior, at::zeros({prior.size(0), 1}));
+    torch::optim::Adam opt(flow->parameters(), torch::optim::AdamOptions(5e-4));
+    for (int it = 0; it < 3000; ++it) {
+      const at::Tensor rows = at::randint(data.size(0), {256}, at::kLong);
+      const at::Tensor loss = -flow->LogProb(data.index_select(0, rows), at::zeros({1, 1})).mean();
+      opt.zero_grad();
+      loss.backward();
+      opt.step();
+    }
+    at::Tensor s = flow->Sample(20000, at::zeros({1}), at::detail::createCPUGenerator(7));
+    at::Tensor inside = at::ones({s.size(0)}, at::kBool);
+    for (int j = 0; j < 4; ++j)
+      inside = inside & (s.select(1, j) >= low[j]) & (s.select(1, j) <= high[j]);
+    s = s.index({inside});  // what the rejection sampler keeps
+    std::printf("%-10s mass at |rel_x| < 1.5: %.3f (of the in-box draws, %.3f of all); NLL %.3f\n",
+                box ? "box" : "unbounded",
+                (s.select(1, 1).abs() < 1.5).to(at::kFloat).mean().item<float>(),
+                inside.to(at::kFloat).mean().item<float>(),
+                -flow->LogProb(data, at::zeros({1, 1})).mean().item<float>());
+  }
 }
 
 }  // namespace

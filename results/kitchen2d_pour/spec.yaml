@@ -19,5 +19,7 @@ inference:
   simulations_per_round: 300
   condition:
     rule: max_reward
+  flow:
+    support: box
 output:
   dir: runs
