@@ -178,7 +178,8 @@ TEST_F(Integrity, NoFlipAnywhereLoadsDifferentNumbers) {
 // warning says so); damage that torch notices is still one line, never an abort.
 TEST_F(Integrity, DamagedLegacyFilesGiveOneLineNeverAnAbort) {
   const std::string bytes =
-      Legacy(fs::path(IVPOST_SOURCE_DIR) / "results/fetchbox_push/certificate.pt");
+      Legacy(fs::path(IVPOST_SOURCE_DIR) /
+             "results/task_selection/certificates/s0_mass_h/push/certificate.pt");
   const fs::path bad = dir_ / "bad.pt";
   int refused = 0, loaded = 0;
   for (size_t at = 0; at < bytes.size(); at += 1021) {
@@ -267,8 +268,10 @@ std::string Csv(const std::string& out) {
 TEST_F(Integrity, LegacyFilesLoadWithAWarningAndUpgradeKeepsEveryByte) {
   const fs::path root = IVPOST_SOURCE_DIR;
   const fs::path cert = dir_ / "certificate.pt", ckpt = dir_ / "state.pt";
-  const std::string old_cert = Legacy(root / "results/fetchbox_push/certificate.pt");
-  const std::string old_ckpt = Legacy(root / "results/fetchbox_push/checkpoint/state.pt");
+  const std::string old_cert =
+      Legacy(root / "results/task_selection/certificates/s0_mass_h/push/certificate.pt");
+  const std::string old_ckpt =
+      Legacy(root / "results/task_selection/certificates/s0_mass_h/push/checkpoint/state.pt");
   WriteBytes(cert, old_cert);
   WriteBytes(ckpt, old_ckpt);
   const std::string bin = IVPOST_BINARY;
