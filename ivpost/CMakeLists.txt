@@ -35,6 +35,7 @@ set(IVPOST_FLOWS_SOURCES
   flows/fused/passes.cc
   flows/fused/plan.cc
   flows/made.cc
+  flows/conditional_flow.cc
   flows/maf.cc
   flows/nsf.cc
   flows/spline.cc

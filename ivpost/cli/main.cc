@@ -132,9 +132,9 @@ class ChunkedEmit {
 /// --context V[,V...] (empty: the certificate's own r*).
 at::Tensor ContextFor(const inference::Certificate& cert, const std::vector<double>& context) {
   if (context.empty()) return cert.condition_tensor();
-  if (static_cast<int64_t>(context.size()) != cert.flow_options.context_features()) {
-    throw UsageError("--context: the certificate takes " +
-                     std::to_string(cert.flow_options.context_features()) + " values, got " +
+  const int64_t takes = cert.estimator_options().context_features();
+  if (static_cast<int64_t>(context.size()) != takes) {
+    throw UsageError("--context: the certificate takes " + std::to_string(takes) + " values, got " +
                      std::to_string(context.size()));
   }
   return at::tensor(context, at::kDouble).to(at::kFloat);

@@ -417,8 +417,7 @@ void RunWriter::OnRoundEnd(const inference::RoundSummary& s,
 
   inference::Certificate cert;
   cert.space = state.space();
-  cert.flow_options = state.flow_options();
-  cert.flow = state.flow();
+  cert.set_estimator(state.flow());
   cert.condition = s.condition;
   cert.context_names = ContextNames(c);
   cert.sampling = spec_.inference.sampling;
@@ -607,7 +606,8 @@ RunOutcome Execute(const ExperimentSpec& spec, const std::string& run_dir, bool 
   // Over MPI ranks, a DistributedSimulator: the other ranks simulate chunks.
   std::unique_ptr<inference::Simulator> simulator =
       MakeRankedSimulator(spec, space.dim(), SpecDir(spec));
-  inference::SequentialInference inference(space, *simulator, spec.flow, spec.inference, device);
+  inference::SequentialInference inference(space, *simulator, FlowOptionsOf(spec), spec.inference,
+                                           device);
 
   std::vector<std::vector<double>> previous_rows;
   const std::string checkpoint = (fs::path(run_dir) / "checkpoint" / "state.pt").string();

@@ -176,7 +176,8 @@ void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim,
 
 void ParseInference(const Doc& root, int64_t context_dim,
                     const std::vector<ParameterSpec>& parameters, inference::SequentialOptions* inf,
-                    flows::MafOptions* flow) {
+                    flows::MafOptions* flow, flows::FlowType* flow_type,
+                    flows::NsfOptions* nsf) {
   const Doc* i = root.Find("inference");
   if (i == nullptr) return;
   const std::string p = "inference";
@@ -190,11 +191,44 @@ void ParseInference(const Doc& root, int64_t context_dim,
 
   if (const Doc* f = i->Find("flow")) {
     const std::string fp = p + ".flow";
-    CheckMap(*f, fp, {"transforms", "hidden", "blocks", "batch_norm", "support"});
+    CheckMap(*f, fp,
+             {"type", "transforms", "hidden", "blocks", "batch_norm", "support", "bins",
+              "tail_bound", "context_layers", "lu_linear"});
+    if (const Doc* d = f->Find("type")) {
+      const std::string expected = "one of: " + JoinList({"maf", "nsf"});
+      const std::string type = GetString(*d, fp + ".type", expected);
+      if (type == "nsf") {
+        *flow_type = flows::FlowType::kNsf;
+      } else if (type != "maf") {
+        Fail(d->origin, fp + ".type",
+             "unknown flow type " + Quote(type) + " (expected " + expected + ")");
+      }
+    }
+    const bool is_nsf = *flow_type == flows::FlowType::kNsf;
+    // A key of the other type would be silently ignored: refused, naming it.
+    for (const char* key : {"batch_norm", "bins", "tail_bound", "context_layers", "lu_linear"}) {
+      const bool maf_key = std::string(key) == "batch_norm";
+      if (const Doc* d = f->Find(key); d != nullptr && maf_key == is_nsf) {
+        Fail(d->key_origin, fp + "." + key,
+             std::string("only used with type: ") + (maf_key ? "maf" : "nsf") + " (the type is " +
+                 (is_nsf ? "nsf" : "maf") + ")");
+      }
+    }
     if (const Doc* d = f->Find("transforms")) flow->transforms(GetInt(*d, fp + ".transforms", 1));
     if (const Doc* d = f->Find("hidden")) flow->hidden(GetInt(*d, fp + ".hidden", 1));
     if (const Doc* d = f->Find("blocks")) flow->blocks(GetInt(*d, fp + ".blocks", 0));
     if (const Doc* d = f->Find("batch_norm")) flow->batch_norm(GetBool(*d, fp + ".batch_norm"));
+    if (const Doc* d = f->Find("bins")) {
+      // NsfImpl needs bins * its minimum bin width (1e-3) < 1.
+      nsf->bins(GetInt(*d, fp + ".bins", 1, 999));
+    }
+    if (const Doc* d = f->Find("tail_bound")) {
+      nsf->tail_bound(GetNumber(*d, fp + ".tail_bound", "a finite number > 0",
+                                [](double v) { return v > 0 && std::isfinite(v); }));
+    }
+    if (const Doc* d = f->Find("context_layers"))
+      nsf->context_layers(GetInt(*d, fp + ".context_layers", 0));
+    if (const Doc* d = f->Find("lu_linear")) nsf->lu_linear(GetBool(*d, fp + ".lu_linear"));
     if (const Doc* d = f->Find("support")) {
       const std::vector<std::string> supports = {"unbounded", "box"};
       const std::string expected = "one of: " + JoinList(supports);
@@ -303,8 +337,18 @@ ExperimentSpec Validate(const Doc& root, const std::string& path) {
          "the simulator reports " + std::to_string(context_dim) + " outputs; expected >= 1");
   }
 
-  ParseInference(root, context_dim, spec.parameters, &spec.inference, &spec.flow);
+  ParseInference(root, context_dim, spec.parameters, &spec.inference, &spec.flow, &spec.flow_type,
+                 &spec.nsf_flow);
   spec.flow.features(parameter_dim).context_features(context_dim).seed(spec.seed);
+  // The shared keys, whatever the type (ExperimentSpec::nsf_flow).
+  spec.nsf_flow.features(parameter_dim)
+      .context_features(context_dim)
+      .seed(spec.seed)
+      .hidden(spec.flow.hidden())
+      .transforms(spec.flow.transforms())
+      .blocks(spec.flow.blocks())
+      .support_low(spec.flow.support_low())
+      .support_high(spec.flow.support_high());
   spec.inference.seed = spec.seed;
 
   if (const Doc* o = root.Find("output")) {

@@ -8,7 +8,7 @@
 #include <vector>
 
 #include "ivpost/envs/env_options.h"
-#include "ivpost/flows/maf_options.h"
+#include "ivpost/flows/flow_options.h"
 #include "ivpost/inference/options.h"
 
 namespace ivpost::experiment {
@@ -42,12 +42,25 @@ struct ExperimentSpec {
   std::vector<ParameterSpec> parameters;
   envs::SimulatorSpec simulator;
   flows::MafOptions flow;  ///< features/context_features are filled from parameters/simulator
+  /// inference.flow.type (absent: maf, so that specs written before NSF keep
+  /// their meaning). `flow` carries the keys both types share (features,
+  /// context_features, seed, support, hidden, transforms, blocks) whatever the
+  /// type; for nsf, `nsf_flow` carries them too, with NSF's own keys. The
+  /// estimator to build is FlowOptionsOf(spec).
+  flows::FlowType flow_type = flows::FlowType::kMaf;
+  flows::NsfOptions nsf_flow;
   inference::SequentialOptions inference;  ///< inference.seed mirrors the top-level seed
   OutputSpec output;
   DiagnosticsSpec diagnostics;
   std::string source_path;    ///< the file it was read from (for messages)
   std::string resolved_yaml;  ///< the spec after base: merging and --set overrides, re-emitted
 };
+
+/// The estimator the spec asks for: `flow` for type maf, `nsf_flow` for nsf.
+inline flows::FlowOptions FlowOptionsOf(const ExperimentSpec& spec) {
+  if (spec.flow_type == flows::FlowType::kNsf) return flows::FlowOptions(spec.nsf_flow);
+  return flows::FlowOptions(spec.flow);
+}
 
 /// A spec that cannot be used. what() is one line: "<file>:<line>: <key.path>: <problem>".
 class SpecError : public std::runtime_error {

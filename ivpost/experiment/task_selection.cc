@@ -158,16 +158,29 @@ std::string CertificateMismatch(const inference::Certificate& c, const Experimen
       c.space.high() != space.high()) {
     diffs.push_back("its parameters or their ranges differ");
   }
-  const flows::MafOptions& a = c.flow_options;
-  const flows::MafOptions& b = spec.flow;
-  if (a.hidden() != b.hidden() || a.transforms() != b.transforms() || a.blocks() != b.blocks() ||
-      a.batch_norm() != b.batch_norm()) {
-    diffs.push_back("its flow's shape differs");
+  const flows::FlowOptions fa = c.estimator_options(), fb = FlowOptionsOf(spec);
+  if (fa.type != fb.type) {
+    diffs.push_back(std::string("its flow is ") + flows::FlowTypeName(fa.type) + ", the spec's " +
+                    flows::FlowTypeName(fb.type));
+  } else if (fa.type == flows::FlowType::kNsf) {
+    const flows::NsfOptions &a = fa.nsf, &b = fb.nsf;
+    if (a.hidden() != b.hidden() || a.transforms() != b.transforms() || a.blocks() != b.blocks() ||
+        a.bins() != b.bins() || a.tail_bound() != b.tail_bound() ||
+        a.context_layers() != b.context_layers() || a.lu_linear() != b.lu_linear()) {
+      diffs.push_back("its flow's shape differs");
+    }
+  } else {
+    const flows::MafOptions &a = fa.maf, &b = fb.maf;
+    if (a.hidden() != b.hidden() || a.transforms() != b.transforms() || a.blocks() != b.blocks() ||
+        a.batch_norm() != b.batch_norm()) {
+      diffs.push_back("its flow's shape differs");
+    }
   }
-  if (a.bounded() != b.bounded()) {
-    diffs.push_back(std::string("its flow is ") + (a.bounded() ? "on the box" : "unbounded") +
+  const bool a_bounded = fa.bounded(), b_bounded = fb.bounded();
+  if (a_bounded != b_bounded) {
+    diffs.push_back(std::string("its flow is ") + (a_bounded ? "on the box" : "unbounded") +
                     ", the spec's " +
-                    (b.bounded() ? "on the box (inference.flow.support: box)" : "unbounded"));
+                    (b_bounded ? "on the box (inference.flow.support: box)" : "unbounded"));
   }
   if (c.provenance.seed != spec.seed) diffs.push_back("its seed differs");
   if (c.provenance.rounds != spec.inference.rounds) diffs.push_back("its number of rounds differs");

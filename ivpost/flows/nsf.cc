@@ -94,6 +94,27 @@ void SplineConditionerImpl::ResetParameters() {
   }
 }
 
+void SplineConditionerImpl::ResetParameters(at::Generator generator) {
+  torch::NoGradGuard no_grad;
+  auto draw = [&generator](torch::nn::Linear& layer, double bound) {
+    layer->weight.uniform_(-bound, bound, generator);
+    layer->bias.uniform_(-bound, bound, generator);
+  };
+  auto fan_in = [](const torch::nn::Linear& layer) {
+    return 1.0 / std::sqrt(static_cast<double>(layer->weight.size(1)));
+  };
+  // Registration order, the order modules() visits (so the draws are those a
+  // loop over the module tree would make).
+  draw(input_layer_, fan_in(input_layer_));
+  for (const auto b : c10::irange(first_layers_.size())) {
+    draw(first_layers_[b], fan_in(first_layers_[b]));
+    draw(second_layers_[b], 1e-3);  // nflows ResidualBlock(zero_initialization=True)
+    draw(gate_layers_[b], fan_in(gate_layers_[b]));
+  }
+  for (auto& layer : hidden_layers_) draw(layer, fan_in(layer));
+  draw(output_layer_, fan_in(output_layer_));
+}
+
 at::Tensor SplineConditionerImpl::Forward(const at::Tensor& identity,
                                           const at::Tensor& context) const {
   if (in_features_ == 0) {
@@ -195,6 +216,17 @@ void NsfImpl::reset() {
 
 void NsfImpl::ResetParameters() {
   for (auto& conditioner : conditioners_) conditioner->ResetParameters();
+  torch::NoGradGuard no_grad;
+  for (const auto k : c10::irange(lu_diag_.size())) {
+    lu_lower_[k].zero_();
+    lu_upper_[k].zero_();
+    lu_diag_[k].fill_(IdentityDiagonal());
+    lu_bias_[k].zero_();
+  }
+}
+
+void NsfImpl::ResetParameters(at::Generator generator) {
+  for (auto& conditioner : conditioners_) conditioner->ResetParameters(generator);
   torch::NoGradGuard no_grad;
   for (const auto k : c10::irange(lu_diag_.size())) {
     lu_lower_[k].zero_();

@@ -55,6 +55,8 @@ class SplineConditionerImpl : public torch::nn::Cloneable<SplineConditionerImpl>
   /// Re-draws every weight (torch default init, global torch RNG), then the
   /// nflows near-zero init of each block's last layer.
   void ResetParameters();
+  /// As ResetParameters, every draw from `generator` (a pure function of its seed).
+  void ResetParameters(at::Generator generator);
 
  private:
   NsfOptions options_;
@@ -78,6 +80,10 @@ class NsfImpl : public torch::nn::Cloneable<NsfImpl> {
   /// Re-draws all conditioner weights (global torch RNG) and sets the LU layers
   /// back to the identity; keeps the masks and the z-score statistics.
   void ResetParameters();
+  /// As ResetParameters, with every Linear layer drawn from torch's default law
+  /// U(-1/sqrt(fan_in), 1/sqrt(fan_in)) and the near-zero block layers from
+  /// `generator` instead of the global torch RNG (inference::InitializeFlowParameters).
+  void ResetParameters(at::Generator generator);
 
   /// log q(theta | context) [N] (nats). theta [N, D]; context [N, C] or [1, C] / [C].
   at::Tensor LogProb(const at::Tensor& theta, const at::Tensor& context) const;

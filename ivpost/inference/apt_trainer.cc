@@ -55,6 +55,20 @@ void Restore(torch::nn::Module& m, const std::vector<at::Tensor>& state) {
 
 }  // namespace
 
+void InitializeFlowParameters(flows::ConditionalFlow& flow, at::Generator generator) {
+  if (auto* nsf = dynamic_cast<flows::NsfImpl*>(&flow.module())) {
+    InitializeFlowParameters(*nsf, std::move(generator));
+  } else if (auto* maf = dynamic_cast<flows::MafImpl*>(&flow.module())) {
+    InitializeFlowParameters(*maf, std::move(generator));
+  } else {
+    throw std::logic_error("InitializeFlowParameters: unknown flow type");
+  }
+}
+
+void InitializeFlowParameters(flows::NsfImpl& flow, at::Generator generator) {
+  flow.ResetParameters(std::move(generator));
+}
+
 void InitializeFlowParameters(flows::MafImpl& flow, at::Generator generator) {
   torch::NoGradGuard no_grad;
   int64_t layers = 0;
@@ -101,13 +115,13 @@ at::Tensor DrawAtoms(int64_t batch, int64_t atoms, at::Generator generator) {
   return out;
 }
 
-at::Tensor MaximumLikelihoodLoss(const flows::Maf& flow, const at::Tensor& theta,
+at::Tensor MaximumLikelihoodLoss(const flows::Flow& flow, const at::Tensor& theta,
                                  const at::Tensor& x) {
   const at::Tensor lq = flow->LogProb(theta, x);
   return -lq.mean();
 }
 
-at::Tensor AtomicLoss(const flows::Maf& flow, const BoxUniform& prior, const at::Tensor& theta,
+at::Tensor AtomicLoss(const flows::Flow& flow, const BoxUniform& prior, const at::Tensor& theta,
                       const at::Tensor& x, const at::Tensor& atom_index,
                       const at::Tensor& prior_row, bool combined_loss) {
   const int64_t b = theta.size(0);
@@ -130,7 +144,7 @@ at::Tensor AtomicLoss(const flows::Maf& flow, const BoxUniform& prior, const at:
   return -log_proposal_posterior.mean();
 }
 
-AptTrainer::AptTrainer(flows::Maf flow, BoxUniform prior, TrainingOptions options,
+AptTrainer::AptTrainer(flows::Flow flow, BoxUniform prior, TrainingOptions options,
                        c10::Device device)
     : flow_(std::move(flow)), prior_(std::move(prior)), options_(options), device_(device) {
   flow_->to(device_);
@@ -240,7 +254,7 @@ TrainResult AptTrainer::Train(const Dataset& data, int64_t round, uint64_t seed,
   at::Generator shuffle_gen = MakeGenerator(seed, round, Stream::kShuffle);
   at::Generator val_gen = MakeGenerator(seed, round, Stream::kValidation);
   double best = std::numeric_limits<double>::infinity();
-  std::vector<at::Tensor> best_state = Snapshot(*flow_);
+  std::vector<at::Tensor> best_state = Snapshot(flow_->module());
   int64_t since_best = 0;
   for (int64_t epoch = 1; epoch <= options_.max_epochs; ++epoch) {
     const auto te = Clock::now();
@@ -261,14 +275,14 @@ TrainResult AptTrainer::Train(const Dataset& data, int64_t round, uint64_t seed,
     if (on_epoch) on_epoch(rec);
     if (rec.validation_loss < best) {
       best = rec.validation_loss;
-      best_state = Snapshot(*flow_);
+      best_state = Snapshot(flow_->module());
       result.best_epoch = epoch;
       since_best = 0;
     } else if (++since_best >= options_.patience) {
       break;
     }
   }
-  Restore(*flow_, best_state);
+  Restore(flow_->module(), best_state);
   flow_->eval();
   result.best_validation_loss = best;
   result.seconds = SecondsSince(t0);

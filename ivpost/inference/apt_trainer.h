@@ -19,7 +19,7 @@
 #include <functional>
 #include <vector>
 
-#include "ivpost/flows/maf.h"
+#include "ivpost/flows/conditional_flow.h"
 #include "ivpost/inference/dataset.h"
 #include "ivpost/inference/options.h"
 #include "ivpost/inference/parameter_space.h"
@@ -59,12 +59,12 @@ using EpochCallback = std::function<void(const EpochRecord&)>;
 /// One minibatch's APT loss, exposed for tests and the benchmark.
 /// theta [B, D], x [B, C]; `atom_index` [B, M] int64 with column 0 = 0..B-1;
 /// `prior_row` [B] bool marks round-0 rows for the combined loss (may be undefined).
-at::Tensor AtomicLoss(const flows::Maf& flow, const BoxUniform& prior, const at::Tensor& theta,
+at::Tensor AtomicLoss(const flows::Flow& flow, const BoxUniform& prior, const at::Tensor& theta,
                       const at::Tensor& x, const at::Tensor& atom_index,
                       const at::Tensor& prior_row, bool combined_loss);
 
 /// -mean log q(theta | x) over the batch.
-at::Tensor MaximumLikelihoodLoss(const flows::Maf& flow, const at::Tensor& theta,
+at::Tensor MaximumLikelihoodLoss(const flows::Flow& flow, const at::Tensor& theta,
                                  const at::Tensor& x);
 
 /// Atom indices [B, M]: row i is i followed by M-1 distinct other rows, drawn
@@ -75,10 +75,16 @@ at::Tensor DrawAtoms(int64_t batch, int64_t atoms, at::Generator generator);
 /// U(-1/sqrt(fan_in), 1/sqrt(fan_in)), with `generator` instead of the global
 /// torch RNG, so that initialisation is a pure function of the seed.
 void InitializeFlowParameters(flows::MafImpl& flow, at::Generator generator);
+/// NSF: the same law, then its own initial values where it has them (nflows'
+/// near-zero last layer of each residual block, identity LU layers:
+/// NsfImpl::ResetParameters(generator)).
+void InitializeFlowParameters(flows::NsfImpl& flow, at::Generator generator);
+/// Either of the above, by the flow's type.
+void InitializeFlowParameters(flows::ConditionalFlow& flow, at::Generator generator);
 
 class AptTrainer {
  public:
-  AptTrainer(flows::Maf flow, BoxUniform prior, TrainingOptions options,
+  AptTrainer(flows::Flow flow, BoxUniform prior, TrainingOptions options,
              c10::Device device = c10::Device(c10::kCPU));
 
   /// Trains on the pooled valid rows for `round` (round 0: NLL; else atomic).
@@ -87,7 +93,7 @@ class AptTrainer {
   TrainResult Train(const Dataset& data, int64_t round, uint64_t seed,
                     const EpochCallback& on_epoch = nullptr);
 
-  const flows::Maf& flow() const { return flow_; }
+  const flows::Flow& flow() const { return flow_; }
   /// Marks the standardisation as done (for a flow restored from a checkpoint).
   void set_standardized(bool v) { standardized_ = v; }
   bool standardized() const { return standardized_; }
@@ -97,7 +103,7 @@ class AptTrainer {
                   const at::Tensor& rows, bool atomic, int64_t batch, int64_t atoms,
                   at::Generator gen, torch::optim::Optimizer* optimizer);
 
-  flows::Maf flow_;
+  flows::Flow flow_;
   BoxUniform prior_;
   TrainingOptions options_;
   c10::Device device_;

@@ -27,17 +27,35 @@ std::string MetadataYaml(const Certificate& c) {
   out << YAML::EndSeq;
   out << YAML::Key << "condition" << YAML::Value << YAML::Flow << c.condition;
   out << YAML::Key << "context_names" << YAML::Value << YAML::Flow << c.context_names;
-  const auto& f = c.flow_options;
   out << YAML::Key << "flow" << YAML::Value << YAML::BeginMap;
-  out << YAML::Key << "features" << YAML::Value << f.features();
-  out << YAML::Key << "context_features" << YAML::Value << f.context_features();
-  out << YAML::Key << "hidden" << YAML::Value << f.hidden();
-  out << YAML::Key << "transforms" << YAML::Value << f.transforms();
-  out << YAML::Key << "blocks" << YAML::Value << f.blocks();
-  out << YAML::Key << "batch_norm" << YAML::Value << f.batch_norm();
-  out << YAML::Key << "seed" << YAML::Value << f.seed();
-  // Box support is always the parameters' box (CheckSupport), so a word says it.
-  out << YAML::Key << "support" << YAML::Value << (f.bounded() ? "box" : "unbounded");
+  if (c.nsf) {
+    // A MAF's metadata names no type (every file before NSF is a MAF), so that
+    // MAF certificates stay byte-identical to the ones older ivpost writes.
+    const auto& f = c.nsf_options;
+    out << YAML::Key << "type" << YAML::Value << "nsf";
+    out << YAML::Key << "features" << YAML::Value << f.features();
+    out << YAML::Key << "context_features" << YAML::Value << f.context_features();
+    out << YAML::Key << "hidden" << YAML::Value << f.hidden();
+    out << YAML::Key << "transforms" << YAML::Value << f.transforms();
+    out << YAML::Key << "bins" << YAML::Value << f.bins();
+    out << YAML::Key << "tail_bound" << YAML::Value << f.tail_bound();
+    out << YAML::Key << "blocks" << YAML::Value << f.blocks();
+    out << YAML::Key << "context_layers" << YAML::Value << f.context_layers();
+    out << YAML::Key << "lu_linear" << YAML::Value << f.lu_linear();
+    out << YAML::Key << "seed" << YAML::Value << f.seed();
+    out << YAML::Key << "support" << YAML::Value << (f.bounded() ? "box" : "unbounded");
+  } else {
+    const auto& f = c.flow_options;
+    out << YAML::Key << "features" << YAML::Value << f.features();
+    out << YAML::Key << "context_features" << YAML::Value << f.context_features();
+    out << YAML::Key << "hidden" << YAML::Value << f.hidden();
+    out << YAML::Key << "transforms" << YAML::Value << f.transforms();
+    out << YAML::Key << "blocks" << YAML::Value << f.blocks();
+    out << YAML::Key << "batch_norm" << YAML::Value << f.batch_norm();
+    out << YAML::Key << "seed" << YAML::Value << f.seed();
+    // Box support is always the parameters' box (CheckSupport), so a word says it.
+    out << YAML::Key << "support" << YAML::Value << (f.bounded() ? "box" : "unbounded");
+  }
   out << YAML::EndMap;
   const auto& s = c.sampling;
   out << YAML::Key << "sampling" << YAML::Value << YAML::BeginMap;
@@ -81,15 +99,23 @@ T Get(const YAML::Node& node, const char* key, const std::string& path) {
 // A flow with box support must live on exactly the certificate's parameter
 // box: the metadata records only "box", and the loader rebuilds the bounds
 // from the parameters.
-void CheckSupport(const Certificate& c) {
-  const flows::MafOptions& f = c.flow->options();
-  if (f.bounded() != c.flow_options.bounded()) {
+template <typename Options>
+void CheckSupport(const Certificate& c, const Options& f, const Options& recorded) {
+  if (f.bounded() != recorded.bounded()) {
     throw std::invalid_argument(
         "SaveCertificate: flow_options and the flow disagree on box support");
   }
   if (f.bounded() && (f.support_low() != c.space.low() || f.support_high() != c.space.high())) {
     throw std::invalid_argument(
         "SaveCertificate: the flow's box support is not the certificate's parameter box");
+  }
+}
+
+void CheckSupport(const Certificate& c) {
+  if (c.nsf) {
+    CheckSupport(c, c.nsf->options(), c.nsf_options);
+  } else {
+    CheckSupport(c, c.flow->options(), c.flow_options);
   }
 }
 
@@ -105,18 +131,51 @@ void RequireFiniteContents(const Certificate& c, const std::string& path) {
   if (!finite(c.condition)) {
     throw std::runtime_error(path + ": corrupt: non-finite values in r* (condition)");
   }
-  for (const auto& p : c.flow->named_parameters()) {
+  const flows::Flow flow = c.estimator();
+  for (const auto& p : flow->named_parameters()) {
     io::RequireFinite(p.value(), path, "flow parameter", p.key());
   }
-  for (const auto& b : c.flow->named_buffers()) {
+  for (const auto& b : flow->named_buffers()) {
     io::RequireFinite(b.value(), path, "flow buffer", b.key());
+  }
+}
+
+// The bounds the spec puts on NSF's options (experiment/spec.cc), checked
+// before the module is built so that a corrupt file gets one line, not a
+// multi-line c10::Error from a zero-width Linear.
+void CheckNsfOptions(const flows::NsfOptions& o, const std::string& path) {
+  if (o.hidden() < 1 || o.transforms() < 1 || o.blocks() < 0 || o.bins() < 1 ||
+      o.context_layers() < 0 || !(o.tail_bound() > 0) || !std::isfinite(o.tail_bound())) {
+    throw std::runtime_error(
+        path + ": certificate metadata flow (nsf) has hidden " + std::to_string(o.hidden()) +
+        ", transforms " + std::to_string(o.transforms()) + ", blocks " +
+        std::to_string(o.blocks()) + ", bins " + std::to_string(o.bins()) + ", context_layers " +
+        std::to_string(o.context_layers()) + ", tail_bound " + std::to_string(o.tail_bound()) +
+        "; expected hidden, transforms, bins >= 1, blocks, context_layers >= 0, tail_bound > 0");
   }
 }
 
 }  // namespace
 
+flows::Flow Certificate::estimator() const {
+  if (nsf) return flows::Flow(nsf);
+  return flows::Flow(flow);
+}
+
+flows::FlowOptions Certificate::estimator_options() const {
+  if (nsf) return flows::FlowOptions(nsf_options);
+  return flows::FlowOptions(flow_options);
+}
+
+void Certificate::set_estimator(const flows::Flow& f) {
+  flow = f.maf();
+  nsf = f.nsf();
+  if (flow) flow_options = flow->options();
+  if (nsf) nsf_options = nsf->options();
+}
+
 Posterior Certificate::MakePosterior() const {
-  return Posterior(flow, BoxUniform(space), sampling);
+  return Posterior(estimator(), BoxUniform(space), sampling);
 }
 
 at::Tensor Certificate::condition_tensor() const {
@@ -124,16 +183,22 @@ at::Tensor Certificate::condition_tensor() const {
 }
 
 void SaveCertificate(const Certificate& certificate, const std::string& path) {
-  if (!certificate.flow)
+  if (!certificate.flow && !certificate.nsf)
     throw std::invalid_argument("SaveCertificate: the certificate has no flow");
+  if (certificate.flow && certificate.nsf)
+    throw std::invalid_argument("SaveCertificate: the certificate has both a MAF and an NSF");
   CheckSupport(certificate);
   torch::serialize::OutputArchive archive;
   archive.write("format", c10::IValue(std::string(kFormatTag)));
-  const int64_t version = certificate.flow->options().bounded() ? kCertificateFormatVersion : 1;
+  // The oldest version that can hold this file (certificate.h), so that older
+  // readers keep reading what they can.
+  const int64_t version = certificate.nsf                              ? kCertificateFormatVersion
+                          : certificate.flow->options().bounded() ? int64_t{2}
+                                                                  : int64_t{1};
   archive.write("format_version", c10::IValue(version));
   archive.write("metadata", c10::IValue(MetadataYaml(certificate)));
   torch::serialize::OutputArchive flow_archive;
-  certificate.flow->save(flow_archive);
+  certificate.estimator()->save(flow_archive);
   archive.write("flow", flow_archive);
   io::SaveVerifiedArchive(archive, path);
 }
@@ -185,23 +250,49 @@ static Certificate ReadCertificate(const std::string& path) {
   c.context_names = Get<std::vector<std::string>>(meta, "context_names", path);
   const YAML::Node f = meta["flow"];
   if (!f) throw std::runtime_error(path + ": certificate metadata lacks 'flow'");
-  c.flow_options = flows::MafOptions(Get<int64_t>(f, "features", path),
-                                     Get<int64_t>(f, "context_features", path))
-                       .hidden(Get<int64_t>(f, "hidden", path))
-                       .transforms(Get<int64_t>(f, "transforms", path))
-                       .blocks(Get<int64_t>(f, "blocks", path))
-                       .batch_norm(Get<bool>(f, "batch_norm", path))
-                       .seed(Get<uint64_t>(f, "seed", path));
+  // Absent before version 3: those flows are all MAFs.
+  const std::string type = f["type"] ? Get<std::string>(f, "type", path) : "maf";
+  if (type != "maf" && type != "nsf") {
+    throw std::runtime_error(path + ": certificate metadata flow.type is '" + type +
+                             "'; expected maf or nsf");
+  }
+  const bool is_nsf = type == "nsf";
+  if (is_nsf) {
+    c.nsf_options = flows::NsfOptions(Get<int64_t>(f, "features", path),
+                                      Get<int64_t>(f, "context_features", path))
+                        .hidden(Get<int64_t>(f, "hidden", path))
+                        .transforms(Get<int64_t>(f, "transforms", path))
+                        .bins(Get<int64_t>(f, "bins", path))
+                        .tail_bound(Get<double>(f, "tail_bound", path))
+                        .blocks(Get<int64_t>(f, "blocks", path))
+                        .context_layers(Get<int64_t>(f, "context_layers", path))
+                        .lu_linear(Get<bool>(f, "lu_linear", path))
+                        .seed(Get<uint64_t>(f, "seed", path));
+  } else {
+    c.flow_options = flows::MafOptions(Get<int64_t>(f, "features", path),
+                                       Get<int64_t>(f, "context_features", path))
+                         .hidden(Get<int64_t>(f, "hidden", path))
+                         .transforms(Get<int64_t>(f, "transforms", path))
+                         .blocks(Get<int64_t>(f, "blocks", path))
+                         .batch_norm(Get<bool>(f, "batch_norm", path))
+                         .seed(Get<uint64_t>(f, "seed", path));
+  }
   // Absent in version 1 files: those flows are all unbounded.
   const std::string support = f["support"] ? Get<std::string>(f, "support", path) : "unbounded";
   if (support == "box") {
-    c.flow_options.support_low(c.space.low()).support_high(c.space.high());
+    if (is_nsf) {
+      c.nsf_options.support_low(c.space.low()).support_high(c.space.high());
+    } else {
+      c.flow_options.support_low(c.space.low()).support_high(c.space.high());
+    }
   } else if (support != "unbounded") {
     throw std::runtime_error(path + ": certificate metadata flow.support is '" + support +
                              "'; expected box or unbounded");
   }
-  if (c.flow_options.features() != c.space.dim() ||
-      c.flow_options.context_features() != static_cast<int64_t>(c.condition.size())) {
+  const flows::FlowOptions options =
+      is_nsf ? flows::FlowOptions(c.nsf_options) : flows::FlowOptions(c.flow_options);
+  if (options.features() != c.space.dim() ||
+      options.context_features() != static_cast<int64_t>(c.condition.size())) {
     throw std::runtime_error(path +
                              ": certificate flow dimensions do not match its parameters / r*");
   }
@@ -230,14 +321,24 @@ static Certificate ReadCertificate(const std::string& path) {
   // >= 0); a zero width made LibTorch's Linear throw a multi-line c10::Error
   // (found by fuzz_certificate, fuzz/regressions/certificate/zero_hidden).
   const auto& fo = c.flow_options;
-  if (fo.hidden() < 1 || fo.transforms() < 1 || fo.blocks() < 0) {
+  if (is_nsf) {
+    CheckNsfOptions(c.nsf_options, path);
+  } else if (fo.hidden() < 1 || fo.transforms() < 1 || fo.blocks() < 0) {
     throw std::runtime_error(
         path + ": certificate metadata flow has hidden " + std::to_string(fo.hidden()) +
         ", transforms " + std::to_string(fo.transforms()) + ", blocks " +
         std::to_string(fo.blocks()) + "; expected hidden >= 1, transforms >= 1, blocks >= 0");
   }
   try {
-    c.flow = flows::Maf(c.flow_options);
+    if (is_nsf) {
+      try {
+        c.nsf = flows::Nsf(c.nsf_options);
+      } catch (const std::invalid_argument& e) {  // NsfImpl's own checks
+        throw std::runtime_error(path + ": certificate flow options are invalid: " + e.what());
+      }
+    } else {
+      c.flow = flows::Maf(c.flow_options);
+    }
   } catch (const c10::Error& e) {
     throw std::runtime_error(path +
                              ": certificate flow options are invalid: " + io::ErrorFirstLine(e));
@@ -247,7 +348,7 @@ static Certificate ReadCertificate(const std::string& path) {
   try {
     torch::serialize::InputArchive flow_archive;
     archive.read("flow", flow_archive);
-    c.flow->load(flow_archive);
+    c.estimator()->load(flow_archive);
   } catch (const c10::Error& e) {
     throw std::runtime_error(path + ": certificate flow weights do not match its options: " +
                              e.what_without_backtrace());
@@ -255,7 +356,7 @@ static Certificate ReadCertificate(const std::string& path) {
     throw std::runtime_error(path +
                              ": certificate flow weights do not match its options: " + e.what());
   }
-  c.flow->eval();
+  c.estimator()->eval();
   RequireFiniteContents(c, path);
   return c;
 }

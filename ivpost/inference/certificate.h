@@ -1,5 +1,5 @@
 // A policy certificate: the posterior q(theta | r*) with everything needed to
-// use it alone — flow options and weights (z-score statistics and
+// use it alone — the estimator's type, options and weights (z-score statistics and
 // permutations are buffers of the flow), parameter names and ranges, r*, and
 // provenance. One file, a torch archive: format tag, a YAML metadata text, and
 // the flow's parameters and buffers.
@@ -8,7 +8,7 @@
 #include <string>
 #include <vector>
 
-#include "ivpost/flows/maf.h"
+#include "ivpost/flows/conditional_flow.h"
 #include "ivpost/inference/options.h"
 #include "ivpost/inference/parameter_space.h"
 #include "ivpost/inference/posterior.h"
@@ -20,7 +20,12 @@ namespace ivpost::inference {
 /// certificate with an unbounded flow is still written as version 1, so that
 /// older readers keep reading it; one with box support is version 2, which
 /// they refuse rather than misread as an unbounded flow.
-constexpr int64_t kCertificateFormatVersion = 2;
+/// 3: the estimator may be a neural spline flow (metadata flow.type: nsf, with
+/// NSF's options). Only NSF certificates are written as version 3; a reader
+/// of versions <= 2 refuses them ("format version 3 is newer than this ivpost
+/// reads") instead of building a MAF from NSF weights. MAF certificates keep
+/// versions 1 and 2 and name no type (type absent = maf).
+constexpr int64_t kCertificateFormatVersion = 3;
 
 struct CertificateProvenance {
   std::string name;       ///< experiment name
@@ -44,13 +49,27 @@ struct CertificateCalibration {
 
 struct Certificate {
   ParameterSpace space;
+  /// The estimator: a MAF certificate (every file that names no flow.type) sets
+  /// flow_options and flow; an NSF certificate sets nsf_options and nsf and
+  /// leaves flow null. Exactly one of flow and nsf is set; estimator() and
+  /// set_estimator() read and write whichever it is.
   flows::MafOptions flow_options;
   flows::Maf flow{nullptr};
+  flows::NsfOptions nsf_options;
+  flows::Nsf nsf{nullptr};
   std::vector<double> condition;           ///< r*, one entry per context column
   std::vector<std::string> context_names;  ///< e.g. {"reward"}
   PosteriorSamplingOptions sampling;
   CertificateProvenance provenance;
   CertificateCalibration calibration;
+
+  /// The estimator, whichever type (a handle sharing flow or nsf; null if neither is set).
+  flows::Flow estimator() const;
+  /// The estimator's type and options (flow_options or nsf_options).
+  flows::FlowOptions estimator_options() const;
+  /// Sets flow and flow_options (MAF) or nsf and nsf_options (NSF) from `flow`,
+  /// sharing it, and clears the other pair.
+  void set_estimator(const flows::Flow& flow);
 
   /// The support-aware posterior over this certificate's flow.
   Posterior MakePosterior() const;

@@ -469,6 +469,10 @@ c10::List<std::string> StringList(const std::vector<std::string>& v) {
 }  // namespace
 
 torch::jit::Module ExportCertificateModule(const Certificate& cert) {
+  if (cert.nsf) {
+    // The TorchScript below is MAF's pass; NSF's (spline search, LU layers) is not written yet.
+    throw std::invalid_argument("export-cert supports MAF certificates only; this one is nsf");
+  }
   if (!cert.flow)
     throw std::invalid_argument("ExportCertificateModule: the certificate has no flow");
   const flows::MafImpl& flow = *cert.flow;

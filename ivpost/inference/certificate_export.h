@@ -39,7 +39,9 @@ constexpr int64_t kCertificateModuleFormatVersion = 1;
 /// Posterior::Acceptance(r*) once (10000 flow draws) for the `r_star_acceptance`
 /// attribute. Throws std::invalid_argument for a certificate without a flow,
 /// dimensions that disagree (flow vs parameters, r*, context names), or
-/// non-finite flow tensors, naming what is wrong.
+/// non-finite flow tensors, naming what is wrong, and for an NSF certificate
+/// (only MAF's TorchScript is written): "export-cert supports MAF certificates
+/// only; this one is nsf".
 torch::jit::Module ExportCertificateModule(const Certificate& certificate);
 
 /// ExportCertificateModule, then saves it to `out_path` atomically (write,

@@ -28,11 +28,11 @@ std::string ContextString(const at::Tensor& context) {
 
 }  // namespace
 
-Posterior::Posterior(flows::Maf flow, BoxUniform prior, PosteriorSamplingOptions options)
+Posterior::Posterior(flows::Flow flow, BoxUniform prior, PosteriorSamplingOptions options)
     : flow_(std::move(flow)), prior_(std::move(prior)), options_(options) {
-  if (flow_->options().features() != prior_.space().dim()) {
-    throw std::invalid_argument("posterior: flow has " +
-                                std::to_string(flow_->options().features()) +
+  if (!flow_) throw std::invalid_argument("posterior: no flow");
+  if (flow_->features() != prior_.space().dim()) {
+    throw std::invalid_argument("posterior: flow has " + std::to_string(flow_->features()) +
                                 " features but the prior " + std::to_string(prior_.space().dim()));
   }
   flow_->eval();

@@ -12,7 +12,7 @@
 #include <stdexcept>
 #include <vector>
 
-#include "ivpost/flows/maf.h"
+#include "ivpost/flows/conditional_flow.h"
 #include "ivpost/inference/options.h"
 #include "ivpost/inference/parameter_space.h"
 
@@ -26,7 +26,7 @@ class SamplingError : public std::runtime_error {
 
 class Posterior {
  public:
-  Posterior(flows::Maf flow, BoxUniform prior, PosteriorSamplingOptions options = {});
+  Posterior(flows::Flow flow, BoxUniform prior, PosteriorSamplingOptions options = {});
 
   /// n samples [n, D] of q(. | context) inside the prior support. context [C]
   /// or [1, C]. Batches grow with the observed acceptance (sbi: min(10000,
@@ -52,12 +52,12 @@ class Posterior {
   /// (deterministic: its own generator seeded from the context values).
   double Acceptance(const at::Tensor& context, int64_t n = 10000) const;
 
-  const flows::Maf& flow() const { return flow_; }
+  const flows::Flow& flow() const { return flow_; }
   const BoxUniform& prior() const { return prior_; }
   const PosteriorSamplingOptions& options() const { return options_; }
 
  private:
-  flows::Maf flow_;
+  flows::Flow flow_;
   BoxUniform prior_;
   PosteriorSamplingOptions options_;
   mutable std::mutex cache_mutex_;

@@ -17,8 +17,8 @@ namespace {
 using util::Clock;
 using util::SecondsSince;
 
-flows::Maf MakeInitializedFlow(const flows::MafOptions& options, uint64_t seed) {
-  flows::Maf flow(options);
+flows::Flow MakeInitializedFlow(const flows::FlowOptions& options, uint64_t seed) {
+  flows::Flow flow = flows::MakeFlow(options);
   InitializeFlowParameters(*flow, MakeGenerator(seed, 0, Stream::kInit));
   return flow;
 }
@@ -45,7 +45,7 @@ std::vector<double> ChooseCondition(const ConditionRule& rule, const Dataset& da
 }
 
 SequentialInference::SequentialInference(ParameterSpace space, Simulator& simulator,
-                                         flows::MafOptions flow_options, SequentialOptions options,
+                                         flows::FlowOptions flow_options, SequentialOptions options,
                                          c10::Device device)
     : prior_(std::move(space)),
       simulator_(simulator),
@@ -169,6 +169,10 @@ void SequentialInference::SaveCheckpoint(const std::string& path) const {
   archive.write("x", data_.x());
   archive.write("round", data_.round());
   archive.write("valid", data_.valid());
+  // Written for NSF only, so that a MAF checkpoint stays what older ivpost
+  // writes; absent means maf.
+  if (flow_->type() != flows::FlowType::kMaf)
+    archive.write("flow_type", c10::IValue(std::string(flows::FlowTypeName(flow_->type()))));
   torch::serialize::OutputArchive flow_archive;
   flow_->save(flow_archive);
   archive.write("flow", flow_archive);
@@ -257,6 +261,14 @@ void SequentialInference::LoadCheckpoint(const std::string& path) {
     const int64_t k = present[i].item<int64_t>();
     const at::Tensor idx = at::nonzero(rounds.eq(k)).flatten();
     restored.Append(theta.index_select(0, idx), x.index_select(0, idx), k);
+  }
+  std::string saved_type = "maf";
+  if (c10::IValue type; archive.try_read("flow_type", type)) {
+    saved_type = type.isString() ? type.toStringRef() : "?";
+  }
+  if (saved_type != flows::FlowTypeName(flow_->type())) {
+    throw std::runtime_error(path + ": checkpoint flow is " + saved_type + ", the spec's " +
+                             flows::FlowTypeName(flow_->type()) + " (inference.flow.type)");
   }
   try {
     torch::serialize::InputArchive flow_archive;

@@ -14,7 +14,7 @@
 #include <string>
 #include <vector>
 
-#include "ivpost/flows/maf.h"
+#include "ivpost/flows/conditional_flow.h"
 #include "ivpost/inference/apt_trainer.h"
 #include "ivpost/inference/dataset.h"
 #include "ivpost/inference/options.h"
@@ -60,7 +60,8 @@ std::vector<double> ChooseCondition(const ConditionRule& rule, const Dataset& da
 
 class SequentialInference {
  public:
-  SequentialInference(ParameterSpace space, Simulator& simulator, flows::MafOptions flow_options,
+  /// `flow_options` picks the estimator (MafOptions or NsfOptions convert to it).
+  SequentialInference(ParameterSpace space, Simulator& simulator, flows::FlowOptions flow_options,
                       SequentialOptions options, c10::Device device = c10::Device(c10::kCPU));
 
   /// Runs rounds next_round()..options.rounds-1. A SimulatorError or training
@@ -79,10 +80,10 @@ class SequentialInference {
   int64_t next_round() const { return next_round_; }
   const Dataset& data() const { return data_; }
   const std::vector<double>& condition() const { return condition_; }
-  const flows::Maf& flow() const { return flow_; }
+  const flows::Flow& flow() const { return flow_; }
   const ParameterSpace& space() const { return prior_.space(); }
   const SequentialOptions& options() const { return options_; }
-  const flows::MafOptions& flow_options() const { return flow_options_; }
+  const flows::FlowOptions& flow_options() const { return flow_options_; }
   /// q(. | r*) inside the prior; valid once a round has completed.
   Posterior posterior() const;
 
@@ -91,10 +92,10 @@ class SequentialInference {
 
   BoxUniform prior_;
   Simulator& simulator_;
-  flows::MafOptions flow_options_;
+  flows::FlowOptions flow_options_;
   SequentialOptions options_;
   c10::Device device_;
-  flows::Maf flow_{nullptr};
+  flows::Flow flow_;
   AptTrainer trainer_;
   Dataset data_;
   std::vector<double> condition_;

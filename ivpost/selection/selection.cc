@@ -25,7 +25,7 @@ std::string CriterionName(Criterion c) { return c == Criterion::kLogProb ? "logp
 const inference::Posterior& Candidate::posterior() const {
   if (!posterior_) {
     posterior_ = std::make_shared<const inference::Posterior>(
-        certificate.flow, inference::BoxUniform(certificate.space), certificate.sampling);
+        certificate.estimator(), inference::BoxUniform(certificate.space), certificate.sampling);
   }
   return *posterior_;
 }
