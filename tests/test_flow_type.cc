@@ -226,6 +226,47 @@ TEST(NsfCertificate, RoundTripsAsFormatThreeWithItsOptionsAndBitIdenticalLogProb
   EXPECT_EQ(inference::LoadCertificate((dir / "maf.pt").string()).estimator_options().type,
             flows::FlowType::kMaf);
 
+  // An unknown type, and a newer format (what an ivpost before NSF says of an
+  // NSF file, with its own number), give one line naming the file.
+  const inference::Certificate nsf = NsfCertificate(false);
+  inference::SaveCertificate(nsf, (dir / "nsf.pt").string());
+  torch::serialize::InputArchive in =
+      io::LoadVerifiedArchive((dir / "nsf.pt").string(), "?").archive;
+  c10::IValue metadata;
+  in.read("metadata", metadata);
+  auto rewrite = [&](const std::string& name, int64_t version, const std::string& from,
+                     const std::string& to) {
+    std::string text = metadata.toStringRef();
+    const size_t at = text.find(from);
+    EXPECT_NE(at, std::string::npos) << text;
+    if (at != std::string::npos) text.replace(at, from.size(), to);
+    torch::serialize::OutputArchive out;
+    out.write("format", c10::IValue(std::string("ivpost-certificate")));
+    out.write("format_version", c10::IValue(version));
+    out.write("metadata", c10::IValue(text));
+    torch::serialize::OutputArchive flow;
+    nsf.nsf->save(flow);
+    out.write("flow", flow);
+    const std::string path = (dir / name).string();
+    io::SaveVerifiedArchive(out, path);
+    try {
+      inference::LoadCertificate(path);
+    } catch (const std::runtime_error& e) {
+      return std::string(e.what());
+    }
+    return std::string("no error");
+  };
+  EXPECT_EQ(rewrite("mdn.pt", 3, "type: nsf", "type: mdn"),
+            (dir / "mdn.pt").string() +
+                ": certificate metadata flow.type is 'mdn'; expected maf or nsf");
+  EXPECT_EQ(rewrite("v4.pt", 4, "type: nsf", "type: nsf"),
+            (dir / "v4.pt").string() +
+                ": certificate format version 4 is newer than this ivpost reads (3)");
+  EXPECT_NE(rewrite("bins.pt", 3, "bins: 4", "bins: 0").find("bins 0"), std::string::npos);
+  // NSF weights under MAF metadata are refused, not misread.
+  const std::string as_maf = rewrite("as_maf.pt", 3, "type: nsf", "type: maf");
+  EXPECT_NE(as_maf.find("lacks 'batch_norm'"), std::string::npos) << as_maf;
+
   // export-cert's TorchScript is MAF's: an NSF certificate is refused in one line.
   try {
     inference::ExportCertificateModule(NsfCertificate(true));

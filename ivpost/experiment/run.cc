@@ -737,9 +737,8 @@ std::vector<io::HParam> RunHParams(const ExperimentSpec& spec) {
       HParam::String("simulator", spec.simulator.type, "simulator.type"),
       HParam::String("policy", spec.simulator.policy, "simulator.policy as the spec gives it"),
       HParam::String("parameters", parameters, "the inferred parameters, in order"),
-      // One flow type so far; the column is there so that runs of other
-      // estimators line up with these.
-      HParam::String("flow", "maf", "the density estimator"),
+      HParam::String("flow", flows::FlowTypeName(spec.flow_type),
+                     "the density estimator"),
       HParam::Number("flow_transforms", static_cast<double>(spec.flow.transforms())),
       HParam::Number("flow_hidden", static_cast<double>(spec.flow.hidden())),
       HParam::Number("flow_blocks", static_cast<double>(spec.flow.blocks())),
