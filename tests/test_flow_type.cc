@@ -9,6 +9,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
 #include <string>
 
 #include "ivpost/envs/analytic/linear_gaussian.h"
@@ -330,6 +331,29 @@ TEST(NsfRun, WritesACertificateThatLoadsSamplesInsideTheBoxAndRefusesExport) {
   EXPECT_TRUE(at::equal(inference::LoadCertificate(cert_path)
                             .MakePosterior()
                             .LogProb(samples, c.condition_tensor()),
+                        post.LogProb(samples, c.condition_tensor())));
+
+  // A run stopped after round 1 and resumed to 2 rounds (inference.rounds
+  // raised in its spec.yaml) ends with the uninterrupted run's certificate.
+  const fs::path part = dir / "part";
+  r = Ivpost("run " + spec.string() + " --set inference.rounds=1 --out " + part.string());
+  ASSERT_EQ(r.code, 0) << r.output;
+  std::string recorded;
+  {
+    std::ifstream in(part / "spec.yaml");
+    recorded.assign(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+  }
+  ASSERT_NE(recorded.find("type: nsf"), std::string::npos) << recorded;
+  const size_t at = recorded.find("rounds: 1");
+  ASSERT_NE(at, std::string::npos) << recorded;
+  recorded.replace(at, 9, "rounds: 2");
+  std::ofstream(part / "spec.yaml") << recorded;
+  r = Ivpost("run --resume " + part.string());
+  ASSERT_EQ(r.code, 0) << r.output;
+  const inference::Certificate resumed =
+      inference::LoadCertificate((part / "certificate.pt").string());
+  EXPECT_EQ(resumed.provenance.rounds, 2);
+  EXPECT_TRUE(at::equal(resumed.MakePosterior().LogProb(samples, c.condition_tensor()),
                         post.LogProb(samples, c.condition_tensor())));
   ::unsetenv("IVPOST_TOOLS_DIR");
   fs::remove_all(dir);
