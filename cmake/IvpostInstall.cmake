@@ -18,10 +18,14 @@ set(IVPOST_PUBLIC_HEADERS
   envs/env_options.h
   experiment/run.h
   experiment/spec.h
+  flows/conditional_flow.h
+  flows/flow_options.h
   flows/fused_flow.h
   flows/made.h
   flows/maf.h
   flows/maf_options.h
+  flows/nsf.h
+  flows/nsf_options.h
   inference/apt_trainer.h
   inference/certificate.h
   inference/dataset.h
