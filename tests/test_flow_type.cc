@@ -51,8 +51,8 @@ size_t Lines(const std::string& s) {
 }
 
 fs::path TempDir(const std::string& name) {
-  const fs::path dir = fs::temp_directory_path() /
-                       ("ivpost_flowtype_" + std::to_string(::getpid()) + "_" + name);
+  const fs::path dir =
+      fs::temp_directory_path() / ("ivpost_flowtype_" + std::to_string(::getpid()) + "_" + name);
   fs::remove_all(dir);
   fs::create_directories(dir);
   return dir;
@@ -177,8 +177,8 @@ inference::Certificate NsfCertificate(bool box) {
   c.condition = {0.3, -0.4};
   c.context_names = {"x0", "x1"};
   const flows::Flow flow = flows::MakeFlow(SmallNsf(box));
-  inference::InitializeFlowParameters(
-      *flow, inference::MakeGenerator(4, 0, inference::Stream::kInit));
+  inference::InitializeFlowParameters(*flow,
+                                      inference::MakeGenerator(4, 0, inference::Stream::kInit));
   flow->FitStandardization(at::rand({50, 2}) * 6 - 3, at::randn({50, 2}));
   flow->eval();
   c.set_estimator(flow);
@@ -257,9 +257,9 @@ TEST(NsfCertificate, RoundTripsAsFormatThreeWithItsOptionsAndBitIdenticalLogProb
     }
     return std::string("no error");
   };
-  EXPECT_EQ(rewrite("mdn.pt", 3, "type: nsf", "type: mdn"),
-            (dir / "mdn.pt").string() +
-                ": certificate metadata flow.type is 'mdn'; expected maf or nsf");
+  EXPECT_EQ(
+      rewrite("mdn.pt", 3, "type: nsf", "type: mdn"),
+      (dir / "mdn.pt").string() + ": certificate metadata flow.type is 'mdn'; expected maf or nsf");
   EXPECT_EQ(rewrite("v4.pt", 4, "type: nsf", "type: nsf"),
             (dir / "v4.pt").string() +
                 ": certificate format version 4 is newer than this ivpost reads (3)");
@@ -328,10 +328,9 @@ TEST(NsfRun, WritesACertificateThatLoadsSamplesInsideTheBoxAndRefusesExport) {
   // Resume of a complete run is a no-op that keeps the certificate.
   r = Ivpost("run --resume " + run.string());
   EXPECT_EQ(r.code, 0) << r.output;
-  EXPECT_TRUE(at::equal(inference::LoadCertificate(cert_path)
-                            .MakePosterior()
-                            .LogProb(samples, c.condition_tensor()),
-                        post.LogProb(samples, c.condition_tensor())));
+  EXPECT_TRUE(at::equal(
+      inference::LoadCertificate(cert_path).MakePosterior().LogProb(samples, c.condition_tensor()),
+      post.LogProb(samples, c.condition_tensor())));
 
   // A run stopped after round 1 and resumed to 2 rounds (inference.rounds
   // raised in its spec.yaml) ends with the uninterrupted run's certificate.
@@ -400,8 +399,9 @@ TEST(FlowTypeSpec, DefaultsToMafAndValidatesTheKeysOfEachType) {
   EXPECT_EQ(fo.nsf.seed(), nsf.seed);
   EXPECT_TRUE(fo.nsf.bounded());  // the default support: the box
   EXPECT_EQ(fo.nsf.support_high(), std::vector<double>({1.0}));
-  EXPECT_EQ(experiment::FlowOptionsOf(experiment::ParseSpec(WithFlow("{type: maf}"), "x.yaml")).type,
-            flows::FlowType::kMaf);
+  EXPECT_EQ(
+      experiment::FlowOptionsOf(experiment::ParseSpec(WithFlow("{type: maf}"), "x.yaml")).type,
+      flows::FlowType::kMaf);
 
   EXPECT_EQ(SpecError(WithFlow("{type: mdn}")),
             "x.yaml:6: inference.flow.type: unknown flow type 'mdn' (expected one of: maf, nsf)");

@@ -176,8 +176,7 @@ void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim,
 
 void ParseInference(const Doc& root, int64_t context_dim,
                     const std::vector<ParameterSpec>& parameters, inference::SequentialOptions* inf,
-                    flows::MafOptions* flow, flows::FlowType* flow_type,
-                    flows::NsfOptions* nsf) {
+                    flows::MafOptions* flow, flows::FlowType* flow_type, flows::NsfOptions* nsf) {
   const Doc* i = root.Find("inference");
   if (i == nullptr) return;
   const std::string p = "inference";

@@ -90,9 +90,9 @@ class ConditionalFlow {
 class Flow {
  public:
   Flow() = default;
-  Flow(std::nullptr_t) {}     // NOLINT: as a module holder
-  Flow(Maf flow);             // NOLINT: the same MafImpl, shared
-  Flow(Nsf flow);             // NOLINT: the same NsfImpl, shared
+  Flow(std::nullptr_t) {}  // NOLINT: as a module holder
+  Flow(Maf flow);          // NOLINT: the same MafImpl, shared
+  Flow(Nsf flow);          // NOLINT: the same NsfImpl, shared
   explicit Flow(std::shared_ptr<ConditionalFlow> impl) : impl_(std::move(impl)) {}
 
   ConditionalFlow* operator->() const { return impl_.get(); }

@@ -192,7 +192,7 @@ void SaveCertificate(const Certificate& certificate, const std::string& path) {
   archive.write("format", c10::IValue(std::string(kFormatTag)));
   // The oldest version that can hold this file (certificate.h), so that older
   // readers keep reading what they can.
-  const int64_t version = certificate.nsf                              ? kCertificateFormatVersion
+  const int64_t version = certificate.nsf                         ? kCertificateFormatVersion
                           : certificate.flow->options().bounded() ? int64_t{2}
                                                                   : int64_t{1};
   archive.write("format_version", c10::IValue(version));
