@@ -18,6 +18,7 @@ set(IVPOST_PUBLIC_HEADERS
   envs/env_options.h
   experiment/run.h
   experiment/spec.h
+  flows/box_support.h
   flows/conditional_flow.h
   flows/flow_options.h
   flows/fused_flow.h

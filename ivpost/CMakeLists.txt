@@ -34,6 +34,7 @@ set(IVPOST_FLOWS_SOURCES
   flows/fused/kernels_avx512.cc
   flows/fused/passes.cc
   flows/fused/plan.cc
+  flows/box_support.cc
   flows/made.cc
   flows/conditional_flow.cc
   flows/maf.cc

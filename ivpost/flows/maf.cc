@@ -12,6 +12,7 @@
 #include <stdexcept>
 #include <string>
 
+#include "ivpost/flows/box_support.h"
 #include "ivpost/util/shape_string.h"
 
 namespace ivpost::flows {
@@ -70,22 +71,9 @@ void MafImpl::reset() {
         register_buffer("inverse_permutation_" + std::to_string(k), at::argsort(perm)));
   }
   if (options_.bounded() || !options_.support_high().empty()) {
-    const auto& lo = options_.support_low();
-    const auto& hi = options_.support_high();
-    if (static_cast<int64_t>(lo.size()) != d || static_cast<int64_t>(hi.size()) != d) {
-      throw std::invalid_argument("MAF: box support needs " + std::to_string(d) +
-                                  " low and high values, got " + std::to_string(lo.size()) +
-                                  " and " + std::to_string(hi.size()));
-    }
-    for (int64_t i = 0; i < d; ++i) {
-      if (!(std::isfinite(lo[i]) && std::isfinite(hi[i]) && lo[i] < hi[i])) {
-        throw std::invalid_argument("MAF: box support dimension " + std::to_string(i) + " is [" +
-                                    std::to_string(lo[i]) + ", " + std::to_string(hi[i]) +
-                                    "]; expected finite low < high");
-      }
-    }
-    support_low_ = register_buffer("support_low", at::tensor(lo, at::kDouble).to(at::kFloat));
-    support_high_ = register_buffer("support_high", at::tensor(hi, at::kDouble).to(at::kFloat));
+    auto [lo, hi] = BoxSupportBounds("MAF", d, options_.support_low(), options_.support_high());
+    support_low_ = register_buffer("support_low", lo);
+    support_high_ = register_buffer("support_high", hi);
   } else {
     support_low_ = support_high_ = at::Tensor();
   }
@@ -127,19 +115,7 @@ at::Tensor MafImpl::CheckContext(const at::Tensor& context, const char* what) co
 
 std::pair<at::Tensor, at::Tensor> MafImpl::ToUnbounded(const at::Tensor& theta) const {
   if (!options_.bounded()) return {theta, at::Tensor()};
-  // In double: log u and log(1 - u) near a face lose nothing to rounding.
-  const at::Tensor lo = support_low_.to(at::kDouble), width = support_high_.to(at::kDouble) - lo;
-  const at::Tensor u = (theta.to(at::kDouble) - lo) / width;
-  const at::Tensor inside = ((u >= 0) & (u <= 1)).all(1);  // NaN rows are outside
-  // Rows outside get u = 1/2 so that no NaN or infinity enters the MADEs;
-  // their log-determinant is -inf, and so is their log q.
-  const at::Tensor uc = at::where(inside.unsqueeze(1), u, at::full_like(u, 0.5))
-                            .clamp(kSupportEpsilon, 1.0 - kSupportEpsilon);
-  const at::Tensor log_u = at::log(uc), log_1mu = at::log1p(-uc);
-  const at::Tensor logdet = (-at::log(width) - log_u - log_1mu).sum(1);
-  return {(log_u - log_1mu).to(at::kFloat),
-          at::where(inside, logdet, at::full_like(logdet, -std::numeric_limits<double>::infinity()))
-              .to(at::kFloat)};
+  return BoxToUnbounded(theta, support_low_, support_high_);
 }
 
 at::Tensor MafImpl::StandardizeContext(const at::Tensor& context) const {
@@ -253,9 +229,7 @@ at::Tensor MafImpl::Inverse(const at::Tensor& z, const at::Tensor& context) cons
   }
   y = y * theta_std_ + theta_mean_;
   if (!options_.bounded()) return y;
-  const at::Tensor lo = support_low_.to(at::kDouble);
-  return (lo + (support_high_.to(at::kDouble) - lo) * at::sigmoid(y.to(at::kDouble)))
-      .to(at::kFloat);
+  return BoxFromUnbounded(y, support_low_, support_high_);
 }
 
 at::Tensor MafImpl::Sample(int64_t n, const at::Tensor& context, at::Generator generator) const {

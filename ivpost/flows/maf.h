@@ -21,6 +21,7 @@
 
 #include <utility>
 
+#include "ivpost/flows/box_support.h"  // kSupportEpsilon
 #include "ivpost/flows/made.h"
 #include "ivpost/flows/maf_options.h"
 
@@ -31,12 +32,6 @@ constexpr double kThetaMinStd = 1e-14;
 constexpr double kContextMinStd = 1e-7;
 /// nflows MaskedAffineAutoregressiveTransform: scale = softplus(a) + 1e-3.
 constexpr double kScaleEpsilon = 1e-3;
-/// Box support: u is kept this far from 0 and 1, so that a float32 theta on a
-/// face (u exactly 0 or 1: a prior draw, or a sample whose logistic rounds to
-/// 1) gets a finite theta' (|theta'| <= 20.7) rather than an infinity. The
-/// smallest u > 0 a float32 theta reaches on FetchBox's ranges is ~6e-9 (mass
-/// one float step above 1 kg in [1, 20]), so no interior point is clamped.
-constexpr double kSupportEpsilon = 1e-9;
 
 class MafImpl : public torch::nn::Cloneable<MafImpl> {
  public:

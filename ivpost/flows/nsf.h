@@ -26,8 +26,8 @@
 // (sbi ContextSplineMap: Linear(C, H), ReLU, context_layers x [Linear(H, H),
 // ReLU], Linear(H, 3K - 1)), and there is no LU layer; the flow is then a
 // composition of context-dependent monotone splines, a full 1-D density.
-// Z-scoring and box support exactly as MAF (kThetaMinStd, kContextMinStd,
-// kSupportEpsilon from maf.h).
+// Z-scoring as MAF (kThetaMinStd, kContextMinStd from maf.h), box support by
+// the same functions (box_support.h).
 #pragma once
 
 #include <ATen/core/Generator.h>
