@@ -25,7 +25,8 @@ std::pair<at::Tensor, at::Tensor> BoxSupportBounds(const char* flow, int64_t d,
                                   "]; expected finite low < high");
     }
   }
-  return {at::tensor(low, at::kDouble).to(at::kFloat), at::tensor(high, at::kDouble).to(at::kFloat)};
+  return {at::tensor(low, at::kDouble).to(at::kFloat),
+          at::tensor(high, at::kDouble).to(at::kFloat)};
 }
 
 std::pair<at::Tensor, at::Tensor> BoxToUnbounded(const at::Tensor& theta, const at::Tensor& low,
