@@ -3,10 +3,8 @@
 // written, reloaded, sampled, refused by export-cert), NSF checkpoints and
 // resume, NSF certificates (format version 3) and the spec keys.
 #include <gtest/gtest.h>
-#include <sys/wait.h>
 
 #include <cmath>
-#include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <iterator>
@@ -21,27 +19,15 @@
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/inference/sequential.h"
 #include "ivpost/io/verified_archive.h"
+#include "tests/test_support.h"
 
 namespace ivpost {
 namespace {
 namespace fs = std::filesystem;
 
-struct Result {
-  int code = -1;
-  std::string output;  ///< stdout and stderr together
-};
-
 // Runs ivpost with `args` (no spaces in them) and waits for it.
-Result Ivpost(const std::string& args) {
-  Result r;
-  FILE* p = ::popen((std::string(IVPOST_BINARY) + " " + args + " 2>&1").c_str(), "r");
-  if (p == nullptr) return r;
-  char buf[4096];
-  size_t n = 0;
-  while ((n = std::fread(buf, 1, sizeof buf, p)) > 0) r.output.append(buf, n);
-  const int status = ::pclose(p);
-  r.code = WIFEXITED(status) ? WEXITSTATUS(status) : -2;
-  return r;
+testing::ShellResult Ivpost(const std::string& args) {
+  return testing::Shell(std::string(IVPOST_BINARY) + " " + args);
 }
 
 size_t Lines(const std::string& s) {
@@ -293,8 +279,8 @@ TEST(NsfRun, WritesACertificateThatLoadsSamplesInsideTheBoxAndRefusesExport) {
   const fs::path spec = dir / "spec.yaml";
   std::ofstream(spec) << kSpec;
   const fs::path run = dir / "run";
-  Result r = Ivpost("run " + spec.string() + " --out " + run.string());
-  ASSERT_EQ(r.code, 0) << r.output;
+  testing::ShellResult r = Ivpost("run " + spec.string() + " --out " + run.string());
+  ASSERT_EQ(r.code, 0) << r.out;
   const std::string cert_path = (run / "certificate.pt").string();
   EXPECT_EQ(FormatVersion(cert_path), 3);
   const inference::Certificate c = inference::LoadCertificate(cert_path);
@@ -311,23 +297,23 @@ TEST(NsfRun, WritesACertificateThatLoadsSamplesInsideTheBoxAndRefusesExport) {
 
   // The commands that load a certificate take it.
   r = Ivpost("sample " + cert_path + " -n 20 --seed 3");
-  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(r.code, 0) << r.out;
   std::ofstream(dir / "theta.csv") << "a,b\n0.1,0.2\n-1,2.5\n";
   r = Ivpost("log-prob " + cert_path + " --theta " + (dir / "theta.csv").string());
-  EXPECT_EQ(r.code, 0) << r.output;
-  EXPECT_EQ(r.output.find("inf"), std::string::npos) << r.output;
-  EXPECT_EQ(r.output.find("nan"), std::string::npos) << r.output;
+  EXPECT_EQ(r.code, 0) << r.out;
+  EXPECT_EQ(r.out.find("inf"), std::string::npos) << r.out;
+  EXPECT_EQ(r.out.find("nan"), std::string::npos) << r.out;
   r = Ivpost("export-cert " + cert_path + " " + (dir / "out.pt").string());
-  EXPECT_EQ(r.code, 1) << r.output;
-  EXPECT_NE(r.output.find("export-cert supports MAF certificates only; this one is nsf"),
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find("export-cert supports MAF certificates only; this one is nsf"),
             std::string::npos)
-      << r.output;
-  EXPECT_EQ(Lines(r.output), 1u) << r.output;
+      << r.out;
+  EXPECT_EQ(Lines(r.out), 1u) << r.out;
   EXPECT_FALSE(fs::exists(dir / "out.pt"));
 
   // Resume of a complete run is a no-op that keeps the certificate.
   r = Ivpost("run --resume " + run.string());
-  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(r.code, 0) << r.out;
   EXPECT_TRUE(at::equal(
       inference::LoadCertificate(cert_path).MakePosterior().LogProb(samples, c.condition_tensor()),
       post.LogProb(samples, c.condition_tensor())));
@@ -336,7 +322,7 @@ TEST(NsfRun, WritesACertificateThatLoadsSamplesInsideTheBoxAndRefusesExport) {
   // raised in its spec.yaml) ends with the uninterrupted run's certificate.
   const fs::path part = dir / "part";
   r = Ivpost("run " + spec.string() + " --set inference.rounds=1 --out " + part.string());
-  ASSERT_EQ(r.code, 0) << r.output;
+  ASSERT_EQ(r.code, 0) << r.out;
   std::string recorded;
   {
     std::ifstream in(part / "spec.yaml");
@@ -348,7 +334,7 @@ TEST(NsfRun, WritesACertificateThatLoadsSamplesInsideTheBoxAndRefusesExport) {
   recorded.replace(at, 9, "rounds: 2");
   std::ofstream(part / "spec.yaml") << recorded;
   r = Ivpost("run --resume " + part.string());
-  ASSERT_EQ(r.code, 0) << r.output;
+  ASSERT_EQ(r.code, 0) << r.out;
   const inference::Certificate resumed =
       inference::LoadCertificate((part / "certificate.pt").string());
   EXPECT_EQ(resumed.provenance.rounds, 2);

@@ -204,17 +204,15 @@ void NsfImpl::reset() {
 
 void NsfImpl::ResetParameters() {
   for (auto& conditioner : conditioners_) conditioner->ResetParameters();
-  torch::NoGradGuard no_grad;
-  for (const auto k : c10::irange(lu_diag_.size())) {
-    lu_lower_[k].zero_();
-    lu_upper_[k].zero_();
-    lu_diag_[k].fill_(IdentityDiagonal());
-    lu_bias_[k].zero_();
-  }
+  ResetLuLayers();
 }
 
 void NsfImpl::ResetParameters(at::Generator generator) {
   for (auto& conditioner : conditioners_) conditioner->ResetParameters(generator);
+  ResetLuLayers();
+}
+
+void NsfImpl::ResetLuLayers() {
   torch::NoGradGuard no_grad;
   for (const auto k : c10::irange(lu_diag_.size())) {
     lu_lower_[k].zero_();

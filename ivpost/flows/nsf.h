@@ -118,6 +118,9 @@ class NsfImpl : public torch::nn::Cloneable<NsfImpl> {
   const SplineConditioner& conditioner(int64_t k) const { return conditioners_[k]; }
 
  private:
+  // Each LU layer back to the identity (zero off-diagonals and bias, a unit
+  // diagonal of U), as sbi builds them (LULinear with identity_init).
+  void ResetLuLayers();
   at::Tensor CheckTheta(const at::Tensor& theta, const char* what) const;
   at::Tensor CheckContext(const at::Tensor& context, int64_t rows, const char* what) const;
   std::pair<at::Tensor, at::Tensor> ToUnbounded(const at::Tensor& theta) const;
