@@ -388,17 +388,32 @@ bool LacksFlowSupport(const Doc& root) {
   return f->IsMap() && f->Find("support") == nullptr;
 }
 
+// Appends inference.flow.support: `value` to a tree that LacksFlowSupport,
+// creating the maps where they are missing, as `--set` would (same key order,
+// so the same resolved YAML).
+void AddFlowSupport(Doc* root, const char* value, const std::string& path) {
+  const Origin here{path, 0};
+  Doc* node = root;
+  for (const char* key : {"inference", "flow"}) {
+    Doc* child = node->Find(key);
+    if (child == nullptr) {
+      node->keys.push_back(key);
+      node->items.push_back(Doc{Doc::Kind::kMap, "", true, {}, {}, here, here});
+      child = &node->items.back();
+    }
+    node = child;
+  }
+  node->keys.push_back("support");
+  node->items.push_back(Doc{Doc::Kind::kScalar, value, true, {}, {}, here, here});
+}
+
 // `default_support` when the merged tree names no inference.flow.support,
-// written into the tree as a last override: the resolved spec a run records
-// then names its support, whatever the default of a later ivpost.
+// written into the tree: the resolved spec a run records then names its
+// support, whatever the default of a later ivpost.
 ExperimentSpec Build(const std::string& text, const std::string& path,
                      const std::vector<std::string>& overrides, const char* default_support) {
   Doc root = MergedTree(text, path, overrides);
-  if (LacksFlowSupport(root)) {
-    std::vector<std::string> with_default = overrides;
-    with_default.push_back(std::string("inference.flow.support=") + default_support);
-    root = MergedTree(text, path, with_default);
-  }
+  if (LacksFlowSupport(root)) AddFlowSupport(&root, default_support, path);
   ExperimentSpec spec = Validate(root, path);
   spec.source_path = path;
   spec.resolved_yaml = ResolvedYaml(root, path);
