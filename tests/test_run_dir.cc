@@ -24,22 +24,11 @@ namespace ivpost {
 namespace {
 namespace fs = std::filesystem;
 
-struct Result {
-  int code = -1;
-  std::string output;  ///< stdout and stderr together
-};
+using Result = testing::ShellResult;
 
 // Runs ivpost with `args` (no spaces in them) and waits for it.
 Result Ivpost(const std::string& args) {
-  Result r;
-  FILE* p = ::popen((std::string(IVPOST_BINARY) + " " + args + " 2>&1").c_str(), "r");
-  if (p == nullptr) return r;
-  char buf[4096];
-  size_t n = 0;
-  while ((n = std::fread(buf, 1, sizeof buf, p)) > 0) r.output.append(buf, n);
-  const int status = ::pclose(p);
-  r.code = WIFEXITED(status) ? WEXITSTATUS(status) : -2;
-  return r;
+  return testing::Shell(std::string(IVPOST_BINARY) + " " + args);
 }
 
 void Write(const fs::path& p, const std::string& text) { std::ofstream(p) << text; }
@@ -88,10 +77,10 @@ TEST_F(RunDir, OutRefusesANonEmptyFolderAndAnotherRunButTakesAnEmptyOne) {
   fs::create_directories(mine);
   Write(mine / "notes.txt", "keep me\n");
   Result r = Ivpost("run " + spec_.string() + " --out " + mine.string());
-  EXPECT_EQ(r.code, 1) << r.output;
-  EXPECT_NE(r.output.find(mine.string() + ": exists and is not empty"), std::string::npos)
-      << r.output;
-  EXPECT_EQ(Count(r.output, "\n"), 1u) << r.output;  // one line
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find(mine.string() + ": exists and is not empty"), std::string::npos)
+      << r.out;
+  EXPECT_EQ(Count(r.out, "\n"), 1u) << r.out;  // one line
   EXPECT_FALSE(fs::exists(mine / "spec.yaml"));
   EXPECT_FALSE(fs::exists(mine / "ivpost.lock"));
   EXPECT_EQ(testing::ReadFile(mine / "notes.txt"), "keep me\n");
@@ -99,17 +88,17 @@ TEST_F(RunDir, OutRefusesANonEmptyFolderAndAnotherRunButTakesAnEmptyOne) {
   const fs::path run = dir_ / "run";
   fs::create_directories(run);  // empty: fine
   r = Ivpost("run " + spec_.string() + " --out " + run.string());
-  ASSERT_EQ(r.code, 0) << r.output;
+  ASSERT_EQ(r.code, 0) << r.out;
   const std::string certificate = testing::ReadFile(run / "certificate.pt");
 
   r = Ivpost("run " + spec_.string() + " --set seed=4 --out " + run.string());
-  EXPECT_EQ(r.code, 1) << r.output;
-  EXPECT_NE(r.output.find(run.string() +
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find(run.string() +
                           ": already holds a run; continue it with: ivpost run "
                           "--resume " +
                           run.string() + ", or pick another --out"),
             std::string::npos)
-      << r.output;
+      << r.out;
   EXPECT_EQ(testing::ReadFile(run / "certificate.pt"), certificate);
   EXPECT_EQ(testing::ReadFile(run / "spec.yaml").find("seed: 4"), std::string::npos);
 }
@@ -119,9 +108,9 @@ TEST_F(RunDir, ARunStoppedBeforeItsFirstCheckpointMayBeStartedAgainWithTheSameSp
   ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string()).code, 0);
   fs::remove_all(run / "checkpoint");  // as if killed before the checkpoint was written
   const Result r = Ivpost("run " + spec_.string() + " --out " + run.string());
-  EXPECT_EQ(r.code, 0) << r.output;
-  EXPECT_NE(r.output.find("restarting this spec's run from round 1"), std::string::npos)
-      << r.output;
+  EXPECT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("restarting this spec's run from round 1"), std::string::npos)
+      << r.out;
   int events = 0;
   for (const auto& e : fs::directory_iterator(run))
     events += e.path().filename().string().rfind("events.out.tfevents.", 0) == 0;
@@ -141,13 +130,13 @@ TEST_F(RunDir, ASecondProcessOnALockedRunGetsTheHoldersPid) {
   ASSERT_EQ(::ftruncate(fd, 0), 0);
   ASSERT_EQ(::pwrite(fd, "424242\n", 7, 0), 7);
   Result r = Ivpost("run --resume " + run.string());
-  EXPECT_EQ(r.code, 1) << r.output;
-  EXPECT_NE(r.output.find(run.string() + ": in use by another ivpost process (PID 424242)"),
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find(run.string() + ": in use by another ivpost process (PID 424242)"),
             std::string::npos)
-      << r.output;
-  EXPECT_EQ(Count(r.output, "\n"), 1u) << r.output;
+      << r.out;
+  EXPECT_EQ(Count(r.out, "\n"), 1u) << r.out;
   r = Ivpost("run " + spec_.string() + " --out " + run.string());  // a new run there too
-  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_EQ(r.code, 1) << r.out;
   ::close(fd);  // released: the resume goes ahead (the run is complete)
   const auto event_files = [&run] {
     std::vector<std::string> names;
@@ -160,8 +149,8 @@ TEST_F(RunDir, ASecondProcessOnALockedRunGetsTheHoldersPid) {
   const std::vector<std::string> before = event_files();
   ASSERT_EQ(before.size(), 1u);
   r = Ivpost("run --resume " + run.string());
-  EXPECT_EQ(r.code, 0) << r.output;
-  EXPECT_NE(r.output.find("is complete (1 of 1 rounds)"), std::string::npos) << r.output;
+  EXPECT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("is complete (1 of 1 rounds)"), std::string::npos) << r.out;
   // The report is written again, but TensorBoard already has the whole run.
   EXPECT_EQ(event_files(), before);
 }
@@ -171,7 +160,7 @@ TEST_F(RunDir, ASecondProcessOnALockedRunGetsTheHoldersPid) {
 TEST_F(RunDir, TheDiagnosisIsWrittenAtTheEndUnlessTheSpecTurnsItOff) {
   const fs::path run = dir_ / "run";
   Result r = Ivpost("run " + spec_.string() + " --out " + run.string());
-  ASSERT_EQ(r.code, 0) << r.output;
+  ASSERT_EQ(r.code, 0) << r.out;
   ASSERT_TRUE(fs::exists(run / "diagnostics.json"));
   const std::string json = testing::ReadFile(run / "diagnostics.json");
   EXPECT_NE(json.find("\"sbc\""), std::string::npos) << json;
@@ -185,14 +174,14 @@ TEST_F(RunDir, TheDiagnosisIsWrittenAtTheEndUnlessTheSpecTurnsItOff) {
   fs::remove(run / "diagnostics.json");
   Edit(run / "spec.yaml", "name: rd", "name: rd\ndiagnostics: {prior_rollouts: 20}");
   r = Ivpost("run --resume " + run.string());
-  ASSERT_EQ(r.code, 0) << r.output;
+  ASSERT_EQ(r.code, 0) << r.out;
   EXPECT_NE(testing::ReadFile(run / "diagnostics.md").find("20 fresh prior draws and 50"),
             std::string::npos);
 
   const fs::path off = dir_ / "off";
   r = Ivpost("run " + spec_.string() + " --out " + off.string() +
              " --set diagnostics.enabled=false");
-  ASSERT_EQ(r.code, 0) << r.output;
+  ASSERT_EQ(r.code, 0) << r.out;
   EXPECT_FALSE(fs::exists(off / "diagnostics.json"));
   EXPECT_FALSE(fs::exists(off / "diagnostics.md"));
   EXPECT_EQ(testing::ReadFile(off / "summary.md").find("diagnostics.md"), std::string::npos);
@@ -215,10 +204,10 @@ TEST_F(RunDir, TwoProcessesAtOnceOnOneDirectory) {
   for (int i = 0; i < 1000 && testing::ReadFile(run / "ivpost.lock") != a_pid; ++i) ::usleep(10000);
   ASSERT_EQ(testing::ReadFile(run / "ivpost.lock"), a_pid);
   const Result b = Ivpost("run " + spec_.string() + " --out " + run.string());
-  EXPECT_EQ(b.code, 1) << b.output;
-  EXPECT_NE(b.output.find("in use by another ivpost process (PID " + std::to_string(a) + ")"),
+  EXPECT_EQ(b.code, 1) << b.out;
+  EXPECT_NE(b.out.find("in use by another ivpost process (PID " + std::to_string(a) + ")"),
             std::string::npos)
-      << b.output;
+      << b.out;
   int status = 0;
   ::waitpid(a, &status, 0);
   EXPECT_EQ(WEXITSTATUS(status), 1);  // A's simulator failed, as it was made to
@@ -232,11 +221,11 @@ TEST_F(RunDir, ResumeRefusesAChangedModelKeyAndLetsRoundsRiseButNotFall) {
 
   Edit(edited, "high: 3", "high: 4");
   Result r = Ivpost("run --resume " + run.string());
-  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_EQ(r.code, 1) << r.out;
   EXPECT_NE(
-      r.output.find(edited.string() + ": parameters[0].high is 4 but the run was started with 3"),
+      r.out.find(edited.string() + ": parameters[0].high is 4 but the run was started with 3"),
       std::string::npos)
-      << r.output;
+      << r.out;
 
   for (const auto& [from, to, key] : std::vector<std::tuple<std::string, std::string, std::string>>{
            {"hidden: 8", "hidden: 9", "inference.flow.hidden"},
@@ -248,8 +237,8 @@ TEST_F(RunDir, ResumeRefusesAChangedModelKeyAndLetsRoundsRiseButNotFall) {
     Write(edited, original);
     Edit(edited, from, to);
     r = Ivpost("run --resume " + run.string());
-    EXPECT_EQ(r.code, 1) << r.output;
-    EXPECT_NE(r.output.find(": " + key + " is "), std::string::npos) << key << ": " << r.output;
+    EXPECT_EQ(r.code, 1) << r.out;
+    EXPECT_NE(r.out.find(": " + key + " is "), std::string::npos) << key << ": " << r.out;
   }
 
   // More rounds and more workers: allowed, and said.
@@ -257,21 +246,21 @@ TEST_F(RunDir, ResumeRefusesAChangedModelKeyAndLetsRoundsRiseButNotFall) {
   Edit(edited, "rounds: 1", "rounds: 2");
   Edit(edited, "workers: 1", "workers: 2");
   r = Ivpost("run --resume " + run.string());
-  EXPECT_EQ(r.code, 0) << r.output;
-  EXPECT_NE(r.output.find("inference.rounds raised from 1 to 2"), std::string::npos) << r.output;
-  EXPECT_NE(r.output.find("resuming " + run.string() + " at round 2/2"), std::string::npos)
-      << r.output;
+  EXPECT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("inference.rounds raised from 1 to 2"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("resuming " + run.string() + " at round 2/2"), std::string::npos)
+      << r.out;
 
   // Fewer rounds than are done: refused, not "resuming at round 3/1".
   Edit(edited, "rounds: 2", "rounds: 1");
   r = Ivpost("run --resume " + run.string());
-  EXPECT_EQ(r.code, 1) << r.output;
-  EXPECT_NE(r.output.find(edited.string() +
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find(edited.string() +
                           ": inference.rounds is 1 but 2 rounds are already done; rounds can "
                           "only be raised"),
             std::string::npos)
-      << r.output;
-  EXPECT_EQ(r.output.find("3/1"), std::string::npos) << r.output;
+      << r.out;
+  EXPECT_EQ(r.out.find("3/1"), std::string::npos) << r.out;
 }
 
 // A run of ivpost 0.1 recorded no inference.flow.support (its flow was
@@ -287,9 +276,9 @@ TEST_F(RunDir, ARunOfIvpost01WithoutASupportResumesUnbounded) {
   Edit(run / "run.yaml", "      support: unbounded\n", "");
   Edit(run / "spec.yaml", "rounds: 1", "rounds: 2");
   const Result r = Ivpost("run --resume " + run.string());
-  ASSERT_EQ(r.code, 0) << r.output;
-  EXPECT_NE(r.output.find("resuming " + run.string() + " at round 2/2"), std::string::npos)
-      << r.output;
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("resuming " + run.string() + " at round 2/2"), std::string::npos)
+      << r.out;
   EXPECT_FALSE(
       inference::LoadCertificate((run / "certificate.pt").string()).flow->options().bounded());
   // A new run of the same spec file is on the box.
@@ -306,10 +295,10 @@ TEST_F(RunDir, ABrokenRunSpecIsReportedUnderItsOwnPath) {
   ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string()).code, 0);
   Edit(run / "spec.yaml", "simulations_per_round: 50", "simulations_per_round: -5");
   const Result r = Ivpost("run --resume " + run.string());
-  EXPECT_EQ(r.code, 1) << r.output;
-  EXPECT_NE(r.output.find("ivpost run: " + (run / "spec.yaml").string() + ":"), std::string::npos)
-      << r.output;
-  EXPECT_EQ(r.output.find(spec_.string()), std::string::npos) << r.output;
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find("ivpost run: " + (run / "spec.yaml").string() + ":"), std::string::npos)
+      << r.out;
+  EXPECT_EQ(r.out.find(spec_.string()), std::string::npos) << r.out;
 }
 
 TEST_F(RunDir, ARoundOneFailureSaysNoRoundIsSavedAndLogsTheErrorOnce) {
@@ -317,13 +306,13 @@ TEST_F(RunDir, ARoundOneFailureSaysNoRoundIsSavedAndLogsTheErrorOnce) {
        "{type: command, command: {argv: [/bin/false]}}");
   const fs::path run = dir_ / "run";
   const Result r = Ivpost("run " + spec_.string() + " --out " + run.string());
-  EXPECT_EQ(r.code, 1) << r.output;
-  EXPECT_NE(r.output.find("no round is saved"), std::string::npos) << r.output;
-  EXPECT_EQ(r.output.find("rounds 1..0"), std::string::npos) << r.output;
-  const size_t at = r.output.find("ivpost run: ");
-  ASSERT_NE(at, std::string::npos) << r.output;
-  const std::string error = r.output.substr(at + 12, 40);
-  EXPECT_EQ(Count(r.output, error), 1u) << r.output;                // stderr: once
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find("no round is saved"), std::string::npos) << r.out;
+  EXPECT_EQ(r.out.find("rounds 1..0"), std::string::npos) << r.out;
+  const size_t at = r.out.find("ivpost run: ");
+  ASSERT_NE(at, std::string::npos) << r.out;
+  const std::string error = r.out.substr(at + 12, 40);
+  EXPECT_EQ(Count(r.out, error), 1u) << r.out;                // stderr: once
   EXPECT_EQ(Count(testing::ReadFile(run / "log.txt"), error), 1u);  // the log has it too
   // A failed run ends no HParams session: TensorBoard would keep the first end
   // it reads, and a resumed run may still succeed.

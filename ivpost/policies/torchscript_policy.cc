@@ -13,6 +13,7 @@
 #include <sstream>
 #include <stdexcept>
 
+#include "ivpost/io/csv.h"
 #include "ivpost/io/verified_archive.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/shape_string.h"
@@ -109,13 +110,6 @@ std::string OneLine(const std::exception& e) {
   return lines.front();
 }
 
-std::string FormatDouble(double v) {
-  char buf[40];
-  std::snprintf(buf, sizeof(buf), "%.15g", v);
-  if (std::strtod(buf, nullptr) != v) std::snprintf(buf, sizeof(buf), "%.17g", v);
-  return buf;
-}
-
 std::string MetadataYaml(const PolicyMetadata& m) {
   YAML::Emitter out;
   out << YAML::BeginMap;
@@ -127,9 +121,9 @@ std::string MetadataYaml(const PolicyMetadata& m) {
   out << YAML::Key << "training_env_steps" << YAML::Value << m.training_env_steps;
   out << YAML::Key << "training_epochs" << YAML::Value << m.training_epochs;
   out << YAML::Key << "seed" << YAML::Value << m.seed;
-  out << YAML::Key << "measured_success" << YAML::Value << FormatDouble(m.measured_success);
+  out << YAML::Key << "measured_success" << YAML::Value << io::FormatNumber(m.measured_success);
   out << YAML::Key << "eval_episodes" << YAML::Value << m.eval_episodes;
-  out << YAML::Key << "train_wall_seconds" << YAML::Value << FormatDouble(m.train_wall_seconds);
+  out << YAML::Key << "train_wall_seconds" << YAML::Value << io::FormatNumber(m.train_wall_seconds);
   out << YAML::Key << "source" << YAML::Value << m.source;
   out << YAML::EndMap;
   return std::string(out.c_str()) + "\n";
