@@ -78,8 +78,7 @@ TEST_F(RunDir, OutRefusesANonEmptyFolderAndAnotherRunButTakesAnEmptyOne) {
   Write(mine / "notes.txt", "keep me\n");
   Result r = Ivpost("run " + spec_.string() + " --out " + mine.string());
   EXPECT_EQ(r.code, 1) << r.out;
-  EXPECT_NE(r.out.find(mine.string() + ": exists and is not empty"), std::string::npos)
-      << r.out;
+  EXPECT_NE(r.out.find(mine.string() + ": exists and is not empty"), std::string::npos) << r.out;
   EXPECT_EQ(Count(r.out, "\n"), 1u) << r.out;  // one line
   EXPECT_FALSE(fs::exists(mine / "spec.yaml"));
   EXPECT_FALSE(fs::exists(mine / "ivpost.lock"));
@@ -94,9 +93,9 @@ TEST_F(RunDir, OutRefusesANonEmptyFolderAndAnotherRunButTakesAnEmptyOne) {
   r = Ivpost("run " + spec_.string() + " --set seed=4 --out " + run.string());
   EXPECT_EQ(r.code, 1) << r.out;
   EXPECT_NE(r.out.find(run.string() +
-                          ": already holds a run; continue it with: ivpost run "
-                          "--resume " +
-                          run.string() + ", or pick another --out"),
+                       ": already holds a run; continue it with: ivpost run "
+                       "--resume " +
+                       run.string() + ", or pick another --out"),
             std::string::npos)
       << r.out;
   EXPECT_EQ(testing::ReadFile(run / "certificate.pt"), certificate);
@@ -109,8 +108,7 @@ TEST_F(RunDir, ARunStoppedBeforeItsFirstCheckpointMayBeStartedAgainWithTheSameSp
   fs::remove_all(run / "checkpoint");  // as if killed before the checkpoint was written
   const Result r = Ivpost("run " + spec_.string() + " --out " + run.string());
   EXPECT_EQ(r.code, 0) << r.out;
-  EXPECT_NE(r.out.find("restarting this spec's run from round 1"), std::string::npos)
-      << r.out;
+  EXPECT_NE(r.out.find("restarting this spec's run from round 1"), std::string::npos) << r.out;
   int events = 0;
   for (const auto& e : fs::directory_iterator(run))
     events += e.path().filename().string().rfind("events.out.tfevents.", 0) == 0;
@@ -248,16 +246,15 @@ TEST_F(RunDir, ResumeRefusesAChangedModelKeyAndLetsRoundsRiseButNotFall) {
   r = Ivpost("run --resume " + run.string());
   EXPECT_EQ(r.code, 0) << r.out;
   EXPECT_NE(r.out.find("inference.rounds raised from 1 to 2"), std::string::npos) << r.out;
-  EXPECT_NE(r.out.find("resuming " + run.string() + " at round 2/2"), std::string::npos)
-      << r.out;
+  EXPECT_NE(r.out.find("resuming " + run.string() + " at round 2/2"), std::string::npos) << r.out;
 
   // Fewer rounds than are done: refused, not "resuming at round 3/1".
   Edit(edited, "rounds: 2", "rounds: 1");
   r = Ivpost("run --resume " + run.string());
   EXPECT_EQ(r.code, 1) << r.out;
   EXPECT_NE(r.out.find(edited.string() +
-                          ": inference.rounds is 1 but 2 rounds are already done; rounds can "
-                          "only be raised"),
+                       ": inference.rounds is 1 but 2 rounds are already done; rounds can "
+                       "only be raised"),
             std::string::npos)
       << r.out;
   EXPECT_EQ(r.out.find("3/1"), std::string::npos) << r.out;
@@ -277,8 +274,7 @@ TEST_F(RunDir, ARunOfIvpost01WithoutASupportResumesUnbounded) {
   Edit(run / "spec.yaml", "rounds: 1", "rounds: 2");
   const Result r = Ivpost("run --resume " + run.string());
   ASSERT_EQ(r.code, 0) << r.out;
-  EXPECT_NE(r.out.find("resuming " + run.string() + " at round 2/2"), std::string::npos)
-      << r.out;
+  EXPECT_NE(r.out.find("resuming " + run.string() + " at round 2/2"), std::string::npos) << r.out;
   EXPECT_FALSE(
       inference::LoadCertificate((run / "certificate.pt").string()).flow->options().bounded());
   // A new run of the same spec file is on the box.
@@ -312,7 +308,7 @@ TEST_F(RunDir, ARoundOneFailureSaysNoRoundIsSavedAndLogsTheErrorOnce) {
   const size_t at = r.out.find("ivpost run: ");
   ASSERT_NE(at, std::string::npos) << r.out;
   const std::string error = r.out.substr(at + 12, 40);
-  EXPECT_EQ(Count(r.out, error), 1u) << r.out;                // stderr: once
+  EXPECT_EQ(Count(r.out, error), 1u) << r.out;                      // stderr: once
   EXPECT_EQ(Count(testing::ReadFile(run / "log.txt"), error), 1u);  // the log has it too
   // A failed run ends no HParams session: TensorBoard would keep the first end
   // it reads, and a resumed run may still succeed.
