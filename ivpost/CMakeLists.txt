@@ -7,6 +7,7 @@
 set(IVPOST_UTIL_SOURCES
   util/atomic_file.cc
   util/paths.cc
+  util/python_tool.cc
   util/sha256.cc
   util/signals.cc
   util/subprocess.cc

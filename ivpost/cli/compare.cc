@@ -16,8 +16,7 @@
 #include "ivpost/inference/certificate.h"
 #include "ivpost/io/csv.h"
 #include "ivpost/util/atomic_file.h"
-#include "ivpost/util/paths.h"
-#include "ivpost/util/subprocess.h"
+#include "ivpost/util/python_tool.h"
 
 namespace ivpost::cli {
 namespace {
@@ -64,16 +63,12 @@ int Compare(const CompareOptions& o) {
   const std::string samples = o.out + ".samples.csv";
   io::WriteCsv(samples, header, selection::ComparisonSamples(cmp));
 
-  const std::string script = (std::filesystem::path(util::ToolsDir()) / "plot_compare.py").string();
-  util::RunOptions run;
-  run.stdout_mode = util::Stream::kNull;
-  run.stderr_mode = util::Stream::kInherit;  // the script's own error, if any, then ours
-  bool drawn = false;
-  try {
-    drawn = util::RunProcess({"/usr/bin/python3", script, samples, table, o.out}, run).ok();
-  } catch (const util::SpawnError&) {
+  const util::PythonToolRun drawn = util::RunPythonTool("plot_compare.py", {samples, table, o.out});
+  if (!drawn.ok) {
+    std::cerr << drawn.problem << "\n";  // the script's own say, then our one line
+    throw std::runtime_error("cannot draw " + o.out + " (" +
+                             util::PythonToolPath("plot_compare.py") + ")");
   }
-  if (!drawn) throw std::runtime_error("cannot draw " + o.out + " (" + script + ")");
   std::cerr << "wrote " << table << "\n"
             << "wrote " << samples << "\n"
             << "wrote " << o.out << "\n";

@@ -40,6 +40,7 @@
 #include "ivpost/selection/selection.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/paths.h"
+#include "ivpost/util/python_tool.h"
 #include "ivpost/util/signals.h"
 #include "ivpost/util/stats.h"
 #include "ivpost/util/subprocess.h"
@@ -478,17 +479,13 @@ void AddExplain(CLI::App* app, Action* action) {
       if (!o->plot.empty() && csv_path.empty()) csv_path = o->plot + ".csv";
       if (!csv_path.empty()) util::AtomicWriteText(csv_path, csv);
       if (!o->plot.empty()) {
-        const std::string script =
-            (std::filesystem::path(util::ToolsDir()) / "plot_regions.py").string();
-        util::RunOptions run;
-        run.stdout_mode = util::Stream::kNull;
-        run.stderr_mode = util::Stream::kInherit;  // the script's own error, if any, then ours
-        bool drawn = false;
-        try {
-          drawn = util::RunProcess({"/usr/bin/python3", script, csv_path, o->plot}, run).ok();
-        } catch (const util::SpawnError&) {
+        const util::PythonToolRun drawn =
+            util::RunPythonTool("plot_regions.py", {csv_path, o->plot});
+        if (!drawn.ok) {
+          std::cerr << drawn.problem << "\n";  // the script's own say, then our one line
+          throw std::runtime_error("cannot draw " + o->plot + " (" +
+                                   util::PythonToolPath("plot_regions.py") + ")");
         }
-        if (!drawn) throw std::runtime_error("cannot draw " + o->plot + " (" + script + ")");
         std::cerr << "wrote " << o->plot << "\n";
       }
       return 0;

@@ -21,9 +21,8 @@
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/io/csv.h"
 #include "ivpost/util/atomic_file.h"
-#include "ivpost/util/paths.h"
+#include "ivpost/util/python_tool.h"
 #include "ivpost/util/random.h"
-#include "ivpost/util/subprocess.h"
 
 namespace ivpost::experiment {
 
@@ -697,30 +696,14 @@ DiagnosticsFiles WriteDiagnostics(const Diagnostics& d, const std::string& out_d
   f.markdown = (fs::path(out_dir) / "diagnostics.md").string();
   util::AtomicWriteText(f.json, io::JsonLine(DiagnosticsJson(d)) + "\n");
   if (plot) {
-    const fs::path script = fs::path(util::ToolsDir()) / "plot_diagnostics.py";
-    const std::string python = "/usr/bin/python3";
-    if (!fs::exists(python)) {
-      f.plot_warning = "no " + python + ": plots skipped (apt-get install python3-matplotlib)";
-    } else if (!fs::exists(script)) {
-      f.plot_warning = script.string() + " not found: plots skipped (set IVPOST_TOOLS_DIR)";
-    } else {
-      fs::create_directories(plots_dir);
-      util::RunOptions run;
-      run.stderr_mode = util::Stream::kStdout;
-      try {
-        const util::ProcessResult r =
-            util::RunProcess({python, script.string(), f.json, plots_dir}, run);
-        if (!r.ok()) {
-          f.plot_warning = "tools/plot_diagnostics.py failed, plots skipped: " + r.stdout_text;
-        } else {
-          std::istringstream lines(r.stdout_text);
-          for (std::string line; std::getline(lines, line);) {
-            if (!line.empty())
-              f.images.push_back(fs::absolute(fs::path(plots_dir) / line).string());
-          }
-        }
-      } catch (const util::SpawnError& e) {
-        f.plot_warning = std::string("plots skipped: ") + e.what();
+    fs::create_directories(plots_dir);
+    const util::PythonToolRun drawn =
+        util::RunPythonTool("plot_diagnostics.py", {f.json, plots_dir});
+    f.plot_warning = drawn.problem;
+    if (drawn.ok) {
+      std::istringstream lines(drawn.output);
+      for (std::string line; std::getline(lines, line);) {
+        if (!line.empty()) f.images.push_back(fs::absolute(fs::path(plots_dir) / line).string());
       }
     }
     if (!f.plot_warning.empty()) spdlog::warn("diagnose: {}", f.plot_warning);

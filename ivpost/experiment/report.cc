@@ -14,8 +14,7 @@
 #include "ivpost/experiment/spec.h"
 #include "ivpost/io/csv.h"
 #include "ivpost/util/atomic_file.h"
-#include "ivpost/util/paths.h"
-#include "ivpost/util/subprocess.h"
+#include "ivpost/util/python_tool.h"
 
 namespace ivpost::experiment {
 namespace fs = std::filesystem;
@@ -130,33 +129,16 @@ ReportResult WriteReport(const std::string& run_dir) {
   }
 
   ReportResult result;
-  const fs::path script = fs::path(util::ToolsDir()) / "plot_run.py";
-  const std::string python = "/usr/bin/python3";
-  if (!fs::exists(python)) {
-    result.warning = "no " + python + ": plots skipped (apt-get install python3-matplotlib)";
-  } else if (!fs::exists(script)) {
-    result.warning = script.string() + " not found: plots skipped (set IVPOST_TOOLS_DIR)";
-  } else {
-    const fs::path listing = fs::path(run_dir) / "plots" / "index.txt";
-    fs::remove(listing);
-    // stderr interleaved with stdout: the warning quotes the script's whole say.
-    util::RunOptions options;
-    options.stderr_mode = util::Stream::kStdout;
-    std::string output;
-    try {
-      const util::ProcessResult run = util::RunProcess({python, script.string(), run_dir}, options);
-      output = run.stdout_text;
-      if (!run.ok()) result.warning = "tools/plot_run.py failed, plots skipped: " + output;
-    } catch (const util::SpawnError& e) {
-      output = e.what();  // reported below as "no plots drawn: ..."
-    }
-    std::ifstream list(listing);
-    for (std::string line; std::getline(list, line);) {
-      if (!line.empty()) result.images.push_back((fs::path(run_dir) / "plots" / line).string());
-    }
-    result.plotted = !result.images.empty();
-    if (!result.plotted && result.warning.empty()) result.warning = "no plots drawn: " + output;
+  const fs::path listing = fs::path(run_dir) / "plots" / "index.txt";
+  fs::remove(listing);
+  const util::PythonToolRun drawn = util::RunPythonTool("plot_run.py", {run_dir});
+  result.warning = drawn.problem;
+  std::ifstream list(listing);
+  for (std::string line; std::getline(list, line);) {
+    if (!line.empty()) result.images.push_back((fs::path(run_dir) / "plots" / line).string());
   }
+  result.plotted = !result.images.empty();
+  if (!result.plotted && result.warning.empty()) result.warning = "no plots drawn: " + drawn.output;
   if (!result.warning.empty()) spdlog::warn("report: {}", result.warning);
   WriteSummary(run_dir, info, rows, result.images);
   return result;
