@@ -149,6 +149,32 @@ TEST(Diagnose, SbcPassesForTheExactPosterior) {
   EXPECT_FALSE(d.calibration.ran);
 }
 
+TEST(Diagnose, HeldOutLikelihoodIsTheLogScoreOfFreshSuccesses) {
+  GaussianSuccess sim;
+  const auto exact = GaussianCertificate(0.0, kS, 1.0);
+  const Diagnostics d = Diagnose(exact, at::Tensor(), at::Tensor(), &sim, SbcOnly(3000));
+  ASSERT_TRUE(d.heldout.ran);
+  EXPECT_EQ(d.heldout.draws, d.sbc.fresh_successes);
+  // Under the exact posterior N(mu, s^2 I) (its box mass ~1) the expected log
+  // density is minus its entropy: -(log(2 pi s^2) + 1) in 2-D.
+  const double minus_entropy = -(std::log(2 * M_PI * kS * kS) + 1.0);
+  EXPECT_NEAR(d.heldout.mean, minus_entropy, 4 * d.heldout.standard_error);
+  EXPECT_GT(d.heldout.standard_error, 0.0);
+  EXPECT_LT(d.heldout.standard_error, 0.1);
+  // Any other density scores lower on the same draws (Gibbs' inequality).
+  for (const auto& [shift, std] : {std::pair{0.5 * kS, kS}, {0.0, 0.5 * kS}, {0.0, 2.0 * kS}}) {
+    const Diagnostics other = Diagnose(GaussianCertificate(shift, std, 1.0), at::Tensor(),
+                                       at::Tensor(), &sim, SbcOnly(3000));
+    EXPECT_EQ(other.heldout.draws, d.heldout.draws);  // the same fresh draws
+    EXPECT_LT(other.heldout.mean, d.heldout.mean - 0.1) << shift << " " << std;
+  }
+  // Round-0 draws were training data: they do not count.
+  const Diagnostics round0_only =
+      Diagnose(exact, at::zeros({4, 2}), at::ones({4, 1}), &sim, SbcOnly(0));
+  EXPECT_FALSE(round0_only.heldout.ran);
+  EXPECT_TRUE(DiagnosticsJson(d).at("heldout_log_likelihood").at("ran").get<bool>());
+}
+
 TEST(Diagnose, SbcFailsForShiftedAndOverNarrowPosteriors) {
   GaussianSuccess sim;
   const Diagnostics shifted = Diagnose(GaussianCertificate(0.5 * kS, kS, 1.0), at::Tensor(),

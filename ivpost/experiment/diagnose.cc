@@ -449,6 +449,15 @@ Diagnostics Diagnose(const inference::Certificate& cert, const at::Tensor& round
     }
     d.sbc.fresh_successes = static_cast<int64_t>(keep.size());
     sbc_rows.push_back(fresh_theta.index_select(0, at::tensor(keep)));
+    if (!keep.empty()) {
+      const at::Tensor lq =
+          post.LogProb(sbc_rows.back(), cert.condition_tensor(), true).to(at::kDouble).contiguous();
+      d.heldout.ran = true;
+      d.heldout.draws = lq.size(0);
+      d.heldout.mean = lq.mean().item<double>();
+      d.heldout.standard_error =
+          d.heldout.draws > 1 ? lq.std().item<double>() / std::sqrt(double(d.heldout.draws)) : 0.0;
+    }
   }
   if (sbc_rows.empty()) {
     d.sbc.note = "no prior draws: give round-0 simulations or --simulate N with a spec";
@@ -611,6 +620,11 @@ io::Json DiagnosticsJson(const Diagnostics& d) {
           {"seed", o.seed},
           {"parameters", d.names},
           {"sbc", sbc},
+          {"heldout_log_likelihood",
+           {{"ran", d.heldout.ran},
+            {"draws", d.heldout.draws},
+            {"mean", d.heldout.mean},
+            {"standard_error", d.heldout.standard_error}}},
           {"calibration", cal},
           {"simulate_seconds", d.simulate_seconds},
           {"seconds", d.seconds}};
@@ -652,6 +666,13 @@ std::string DiagnosticsMarkdown(const Diagnostics& d) {
     m << ".\n\n";
     m << "**SBC: " << (s.pass ? "pass" : "FAIL") << "** (every KS p-value > " << Num(o.ks_threshold)
       << ": ranks uniform, Talts et al. 2018; KS per dimension as sbi's check_sbc).\n\n";
+  }
+  if (d.heldout.ran) {
+    m << "Held-out log-likelihood of successful parameters: " << Num(d.heldout.mean, "%.4g")
+      << " +- " << Num(d.heldout.standard_error, "%.2g")
+      << " nats (mean normalised log q(theta | r*) "
+      << "and its standard error over the " << d.heldout.draws
+      << " fresh prior draws that reached r*; higher is better).\n\n";
   }
   m << "## Success calibration against fresh rollouts\n\n";
   const SuccessCalibration& c = d.calibration;
@@ -721,6 +742,9 @@ DiagnosticsFiles WriteDiagnostics(const Diagnostics& d, const std::string& out_d
     for (const auto& r : d.sbc.dims) f.scalars.push_back({"sbc/ks_p_" + r.name, r.ks.p_value});
     f.scalars.push_back({"sbc/ks_p_log_prob", d.sbc.coverage.ks.p_value});
     f.scalars.push_back({"sbc/pass", d.sbc.pass ? 1.0 : 0.0});
+  }
+  if (d.heldout.ran) {
+    f.scalars.push_back({"heldout/log_likelihood", d.heldout.mean});
   }
   if (d.calibration.ran) {
     f.scalars.push_back({"calibration/ece", d.calibration.all.ece});

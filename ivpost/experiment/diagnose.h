@@ -125,12 +125,26 @@ struct SuccessCalibration {
   bool pass = false;
 };
 
+/// The held-out log-likelihood of successful parameters: the mean of the
+/// normalised log q(theta_i | r*) over the *fresh* prior draws that reached r*
+/// (exact posterior draws the certificate never trained on; the round-0 draws
+/// were its training data and are left out). It is the expected log score of
+/// the certificate under the true posterior, -KL(p || q) up to p's entropy, so
+/// higher is better and estimators are compared on the same draws.
+struct HeldOutLikelihood {
+  bool ran = false;
+  int64_t draws = 0;          ///< fresh prior draws that reached r*
+  double mean = 0;            ///< nats per draw
+  double standard_error = 0;  ///< of the mean: sample std / sqrt(draws)
+};
+
 struct Diagnostics {
   std::string certificate_path, spec_path;
   std::string spec_note;  ///< set when the spec's hash is not the certificate's
   std::vector<std::string> names;
   DiagnoseOptions options;
   SbcResult sbc;
+  HeldOutLikelihood heldout;
   SuccessCalibration calibration;
   double simulate_seconds = 0, seconds = 0;
 };

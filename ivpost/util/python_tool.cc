@@ -15,8 +15,8 @@ PythonToolRun RunPythonTool(const std::string& script, const std::vector<std::st
   PythonToolRun result;
   const std::string path = PythonToolPath(script);
   if (!std::filesystem::exists(kSystemPython)) {
-    result.problem = std::string("no ") + kSystemPython +
-                     ": plots skipped (apt-get install python3-matplotlib)";
+    result.problem =
+        std::string("no ") + kSystemPython + ": plots skipped (apt-get install python3-matplotlib)";
     return result;
   }
   if (!std::filesystem::exists(path)) {

@@ -14,9 +14,10 @@ inline constexpr const char* kSystemPython = "/usr/bin/python3";
 
 /// What a script run gave.
 struct PythonToolRun {
-  bool ok = false;      ///< it ran and exited 0
-  std::string output;   ///< its stdout and stderr, interleaved as written
-  std::string problem;  ///< empty when ok; else one line, e.g. "no /usr/bin/python3: plots skipped (...)"
+  bool ok = false;     ///< it ran and exited 0
+  std::string output;  ///< its stdout and stderr, interleaved as written
+  std::string
+      problem;  ///< empty when ok; else one line, e.g. "no /usr/bin/python3: plots skipped (...)"
 };
 
 /// Runs `kSystemPython ToolsDir()/script args...` and waits. Never throws for a
