@@ -25,6 +25,8 @@ set(IVPOST_PUBLIC_HEADERS
   flows/made.h
   flows/maf.h
   flows/maf_options.h
+  flows/mdn.h
+  flows/mdn_options.h
   flows/nsf.h
   flows/nsf_options.h
   inference/apt_trainer.h

@@ -39,6 +39,7 @@ set(IVPOST_FLOWS_SOURCES
   flows/made.cc
   flows/conditional_flow.cc
   flows/maf.cc
+  flows/mdn.cc
   flows/nsf.cc
   flows/spline.cc
 )

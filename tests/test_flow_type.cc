@@ -243,9 +243,9 @@ TEST(NsfCertificate, RoundTripsAsFormatThreeWithItsOptionsAndBitIdenticalLogProb
     }
     return std::string("no error");
   };
-  EXPECT_EQ(
-      rewrite("mdn.pt", 3, "type: nsf", "type: mdn"),
-      (dir / "mdn.pt").string() + ": certificate metadata flow.type is 'mdn'; expected maf or nsf");
+  EXPECT_EQ(rewrite("gmm.pt", 3, "type: nsf", "type: gmm"),
+            (dir / "gmm.pt").string() +
+                ": certificate metadata flow.type is 'gmm'; expected maf, nsf or mdn");
   EXPECT_EQ(rewrite("v4.pt", 4, "type: nsf", "type: nsf"),
             (dir / "v4.pt").string() +
                 ": certificate format version 4 is newer than this ivpost reads (3)");
@@ -389,8 +389,9 @@ TEST(FlowTypeSpec, DefaultsToMafAndValidatesTheKeysOfEachType) {
       experiment::FlowOptionsOf(experiment::ParseSpec(WithFlow("{type: maf}"), "x.yaml")).type,
       flows::FlowType::kMaf);
 
-  EXPECT_EQ(SpecError(WithFlow("{type: mdn}")),
-            "x.yaml:6: inference.flow.type: unknown flow type 'mdn' (expected one of: maf, nsf)");
+  EXPECT_EQ(SpecError(WithFlow("{type: gmm}")),
+            "x.yaml:6: inference.flow.type: unknown flow type 'gmm' (expected one of: maf, nsf, "
+            "mdn)");
   EXPECT_EQ(SpecError(WithFlow("{bins: 8}")),
             "x.yaml:6: inference.flow.bins: only used with type: nsf (the type is maf)");
   EXPECT_EQ(SpecError(WithFlow("{type: nsf, batch_norm: true}")),

@@ -176,7 +176,8 @@ void ParseCondition(const Doc& c, const std::string& p, int64_t context_dim,
 
 void ParseInference(const Doc& root, int64_t context_dim,
                     const std::vector<ParameterSpec>& parameters, inference::SequentialOptions* inf,
-                    flows::MafOptions* flow, flows::FlowType* flow_type, flows::NsfOptions* nsf) {
+                    flows::MafOptions* flow, flows::FlowType* flow_type, flows::NsfOptions* nsf,
+                    flows::MdnOptions* mdn) {
   const Doc* i = root.Find("inference");
   if (i == nullptr) return;
   const std::string p = "inference";
@@ -192,27 +193,50 @@ void ParseInference(const Doc& root, int64_t context_dim,
     const std::string fp = p + ".flow";
     CheckMap(*f, fp,
              {"type", "transforms", "hidden", "blocks", "batch_norm", "support", "bins",
-              "tail_bound", "context_layers", "lu_linear"});
+              "tail_bound", "context_layers", "lu_linear", "components"});
     if (const Doc* d = f->Find("type")) {
-      const std::string expected = "one of: " + JoinList({"maf", "nsf"});
+      const std::string expected = "one of: " + JoinList({"maf", "nsf", "mdn"});
       const std::string type = GetString(*d, fp + ".type", expected);
       if (type == "nsf") {
         *flow_type = flows::FlowType::kNsf;
+      } else if (type == "mdn") {
+        *flow_type = flows::FlowType::kMdn;
       } else if (type != "maf") {
         Fail(d->origin, fp + ".type",
              "unknown flow type " + Quote(type) + " (expected " + expected + ")");
       }
     }
     const bool is_nsf = *flow_type == flows::FlowType::kNsf;
+    const bool is_mdn = *flow_type == flows::FlowType::kMdn;
     // A key of the other type would be silently ignored: refused, naming it.
-    for (const char* key : {"batch_norm", "bins", "tail_bound", "context_layers", "lu_linear"}) {
-      const bool maf_key = std::string(key) == "batch_norm";
-      if (const Doc* d = f->Find(key); d != nullptr && maf_key == is_nsf) {
-        Fail(d->key_origin, fp + "." + key,
-             std::string("only used with type: ") + (maf_key ? "maf" : "nsf") + " (the type is " +
-                 (is_nsf ? "nsf" : "maf") + ")");
+    if (!is_mdn) {
+      for (const char* key : {"batch_norm", "bins", "tail_bound", "context_layers", "lu_linear"}) {
+        const bool maf_key = std::string(key) == "batch_norm";
+        if (const Doc* d = f->Find(key); d != nullptr && maf_key == is_nsf) {
+          Fail(d->key_origin, fp + "." + key,
+               std::string("only used with type: ") + (maf_key ? "maf" : "nsf") +
+                   " (the type is " + (is_nsf ? "nsf" : "maf") + ")");
+        }
       }
     }
+    // An MDN has one hidden net and no transforms: only hidden, components
+    // and support apply to it, and components to nothing else.
+    for (const char* key : {"transforms", "blocks", "batch_norm", "bins", "tail_bound",
+                            "context_layers", "lu_linear", "components"}) {
+      const bool mdn_key = std::string(key) == "components";
+      if (const Doc* d = f->Find(key); d != nullptr && mdn_key != is_mdn) {
+        const std::string used = mdn_key                              ? "mdn"
+                                 : std::string(key) == "batch_norm"   ? "maf"
+                                 : std::string(key) == "transforms" ||
+                                         std::string(key) == "blocks" ? "maf or nsf"
+                                                                      : "nsf";
+        Fail(d->key_origin, fp + "." + key,
+             "only used with type: " + used + " (the type is " +
+                 flows::FlowTypeName(*flow_type) + ")");
+      }
+    }
+    if (const Doc* d = f->Find("components"))
+      mdn->components(GetInt(*d, fp + ".components", 1));
     if (const Doc* d = f->Find("transforms")) flow->transforms(GetInt(*d, fp + ".transforms", 1));
     if (const Doc* d = f->Find("hidden")) flow->hidden(GetInt(*d, fp + ".hidden", 1));
     if (const Doc* d = f->Find("blocks")) flow->blocks(GetInt(*d, fp + ".blocks", 0));
@@ -337,7 +361,7 @@ ExperimentSpec Validate(const Doc& root, const std::string& path) {
   }
 
   ParseInference(root, context_dim, spec.parameters, &spec.inference, &spec.flow, &spec.flow_type,
-                 &spec.nsf_flow);
+                 &spec.nsf_flow, &spec.mdn_flow);
   spec.flow.features(parameter_dim).context_features(context_dim).seed(spec.seed);
   // The shared keys, whatever the type (ExperimentSpec::nsf_flow).
   spec.nsf_flow.features(parameter_dim)
@@ -346,6 +370,12 @@ ExperimentSpec Validate(const Doc& root, const std::string& path) {
       .hidden(spec.flow.hidden())
       .transforms(spec.flow.transforms())
       .blocks(spec.flow.blocks())
+      .support_low(spec.flow.support_low())
+      .support_high(spec.flow.support_high());
+  spec.mdn_flow.features(parameter_dim)
+      .context_features(context_dim)
+      .seed(spec.seed)
+      .hidden(spec.flow.hidden())
       .support_low(spec.flow.support_low())
       .support_high(spec.flow.support_high());
   spec.inference.seed = spec.seed;

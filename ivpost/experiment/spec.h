@@ -45,10 +45,12 @@ struct ExperimentSpec {
   /// inference.flow.type (absent: maf, so that specs written before NSF keep
   /// their meaning). `flow` carries the keys both types share (features,
   /// context_features, seed, support, hidden, transforms, blocks) whatever the
-  /// type; for nsf, `nsf_flow` carries them too, with NSF's own keys. The
-  /// estimator to build is FlowOptionsOf(spec).
+  /// type; for nsf, `nsf_flow` carries them too, with NSF's own keys; for
+  /// mdn, `mdn_flow` carries features, context_features, seed, support and
+  /// hidden, with `components`. The estimator to build is FlowOptionsOf(spec).
   flows::FlowType flow_type = flows::FlowType::kMaf;
   flows::NsfOptions nsf_flow;
+  flows::MdnOptions mdn_flow;
   inference::SequentialOptions inference;  ///< inference.seed mirrors the top-level seed
   OutputSpec output;
   DiagnosticsSpec diagnostics;
@@ -56,9 +58,11 @@ struct ExperimentSpec {
   std::string resolved_yaml;  ///< the spec after base: merging and --set overrides, re-emitted
 };
 
-/// The estimator the spec asks for: `flow` for type maf, `nsf_flow` for nsf.
+/// The estimator the spec asks for: `flow` for type maf, `nsf_flow` for nsf,
+/// `mdn_flow` for mdn.
 inline flows::FlowOptions FlowOptionsOf(const ExperimentSpec& spec) {
   if (spec.flow_type == flows::FlowType::kNsf) return flows::FlowOptions(spec.nsf_flow);
+  if (spec.flow_type == flows::FlowType::kMdn) return flows::FlowOptions(spec.mdn_flow);
   return flows::FlowOptions(spec.flow);
 }
 

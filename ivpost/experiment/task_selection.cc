@@ -169,6 +169,10 @@ std::string CertificateMismatch(const inference::Certificate& c, const Experimen
         a.context_layers() != b.context_layers() || a.lu_linear() != b.lu_linear()) {
       diffs.push_back("its flow's shape differs");
     }
+  } else if (fa.type == flows::FlowType::kMdn) {
+    if (fa.mdn.hidden() != fb.mdn.hidden() || fa.mdn.components() != fb.mdn.components()) {
+      diffs.push_back("its flow's shape differs");
+    }
   } else {
     const flows::MafOptions &a = fa.maf, &b = fb.maf;
     if (a.hidden() != b.hidden() || a.transforms() != b.transforms() || a.blocks() != b.blocks() ||

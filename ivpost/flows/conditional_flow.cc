@@ -1,6 +1,8 @@
 #include "ivpost/flows/conditional_flow.h"
 
 #include <stdexcept>
+#include <string>
+#include <type_traits>
 
 namespace ivpost::flows {
 namespace {
@@ -17,6 +19,21 @@ struct FlowTraits<Nsf> {
   using Impl = NsfImpl;
   static constexpr FlowType kType = FlowType::kNsf;
 };
+template <>
+struct FlowTraits<Mdn> {
+  using Impl = MdnImpl;
+  static constexpr FlowType kType = FlowType::kMdn;
+};
+
+// An MDN is a mixture, not a change of variables: no noise variable
+// corresponds to theta one to one, so Forward and Inverse have no meaning for
+// it. Refused loudly rather than answered with something that looks like a
+// flow's (ivpost calls neither through the handle; mdn.h).
+[[noreturn]] void NotABijection(const char* what) {
+  throw std::logic_error(std::string("MDN: ") + what +
+                         " has no meaning for a mixture density network (it is not a "
+                         "bijection); use LogProb and Sample");
+}
 
 // Forwards every call to the module holder's Impl: MafImpl and NsfImpl keep
 // their own classes and code paths, unchanged (no virtual call inside them).
@@ -44,10 +61,18 @@ class FlowAdapter final : public ConditionalFlow {
   }
   std::pair<at::Tensor, at::Tensor> Forward(const at::Tensor& theta,
                                             const at::Tensor& context) const override {
-    return flow_->Forward(theta, context);
+    if constexpr (std::is_same_v<Holder, Mdn>) {
+      NotABijection("Forward (data -> noise)");
+    } else {
+      return flow_->Forward(theta, context);
+    }
   }
   at::Tensor Inverse(const at::Tensor& z, const at::Tensor& context) const override {
-    return flow_->Inverse(z, context);
+    if constexpr (std::is_same_v<Holder, Mdn>) {
+      NotABijection("Inverse (noise -> data)");
+    } else {
+      return flow_->Inverse(z, context);
+    }
   }
   const at::Tensor& support_low() const override { return flow_->support_low(); }
   const at::Tensor& support_high() const override { return flow_->support_high(); }
@@ -72,6 +97,9 @@ Flow::Flow(Maf flow)
 Flow::Flow(Nsf flow)
     : impl_(flow ? std::make_shared<FlowAdapter<Nsf>>(std::move(flow)) : nullptr) {}
 
+Flow::Flow(Mdn flow)
+    : impl_(flow ? std::make_shared<FlowAdapter<Mdn>>(std::move(flow)) : nullptr) {}
+
 Maf Flow::maf() const {
   const auto* adapter = dynamic_cast<const FlowAdapter<Maf>*>(impl_.get());
   return adapter != nullptr ? adapter->holder() : Maf(nullptr);
@@ -82,12 +110,19 @@ Nsf Flow::nsf() const {
   return adapter != nullptr ? adapter->holder() : Nsf(nullptr);
 }
 
+Mdn Flow::mdn() const {
+  const auto* adapter = dynamic_cast<const FlowAdapter<Mdn>*>(impl_.get());
+  return adapter != nullptr ? adapter->holder() : Mdn(nullptr);
+}
+
 Flow MakeFlow(const FlowOptions& options) {
   switch (options.type) {
     case FlowType::kMaf:
       return Flow(Maf(options.maf));
     case FlowType::kNsf:
       return Flow(Nsf(options.nsf));
+    case FlowType::kMdn:
+      return Flow(Mdn(options.mdn));
   }
   throw std::logic_error("MakeFlow: unknown flow type");
 }

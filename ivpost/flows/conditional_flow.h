@@ -1,11 +1,12 @@
 // The conditional density estimator the inference layer trains and samples,
-// whichever flow it is: MAF (maf.h) or NSF (nsf.h). Both modules keep their own
-// classes, options and code paths (MAF's fused CPU pass stays inside MafImpl);
+// whichever flow it is: MAF (maf.h), NSF (nsf.h) or MDN (mdn.h: a mixture
+// rather than a flow, with the same interface except Forward / Inverse, which
+// it refuses with std::logic_error). The modules keep their own classes, options and code paths (MAF's fused CPU pass stays inside MafImpl);
 // this header only names what they share, so that AptTrainer, Posterior,
 // SequentialInference, checkpoints and certificates hold one handle and never
 // branch on the type except where the file layout or the initialisation
-// differs. The interface is not a torch Module (MafImpl and NsfImpl already
-// derive from one each); `module()` gives the underlying Module for
+// differs. The interface is not a torch Module (MafImpl, NsfImpl and MdnImpl
+// already derive from one each); `module()` gives the underlying Module for
 // parameters, train/eval and serialisation.
 #pragma once
 
@@ -20,6 +21,7 @@
 
 #include "ivpost/flows/flow_options.h"
 #include "ivpost/flows/maf.h"
+#include "ivpost/flows/mdn.h"
 #include "ivpost/flows/nsf.h"
 
 namespace ivpost::flows {
@@ -27,7 +29,7 @@ namespace ivpost::flows {
 class Flow;
 
 /// What every estimator offers; the semantics (shapes, units, the box support)
-/// are MafImpl's, documented in maf.h, and NsfImpl's are the same.
+/// are MafImpl's, documented in maf.h, and NsfImpl's and MdnImpl's are the same.
 class ConditionalFlow {
  public:
   virtual ~ConditionalFlow() = default;
@@ -52,10 +54,11 @@ class ConditionalFlow {
   /// n draws [n, D] from q(. | context); no gradient.
   virtual at::Tensor Sample(int64_t n, const at::Tensor& context,
                             at::Generator generator) const = 0;
-  /// Data -> noise: {z [N, D], log|det dz/dtheta| [N]}.
+  /// Data -> noise: {z [N, D], log|det dz/dtheta| [N]}. MDN: throws
+  /// std::logic_error (a mixture is not a bijection).
   virtual std::pair<at::Tensor, at::Tensor> Forward(const at::Tensor& theta,
                                                     const at::Tensor& context) const = 0;
-  /// Noise -> data; no gradient.
+  /// Noise -> data; no gradient. MDN: throws std::logic_error.
   virtual at::Tensor Inverse(const at::Tensor& z, const at::Tensor& context) const = 0;
   /// Box support bounds [D] (float32); undefined for an unbounded flow.
   virtual const at::Tensor& support_low() const = 0;
@@ -85,7 +88,7 @@ class ConditionalFlow {
 };
 
 /// A shared handle to a ConditionalFlow, as a TORCH_MODULE holder is to its
-/// Impl: copies share the flow. Implicit from Maf and Nsf (sharing their Impl),
+/// Impl: copies share the flow. Implicit from Maf, Nsf and Mdn (sharing their Impl),
 /// so that code written for a Maf passes it unchanged.
 class Flow {
  public:
@@ -93,6 +96,7 @@ class Flow {
   Flow(std::nullptr_t) {}  // NOLINT: as a module holder
   Flow(Maf flow);          // NOLINT: the same MafImpl, shared
   Flow(Nsf flow);          // NOLINT: the same NsfImpl, shared
+  Flow(Mdn flow);          // NOLINT: the same MdnImpl, shared
   explicit Flow(std::shared_ptr<ConditionalFlow> impl) : impl_(std::move(impl)) {}
 
   ConditionalFlow* operator->() const { return impl_.get(); }
@@ -105,6 +109,8 @@ class Flow {
   Maf maf() const;
   /// The NSF behind an nsf handle, null otherwise.
   Nsf nsf() const;
+  /// The MDN behind an mdn handle, null otherwise.
+  Mdn mdn() const;
 
  private:
   std::shared_ptr<ConditionalFlow> impl_;

@@ -6,32 +6,55 @@
 #include <utility>
 
 #include "ivpost/flows/maf_options.h"
+#include "ivpost/flows/mdn_options.h"
 #include "ivpost/flows/nsf_options.h"
 
 namespace ivpost::flows {
 
 /// Which estimator: the spec's inference.flow.type, a certificate's flow.type.
-enum class FlowType { kMaf, kNsf };
+enum class FlowType { kMaf, kNsf, kMdn };
 
-/// "maf" or "nsf": the spelling of the spec and the certificate metadata.
-inline const char* FlowTypeName(FlowType type) { return type == FlowType::kMaf ? "maf" : "nsf"; }
+/// "maf", "nsf" or "mdn": the spelling of the spec and the certificate metadata.
+inline const char* FlowTypeName(FlowType type) {
+  switch (type) {
+    case FlowType::kMaf:
+      return "maf";
+    case FlowType::kNsf:
+      return "nsf";
+    case FlowType::kMdn:
+      return "mdn";
+  }
+  return "?";
+}
 
-/// The options of either flow: the type, and the options of that type (the
-/// other member keeps its defaults and is not used). Implicit from either
+/// The options of any estimator: the type, and the options of that type (the
+/// other members keep their defaults and are not used). Implicit from each
 /// options struct, so that MAF call sites keep passing MafOptions.
 struct FlowOptions {
   FlowOptions() = default;
   FlowOptions(MafOptions options) : type(FlowType::kMaf), maf(std::move(options)) {}  // NOLINT
   FlowOptions(NsfOptions options) : type(FlowType::kNsf), nsf(std::move(options)) {}  // NOLINT
+  FlowOptions(MdnOptions options) : type(FlowType::kMdn), mdn(std::move(options)) {}  // NOLINT
   FlowType type = FlowType::kMaf;
   MafOptions maf;  ///< type maf only
   NsfOptions nsf;  ///< type nsf only
+  MdnOptions mdn;  ///< type mdn only
 
-  int64_t features() const { return type == FlowType::kMaf ? maf.features() : nsf.features(); }
-  int64_t context_features() const {
-    return type == FlowType::kMaf ? maf.context_features() : nsf.context_features();
+  int64_t features() const {
+    return type == FlowType::kMaf   ? maf.features()
+           : type == FlowType::kNsf ? nsf.features()
+                                    : mdn.features();
   }
-  bool bounded() const { return type == FlowType::kMaf ? maf.bounded() : nsf.bounded(); }
+  int64_t context_features() const {
+    return type == FlowType::kMaf   ? maf.context_features()
+           : type == FlowType::kNsf ? nsf.context_features()
+                                    : mdn.context_features();
+  }
+  bool bounded() const {
+    return type == FlowType::kMaf   ? maf.bounded()
+           : type == FlowType::kNsf ? nsf.bounded()
+                                    : mdn.bounded();
+  }
 };
 
 }  // namespace ivpost::flows

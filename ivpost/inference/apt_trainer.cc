@@ -58,6 +58,8 @@ void Restore(torch::nn::Module& m, const std::vector<at::Tensor>& state) {
 void InitializeFlowParameters(flows::ConditionalFlow& flow, at::Generator generator) {
   if (auto* nsf = dynamic_cast<flows::NsfImpl*>(&flow.module())) {
     InitializeFlowParameters(*nsf, std::move(generator));
+  } else if (auto* mdn = dynamic_cast<flows::MdnImpl*>(&flow.module())) {
+    InitializeFlowParameters(*mdn, std::move(generator));
   } else if (auto* maf = dynamic_cast<flows::MafImpl*>(&flow.module())) {
     InitializeFlowParameters(*maf, std::move(generator));
   } else {
@@ -66,6 +68,10 @@ void InitializeFlowParameters(flows::ConditionalFlow& flow, at::Generator genera
 }
 
 void InitializeFlowParameters(flows::NsfImpl& flow, at::Generator generator) {
+  flow.ResetParameters(std::move(generator));
+}
+
+void InitializeFlowParameters(flows::MdnImpl& flow, at::Generator generator) {
   flow.ResetParameters(std::move(generator));
 }
 

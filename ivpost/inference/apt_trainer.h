@@ -79,7 +79,12 @@ void InitializeFlowParameters(flows::MafImpl& flow, at::Generator generator);
 /// near-zero last layer of each residual block, identity LU layers:
 /// NsfImpl::ResetParameters(generator)).
 void InitializeFlowParameters(flows::NsfImpl& flow, at::Generator generator);
-/// Either of the above, by the flow's type.
+/// MDN: the same law for the hidden layers and the means head, then sbi's
+/// initial values for the logit and precision-factor heads (near-uniform
+/// weights, factors near the identity), all from `generator`
+/// (MdnImpl::ResetParameters(generator)).
+void InitializeFlowParameters(flows::MdnImpl& flow, at::Generator generator);
+/// One of the above, by the flow's type.
 void InitializeFlowParameters(flows::ConditionalFlow& flow, at::Generator generator);
 
 class AptTrainer {

@@ -7,6 +7,9 @@
 #include <cmath>
 #include <filesystem>
 #include <stdexcept>
+#include <string>
+#include <utility>
+#include <vector>
 
 #include "ivpost/io/verified_archive.h"
 
@@ -42,6 +45,15 @@ std::string MetadataYaml(const Certificate& c) {
     out << YAML::Key << "blocks" << YAML::Value << f.blocks();
     out << YAML::Key << "context_layers" << YAML::Value << f.context_layers();
     out << YAML::Key << "lu_linear" << YAML::Value << f.lu_linear();
+    out << YAML::Key << "seed" << YAML::Value << f.seed();
+    out << YAML::Key << "support" << YAML::Value << (f.bounded() ? "box" : "unbounded");
+  } else if (c.mdn) {
+    const auto& f = c.mdn_options;
+    out << YAML::Key << "type" << YAML::Value << "mdn";
+    out << YAML::Key << "features" << YAML::Value << f.features();
+    out << YAML::Key << "context_features" << YAML::Value << f.context_features();
+    out << YAML::Key << "hidden" << YAML::Value << f.hidden();
+    out << YAML::Key << "components" << YAML::Value << f.components();
     out << YAML::Key << "seed" << YAML::Value << f.seed();
     out << YAML::Key << "support" << YAML::Value << (f.bounded() ? "box" : "unbounded");
   } else {
@@ -114,6 +126,8 @@ void CheckSupport(const Certificate& c, const Options& f, const Options& recorde
 void CheckSupport(const Certificate& c) {
   if (c.nsf) {
     CheckSupport(c, c.nsf->options(), c.nsf_options);
+  } else if (c.mdn) {
+    CheckSupport(c, c.mdn->options(), c.mdn_options);
   } else {
     CheckSupport(c, c.flow->options(), c.flow_options);
   }
@@ -155,23 +169,38 @@ void CheckNsfOptions(const flows::NsfOptions& o, const std::string& path) {
   }
 }
 
+// The spec's bounds on MDN's options (experiment/spec.cc), checked before the
+// module is built, as CheckNsfOptions.
+void CheckMdnOptions(const flows::MdnOptions& o, const std::string& path) {
+  if (o.hidden() < 1 || o.components() < 1) {
+    throw std::runtime_error(path + ": certificate metadata flow (mdn) has hidden " +
+                             std::to_string(o.hidden()) + ", components " +
+                             std::to_string(o.components()) +
+                             "; expected hidden >= 1, components >= 1");
+  }
+}
+
 }  // namespace
 
 flows::Flow Certificate::estimator() const {
   if (nsf) return flows::Flow(nsf);
+  if (mdn) return flows::Flow(mdn);
   return flows::Flow(flow);
 }
 
 flows::FlowOptions Certificate::estimator_options() const {
   if (nsf) return flows::FlowOptions(nsf_options);
+  if (mdn) return flows::FlowOptions(mdn_options);
   return flows::FlowOptions(flow_options);
 }
 
 void Certificate::set_estimator(const flows::Flow& f) {
   flow = f.maf();
   nsf = f.nsf();
+  mdn = f.mdn();
   if (flow) flow_options = flow->options();
   if (nsf) nsf_options = nsf->options();
+  if (mdn) mdn_options = mdn->options();
 }
 
 Posterior Certificate::MakePosterior() const {
@@ -183,16 +212,18 @@ at::Tensor Certificate::condition_tensor() const {
 }
 
 void SaveCertificate(const Certificate& certificate, const std::string& path) {
-  if (!certificate.flow && !certificate.nsf)
+  if (!certificate.flow && !certificate.nsf && !certificate.mdn)
     throw std::invalid_argument("SaveCertificate: the certificate has no flow");
   if (certificate.flow && certificate.nsf)
     throw std::invalid_argument("SaveCertificate: the certificate has both a MAF and an NSF");
+  if (certificate.mdn && (certificate.flow || certificate.nsf))
+    throw std::invalid_argument("SaveCertificate: the certificate has an MDN and another flow");
   CheckSupport(certificate);
   torch::serialize::OutputArchive archive;
   archive.write("format", c10::IValue(std::string(kFormatTag)));
   // The oldest version that can hold this file (certificate.h), so that older
   // readers keep reading what they can.
-  const int64_t version = certificate.nsf                         ? kCertificateFormatVersion
+  const int64_t version = certificate.nsf || certificate.mdn      ? kCertificateFormatVersion
                           : certificate.flow->options().bounded() ? int64_t{2}
                                                                   : int64_t{1};
   archive.write("format_version", c10::IValue(version));
@@ -252,12 +283,18 @@ static Certificate ReadCertificate(const std::string& path) {
   if (!f) throw std::runtime_error(path + ": certificate metadata lacks 'flow'");
   // Absent before version 3: those flows are all MAFs.
   const std::string type = f["type"] ? Get<std::string>(f, "type", path) : "maf";
-  if (type != "maf" && type != "nsf") {
+  if (type != "maf" && type != "nsf" && type != "mdn") {
     throw std::runtime_error(path + ": certificate metadata flow.type is '" + type +
-                             "'; expected maf or nsf");
+                             "'; expected maf, nsf or mdn");
   }
-  const bool is_nsf = type == "nsf";
-  if (is_nsf) {
+  const bool is_nsf = type == "nsf", is_mdn = type == "mdn";
+  if (is_mdn) {
+    c.mdn_options = flows::MdnOptions(Get<int64_t>(f, "features", path),
+                                      Get<int64_t>(f, "context_features", path))
+                        .hidden(Get<int64_t>(f, "hidden", path))
+                        .components(Get<int64_t>(f, "components", path))
+                        .seed(Get<uint64_t>(f, "seed", path));
+  } else if (is_nsf) {
     c.nsf_options = flows::NsfOptions(Get<int64_t>(f, "features", path),
                                       Get<int64_t>(f, "context_features", path))
                         .hidden(Get<int64_t>(f, "hidden", path))
@@ -280,7 +317,9 @@ static Certificate ReadCertificate(const std::string& path) {
   // Absent in version 1 files: those flows are all unbounded.
   const std::string support = f["support"] ? Get<std::string>(f, "support", path) : "unbounded";
   if (support == "box") {
-    if (is_nsf) {
+    if (is_mdn) {
+      c.mdn_options.support_low(c.space.low()).support_high(c.space.high());
+    } else if (is_nsf) {
       c.nsf_options.support_low(c.space.low()).support_high(c.space.high());
     } else {
       c.flow_options.support_low(c.space.low()).support_high(c.space.high());
@@ -289,8 +328,9 @@ static Certificate ReadCertificate(const std::string& path) {
     throw std::runtime_error(path + ": certificate metadata flow.support is '" + support +
                              "'; expected box or unbounded");
   }
-  const flows::FlowOptions options =
-      is_nsf ? flows::FlowOptions(c.nsf_options) : flows::FlowOptions(c.flow_options);
+  const flows::FlowOptions options = is_mdn   ? flows::FlowOptions(c.mdn_options)
+                                     : is_nsf ? flows::FlowOptions(c.nsf_options)
+                                              : flows::FlowOptions(c.flow_options);
   if (options.features() != c.space.dim() ||
       options.context_features() != static_cast<int64_t>(c.condition.size())) {
     throw std::runtime_error(path +
@@ -321,7 +361,9 @@ static Certificate ReadCertificate(const std::string& path) {
   // >= 0); a zero width made LibTorch's Linear throw a multi-line c10::Error
   // (found by fuzz_certificate, fuzz/regressions/certificate/zero_hidden).
   const auto& fo = c.flow_options;
-  if (is_nsf) {
+  if (is_mdn) {
+    CheckMdnOptions(c.mdn_options, path);
+  } else if (is_nsf) {
     CheckNsfOptions(c.nsf_options, path);
   } else if (fo.hidden() < 1 || fo.transforms() < 1 || fo.blocks() < 0) {
     throw std::runtime_error(
@@ -330,7 +372,13 @@ static Certificate ReadCertificate(const std::string& path) {
         std::to_string(fo.blocks()) + "; expected hidden >= 1, transforms >= 1, blocks >= 0");
   }
   try {
-    if (is_nsf) {
+    if (is_mdn) {
+      try {
+        c.mdn = flows::Mdn(c.mdn_options);
+      } catch (const std::invalid_argument& e) {  // MdnImpl's own checks
+        throw std::runtime_error(path + ": certificate flow options are invalid: " + e.what());
+      }
+    } else if (is_nsf) {
       try {
         c.nsf = flows::Nsf(c.nsf_options);
       } catch (const std::invalid_argument& e) {  // NsfImpl's own checks
@@ -345,6 +393,16 @@ static Certificate ReadCertificate(const std::string& path) {
   } catch (const std::bad_alloc&) {
     throw std::runtime_error(path + ": certificate flow options ask for more memory than there is");
   }
+  // torch's Module::load replaces each tensor with the file's, whatever its
+  // shape; an MDN's heads are viewed as [K, D] and [K, D, D] from its options,
+  // so a shape that disagrees with them is refused here, naming the tensor,
+  // rather than when the first log_prob reshapes it.
+  std::vector<std::pair<std::string, std::vector<int64_t>>> expected_shapes;
+  if (is_mdn) {
+    for (const auto& p : c.mdn->named_parameters()) {
+      expected_shapes.emplace_back(p.key(), p.value().sizes().vec());
+    }
+  }
   try {
     torch::serialize::InputArchive flow_archive;
     archive.read("flow", flow_archive);
@@ -355,6 +413,16 @@ static Certificate ReadCertificate(const std::string& path) {
   } catch (const std::exception& e) {
     throw std::runtime_error(path +
                              ": certificate flow weights do not match its options: " + e.what());
+  }
+  if (is_mdn) {
+    const auto loaded = c.mdn->named_parameters();
+    for (const auto& [key, shape] : expected_shapes) {
+      const at::Tensor* t = loaded.find(key);
+      if (t == nullptr || t->sizes().vec() != shape) {
+        throw std::runtime_error(path + ": certificate flow weights do not match its options: " +
+                                 key + " has the wrong shape");
+      }
+    }
   }
   c.estimator()->eval();
   RequireFiniteContents(c, path);

@@ -24,7 +24,10 @@ namespace ivpost::inference {
 /// NSF's options). Only NSF certificates are written as version 3; a reader
 /// of versions <= 2 refuses them ("format version 3 is newer than this ivpost
 /// reads") instead of building a MAF from NSF weights. MAF certificates keep
-/// versions 1 and 2 and name no type (type absent = maf).
+/// versions 1 and 2 and name no type (type absent = maf). A mixture density
+/// network (flow.type: mdn, with MDN's options) is version 3 too: readers of
+/// versions <= 2 refuse it as above, and a version-3 reader from before MDN
+/// refuses its type ("flow.type is 'mdn'; expected maf or nsf").
 constexpr int64_t kCertificateFormatVersion = 3;
 
 struct CertificateProvenance {
@@ -50,25 +53,28 @@ struct CertificateCalibration {
 struct Certificate {
   ParameterSpace space;
   /// The estimator: a MAF certificate (every file that names no flow.type) sets
-  /// flow_options and flow; an NSF certificate sets nsf_options and nsf and
-  /// leaves flow null. Exactly one of flow and nsf is set; estimator() and
-  /// set_estimator() read and write whichever it is.
+  /// flow_options and flow; an NSF certificate sets nsf_options and nsf, an
+  /// MDN certificate mdn_options and mdn, and leaves flow null. Exactly one of
+  /// flow, nsf and mdn is set; estimator() and set_estimator() read and write
+  /// whichever it is.
   flows::MafOptions flow_options;
   flows::Maf flow{nullptr};
   flows::NsfOptions nsf_options;
   flows::Nsf nsf{nullptr};
+  flows::MdnOptions mdn_options;
+  flows::Mdn mdn{nullptr};
   std::vector<double> condition;           ///< r*, one entry per context column
   std::vector<std::string> context_names;  ///< e.g. {"reward"}
   PosteriorSamplingOptions sampling;
   CertificateProvenance provenance;
   CertificateCalibration calibration;
 
-  /// The estimator, whichever type (a handle sharing flow or nsf; null if neither is set).
+  /// The estimator, whichever type (a handle sharing flow, nsf or mdn; null if none is set).
   flows::Flow estimator() const;
-  /// The estimator's type and options (flow_options or nsf_options).
+  /// The estimator's type and options (flow_options, nsf_options or mdn_options).
   flows::FlowOptions estimator_options() const;
-  /// Sets flow and flow_options (MAF) or nsf and nsf_options (NSF) from `flow`,
-  /// sharing it, and clears the other pair.
+  /// Sets flow and flow_options (MAF), nsf and nsf_options (NSF) or mdn and
+  /// mdn_options (MDN) from `flow`, sharing it, and clears the other estimators.
   void set_estimator(const flows::Flow& flow);
 
   /// The support-aware posterior over this certificate's flow.

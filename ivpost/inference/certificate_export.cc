@@ -469,6 +469,10 @@ c10::List<std::string> StringList(const std::vector<std::string>& v) {
 }  // namespace
 
 torch::jit::Module ExportCertificateModule(const Certificate& cert) {
+  if (cert.mdn) {
+    // The TorchScript of a mixture (component log-densities, the component draw) is not written.
+    throw std::invalid_argument("export-cert supports MAF certificates only; this one is mdn");
+  }
   if (cert.nsf) {
     // The TorchScript below is MAF's pass; NSF's (spline search, LU layers) is not written yet.
     throw std::invalid_argument("export-cert supports MAF certificates only; this one is nsf");
