@@ -128,8 +128,8 @@ TEST(Mdn, LogProbOfATwoComponentMixtureEqualsTheFormula) {
       const double l0 = std::log(0.3) + LogNormal(y, at::tensor({0.5, -1.0}), a0);
       const double l1 = std::log(0.7) + LogNormal(y, at::tensor({-0.8, 0.6}), a1);
       const double hi = std::max(l0, l1);
-      const double expected = hi + std::log(std::exp(l0 - hi) + std::exp(l1 - hi)) -
-                              at::log(std).sum().item<double>();
+      const double expected =
+          hi + std::log(std::exp(l0 - hi) + std::exp(l1 - hi)) - at::log(std).sum().item<double>();
       EXPECT_NEAR(lp[i].item<double>(), expected, 2e-5 * (1 + std::abs(expected)))
           << "row " << i << " standardized " << standardized;
     }
@@ -159,9 +159,8 @@ TEST(Mdn, LogProbOfAOneDimensionalMixtureEqualsTheFormulaFarFromEveryComponent) 
 
 double Mass1d(const Mdn& mdn, double lo, double hi, int64_t cells, double c) {
   const double step = (hi - lo) / cells;
-  const at::Tensor grid = (at::arange(cells, at::kDouble) * step + (lo + 0.5 * step))
-                              .to(at::kFloat)
-                              .view({cells, 1});
+  const at::Tensor grid =
+      (at::arange(cells, at::kDouble) * step + (lo + 0.5 * step)).to(at::kFloat).view({cells, 1});
   torch::NoGradGuard no_grad;
   return (mdn->LogProb(grid, at::full({1}, c)).exp().to(at::kDouble) * step).sum().item<double>();
 }
@@ -184,8 +183,8 @@ TEST(Mdn, DensityIntegratesToOneIn1D) {
 }
 
 // Midpoint-rule mass over a grid of cells x cells, and the grid's first moments.
-std::pair<double, at::Tensor> Mass2d(const Mdn& mdn, double lo0, double hi0, double lo1,
-                                     double hi1, int64_t cells, const at::Tensor& c) {
+std::pair<double, at::Tensor> Mass2d(const Mdn& mdn, double lo0, double hi0, double lo1, double hi1,
+                                     int64_t cells, const at::Tensor& c) {
   const double s0 = (hi0 - lo0) / cells, s1 = (hi1 - lo1) / cells;
   const at::Tensor a0 = (at::arange(cells, at::kDouble) * s0 + (lo0 + 0.5 * s0)).to(at::kFloat);
   const at::Tensor a1 = (at::arange(cells, at::kDouble) * s1 + (lo1 + 0.5 * s1)).to(at::kFloat);
@@ -221,9 +220,9 @@ TEST(Mdn, DensityIntegratesToOneIn2DUnboundedAndOnABox) {
     MdnOptions options(2, 1);
     if (bounded) options.support_low({0.0, -1.0}).support_high({1.0, 2.0});
     Mdn mdn = Perturbed(options, 7);
-    const at::Tensor theta = bounded ? at::rand({100, 2}, Gen(8)) * at::tensor({1.0f, 3.0f}) +
-                                           at::tensor({0.0f, -1.0f})
-                                     : at::randn({100, 2}, Gen(8)) * 0.3;
+    const at::Tensor theta =
+        bounded ? at::rand({100, 2}, Gen(8)) * at::tensor({1.0f, 3.0f}) + at::tensor({0.0f, -1.0f})
+                : at::randn({100, 2}, Gen(8)) * 0.3;
     mdn->FitStandardization(theta, at::randn({100, 1}, Gen(9)));
     const at::Tensor c = at::full({1}, 0.3);
     const double mass = bounded ? MassOnBox(mdn, {0.0, -1.0}, {1.0, 2.0}, 16.0, 640, c)
@@ -302,8 +301,8 @@ TEST(Mdn, SampleIsDeterministicForAGeneratorSeedAndLogProbPairsGathers) {
 
 TEST(Mdn, GradientsReachEveryParameterThroughTheAtomicLoss) {
   const inference::ParameterSpace space({"a", "b"}, {-3, -3}, {3, 3});
-  const flows::Flow flow = Perturbed(MdnOptions(2, 2).hidden(16).support_low({-3, -3})
-                                         .support_high({3, 3}), 17);
+  const flows::Flow flow =
+      Perturbed(MdnOptions(2, 2).hidden(16).support_low({-3, -3}).support_high({3, 3}), 17);
   const inference::BoxUniform prior(space);
   const at::Tensor theta = prior.Sample(32, Gen(18));
   const at::Tensor x = theta + 0.3 * at::randn({32, 2}, Gen(19));
@@ -311,7 +310,8 @@ TEST(Mdn, GradientsReachEveryParameterThroughTheAtomicLoss) {
   const at::Tensor prior_row = at::arange(32) < 16;
   for (bool combined : {false, true}) {
     flow->module().zero_grad();
-    const at::Tensor loss = inference::AtomicLoss(flow, prior, theta, x, atoms, prior_row, combined);
+    const at::Tensor loss =
+        inference::AtomicLoss(flow, prior, theta, x, atoms, prior_row, combined);
     ASSERT_TRUE(std::isfinite(loss.item<double>()));
     loss.backward();
     for (const auto& p : flow->named_parameters()) {

@@ -214,8 +214,8 @@ void ParseInference(const Doc& root, int64_t context_dim,
         const bool maf_key = std::string(key) == "batch_norm";
         if (const Doc* d = f->Find(key); d != nullptr && maf_key == is_nsf) {
           Fail(d->key_origin, fp + "." + key,
-               std::string("only used with type: ") + (maf_key ? "maf" : "nsf") +
-                   " (the type is " + (is_nsf ? "nsf" : "maf") + ")");
+               std::string("only used with type: ") + (maf_key ? "maf" : "nsf") + " (the type is " +
+                   (is_nsf ? "nsf" : "maf") + ")");
         }
       }
     }
@@ -225,18 +225,17 @@ void ParseInference(const Doc& root, int64_t context_dim,
                             "context_layers", "lu_linear", "components"}) {
       const bool mdn_key = std::string(key) == "components";
       if (const Doc* d = f->Find(key); d != nullptr && mdn_key != is_mdn) {
-        const std::string used = mdn_key                              ? "mdn"
-                                 : std::string(key) == "batch_norm"   ? "maf"
-                                 : std::string(key) == "transforms" ||
-                                         std::string(key) == "blocks" ? "maf or nsf"
-                                                                      : "nsf";
+        const std::string used = mdn_key                            ? "mdn"
+                                 : std::string(key) == "batch_norm" ? "maf"
+                                 : std::string(key) == "transforms" || std::string(key) == "blocks"
+                                     ? "maf or nsf"
+                                     : "nsf";
         Fail(d->key_origin, fp + "." + key,
-             "only used with type: " + used + " (the type is " +
-                 flows::FlowTypeName(*flow_type) + ")");
+             "only used with type: " + used + " (the type is " + flows::FlowTypeName(*flow_type) +
+                 ")");
       }
     }
-    if (const Doc* d = f->Find("components"))
-      mdn->components(GetInt(*d, fp + ".components", 1));
+    if (const Doc* d = f->Find("components")) mdn->components(GetInt(*d, fp + ".components", 1));
     if (const Doc* d = f->Find("transforms")) flow->transforms(GetInt(*d, fp + ".transforms", 1));
     if (const Doc* d = f->Find("hidden")) flow->hidden(GetInt(*d, fp + ".hidden", 1));
     if (const Doc* d = f->Find("blocks")) flow->blocks(GetInt(*d, fp + ".blocks", 0));

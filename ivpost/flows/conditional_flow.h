@@ -1,8 +1,9 @@
 // The conditional density estimator the inference layer trains and samples,
 // whichever flow it is: MAF (maf.h), NSF (nsf.h) or MDN (mdn.h: a mixture
 // rather than a flow, with the same interface except Forward / Inverse, which
-// it refuses with std::logic_error). The modules keep their own classes, options and code paths (MAF's fused CPU pass stays inside MafImpl);
-// this header only names what they share, so that AptTrainer, Posterior,
+// it refuses with std::logic_error). The modules keep their own classes,
+// options and code paths (MAF's fused CPU pass stays inside MafImpl); this
+// header only names what they share, so that AptTrainer, Posterior,
 // SequentialInference, checkpoints and certificates hold one handle and never
 // branch on the type except where the file layout or the initialisation
 // differs. The interface is not a torch Module (MafImpl, NsfImpl and MdnImpl

@@ -168,8 +168,8 @@ MdnMixture MdnImpl::MixtureStandardized(const at::Tensor& context) const {
   // softplus is linear for large inputs and ~exp for very negative ones, so
   // the diagonal stays positive without the overflow of an exp; the floor
   // kMdnMinDiagonal bounds each component's spread (mdn.h).
-  const at::Tensor diagonal = at::softplus(Apply(diagonal_layer_, h)).view({n, k, d}) +
-                              kMdnMinDiagonal;
+  const at::Tensor diagonal =
+      at::softplus(Apply(diagonal_layer_, h)).view({n, k, d}) + kMdnMinDiagonal;
   m.log_diagonal = at::log(diagonal).sum(2);
   at::Tensor entries = diagonal;
   if (upper_layer_) {
