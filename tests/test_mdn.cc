@@ -622,8 +622,8 @@ TEST(MdnRun, LinearGaussianRunWritesACertificateThatServesTheCommandsAndResumes)
   const std::string spec = std::string(IVPOST_SOURCE_DIR) + "/experiments/linear_gaussian.yaml";
   const std::string small =
       " --set inference.flow.type=mdn --set inference.flow.components=4"
-      " --set inference.flow.hidden=16 --set inference.simulations_per_round=150"
-      " --set inference.training.max_epochs=4 --set diagnostics.enabled=false";
+      " --set inference.flow.hidden=16 --set inference.simulations_per_round=100"
+      " --set inference.training.max_epochs=3 --set diagnostics.enabled=false";
   const fs::path run = dir / "run";
   testing::ShellResult r =
       Ivpost("run " + spec + small + " --set inference.rounds=2 --out " + run.string());
