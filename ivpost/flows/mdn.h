@@ -28,6 +28,8 @@
 #include <torch/nn/modules/linear.h>
 #include <torch/nn/pimpl.h>
 
+#include <utility>
+
 #include "ivpost/flows/mdn_options.h"
 
 namespace ivpost::flows {
