@@ -728,6 +728,7 @@ std::vector<io::HParam> RunHParams(const ExperimentSpec& spec) {
     for (double v : rule.value) condition += " " + io::FormatNumber(v);
   }
   const inference::TrainingOptions& t = spec.inference.training;
+  const bool mixture = spec.flow_type == flows::FlowType::kMdn;
   return {
       HParam::String("name", spec.name, "the spec's name"),
       HParam::Number("seed", static_cast<double>(spec.seed)),
@@ -738,9 +739,11 @@ std::vector<io::HParam> RunHParams(const ExperimentSpec& spec) {
       HParam::String("policy", spec.simulator.policy, "simulator.policy as the spec gives it"),
       HParam::String("parameters", parameters, "the inferred parameters, in order"),
       HParam::String("flow", flows::FlowTypeName(spec.flow_type), "the density estimator"),
-      HParam::Number("flow_transforms", static_cast<double>(spec.flow.transforms())),
+      // A mixture (mdn) has neither transforms nor residual blocks: 0, not MAF's defaults.
+      HParam::Number("flow_transforms",
+                     mixture ? 0.0 : static_cast<double>(spec.flow.transforms())),
       HParam::Number("flow_hidden", static_cast<double>(spec.flow.hidden())),
-      HParam::Number("flow_blocks", static_cast<double>(spec.flow.blocks())),
+      HParam::Number("flow_blocks", mixture ? 0.0 : static_cast<double>(spec.flow.blocks())),
       HParam::String("loss", t.combined_loss ? "atomic+nll" : "atomic",
                      "APT's atomic loss, with the plain NLL on prior rows when combined"),
       HParam::Number("atoms", static_cast<double>(t.atoms)),
