@@ -34,6 +34,7 @@ endfunction()
 
 ivpost_test(test_flows test_flows.cc)
 ivpost_test(test_nsf test_nsf.cc)
+ivpost_test(test_spline_kernel test_spline_kernel.cc)
 ivpost_test(test_flow_type CLI test_flow_type.cc)
 ivpost_test(test_mdn CLI test_mdn.cc)
 ivpost_test(test_inference test_inference.cc)

@@ -6,6 +6,7 @@
 
 #include <CLI/CLI.hpp>
 #include <array>
+#include <cctype>
 #include <cstdio>
 #include <fstream>
 #include <iostream>
@@ -16,8 +17,10 @@
 #include <string>
 
 #include "ivpost/cli/commands.h"
+#include "ivpost/flows/conditional_flow.h"
 #include "ivpost/flows/fast_math.h"
 #include "ivpost/flows/fused_flow.h"
+#include "ivpost/flows/spline.h"
 #include "ivpost/inference/apt_trainer.h"
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/util/subprocess.h"
@@ -32,7 +35,17 @@ struct AptBenchConfig {
   int64_t epochs = 6;  // the first is dropped as warm-up
   std::vector<int64_t> threads{1, 2};
   bool reference = false;  // also run tools/bench_apt_reference.py (nflows + sbi in PyTorch)
+  // The estimator timed (--flow); any other than MAF is timed beside MAF in the same run.
+  flows::FlowType flow = flows::FlowType::kMaf;
+  bool plain_spline = false;  // NSF's spline by plain autograd ops (flows/spline.h)
 };
+
+// "NSF" for nsf: the type's name as the figures print it.
+std::string UpperName(flows::FlowType type) {
+  std::string name = flows::FlowTypeName(type);
+  for (char& ch : name) ch = static_cast<char>(std::toupper(static_cast<unsigned char>(ch)));
+  return name;
+}
 
 // The issue's reference (Python nflows + sbi, OpenBLAS, one thread, this machine class).
 constexpr double kIssueNllSeconds = 0.073;
@@ -115,6 +128,7 @@ double MeanEpochSeconds(const inference::TrainResult& r) {
 }
 
 int BenchApt(const AptBenchConfig& cfg) {
+  flows::detail::SetFusedSplineEnabled(!cfg.plain_spline);
   std::vector<std::string> names;
   for (int64_t i = 0; i < cfg.theta_dim; ++i) names.push_back("p" + std::to_string(i));
   inference::BoxUniform prior(inference::ParameterSpace(
@@ -124,14 +138,22 @@ int BenchApt(const AptBenchConfig& cfg) {
   // Atomic epochs are timed on N rows too: the data is marked as round 1.
   const inference::Dataset round1 = MakeBenchData(prior, cfg.rows, 1);
 
+  const bool is_maf = cfg.flow == flows::FlowType::kMaf;
+  const std::string name = UpperName(cfg.flow);
   std::printf(
       "ivpost bench apt: N = %lld, theta dim %lld, context dim 1, batch 200, M = 10, "
       "MAF 5 x 50 hidden, AVX2 kernels: %s, fused pass: %s (AVX-512 hidden layers: %s)\n",
       static_cast<long long>(cfg.rows), static_cast<long long>(cfg.theta_dim),
       flows::FastMathUsesAvx2() ? "yes" : "no", flows::detail::FusedFlowEnabled() ? "yes" : "no",
       flows::detail::FusedWideKernels() ? "yes" : "no");
+  if (!is_maf) {
+    std::printf("  timing %s (its default options) beside that MAF; fused spline pass: %s\n",
+                name.c_str(), flows::detail::FusedSplineEnabled() ? "yes" : "no");
+  }
   std::map<int, ReferenceFigures> reference;
-  if (cfg.reference) {
+  if (cfg.reference && !is_maf) {
+    std::printf("  --reference times MAF in Python; it is compared with --flow maf only\n");
+  } else if (cfg.reference) {
     std::printf("  running the Python reference (tools/bench_apt_reference.py) ...\n");
     std::fflush(stdout);
     reference = RunReference(cfg);
@@ -149,9 +171,9 @@ int BenchApt(const AptBenchConfig& cfg) {
     // One flow's NLL epoch, atomic epoch and sampling time on this data.
     const at::Tensor ctx = at::full({1}, 2.0f);
     const int64_t n_samples = 100000;
-    auto measure = [&](const flows::MafOptions& options) {
+    auto measure = [&](const flows::FlowOptions& options) {
       torch::manual_seed(1);
-      flows::Maf flow(options);
+      flows::Flow flow = flows::MakeFlow(options);
       inference::AptTrainer trainer(flow, prior, opt);
       inference::TrainResult nll, atomic;
       {
@@ -168,6 +190,36 @@ int BenchApt(const AptBenchConfig& cfg) {
       const double sample_s = util::SecondsSince(t0);
       return std::array<double, 3>{MeanEpochSeconds(nll), MeanEpochSeconds(atomic), sample_s};
     };
+    const std::vector<double> box_low = prior.space().low(), box_high = prior.space().high();
+    if (!is_maf) {
+      // The chosen estimator, then MAF on the same data in the same run, so that
+      // the ratio does not depend on how loaded the machine was between runs.
+      const auto [nll_s, atomic_s, ss] =
+          measure(flows::DefaultFlowOptions(cfg.flow, cfg.theta_dim, 1, 1));
+      const auto [boxed_nll_s, boxed_atomic_s, boxed_ss] =
+          measure(flows::DefaultFlowOptions(cfg.flow, cfg.theta_dim, 1, 1, box_low, box_high));
+      const auto [maf_nll_s, maf_atomic_s, maf_ss] =
+          measure(flows::MafOptions(cfg.theta_dim, 1).seed(1));
+      const auto [maf_boxed_nll_s, maf_boxed_atomic_s, maf_boxed_ss] =
+          measure(flows::MafOptions(cfg.theta_dim, 1).seed(1).support_low(box_low).support_high(
+              box_high));
+      std::printf("  threads %d: %s NLL epoch %.4f s | atomic epoch %.4f s | sample %.0f /s\n",
+                  threads, name.c_str(), nll_s, atomic_s, n_samples / ss);
+      std::printf(
+          "    MAF, same run:  NLL epoch %.4f s | atomic epoch %.4f s | sample %.0f /s\n"
+          "    %s / MAF epoch: NLL %.2fx | atomic %.2fx (sample time %.2fx)\n",
+          maf_nll_s, maf_atomic_s, n_samples / maf_ss, name.c_str(), nll_s / maf_nll_s,
+          atomic_s / maf_atomic_s, ss / maf_ss);
+      std::printf(
+          "    box support: %s NLL epoch %.4f s | atomic epoch %.4f s | sample %.0f /s; "
+          "MAF %.4f s | %.4f s | %.0f /s\n"
+          "    %s / MAF epoch, box support: NLL %.2fx | atomic %.2fx (sample time %.2fx)\n",
+          name.c_str(), boxed_nll_s, boxed_atomic_s, n_samples / boxed_ss, maf_boxed_nll_s,
+          maf_boxed_atomic_s, n_samples / maf_boxed_ss, name.c_str(),
+          boxed_nll_s / maf_boxed_nll_s, boxed_atomic_s / maf_boxed_atomic_s,
+          boxed_ss / maf_boxed_ss);
+      continue;
+    }
     const auto [nll_s, atomic_s, ss] = measure(flows::MafOptions(cfg.theta_dim, 1).seed(1));
     std::printf("  threads %d: NLL epoch %.4f s | atomic epoch %.4f s | sample %.0f /s\n", threads,
                 nll_s, atomic_s, n_samples / ss);
@@ -222,13 +274,26 @@ void AddBenchApt(CLI::App* bench, Action* action) {
       ->capture_default_str();
   cmd->add_flag("--reference", o->config.reference,
                 "also time the Python reference (tools/bench_apt_reference.py: nflows + sbi)");
+  // Any name flows knows (flows::kFlowTypes), so that a new estimator needs no change here.
+  std::vector<std::string> flow_names;
+  for (const flows::FlowType type : flows::kFlowTypes) {
+    flow_names.push_back(flows::FlowTypeName(type));
+  }
+  cmd->add_option_function<std::string>(
+         "--flow",
+         [o](const std::string& name) { flows::FlowTypeFromName(name, &o->config.flow); },
+         "the estimator timed; any other than maf is timed beside MAF, with the ratio")
+      ->check(CLI::IsMember(flow_names))
+      ->default_str("maf");
+  cmd->add_flag("--plain-spline", o->config.plain_spline,
+                "NSF: the spline by plain autograd ops instead of its fused CPU pass (to compare)");
   cmd->add_flag("--no-memory", o->no_memory, "skip the 10-round memory run");
   cmd->callback([o, action] {
     *action = [o] {
       const int rc = BenchApt(o->config);
       if (rc != 0 || o->no_memory) return rc;
       at::set_num_threads(1);
-      return BenchAptMemory();
+      return BenchAptMemory(10, 300, 30, o->config.flow);
     };
   });
 }

@@ -38,7 +38,8 @@ class RssObserver : public inference::SequentialObserver {
 
 }  // namespace
 
-int BenchAptMemory(int64_t rounds, int64_t simulations, int64_t max_epochs) {
+int BenchAptMemory(int64_t rounds, int64_t simulations, int64_t max_epochs,
+                   flows::FlowType flow) {
   // theta dim 4, context dim 1 (a reward-like scalar x = sum(theta) + noise).
   envs::LinearGaussianSpec task;
   task.matrix = {{1.0, 1.0, 1.0, 1.0}};
@@ -54,10 +55,12 @@ int BenchAptMemory(int64_t rounds, int64_t simulations, int64_t max_epochs) {
   opt.training.max_epochs = max_epochs;
   inference::SequentialInference inference(
       inference::ParameterSpace({"p0", "p1", "p2", "p3"}, {0, 0, 0, 0}, {1, 1, 1, 1}), sim,
-      flows::MafOptions(4, 1).seed(1), opt);
+      flows::DefaultFlowOptions(flow, 4, 1, /*seed=*/1), opt);
   std::printf(
-      "  memory over a %lld-round run (%lld simulations per round, <= %lld epochs per round):\n",
-      static_cast<long long>(rounds), static_cast<long long>(simulations),
+      "  memory over a %lld-round%s%s run (%lld simulations per round, <= %lld epochs per "
+      "round):\n",
+      static_cast<long long>(rounds), flow == flows::FlowType::kMaf ? "" : " ",
+      flow == flows::FlowType::kMaf ? "" : flows::FlowTypeName(flow), static_cast<long long>(simulations),
       static_cast<long long>(max_epochs));
   RssObserver obs;
   inference.Run(&obs);

@@ -12,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "ivpost/flows/flow_options.h"
 #include "ivpost/util/worker_pool.h"  // util::kMaxThreads
 
 namespace CLI {
@@ -65,7 +66,8 @@ void AddRuns(CLI::App* app, Action* action);
 void AddDiagnose(CLI::App* app, Action* action);
 
 /// Part of `ivpost bench apt`: RSS after each round of a sequential run (theta
-/// dim 4, context dim 1) and the peak; prints, returns 0.
-int BenchAptMemory(int64_t rounds = 10, int64_t simulations = 300, int64_t max_epochs = 30);
+/// dim 4, context dim 1) and the peak, for `flow`'s default options; prints, returns 0.
+int BenchAptMemory(int64_t rounds = 10, int64_t simulations = 300, int64_t max_epochs = 30,
+                   flows::FlowType flow = flows::FlowType::kMaf);
 
 }  // namespace ivpost::cli

@@ -3,7 +3,9 @@
 #pragma once
 
 #include <cstdint>
+#include <string_view>
 #include <utility>
+#include <vector>
 
 #include "ivpost/flows/maf_options.h"
 #include "ivpost/flows/mdn_options.h"
@@ -25,6 +27,20 @@ inline const char* FlowTypeName(FlowType type) {
       return "mdn";
   }
   return "?";
+}
+
+/// Every type, in enum order: what FlowTypeFromName and a command's `--flow` accept.
+inline constexpr FlowType kFlowTypes[] = {FlowType::kMaf, FlowType::kNsf, FlowType::kMdn};
+
+/// The type whose FlowTypeName is `name`; false (and *type untouched) for none.
+inline bool FlowTypeFromName(std::string_view name, FlowType* type) {
+  for (const FlowType t : kFlowTypes) {
+    if (name == FlowTypeName(t)) {
+      *type = t;
+      return true;
+    }
+  }
+  return false;
 }
 
 /// The options of any estimator: the type, and the options of that type (the
@@ -56,5 +72,19 @@ struct FlowOptions {
                                     : mdn.bounded();
   }
 };
+
+/// `type`'s default options for D = features, C = context_features, with the
+/// flow seed and the box support [low, high] (both empty: unbounded).
+inline FlowOptions DefaultFlowOptions(FlowType type, int64_t features, int64_t context_features,
+                                      uint64_t seed, const std::vector<double>& low = {},
+                                      const std::vector<double>& high = {}) {
+  if (type == FlowType::kNsf) {
+    return NsfOptions(features, context_features).seed(seed).support_low(low).support_high(high);
+  }
+  if (type == FlowType::kMdn) {
+    return MdnOptions(features, context_features).seed(seed).support_low(low).support_high(high);
+  }
+  return MafOptions(features, context_features).seed(seed).support_low(low).support_high(high);
+}
 
 }  // namespace ivpost::flows

@@ -28,10 +28,28 @@ constexpr double kMinDerivative = 1e-3;
 /// inverse = false: {y = g(x), log g'(x)}; inverse = true: {x = g^-1(y),
 /// log (g^-1)'(y) = -log g'(x)}; both elementwise, the shape of `inputs`.
 /// Elements outside [-B, B] (and non-finite ones) pass through unchanged with
-/// log-derivative 0. Differentiable in the inputs and all parameters.
+/// log-derivative 0. Differentiable in the inputs and all parameters (first
+/// order). On CPU float32 tensors this is one fused autograd node (a pass
+/// over the elements, a hand-written backward); otherwise it is
+/// RationalQuadraticSplinePlain.
 std::pair<at::Tensor, at::Tensor> RationalQuadraticSpline(
     const at::Tensor& inputs, const at::Tensor& unnormalized_widths,
     const at::Tensor& unnormalized_heights, const at::Tensor& unnormalized_derivatives,
     double tail_bound, bool inverse);
+
+/// The same spline from plain ATen ops (about 40, differentiated by autograd,
+/// any device and dtype, any order of derivative): the reference the fused
+/// pass is tested against.
+std::pair<at::Tensor, at::Tensor> RationalQuadraticSplinePlain(
+    const at::Tensor& inputs, const at::Tensor& unnormalized_widths,
+    const at::Tensor& unnormalized_heights, const at::Tensor& unnormalized_derivatives,
+    double tail_bound, bool inverse);
+
+namespace detail {
+/// Whether RationalQuadraticSpline takes the fused CPU pass where it applies
+/// (default true; tests and timings turn it off to compare; not thread-safe).
+bool FusedSplineEnabled();
+void SetFusedSplineEnabled(bool enabled);
+}  // namespace detail
 
 }  // namespace ivpost::flows
