@@ -30,12 +30,6 @@ testing::ShellResult Ivpost(const std::string& args) {
   return testing::Shell(std::string(IVPOST_BINARY) + " " + args);
 }
 
-size_t Lines(const std::string& s) {
-  size_t n = 0;
-  for (char c : s) n += c == '\n';
-  return n;
-}
-
 fs::path TempDir(const std::string& name) {
   const fs::path dir =
       fs::temp_directory_path() / ("ivpost_flowtype_" + std::to_string(::getpid()) + "_" + name);
@@ -254,13 +248,9 @@ TEST(NsfCertificate, RoundTripsAsFormatThreeWithItsOptionsAndBitIdenticalLogProb
   const std::string as_maf = rewrite("as_maf.pt", 3, "type: nsf", "type: maf");
   EXPECT_NE(as_maf.find("lacks 'batch_norm'"), std::string::npos) << as_maf;
 
-  // export-cert's TorchScript is MAF's: an NSF certificate is refused in one line.
-  try {
-    inference::ExportCertificateModule(NsfCertificate(true));
-    ADD_FAILURE() << "an NSF certificate was exported";
-  } catch (const std::invalid_argument& e) {
-    EXPECT_EQ(std::string(e.what()), "export-cert supports MAF certificates only; this one is nsf");
-  }
+  // export-cert writes NSF's TorchScript too (tests/test_certificate_export_nsf.cc).
+  EXPECT_EQ(inference::ExportCertificateModule(NsfCertificate(true)).attr("flow_type").toStringRef(),
+            "nsf");
   fs::remove_all(dir);
 }
 
@@ -273,7 +263,7 @@ const char* kSpec =
     "  flow: {type: nsf, hidden: 8, transforms: 2, bins: 4}\n  training: {max_epochs: 3}\n"
     "diagnostics: {enabled: false}\n";
 
-TEST(NsfRun, WritesACertificateThatLoadsSamplesInsideTheBoxAndRefusesExport) {
+TEST(NsfRun, WritesACertificateThatLoadsSamplesInsideTheBoxAndExports) {
   const fs::path dir = TempDir("run");
   ::setenv("IVPOST_TOOLS_DIR", (dir / "no_tools").c_str(), 1);  // no plots: faster
   const fs::path spec = dir / "spec.yaml";
@@ -304,12 +294,8 @@ TEST(NsfRun, WritesACertificateThatLoadsSamplesInsideTheBoxAndRefusesExport) {
   EXPECT_EQ(r.out.find("inf"), std::string::npos) << r.out;
   EXPECT_EQ(r.out.find("nan"), std::string::npos) << r.out;
   r = Ivpost("export-cert " + cert_path + " " + (dir / "out.pt").string());
-  EXPECT_EQ(r.code, 1) << r.out;
-  EXPECT_NE(r.out.find("export-cert supports MAF certificates only; this one is nsf"),
-            std::string::npos)
-      << r.out;
-  EXPECT_EQ(Lines(r.out), 1u) << r.out;
-  EXPECT_FALSE(fs::exists(dir / "out.pt"));
+  EXPECT_EQ(r.code, 0) << r.out;
+  EXPECT_TRUE(fs::exists(dir / "out.pt"));
 
   // Resume of a complete run is a no-op that keeps the certificate.
   r = Ivpost("run --resume " + run.string());

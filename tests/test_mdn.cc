@@ -606,7 +606,7 @@ TEST(MdnCertificate, RoundTripsAsFormatThreeWithItsOptionsAndBitIdenticalLogProb
     inference::ExportCertificateModule(MdnCertificate(true));
     ADD_FAILURE() << "an MDN certificate was exported";
   } catch (const std::invalid_argument& e) {
-    EXPECT_EQ(std::string(e.what()), "export-cert supports MAF certificates only; this one is mdn");
+    EXPECT_EQ(std::string(e.what()), "export-cert supports MAF and NSF certificates only; this one is mdn");
   }
   fs::remove_all(dir);
 }
@@ -649,7 +649,7 @@ TEST(MdnRun, LinearGaussianRunWritesACertificateThatServesTheCommandsAndResumes)
   EXPECT_EQ(r.out.find("nan"), std::string::npos) << r.out;
   r = Ivpost("export-cert " + cert_path + " " + (dir / "out.pt").string());
   EXPECT_EQ(r.code, 1) << r.out;
-  EXPECT_NE(r.out.find("export-cert supports MAF certificates only; this one is mdn"),
+  EXPECT_NE(r.out.find("export-cert supports MAF and NSF certificates only; this one is mdn"),
             std::string::npos)
       << r.out;
   EXPECT_FALSE(fs::exists(dir / "out.pt"));

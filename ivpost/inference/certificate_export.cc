@@ -1,5 +1,6 @@
 #include "ivpost/inference/certificate_export.h"
 
+#include <ATen/ATen.h>
 #include <c10/util/Exception.h>
 #include <torch/nn/modules/batchnorm.h>
 
@@ -10,6 +11,7 @@
 #include <stdexcept>
 #include <vector>
 
+#include "ivpost/flows/spline.h"
 #include "ivpost/io/verified_archive.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/shape_string.h"
@@ -27,6 +29,8 @@ constexpr uint64_t kPhiloxM1 = 0xCD9E8D57ULL;
 constexpr uint64_t kPhiloxW0 = 0x9E3779B9ULL;
 constexpr uint64_t kPhiloxW1 = 0xBB67AE85ULL;
 constexpr int kPhiloxRounds = 10;
+// nflows LULinear: U_ii = softplus(u_i) + eps (the constant of flows/nsf.cc).
+constexpr double kNsfLuEpsilon = 1e-3;
 
 using util::ShapeString;
 
@@ -158,6 +162,11 @@ struct Layout {
   int64_t d, c, k, blocks;
   bool batch_norm;
   bool box_support;  // the flow's first map is the box logit (flows/maf.h)
+  flows::FlowType type = flows::FlowType::kMaf;
+  // NSF only (flows/nsf_options.h).
+  int64_t hidden = 0, bins = 0, context_layers = 0;
+  double tail_bound = 0.0;
+  bool lu = false;  // an LU layer after each coupling layer (lu_linear and D >= 2)
 };
 
 void EmitMade(std::ostringstream& s, const Layout& l, int64_t k) {
@@ -176,6 +185,245 @@ void EmitMade(std::ostringstream& s, const Layout& l, int64_t k) {
   s << "    out = torch.addmm(" << m << "output_bias, h, " << m << "output_weight.t())\n"
     << "    return out.narrow(1, 0, " << l.d << "), out.narrow(1, " << l.d << ", " << l.d
     << ")\n\n";
+}
+
+// MAF's flow methods: _context_terms (one tanh context term per MADE),
+// _forward (standardised theta -> z, with the log-determinant of the MADEs)
+// and _inverse (z -> theta, the z-scoring and the box undone).
+std::string MafFlowSource(const Layout& l) {
+  const std::string d = std::to_string(l.d);
+  std::ostringstream s;
+  s << "def _context_terms(self, c: Tensor) -> List[Tensor]:\n"
+       "    x = (c - self.context_mean) / self.context_std\n"
+       "    return [";
+  for (int64_t k = 0; k < l.k; ++k) {
+    const std::string m = "self.made_" + std::to_string(k) + "_";
+    s << (k ? ",\n            " : "") << "torch.tanh(torch.addmm(" << m << "context_bias, x, " << m
+      << "context_weight.t()))";
+  }
+  s << "]\n\n";
+  for (int64_t k = 0; k < l.k; ++k) EmitMade(s, l, k);
+
+  s << "def _forward(self, y: Tensor, terms: List[Tensor]) -> Tuple[Tensor, Tensor]:\n"
+       "    logdet = torch.zeros([y.size(0)], dtype=y.dtype, device=y.device)\n";
+  for (int64_t k = 0; k < l.k; ++k) {
+    s << "    a, t = self._made_" << k << "(y, terms[" << k
+      << "])\n"
+         "    s = torch.softplus(a) + "
+      << FloatLiteral(flows::kScaleEpsilon)
+      << "\n"
+         "    y = s * y + t\n"
+         "    logdet = logdet + torch.log(s).sum(1)\n"
+         "    y = y.index_select(1, self.permutation_"
+      << k << ")\n";
+  }
+  s << "    return y, logdet\n\n";
+
+  // Noise -> data: output i of a MADE depends on inputs < i only, so D passes
+  // invert one affine layer exactly (MafImpl::Inverse).
+  s << "def _inverse(self, z: Tensor, terms: List[Tensor]) -> Tensor:\n"
+       "    y = z\n";
+  for (int64_t k = l.k - 1; k >= 0; --k) {
+    s << "    target = y.index_select(1, self.inverse_permutation_" << k
+      << ")\n"
+         "    x = torch.zeros_like(target)\n"
+         "    for i in range("
+      << d
+      << "):\n"
+         "        a, t = self._made_"
+      << k << "(x, terms[" << k
+      << "])\n"
+         "        x = (target - t) / (torch.softplus(a) + "
+      << FloatLiteral(flows::kScaleEpsilon)
+      << ")\n"
+         "    y = x\n";
+  }
+  s << "    y = y * self.theta_std + self.theta_mean\n";
+  if (l.box_support) {
+    s << "    lo = self.box_low.double()\n"
+         "    y = (lo + (self.box_high.double() - lo) * torch.sigmoid(y.double())).float()\n";
+  }
+  s << "    return y\n\n";
+
+  return s.str();
+}
+
+// NSF's flow methods, the same three as MAF's, mirroring flows/nsf.cc and
+// flows/spline.cc (RationalQuadraticSplinePlain) op for op; see the comments
+// there for the maths (Durkan et al. 2019, Sec. 3.1 and Appendix A):
+//   _context_terms: [c'] (the z-scored context, shared by every layer);
+//   _conditioner_k: nflows ResidualNet on [y_identity, c'] (D >= 2) or sbi's
+//     context-only net on c' (D = 1), giving 3K - 1 values per transformed
+//     dimension;
+//   _spline: the rational-quadratic spline with identity tails outside +-B;
+//   _forward: per layer k, the coupling spline, then the LU layer
+//     y = L U y + bias (log|det| = the buffer lu_logdet_k);
+//   _inverse: per layer backwards, two triangular solves, the inverse spline.
+std::string NsfFlowSource(const Layout& l) {
+  const std::string d = std::to_string(l.d), c = std::to_string(l.c);
+  const std::string kb = std::to_string(l.bins), km1 = std::to_string(l.bins - 1);
+  const std::string b = FloatLiteral(l.tail_bound), nb = FloatLiteral(-l.tail_bound);
+  // nflows divides the width and height logits by sqrt(hidden) (nsf.cc Coupling).
+  const std::string scale = FloatLiteral(1.0 / std::sqrt(static_cast<double>(l.hidden)));
+  std::ostringstream s;
+  s << "def _context_terms(self, c: Tensor) -> List[Tensor]:\n"
+       "    return [(c - self.context_mean) / self.context_std]\n\n";
+  // Knots() of spline.cc: -B, 2B cumsum(m + (1 - m K) softmax(u)) - B, B.
+  s << "def _knots(self, u: Tensor, min_size: float) -> Tensor:\n"
+       "    sizes = torch.softmax(u, -1) * (1.0 - min_size * "
+    << kb
+    << ") + min_size\n"
+       "    interior = torch.cumsum(sizes, -1).narrow(-1, 0, "
+    << km1 << ") * (2.0 * " << b << ") - " << b
+    << "\n"
+       "    shape = list(sizes.shape)\n"
+       "    shape[-1] = 1\n"
+       "    return torch.cat([torch.full(shape, "
+    << nb << ", dtype=sizes.dtype, device=sizes.device), interior, torch.full(shape, " << b
+    << ", dtype=sizes.dtype, device=sizes.device)], -1)\n\n";
+  // `reverse`, not `inverse`: TorchScript's lexer reads "not inverse" as the operator "not in".
+  s << "def _spline(self, inputs: Tensor, uw: Tensor, uh: Tensor, ud: Tensor, reverse: bool) -> "
+       "Tuple[Tensor, Tensor]:\n"
+       "    inside = (inputs >= "
+    << nb << ") & (inputs <= " << b
+    << ")\n"
+       "    v = torch.where(inside, inputs, torch.zeros_like(inputs))\n"
+       "    x_knots = self._knots(uw, "
+    << FloatLiteral(flows::kMinBinWidth)
+    << ")\n"
+       "    y_knots = self._knots(uh, "
+    << FloatLiteral(flows::kMinBinHeight)
+    << ")\n"
+       "    widths = x_knots.narrow(-1, 1, "
+    << kb << ") - x_knots.narrow(-1, 0, " << kb
+    << ")\n"
+       "    heights = y_knots.narrow(-1, 1, "
+    << kb << ") - y_knots.narrow(-1, 0, " << kb
+    << ")\n"
+       "    shape = list(ud.shape)\n"
+       "    shape[-1] = 1\n"
+       "    one = torch.ones(shape, dtype=ud.dtype, device=ud.device)\n"
+       "    derivatives = torch.cat([one, torch.softplus(ud) + "
+    << FloatLiteral(flows::kMinDerivative)
+    << ", one], -1)\n"
+       "    knots = x_knots\n"
+       "    if reverse:\n"
+       "        knots = y_knots\n"
+       "    bin = (v.unsqueeze(-1) >= knots.narrow(-1, 1, "
+    << km1 << ")).sum(-1).clamp(0, " << km1
+    << ").unsqueeze(-1)\n"
+       "    x_k = x_knots.gather(-1, bin).squeeze(-1)\n"
+       "    w_k = widths.gather(-1, bin).squeeze(-1)\n"
+       "    y_k = y_knots.gather(-1, bin).squeeze(-1)\n"
+       "    h_k = heights.gather(-1, bin).squeeze(-1)\n"
+       "    d_k = derivatives.gather(-1, bin).squeeze(-1)\n"
+       "    d_k1 = derivatives.gather(-1, bin + 1).squeeze(-1)\n"
+       "    s_k = h_k / w_k\n"
+       "    curvature = d_k1 + d_k - 2.0 * s_k\n"
+       "    if not reverse:\n"
+       "        xi = ((v - x_k) / w_k).clamp(0.0, 1.0)\n"
+       "        xi_1m = xi * (1.0 - xi)\n"
+       "        outputs = y_k + h_k * (s_k * xi.pow(2) + d_k * xi_1m) / (s_k + curvature * "
+       "xi_1m)\n"
+       "    else:\n"
+       "        dy = v - y_k\n"
+       "        qa = h_k * (s_k - d_k) + dy * curvature\n"
+       "        qb = h_k * d_k - dy * curvature\n"
+       "        qc = -s_k * dy\n"
+       "        root = torch.sqrt((qb.pow(2) - 4.0 * qa * qc).clamp_min(0.0))\n"
+       "        nonnegative = qb >= 0.0\n"
+       "        small_den = torch.where(nonnegative, -qb - root, -torch.ones_like(qb))\n"
+       "        large_den = torch.where(nonnegative, torch.ones_like(qa), 2.0 * qa)\n"
+       "        xi = torch.where(nonnegative, 2.0 * qc / small_den, (-qb + root) / "
+       "large_den).clamp(0.0, 1.0)\n"
+       "        outputs = x_k + xi * w_k\n"
+       "    xi_1m = xi * (1.0 - xi)\n"
+       "    numerator = s_k.pow(2) * (d_k1 * xi.pow(2) + 2.0 * s_k * xi_1m + d_k * (1.0 - "
+       "xi).pow(2))\n"
+       "    denominator = s_k + curvature * xi_1m\n"
+       "    logdet = torch.log(numerator) - 2.0 * torch.log(denominator)\n"
+       "    if reverse:\n"
+       "        logdet = -logdet\n"
+       "    return torch.where(inside, outputs, inputs), torch.where(inside, logdet, "
+       "torch.zeros_like(logdet))\n\n";
+  const bool context_only = l.d == 1;
+  for (int64_t k = 0; k < l.k; ++k) {
+    const std::string n = "self.nsf_" + std::to_string(k) + "_";
+    s << "def _conditioner_" << k << "(self, y: Tensor, cs: Tensor) -> Tensor:\n";
+    if (context_only) {
+      s << "    h = torch.relu(torch.addmm(" << n << "input_bias, cs, " << n
+        << "input_weight.t()))\n";
+      for (int64_t j = 0; j < l.context_layers; ++j) {
+        const std::string hj = n + "hidden_" + std::to_string(j) + "_";
+        s << "    h = torch.relu(torch.addmm(" << hj << "bias, h, " << hj << "weight.t()))\n";
+      }
+    } else {
+      s << "    h = torch.addmm(" << n << "input_bias, torch.cat([y.index_select(1, " << n
+        << "identity), cs], 1), " << n << "input_weight.t())\n";
+      for (int64_t j = 0; j < l.blocks; ++j) {
+        const std::string bj = n + "block_" + std::to_string(j) + "_";
+        s << "    t = torch.addmm(" << bj << "second_bias, torch.relu(torch.addmm(" << bj
+          << "first_bias, torch.relu(h), " << bj << "first_weight.t())), " << bj
+          << "second_weight.t())\n"
+          << "    h = h + t * torch.sigmoid(torch.addmm(" << bj << "gate_bias, cs, " << bj
+          << "gate_weight.t()))\n";
+      }
+    }
+    s << "    return torch.addmm(" << n << "output_bias, h, " << n << "output_weight.t())\n\n";
+    s << "def _coupling_" << k
+      << "(self, y: Tensor, cs: Tensor, reverse: bool) -> Tuple[Tensor, Tensor]:\n"
+         "    transformed = "
+      << n
+      << "transform\n"
+         "    p = self._conditioner_"
+      << k << "(y, cs).view([y.size(0), transformed.size(0), " << 3 * l.bins - 1
+      << "])\n"
+         "    out, logdet = self._spline(y.index_select(1, transformed), p.narrow(2, 0, "
+      << kb << ") * " << scale << ", p.narrow(2, " << kb << ", " << kb << ") * " << scale
+      << ", p.narrow(2, " << 2 * l.bins << ", " << km1
+      << "), reverse)\n"
+         "    return y.index_copy(1, transformed, out), logdet.sum(1)\n\n";
+  }
+  s << "def _forward(self, y: Tensor, terms: List[Tensor]) -> Tuple[Tensor, Tensor]:\n"
+       "    cs = terms[0].expand([y.size(0), "
+    << c
+    << "])\n"
+       "    logdet = torch.zeros([y.size(0)], dtype=y.dtype, device=y.device)\n";
+  for (int64_t k = 0; k < l.k; ++k) {
+    const std::string n = "self.nsf_" + std::to_string(k) + "_";
+    s << "    y, ld = self._coupling_" << k
+      << "(y, cs, False)\n"
+         "    logdet = logdet + ld\n";
+    if (l.lu) {
+      s << "    y = torch.addmm(" << n << "lu_bias, torch.matmul(y, " << n << "lu_upper.t()), "
+        << n << "lu_lower.t())\n"
+        << "    logdet = logdet + " << n << "lu_logdet\n";
+    }
+  }
+  s << "    return y, logdet\n\n";
+  s << "def _inverse(self, z: Tensor, terms: List[Tensor]) -> Tensor:\n"
+       "    cs = terms[0].expand([z.size(0), "
+    << c
+    << "])\n"
+       "    y = z\n";
+  for (int64_t k = l.k - 1; k >= 0; --k) {
+    const std::string n = "self.nsf_" + std::to_string(k) + "_";
+    if (l.lu) {
+      // y - bias = x U^T L^T: two triangular solves from the right (NsfImpl::Inverse).
+      s << "    w = torch.linalg_solve_triangular(" << n << "lu_lower.t(), y - " << n
+        << "lu_bias, upper=True, left=False, unitriangular=True)\n"
+        << "    y = torch.linalg_solve_triangular(" << n
+        << "lu_upper.t(), w, upper=False, left=False, unitriangular=False)\n";
+    }
+    s << "    y = self._coupling_" << k << "(y, cs, True)[0]\n";
+  }
+  s << "    y = y * self.theta_std + self.theta_mean\n";
+  if (l.box_support) {
+    s << "    lo = self.box_low.double()\n"
+         "    y = (lo + (self.box_high.double() - lo) * torch.sigmoid(y.double())).float()\n";
+  }
+  s << "    return y\n\n";
+  return s.str();
 }
 
 std::string ModuleSource(const Layout& l) {
@@ -233,57 +481,7 @@ std::string ModuleSource(const Layout& l) {
          "    logdet = (-torch.log(width) - log_u - log_1mu).sum(1)\n"
          "    return (log_u - log_1mu).float(), logdet.float()\n\n";
   }
-  s << "def _context_terms(self, c: Tensor) -> List[Tensor]:\n"
-       "    x = (c - self.context_mean) / self.context_std\n"
-       "    return [";
-  for (int64_t k = 0; k < l.k; ++k) {
-    const std::string m = "self.made_" + std::to_string(k) + "_";
-    s << (k ? ",\n            " : "") << "torch.tanh(torch.addmm(" << m << "context_bias, x, " << m
-      << "context_weight.t()))";
-  }
-  s << "]\n\n";
-  for (int64_t k = 0; k < l.k; ++k) EmitMade(s, l, k);
-
-  s << "def _forward(self, y: Tensor, terms: List[Tensor]) -> Tuple[Tensor, Tensor]:\n"
-       "    logdet = torch.zeros([y.size(0)], dtype=y.dtype, device=y.device)\n";
-  for (int64_t k = 0; k < l.k; ++k) {
-    s << "    a, t = self._made_" << k << "(y, terms[" << k
-      << "])\n"
-         "    s = torch.softplus(a) + "
-      << FloatLiteral(flows::kScaleEpsilon)
-      << "\n"
-         "    y = s * y + t\n"
-         "    logdet = logdet + torch.log(s).sum(1)\n"
-         "    y = y.index_select(1, self.permutation_"
-      << k << ")\n";
-  }
-  s << "    return y, logdet\n\n";
-
-  // Noise -> data: output i of a MADE depends on inputs < i only, so D passes
-  // invert one affine layer exactly (MafImpl::Inverse).
-  s << "def _inverse(self, z: Tensor, terms: List[Tensor]) -> Tensor:\n"
-       "    y = z\n";
-  for (int64_t k = l.k - 1; k >= 0; --k) {
-    s << "    target = y.index_select(1, self.inverse_permutation_" << k
-      << ")\n"
-         "    x = torch.zeros_like(target)\n"
-         "    for i in range("
-      << d
-      << "):\n"
-         "        a, t = self._made_"
-      << k << "(x, terms[" << k
-      << "])\n"
-         "        x = (target - t) / (torch.softplus(a) + "
-      << FloatLiteral(flows::kScaleEpsilon)
-      << ")\n"
-         "    y = x\n";
-  }
-  s << "    y = y * self.theta_std + self.theta_mean\n";
-  if (l.box_support) {
-    s << "    lo = self.box_low.double()\n"
-         "    y = (lo + (self.box_high.double() - lo) * torch.sigmoid(y.double())).float()\n";
-  }
-  s << "    return y\n\n";
+  s << (l.type == flows::FlowType::kNsf ? NsfFlowSource(l) : MafFlowSource(l));
 
   // --- densities ------------------------------------------------------------
   constexpr double kHalfLog2Pi = 0.91893853320467274178;
@@ -466,23 +664,145 @@ c10::List<std::string> StringList(const std::vector<std::string>& v) {
   return c10::List<std::string>(v);
 }
 
+// MAF's buffers: the z-scoring, per MADE the masked weights, biases and permutations.
+void RegisterMaf(const flows::MafImpl& flow, const Layout& l, torch::jit::Module* m) {
+  m->register_buffer("theta_mean", FloatCopy(flow.theta_mean(), "theta_mean"));
+  m->register_buffer("theta_std", FloatCopy(flow.theta_std(), "theta_std"));
+  m->register_buffer("context_mean", FloatCopy(flow.context_mean(), "context_mean"));
+  m->register_buffer("context_std", FloatCopy(flow.context_std(), "context_std"));
+  const auto flow_buffers = flow.named_buffers(/*recurse=*/false);
+  for (int64_t k = 0; k < l.k; ++k) {
+    const std::string p = "made_" + std::to_string(k) + "_";
+    const MadeBuffers b = ExtractMade(*flow.made(k), l.blocks, l.batch_norm, k);
+    m->register_buffer(p + "input_weight", b.input_weight);
+    m->register_buffer(p + "input_bias", b.input_bias);
+    m->register_buffer(p + "context_weight", b.context_weight);
+    m->register_buffer(p + "context_bias", b.context_bias);
+    for (int64_t j = 0; j < l.blocks; ++j) {
+      const std::string h = p + "hidden_" + std::to_string(j) + "_";
+      m->register_buffer(h + "weight", b.hidden_weights[j]);
+      m->register_buffer(h + "bias", b.hidden_biases[j]);
+      if (l.batch_norm) {
+        m->register_buffer(p + "bn_" + std::to_string(j) + "_scale", b.bn_scales[j]);
+        m->register_buffer(p + "bn_" + std::to_string(j) + "_shift", b.bn_shifts[j]);
+      }
+    }
+    m->register_buffer(p + "output_weight", b.output_weight);
+    m->register_buffer(p + "output_bias", b.output_bias);
+    const std::string perm = "permutation_" + std::to_string(k);
+    const std::string inv = "inverse_permutation_" + std::to_string(k);
+    const at::Tensor pk = CheckedPermutation(flow.permutation(k), l.d, perm);
+    const at::Tensor ik = CheckedPermutation(Named(flow_buffers, inv, "the flow"), l.d, inv);
+    if (!at::equal(pk.index_select(0, ik), at::arange(l.d, at::kLong))) {
+      throw std::invalid_argument("ExportCertificateModule: " + inv + " does not invert " + perm);
+    }
+    m->register_buffer(perm, pk);
+    m->register_buffer(inv, ik);
+  }
+}
+
+// NSF's buffers: the z-scoring; per layer k the dimensions it transforms and
+// conditions on, the conditioner's weights and biases as NsfImpl names them,
+// and for the LU layer L and U formed as NsfImpl::LowerUpper forms them, the
+// bias and the constant log|det| = sum log U_ii.
+void RegisterNsf(const flows::NsfImpl& flow, const Layout& l, torch::jit::Module* m) {
+  m->register_buffer("theta_mean", FloatCopy(flow.theta_mean(), "theta_mean"));
+  m->register_buffer("theta_std", FloatCopy(flow.theta_std(), "theta_std"));
+  m->register_buffer("context_mean", FloatCopy(flow.context_mean(), "context_mean"));
+  m->register_buffer("context_std", FloatCopy(flow.context_std(), "context_std"));
+  const auto flow_buffers = flow.named_buffers(/*recurse=*/false);
+  const auto flow_params = flow.named_parameters(/*recurse=*/false);
+  for (int64_t k = 0; k < l.k; ++k) {
+    const std::string index = std::to_string(k), p = "nsf_" + index + "_";
+    const std::string owner = "conditioner_" + index;
+    m->register_buffer(p + "transform", Named(flow_buffers, "transform_features_" + index,
+                                              "the flow")
+                                            .detach()
+                                            .to(at::kCPU, at::kLong)
+                                            .contiguous()
+                                            .clone());
+    if (l.d > 1) {
+      m->register_buffer(p + "identity", Named(flow_buffers, "identity_features_" + index,
+                                               "the flow")
+                                             .detach()
+                                             .to(at::kCPU, at::kLong)
+                                             .contiguous()
+                                             .clone());
+    }
+    const auto params = flow.conditioner(k)->named_parameters(/*recurse=*/true);
+    auto linear = [&](const std::string& name, const std::string& buffer) {
+      for (const char* part : {"weight", "bias"}) {
+        m->register_buffer(p + buffer + "_" + part,
+                           FloatCopy(Named(params, name + "." + part, owner),
+                                     owner + " " + name + " " + part));
+      }
+    };
+    linear("input", "input");
+    if (l.d > 1) {
+      for (int64_t j = 0; j < l.blocks; ++j) {
+        const std::string bj = "block_" + std::to_string(j);
+        linear(bj + "_first", bj + "_first");
+        linear(bj + "_second", bj + "_second");
+        linear(bj + "_gate", bj + "_gate");
+      }
+    } else {
+      for (int64_t j = 0; j < l.context_layers; ++j) {
+        linear("hidden_" + std::to_string(j), "hidden_" + std::to_string(j));
+      }
+    }
+    linear("output", "output");
+    if (l.lu) {
+      torch::NoGradGuard no_grad;
+      const at::Tensor lower = Named(flow_params, "lu_lower_" + index, "the flow");
+      const at::Tensor upper = Named(flow_params, "lu_upper_" + index, "the flow");
+      const at::Tensor diag = Named(flow_params, "lu_diag_" + index, "the flow");
+      const at::Tensor u_diag = at::softplus(diag) + kNsfLuEpsilon;
+      m->register_buffer(p + "lu_lower", FloatCopy(at::tril(lower, -1) + at::eye(l.d, lower.options()),
+                                                   "lu_lower_" + index));
+      m->register_buffer(p + "lu_upper",
+                         FloatCopy(at::triu(upper, 1) + at::diag(u_diag), "lu_upper_" + index));
+      m->register_buffer(p + "lu_bias",
+                         FloatCopy(Named(flow_params, "lu_bias_" + index, "the flow"),
+                                   "lu_bias_" + index));
+      m->register_buffer(p + "lu_logdet", FloatCopy(at::log(u_diag).sum(), "lu_diag_" + index));
+    }
+  }
+}
+
 }  // namespace
 
 torch::jit::Module ExportCertificateModule(const Certificate& cert) {
-  if (cert.mdn) {
-    // The TorchScript of a mixture (component log-densities, the component draw) is not written.
-    throw std::invalid_argument("export-cert supports MAF certificates only; this one is mdn");
+  const flows::Flow estimator = cert.estimator();
+  if (estimator && estimator->type() != flows::FlowType::kMaf &&
+      estimator->type() != flows::FlowType::kNsf) {
+    // Only MAF's and NSF's TorchScript is written (ModuleSource).
+    throw std::invalid_argument(
+        std::string("export-cert supports MAF and NSF certificates only; this one is ") +
+        flows::FlowTypeName(estimator->type()));
   }
-  if (cert.nsf) {
-    // The TorchScript below is MAF's pass; NSF's (spline search, LU layers) is not written yet.
-    throw std::invalid_argument("export-cert supports MAF certificates only; this one is nsf");
-  }
-  if (!cert.flow)
+  if (!cert.flow && !cert.nsf)
     throw std::invalid_argument("ExportCertificateModule: the certificate has no flow");
-  const flows::MafImpl& flow = *cert.flow;
-  const flows::MafOptions& o = flow.options();
-  const Layout l{o.features(), o.context_features(), o.transforms(),
-                 o.blocks(),   o.batch_norm(),       o.bounded()};
+  const bool is_nsf = !cert.flow;
+  Layout l{};
+  if (!is_nsf) {
+    const flows::MafOptions& o = cert.flow->options();
+    l = Layout{o.features(), o.context_features(), o.transforms(),
+               o.blocks(),   o.batch_norm(),       o.bounded()};
+    l.hidden = o.hidden();
+  } else {
+    const flows::NsfOptions& o = cert.nsf->options();
+    l = Layout{o.features(), o.context_features(), o.transforms(), o.blocks(), false, o.bounded()};
+    l.type = flows::FlowType::kNsf;
+    l.hidden = o.hidden();
+    l.bins = o.bins();
+    l.context_layers = o.context_layers();
+    l.tail_bound = o.tail_bound();
+    l.lu = o.lu_linear() && o.features() > 1;
+  }
+  const std::vector<double>& support_low =
+      is_nsf ? cert.nsf->options().support_low() : cert.flow->options().support_low();
+  const std::vector<double>& support_high =
+      is_nsf ? cert.nsf->options().support_high() : cert.flow->options().support_high();
   if (l.d != cert.space.dim()) {
     throw std::invalid_argument("ExportCertificateModule: the flow has " + std::to_string(l.d) +
                                 " features but the certificate " +
@@ -499,8 +819,7 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
         " context names for " + std::to_string(l.c) + " context values");
   }
   if (l.k < 1) throw std::invalid_argument("ExportCertificateModule: the flow has no transforms");
-  if (l.box_support &&
-      (o.support_low() != cert.space.low() || o.support_high() != cert.space.high())) {
+  if (l.box_support && (support_low != cert.space.low() || support_high != cert.space.high())) {
     // The module's logit uses box_low / box_high, the certificate's parameter box.
     throw std::invalid_argument(
         "ExportCertificateModule: the flow's box support is not the certificate's parameter box");
@@ -511,38 +830,10 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
   }
 
   torch::jit::Module m(kClassName);
-  m.register_buffer("theta_mean", FloatCopy(flow.theta_mean(), "theta_mean"));
-  m.register_buffer("theta_std", FloatCopy(flow.theta_std(), "theta_std"));
-  m.register_buffer("context_mean", FloatCopy(flow.context_mean(), "context_mean"));
-  m.register_buffer("context_std", FloatCopy(flow.context_std(), "context_std"));
-  const auto flow_buffers = flow.named_buffers(/*recurse=*/false);
-  for (int64_t k = 0; k < l.k; ++k) {
-    const std::string p = "made_" + std::to_string(k) + "_";
-    const MadeBuffers b = ExtractMade(*flow.made(k), l.blocks, l.batch_norm, k);
-    m.register_buffer(p + "input_weight", b.input_weight);
-    m.register_buffer(p + "input_bias", b.input_bias);
-    m.register_buffer(p + "context_weight", b.context_weight);
-    m.register_buffer(p + "context_bias", b.context_bias);
-    for (int64_t j = 0; j < l.blocks; ++j) {
-      const std::string h = p + "hidden_" + std::to_string(j) + "_";
-      m.register_buffer(h + "weight", b.hidden_weights[j]);
-      m.register_buffer(h + "bias", b.hidden_biases[j]);
-      if (l.batch_norm) {
-        m.register_buffer(p + "bn_" + std::to_string(j) + "_scale", b.bn_scales[j]);
-        m.register_buffer(p + "bn_" + std::to_string(j) + "_shift", b.bn_shifts[j]);
-      }
-    }
-    m.register_buffer(p + "output_weight", b.output_weight);
-    m.register_buffer(p + "output_bias", b.output_bias);
-    const std::string perm = "permutation_" + std::to_string(k);
-    const std::string inv = "inverse_permutation_" + std::to_string(k);
-    const at::Tensor pk = CheckedPermutation(flow.permutation(k), l.d, perm);
-    const at::Tensor ik = CheckedPermutation(Named(flow_buffers, inv, "the flow"), l.d, inv);
-    if (!at::equal(pk.index_select(0, ik), at::arange(l.d, at::kLong))) {
-      throw std::invalid_argument("ExportCertificateModule: " + inv + " does not invert " + perm);
-    }
-    m.register_buffer(perm, pk);
-    m.register_buffer(inv, ik);
+  if (is_nsf) {
+    RegisterNsf(*cert.nsf, l, &m);
+  } else {
+    RegisterMaf(*cert.flow, l, &m);
   }
   m.register_buffer("box_low", cert.space.low_tensor().contiguous());
   m.register_buffer("box_high", cert.space.high_tensor().contiguous());
@@ -561,11 +852,18 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
   m.register_attribute("r_star", c10::ListType::ofFloats(), DoubleList(cert.condition));
   m.register_attribute("features", integer, l.d);
   m.register_attribute("context_features", integer, l.c);
-  m.register_attribute("hidden", integer, o.hidden());
+  m.register_attribute("flow_type", str, std::string(flows::FlowTypeName(l.type)));
+  m.register_attribute("hidden", integer, l.hidden);
   m.register_attribute("transforms", integer, l.k);
   m.register_attribute("blocks", integer, l.blocks);
   m.register_attribute("batch_norm", c10::BoolType::get(), l.batch_norm);
   m.register_attribute("support", str, std::string(l.box_support ? "box" : "unbounded"));
+  if (is_nsf) {
+    m.register_attribute("bins", integer, l.bins);
+    m.register_attribute("tail_bound", real, l.tail_bound);
+    m.register_attribute("context_layers", integer, l.context_layers);
+    m.register_attribute("lu_linear", c10::BoolType::get(), l.lu);
+  }
   m.register_attribute("max_batch", integer, std::max<int64_t>(1, cert.sampling.max_batch));
   m.register_attribute("max_proposals", integer, std::max<int64_t>(1, cert.sampling.max_proposals));
   m.register_attribute("warn_acceptance", real, cert.sampling.warn_acceptance);
@@ -580,7 +878,7 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
   m.register_attribute("provenance_ivpost_version", str, p.ivpost_version);
   // The normaliser ivpost itself uses at r* (log-prob --normalize), exactly.
   // A Posterior puts the flow in eval mode; a flow in training is put back.
-  flows::Maf shared = cert.flow;
+  const flows::Flow shared = cert.estimator();
   const bool was_training = shared->is_training();
   const double acceptance =
       cert.MakePosterior().Acceptance(cert.condition_tensor(), kAcceptanceSamples);
