@@ -215,9 +215,9 @@ TEST(CertificateExportNsfPython, CheckCertificateMatchesCpp) {
   std::snprintf(r_text, sizeof(r_text), "%.9g,%.9g", r[0].item<float>(), r[1].item<float>());
   const std::string tool = std::string(testing::kPython) + " " + IVPOST_SOURCE_DIR +
                            "/tools/check_certificate.py " + path.string();
-  const testing::ShellResult py = testing::Shell(tool + " --theta " + (dir / "theta.csv").string() +
-                                                 " --context " + r_text + " --out " +
-                                                 (dir / "lp.csv").string());
+  const testing::ShellResult py =
+      testing::Shell(tool + " --theta " + (dir / "theta.csv").string() + " --context " + r_text +
+                     " --out " + (dir / "lp.csv").string());
   ASSERT_EQ(py.code, 0) << py.out;
   const io::CsvTable table = io::ReadCsv((dir / "lp.csv").string());
   EXPECT_LE(RelDiff(table.values.select(1, 0), LogProb(m, theta, r)), 1e-6);

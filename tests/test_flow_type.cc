@@ -249,8 +249,9 @@ TEST(NsfCertificate, RoundTripsAsFormatThreeWithItsOptionsAndBitIdenticalLogProb
   EXPECT_NE(as_maf.find("lacks 'batch_norm'"), std::string::npos) << as_maf;
 
   // export-cert writes NSF's TorchScript too (tests/test_certificate_export_nsf.cc).
-  EXPECT_EQ(inference::ExportCertificateModule(NsfCertificate(true)).attr("flow_type").toStringRef(),
-            "nsf");
+  EXPECT_EQ(
+      inference::ExportCertificateModule(NsfCertificate(true)).attr("flow_type").toStringRef(),
+      "nsf");
   fs::remove_all(dir);
 }
 

@@ -9,8 +9,8 @@
 
 #include <algorithm>
 #include <chrono>
-#include <functional>
 #include <cstdio>
+#include <functional>
 #include <limits>
 #include <string>
 #include <vector>
@@ -76,15 +76,15 @@ void ExpectClose(const at::Tensor& got, const at::Tensor& want, double rtol, dou
   if (worst > 0) {
     const int64_t i = excess.flatten().argmax().item<int64_t>();
     ADD_FAILURE() << what << ": fused " << got.flatten()[i].item<double>() << " vs plain "
-                  << want.flatten()[i].item<double>() << " at flat index " << i
-                  << " (max |diff| " << MaxAbsDiff(got, want) << ")";
+                  << want.flatten()[i].item<double>() << " at flat index " << i << " (max |diff| "
+                  << MaxAbsDiff(got, want) << ")";
   }
 }
 
 void CompareWithPlain(int64_t rows, int64_t dims, int64_t bins, bool inverse, uint64_t seed) {
   const Case c = MakeCase(rows, dims, bins, inverse, seed);
-  const std::string tag = std::string(inverse ? "inverse" : "forward") + " D=" +
-                          std::to_string(dims) + " K=" + std::to_string(bins);
+  const std::string tag = std::string(inverse ? "inverse" : "forward") +
+                          " D=" + std::to_string(dims) + " K=" + std::to_string(bins);
   at::Generator gen = at::detail::createCPUGenerator(seed + 1);
   // Random upstream gradients for both outputs, so that every path is weighted.
   const at::Tensor g_out = at::randn({rows, dims}, gen), g_ld = at::randn({rows, dims}, gen);
@@ -106,8 +106,8 @@ void CompareWithPlain(int64_t rows, int64_t dims, int64_t bins, bool inverse, ui
     results[fused] = {out.detach(), ld.detach()};
     for (auto& g : grads) results[fused].push_back(g);
   }
-  const char* names[] = {"output", "log-derivative", "d/dinput", "d/dwidths", "d/dheights",
-                         "d/dderivatives"};
+  const char* names[] = {"output",    "log-derivative", "d/dinput",
+                         "d/dwidths", "d/dheights",     "d/dderivatives"};
   // Values: a few float32 ulps (the knots are the plain pass's bit for bit).
   for (size_t i = 0; i < 2; ++i) {
     ExpectClose(results[1][i], results[0][i], 1e-5, 2e-6, tag + " " + names[i]);
@@ -166,8 +166,7 @@ TEST(SplineKernel, MatchesPlainOtherBinCounts) {
 TEST(SplineKernel, InverseOfForward) {
   const Case c = MakeCase(500, 3, 10, false, 5);
   auto [y, ld] = RationalQuadraticSpline(c.x, c.widths, c.heights, c.derivatives, kBound, false);
-  auto [x, ld_inv] =
-      RationalQuadraticSpline(y, c.widths, c.heights, c.derivatives, kBound, true);
+  auto [x, ld_inv] = RationalQuadraticSpline(y, c.widths, c.heights, c.derivatives, kBound, true);
   const at::Tensor bound = 4.0 * 2.4e-7 * at::exp(-ld) + 1e-6;
   EXPECT_TRUE(((x - c.x).abs() <= bound).all().item<bool>()) << MaxAbsDiff(x, c.x);
   EXPECT_TRUE(at::isfinite(ld_inv).all().item<bool>());
@@ -189,7 +188,8 @@ TEST(SplineKernel, NonFiniteInputsPassThrough) {
 TEST(SplineKernel, NsfLogProbAndGradientsMatchPlain) {
   for (const int64_t dims : {1, 2, 5}) {
     torch::manual_seed(3);
-    Nsf flow(NsfOptions(dims, 2).support_low(std::vector<double>(dims, -4.0))
+    Nsf flow(NsfOptions(dims, 2)
+                 .support_low(std::vector<double>(dims, -4.0))
                  .support_high(std::vector<double>(dims, 4.0)));
     at::Generator gen = at::detail::createCPUGenerator(9);
     const at::Tensor theta = at::rand({256, dims}, gen) * 7.8 - 3.9;
@@ -249,9 +249,9 @@ TEST(SplineKernel, DISABLED_ProfileNsfStep) {
       at::Tensor total = at::zeros({batch});
       at::Tensor v = y;
       for (const auto& p : params) {
-        auto [out, ld] = RationalQuadraticSpline(v, p.narrow(2, 0, bins) * 0.14,
-                                                 p.narrow(2, bins, bins) * 0.14,
-                                                 p.narrow(2, 2 * bins, bins - 1), 3.0, false);
+        auto [out, ld] =
+            RationalQuadraticSpline(v, p.narrow(2, 0, bins) * 0.14, p.narrow(2, bins, bins) * 0.14,
+                                    p.narrow(2, 2 * bins, bins - 1), 3.0, false);
         v = out;
         total = total + ld.sum(1);
       }
@@ -261,7 +261,8 @@ TEST(SplineKernel, DISABLED_ProfileNsfStep) {
     const at::Tensor identity = at::randn({batch, 2});
     auto conditioner_only = [&] {
       at::Tensor total = at::zeros({});
-      for (int64_t k = 0; k < layers; ++k) total = total + conditioner->Forward(identity, ctx).sum();
+      for (int64_t k = 0; k < layers; ++k)
+        total = total + conditioner->Forward(identity, ctx).sum();
       total.backward();
     };
     for (const bool fused : {false, true}) {

@@ -200,9 +200,8 @@ int BenchApt(const AptBenchConfig& cfg) {
           measure(flows::DefaultFlowOptions(cfg.flow, cfg.theta_dim, 1, 1, box_low, box_high));
       const auto [maf_nll_s, maf_atomic_s, maf_ss] =
           measure(flows::MafOptions(cfg.theta_dim, 1).seed(1));
-      const auto [maf_boxed_nll_s, maf_boxed_atomic_s, maf_boxed_ss] =
-          measure(flows::MafOptions(cfg.theta_dim, 1).seed(1).support_low(box_low).support_high(
-              box_high));
+      const auto [maf_boxed_nll_s, maf_boxed_atomic_s, maf_boxed_ss] = measure(
+          flows::MafOptions(cfg.theta_dim, 1).seed(1).support_low(box_low).support_high(box_high));
       std::printf("  threads %d: %s NLL epoch %.4f s | atomic epoch %.4f s | sample %.0f /s\n",
                   threads, name.c_str(), nll_s, atomic_s, n_samples / ss);
       std::printf(
@@ -215,9 +214,8 @@ int BenchApt(const AptBenchConfig& cfg) {
           "MAF %.4f s | %.4f s | %.0f /s\n"
           "    %s / MAF epoch, box support: NLL %.2fx | atomic %.2fx (sample time %.2fx)\n",
           name.c_str(), boxed_nll_s, boxed_atomic_s, n_samples / boxed_ss, maf_boxed_nll_s,
-          maf_boxed_atomic_s, n_samples / maf_boxed_ss, name.c_str(),
-          boxed_nll_s / maf_boxed_nll_s, boxed_atomic_s / maf_boxed_atomic_s,
-          boxed_ss / maf_boxed_ss);
+          maf_boxed_atomic_s, n_samples / maf_boxed_ss, name.c_str(), boxed_nll_s / maf_boxed_nll_s,
+          boxed_atomic_s / maf_boxed_atomic_s, boxed_ss / maf_boxed_ss);
       continue;
     }
     const auto [nll_s, atomic_s, ss] = measure(flows::MafOptions(cfg.theta_dim, 1).seed(1));
@@ -280,8 +278,7 @@ void AddBenchApt(CLI::App* bench, Action* action) {
     flow_names.push_back(flows::FlowTypeName(type));
   }
   cmd->add_option_function<std::string>(
-         "--flow",
-         [o](const std::string& name) { flows::FlowTypeFromName(name, &o->config.flow); },
+         "--flow", [o](const std::string& name) { flows::FlowTypeFromName(name, &o->config.flow); },
          "the estimator timed; any other than maf is timed beside MAF, with the ratio")
       ->check(CLI::IsMember(flow_names))
       ->default_str("maf");

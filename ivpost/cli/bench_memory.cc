@@ -38,8 +38,7 @@ class RssObserver : public inference::SequentialObserver {
 
 }  // namespace
 
-int BenchAptMemory(int64_t rounds, int64_t simulations, int64_t max_epochs,
-                   flows::FlowType flow) {
+int BenchAptMemory(int64_t rounds, int64_t simulations, int64_t max_epochs, flows::FlowType flow) {
   // theta dim 4, context dim 1 (a reward-like scalar x = sum(theta) + noise).
   envs::LinearGaussianSpec task;
   task.matrix = {{1.0, 1.0, 1.0, 1.0}};
@@ -60,8 +59,8 @@ int BenchAptMemory(int64_t rounds, int64_t simulations, int64_t max_epochs,
       "  memory over a %lld-round%s%s run (%lld simulations per round, <= %lld epochs per "
       "round):\n",
       static_cast<long long>(rounds), flow == flows::FlowType::kMaf ? "" : " ",
-      flow == flows::FlowType::kMaf ? "" : flows::FlowTypeName(flow), static_cast<long long>(simulations),
-      static_cast<long long>(max_epochs));
+      flow == flows::FlowType::kMaf ? "" : flows::FlowTypeName(flow),
+      static_cast<long long>(simulations), static_cast<long long>(max_epochs));
   RssObserver obs;
   inference.Run(&obs);
   const double growth = obs.rss_mb.size() > 1 ? (obs.rss_mb.back() - obs.rss_mb[1]) /

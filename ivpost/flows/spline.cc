@@ -193,8 +193,8 @@ double SoftplusGrad(float u) {
 // formed: the bin search needs none of them).
 struct SplineParams {
   int64_t bins = 0;
-  float* x_knots = nullptr;  // [K + 1]
-  float* y_knots = nullptr;  // [K + 1]
+  float* x_knots = nullptr;                  // [K + 1]
+  float* y_knots = nullptr;                  // [K + 1]
   const float* derivative_logits = nullptr;  // [K - 1]
 
   /// d^j = m + softplus(u_{j-1}) for the interior knots, 1 at the two ends.
@@ -279,8 +279,8 @@ Local ElementSpline(const SplineParams& sp, float v, bool inverse) {
     l.out = l.x_k + xi * l.w_k;
   }
   const float one_m = 1.0f - xi;
-  const float numerator = (l.s_k * l.s_k) * (l.d_k1 * (xi * xi) + 2.0f * l.s_k * xi_1m +
-                                            l.d_k * (one_m * one_m));
+  const float numerator =
+      (l.s_k * l.s_k) * (l.d_k1 * (xi * xi) + 2.0f * l.s_k * xi_1m + l.d_k * (one_m * one_m));
   const float logdet = std::log(numerator) - 2.0f * std::log(denominator);
   l.logdet = inverse ? -logdet : logdet;
   return l;
@@ -304,7 +304,7 @@ Local ElementSpline(const SplineParams& sp, float v, bool inverse) {
 // xi_free = false: xi is a constant (clamped), as autograd's clamp has it.
 struct LocalGrad {
   double x = 0, x_k = 0, w_k = 0, y_k = 0, h_k = 0, d_k = 0, d_k1 = 0;
-  double ld_x = 0;  // dLD/dx alone (the inverse needs it)
+  double ld_x = 0;   // dLD/dx alone (the inverse needs it)
   double slope = 0;  // g'(x) = e^LD
 };
 
@@ -346,7 +346,7 @@ LocalGrad ElementGrad(const Local& l, double a, double b) {
 void KnotSoftmaxGrad(int64_t k, int64_t bin, double g_left, double g_right, double min_size,
                      double bound, float* grad_p) {
   const double scale = 2.0 * bound * (1.0 - min_size * static_cast<double>(k));
-  const double left = bin >= 1 ? g_left : 0.0;           // knot `bin` interior?
+  const double left = bin >= 1 ? g_left : 0.0;            // knot `bin` interior?
   const double right = bin + 1 <= k - 1 ? g_right : 0.0;  // knot `bin + 1` interior?
   for (int64_t i = 0; i < k; ++i) {
     const double g = i < bin ? left + right : (i == bin ? right : 0.0);
@@ -442,8 +442,10 @@ void SplineBackwardKernel(const float* x, const float* uw, const float* uh, cons
       KnotSoftmaxGrad(k, l.bin, g.y_k - g.h_k, g.h_k, kMinBinHeight, bound, gh);
       std::fill(gd, gd + (k - 1), 0.0f);
       // d^j = m + softplus(u_{j-1}) for the interior knots j = 1..K-1.
-      if (l.bin >= 1) gd[l.bin - 1] += static_cast<float>(g.d_k * SoftplusGrad(ud[e * (k - 1) + l.bin - 1]));
-      if (l.bin + 1 <= k - 1) gd[l.bin] += static_cast<float>(g.d_k1 * SoftplusGrad(ud[e * (k - 1) + l.bin]));
+      if (l.bin >= 1)
+        gd[l.bin - 1] += static_cast<float>(g.d_k * SoftplusGrad(ud[e * (k - 1) + l.bin - 1]));
+      if (l.bin + 1 <= k - 1)
+        gd[l.bin] += static_cast<float>(g.d_k1 * SoftplusGrad(ud[e * (k - 1) + l.bin]));
     }
   });
 }
@@ -452,9 +454,9 @@ using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
 
 struct SplineFunction : public torch::autograd::Function<SplineFunction> {
-  static variable_list forward(AutogradContext* ctx, const at::Tensor& inputs,
-                               const at::Tensor& uw, const at::Tensor& uh, const at::Tensor& ud,
-                               double bound, bool inverse) {
+  static variable_list forward(AutogradContext* ctx, const at::Tensor& inputs, const at::Tensor& uw,
+                               const at::Tensor& uh, const at::Tensor& ud, double bound,
+                               bool inverse) {
     const at::Tensor x = inputs.contiguous(), w = uw.contiguous(), h = uh.contiguous(),
                      d = ud.contiguous();
     at::Tensor out = at::empty_like(x), logdet = at::empty_like(x);
@@ -494,8 +496,8 @@ bool FusedSplineApplies(const at::Tensor& inputs, const at::Tensor& uw, const at
   for (const at::Tensor* t : {&inputs, &uw, &uh, &ud}) {
     if (!t->device().is_cpu() || t->scalar_type() != at::kFloat) return false;
   }
-  return inputs.sizes() == uw.sizes().slice(0, uw.dim() - 1) &&
-         uw.sizes() == uh.sizes() && ud.sizes().slice(0, ud.dim() - 1) == inputs.sizes();
+  return inputs.sizes() == uw.sizes().slice(0, uw.dim() - 1) && uw.sizes() == uh.sizes() &&
+         ud.sizes().slice(0, ud.dim() - 1) == inputs.sizes();
 }
 
 }  // namespace
@@ -511,10 +513,9 @@ std::pair<at::Tensor, at::Tensor> RationalQuadraticSpline(
     return RationalQuadraticSplinePlain(inputs, unnormalized_widths, unnormalized_heights,
                                         unnormalized_derivatives, tail_bound, inverse);
   }
-  auto outputs =
-      SplineFunction::apply(inputs, at::softmax(unnormalized_widths, -1),
-                            at::softmax(unnormalized_heights, -1), unnormalized_derivatives,
-                            tail_bound, inverse);
+  auto outputs = SplineFunction::apply(inputs, at::softmax(unnormalized_widths, -1),
+                                       at::softmax(unnormalized_heights, -1),
+                                       unnormalized_derivatives, tail_bound, inverse);
   return {outputs[0], outputs[1]};
 }
 

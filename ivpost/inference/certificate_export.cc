@@ -395,8 +395,8 @@ std::string NsfFlowSource(const Layout& l) {
       << "(y, cs, False)\n"
          "    logdet = logdet + ld\n";
     if (l.lu) {
-      s << "    y = torch.addmm(" << n << "lu_bias, torch.matmul(y, " << n << "lu_upper.t()), "
-        << n << "lu_lower.t())\n"
+      s << "    y = torch.addmm(" << n << "lu_bias, torch.matmul(y, " << n << "lu_upper.t()), " << n
+        << "lu_lower.t())\n"
         << "    logdet = logdet + " << n << "lu_logdet\n";
     }
   }
@@ -715,26 +715,26 @@ void RegisterNsf(const flows::NsfImpl& flow, const Layout& l, torch::jit::Module
   for (int64_t k = 0; k < l.k; ++k) {
     const std::string index = std::to_string(k), p = "nsf_" + index + "_";
     const std::string owner = "conditioner_" + index;
-    m->register_buffer(p + "transform", Named(flow_buffers, "transform_features_" + index,
-                                              "the flow")
-                                            .detach()
-                                            .to(at::kCPU, at::kLong)
-                                            .contiguous()
-                                            .clone());
+    m->register_buffer(p + "transform",
+                       Named(flow_buffers, "transform_features_" + index, "the flow")
+                           .detach()
+                           .to(at::kCPU, at::kLong)
+                           .contiguous()
+                           .clone());
     if (l.d > 1) {
-      m->register_buffer(p + "identity", Named(flow_buffers, "identity_features_" + index,
-                                               "the flow")
-                                             .detach()
-                                             .to(at::kCPU, at::kLong)
-                                             .contiguous()
-                                             .clone());
+      m->register_buffer(p + "identity",
+                         Named(flow_buffers, "identity_features_" + index, "the flow")
+                             .detach()
+                             .to(at::kCPU, at::kLong)
+                             .contiguous()
+                             .clone());
     }
     const auto params = flow.conditioner(k)->named_parameters(/*recurse=*/true);
     auto linear = [&](const std::string& name, const std::string& buffer) {
       for (const char* part : {"weight", "bias"}) {
-        m->register_buffer(p + buffer + "_" + part,
-                           FloatCopy(Named(params, name + "." + part, owner),
-                                     owner + " " + name + " " + part));
+        m->register_buffer(
+            p + buffer + "_" + part,
+            FloatCopy(Named(params, name + "." + part, owner), owner + " " + name + " " + part));
       }
     };
     linear("input", "input");
@@ -757,13 +757,14 @@ void RegisterNsf(const flows::NsfImpl& flow, const Layout& l, torch::jit::Module
       const at::Tensor upper = Named(flow_params, "lu_upper_" + index, "the flow");
       const at::Tensor diag = Named(flow_params, "lu_diag_" + index, "the flow");
       const at::Tensor u_diag = at::softplus(diag) + kNsfLuEpsilon;
-      m->register_buffer(p + "lu_lower", FloatCopy(at::tril(lower, -1) + at::eye(l.d, lower.options()),
-                                                   "lu_lower_" + index));
+      m->register_buffer(
+          p + "lu_lower",
+          FloatCopy(at::tril(lower, -1) + at::eye(l.d, lower.options()), "lu_lower_" + index));
       m->register_buffer(p + "lu_upper",
                          FloatCopy(at::triu(upper, 1) + at::diag(u_diag), "lu_upper_" + index));
-      m->register_buffer(p + "lu_bias",
-                         FloatCopy(Named(flow_params, "lu_bias_" + index, "the flow"),
-                                   "lu_bias_" + index));
+      m->register_buffer(
+          p + "lu_bias",
+          FloatCopy(Named(flow_params, "lu_bias_" + index, "the flow"), "lu_bias_" + index));
       m->register_buffer(p + "lu_logdet", FloatCopy(at::log(u_diag).sum(), "lu_diag_" + index));
     }
   }
