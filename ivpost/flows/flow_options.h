@@ -3,6 +3,8 @@
 #pragma once
 
 #include <cstdint>
+#include <stdexcept>
+#include <string>
 #include <string_view>
 #include <utility>
 #include <vector>
@@ -78,13 +80,16 @@ struct FlowOptions {
 inline FlowOptions DefaultFlowOptions(FlowType type, int64_t features, int64_t context_features,
                                       uint64_t seed, const std::vector<double>& low = {},
                                       const std::vector<double>& high = {}) {
-  if (type == FlowType::kNsf) {
-    return NsfOptions(features, context_features).seed(seed).support_low(low).support_high(high);
+  switch (type) {  // no default: a new type must add its case here (-Wswitch)
+    case FlowType::kMaf:
+      return MafOptions(features, context_features).seed(seed).support_low(low).support_high(high);
+    case FlowType::kNsf:
+      return NsfOptions(features, context_features).seed(seed).support_low(low).support_high(high);
+    case FlowType::kMdn:
+      return MdnOptions(features, context_features).seed(seed).support_low(low).support_high(high);
   }
-  if (type == FlowType::kMdn) {
-    return MdnOptions(features, context_features).seed(seed).support_low(low).support_high(high);
-  }
-  return MafOptions(features, context_features).seed(seed).support_low(low).support_high(high);
+  throw std::invalid_argument(std::string("DefaultFlowOptions: no options for flow type ") +
+                              FlowTypeName(type));
 }
 
 }  // namespace ivpost::flows
