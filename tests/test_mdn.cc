@@ -601,13 +601,6 @@ TEST(MdnCertificate, RoundTripsAsFormatThreeWithItsOptionsAndBitIdenticalLogProb
   EXPECT_NE(rewrite("as_nsf.pt", "type: mdn", "type: nsf").find("lacks 'transforms'"),
             std::string::npos);
 
-  // export-cert's TorchScript is MAF's: an MDN certificate is refused in one line.
-  try {
-    inference::ExportCertificateModule(MdnCertificate(true));
-    ADD_FAILURE() << "an MDN certificate was exported";
-  } catch (const std::invalid_argument& e) {
-    EXPECT_EQ(std::string(e.what()), "export-cert supports MAF and NSF certificates only; this one is mdn");
-  }
   fs::remove_all(dir);
 }
 
@@ -648,11 +641,8 @@ TEST(MdnRun, LinearGaussianRunWritesACertificateThatServesTheCommandsAndResumes)
   EXPECT_EQ(r.out.find("inf"), std::string::npos) << r.out;
   EXPECT_EQ(r.out.find("nan"), std::string::npos) << r.out;
   r = Ivpost("export-cert " + cert_path + " " + (dir / "out.pt").string());
-  EXPECT_EQ(r.code, 1) << r.out;
-  EXPECT_NE(r.out.find("export-cert supports MAF and NSF certificates only; this one is mdn"),
-            std::string::npos)
-      << r.out;
-  EXPECT_FALSE(fs::exists(dir / "out.pt"));
+  EXPECT_EQ(r.code, 0) << r.out;  // tests/test_certificate_export_mdn.cc checks its numbers
+  EXPECT_TRUE(fs::exists(dir / "out.pt"));
 
   // A run stopped after round 1 and resumed to 2 rounds (inference.rounds
   // raised in its spec.yaml) ends with the uninterrupted run's certificate.

@@ -11,6 +11,7 @@
 #include <stdexcept>
 #include <vector>
 
+#include "ivpost/flows/mdn.h"
 #include "ivpost/flows/spline.h"
 #include "ivpost/io/verified_archive.h"
 #include "ivpost/util/atomic_file.h"
@@ -167,6 +168,8 @@ struct Layout {
   int64_t hidden = 0, bins = 0, context_layers = 0;
   double tail_bound = 0.0;
   bool lu = false;  // an LU layer after each coupling layer (lu_linear and D >= 2)
+  // MDN only (flows/mdn_options.h): mixture components.
+  int64_t components = 0;
 };
 
 void EmitMade(std::ostringstream& s, const Layout& l, int64_t k) {
@@ -426,6 +429,82 @@ std::string NsfFlowSource(const Layout& l) {
   return s.str();
 }
 
+// The MDN's methods (flows/mdn.cc, MixtureStandardized and MixtureLogProb,
+// op for op; see mdn.h for the maths). A mixture is no bijection, so instead
+// of _forward / _inverse it has:
+//   _context_terms: the mixture of each context row, [log weights [R, K],
+//     means [R, K, D], precision factors A [R, K, D, D] (upper triangular),
+//     sum_i log A_ii [R, K]];
+//   _log_density: log q_y(y) of standardised rows y, the logsumexp over the
+//     components of log w_k + log N(y; mu_k, (A_k^T A_k)^-1);
+//   _draw: the component k from a uniform (the inverse of the weights' CDF),
+//     then y = mu_k + A_k^-1 e by a triangular solve, e the normals, and the
+//     z-scoring and the box undone.
+std::string MdnSource(const Layout& l) {
+  const std::string d = std::to_string(l.d), k = std::to_string(l.components);
+  auto linear = [](const std::string& layer, const std::string& x) {
+    return "torch.addmm(self.mdn_" + layer + "_bias, " + x + ", self.mdn_" + layer + "_weight.t())";
+  };
+  std::ostringstream s;
+  s << "def _context_terms(self, c: Tensor) -> List[Tensor]:\n"
+       "    x = (c - self.context_mean) / self.context_std\n"
+       "    h = torch.relu("
+    << linear("hidden_first", "x") << ")\n"
+    << "    h = torch.relu(" << linear("hidden_second", "h") << ")\n"
+    << "    n = h.size(0)\n"
+    << "    log_weights = torch.log_softmax(" << linear("logits", "h") << ", 1)\n"
+    << "    means = " << linear("means", "h") << ".view([n, " << k << ", " << d << "])\n"
+    << "    diagonal = torch.softplus(" << linear("diagonal", "h") << ").view([n, " << k << ", "
+    << d << "]) + " << FloatLiteral(flows::kMdnMinDiagonal) << "\n"
+    << "    log_diagonal = torch.log(diagonal).sum(2)\n"
+    << "    entries = diagonal\n";
+  if (l.d > 1) {
+    s << "    entries = torch.cat([diagonal, " << linear("upper", "h") << ".view([n, " << k << ", "
+      << l.d * (l.d - 1) / 2 << "])], 2)\n";
+  }
+  s << "    factors = torch.zeros([n, " << k << ", " << l.d * l.d
+    << "], dtype=entries.dtype, device=entries.device).index_copy(2, self.mdn_factor_index, "
+       "entries).view([n, "
+    << k << ", " << d << ", " << d << "])\n"
+    << "    return [log_weights, means, factors, log_diagonal]\n\n";
+  constexpr double kHalfLog2Pi = 0.91893853320467274178;
+  s << "def _log_density(self, y: Tensor, terms: List[Tensor]) -> Tensor:\n"
+       "    diff = y.unsqueeze(1) - terms[1]\n"
+       "    whitened = torch.matmul(terms[2], diff.unsqueeze(3)).squeeze(3)\n"
+       "    log_normal = terms[3] - "
+    << FloatLiteral(static_cast<double>(l.d) * kHalfLog2Pi)
+    << " - 0.5 * whitened.pow(2).sum(2)\n"
+       "    return torch.logsumexp(terms[0] + log_normal, 1)\n\n";
+  // Seeded: one 53-bit uniform per row from Philox stream `stream + 2` (the
+  // normals use `stream`; the counters of the two streams never meet).
+  s << "def _uniform(self, rows: int, seed: int, block: int, stream: int) -> Tensor:\n"
+       "    if seed < 0:\n"
+       "        return torch.rand([rows]).double()\n"
+       "    b = torch.arange(block, block + rows)\n"
+       "    x0, x1, x2, x3 = self._philox(b & 4294967295, b >> 32, torch.full_like(b, stream), "
+       "torch.zeros_like(b), seed & 4294967295, (seed >> 32) & 4294967295)\n"
+       "    return ((x0 >> 5) * 67108864 + (x1 >> 6)).double() * 1.1102230246251565e-16\n\n";
+  s << "def _draw(self, rows: int, seed: int, block: int, stream: int, terms: List[Tensor]) -> "
+       "Tuple[Tensor, int]:\n"
+       "    u = self._uniform(rows, seed, block, stream + 2)\n"
+       "    e, next_block = self._normal(rows, seed, block, stream)\n"
+       "    cumulative = torch.cumsum(torch.exp(terms[0][0].double()), 0)\n"
+       "    target = (u.to(cumulative.device) * cumulative[-1]).contiguous()\n"
+       "    pick = torch.searchsorted(cumulative, target, right=True).clamp(0, "
+    << l.components - 1 << ")\n"
+    << "    factors = terms[2][0].index_select(0, pick)\n"
+       "    offset = torch.linalg_solve_triangular(factors, e.unsqueeze(2), upper=True)"
+       ".squeeze(2)\n"
+       "    y = terms[1][0].index_select(0, pick) + offset\n"
+       "    y = y * self.theta_std + self.theta_mean\n";
+  if (l.box_support) {
+    s << "    lo = self.box_low.double()\n"
+         "    y = (lo + (self.box_high.double() - lo) * torch.sigmoid(y.double())).float()\n";
+  }
+  s << "    return y, max(next_block, block + rows)\n\n";
+  return s.str();
+}
+
 std::string ModuleSource(const Layout& l) {
   const std::string d = std::to_string(l.d), c = std::to_string(l.c);
   constexpr const char* kMask32 = "4294967295";
@@ -481,7 +560,16 @@ std::string ModuleSource(const Layout& l) {
          "    logdet = (-torch.log(width) - log_u - log_1mu).sum(1)\n"
          "    return (log_u - log_1mu).float(), logdet.float()\n\n";
   }
-  s << (l.type == flows::FlowType::kNsf ? NsfFlowSource(l) : MafFlowSource(l));
+  if (l.type == flows::FlowType::kMdn) {
+    s << MdnSource(l);
+  } else {
+    s << (l.type == flows::FlowType::kNsf ? NsfFlowSource(l) : MafFlowSource(l));
+    // A flow's draw: its normals, through the inverse.
+    s << "def _draw(self, rows: int, seed: int, block: int, stream: int, terms: List[Tensor]) -> "
+         "Tuple[Tensor, int]:\n"
+         "    z, next_block = self._normal(rows, seed, block, stream)\n"
+         "    return self._inverse(z, terms), next_block\n\n";
+  }
 
   // --- densities ------------------------------------------------------------
   constexpr double kHalfLog2Pi = 0.91893853320467274178;
@@ -489,12 +577,17 @@ std::string ModuleSource(const Layout& l) {
        "    th = self._theta(theta)\n"
        "    c = self._context(r, th.size(0))\n"
     << (l.box_support ? "    y, support_logdet = self._to_unbounded(th)\n" : "    y = th\n")
-    << "    z, logdet = self._forward((y - self.theta_mean) / self.theta_std, "
-       "self._context_terms(c))\n"
-       "    logdet = logdet - torch.log(self.theta_std).sum()\n"
-    << (l.box_support ? "    logdet = logdet + support_logdet\n" : "")
-    << "    lp = -0.5 * z.pow(2).sum(1) - " << FloatLiteral(static_cast<double>(l.d) * kHalfLog2Pi)
-    << " + logdet\n"
+    << (l.type == flows::FlowType::kMdn
+            ? "    lp = self._log_density((y - self.theta_mean) / self.theta_std, "
+              "self._context_terms(c)) - torch.log(self.theta_std).sum()\n" +
+                  std::string(l.box_support ? "    lp = lp + support_logdet\n" : "")
+            : "    z, logdet = self._forward((y - self.theta_mean) / self.theta_std, "
+              "self._context_terms(c))\n"
+              "    logdet = logdet - torch.log(self.theta_std).sum()\n" +
+                  std::string(l.box_support ? "    logdet = logdet + support_logdet\n" : "") +
+                  "    lp = -0.5 * z.pow(2).sum(1) - " +
+                  FloatLiteral(static_cast<double>(l.d) * kHalfLog2Pi) + " + logdet\n")
+    << ""
        "    return torch.where(self._inside(th), lp, torch.full_like(lp, -float(\"inf\")))\n\n";
   s << "def forward(self, theta: Tensor, r: Tensor) -> Tensor:\n"
        "    return self.log_prob(theta, r)\n\n";
@@ -580,8 +673,7 @@ std::string ModuleSource(const Layout& l) {
        "    warned = False\n"
        "    batch = min(n, self.max_batch)\n"
        "    while have < n:\n"
-       "        z, block = self._normal(batch, seed, block, 0)\n"
-       "        draws = self._inverse(z, terms)\n"
+       "        draws, block = self._draw(batch, seed, block, 0, terms)\n"
        "        good = draws[self._inside(draws)]\n"
        "        proposed += batch\n"
        "        kept += good.size(0)\n"
@@ -623,8 +715,8 @@ std::string ModuleSource(const Layout& l) {
        "    block = 0\n"
        "    while done < num_samples:\n"
        "        rows = min(self.max_batch, num_samples - done)\n"
-       "        z, block = self._normal(rows, seed, block, 1)\n"
-       "        inside += int(self._inside(self._inverse(z, terms)).sum())\n"
+       "        draws, block = self._draw(rows, seed, block, 1, terms)\n"
+       "        inside += int(self._inside(draws).sum())\n"
        "        done += rows\n"
        "    return float(inside) / float(num_samples)\n\n";
   s << "def log_prob_normalized(self, theta: Tensor, r: Tensor, num_samples: int = "
@@ -770,40 +862,77 @@ void RegisterNsf(const flows::NsfImpl& flow, const Layout& l, torch::jit::Module
   }
 }
 
+// The MDN's buffers: the z-scoring, the six Linear layers as MdnImpl names
+// them ("mdn_<layer>_weight" / "_bias"; no "upper" for D = 1), and the flat
+// positions of A's diagonal and strictly upper entries (MdnImpl::reset).
+void RegisterMdn(const flows::MdnImpl& mdn, const Layout& l, torch::jit::Module* m) {
+  m->register_buffer("theta_mean", FloatCopy(mdn.theta_mean(), "theta_mean"));
+  m->register_buffer("theta_std", FloatCopy(mdn.theta_std(), "theta_std"));
+  m->register_buffer("context_mean", FloatCopy(mdn.context_mean(), "context_mean"));
+  m->register_buffer("context_std", FloatCopy(mdn.context_std(), "context_std"));
+  const auto params = mdn.named_parameters(/*recurse=*/true);
+  std::vector<std::string> layers = {"hidden_first", "hidden_second", "logits", "means",
+                                     "diagonal"};
+  if (l.d > 1) layers.push_back("upper");
+  for (const std::string& layer : layers) {
+    for (const char* part : {"weight", "bias"}) {
+      const std::string key = layer + "." + part;
+      m->register_buffer("mdn_" + layer + "_" + part,
+                         FloatCopy(Named(params, key, "the MDN"), key));
+    }
+  }
+  std::vector<int64_t> index;
+  for (int64_t i = 0; i < l.d; ++i) index.push_back(i * l.d + i);
+  for (int64_t i = 0; i < l.d; ++i) {
+    for (int64_t j = i + 1; j < l.d; ++j) index.push_back(i * l.d + j);
+  }
+  m->register_buffer("mdn_factor_index", at::tensor(index, at::kLong));
+}
+
 }  // namespace
 
 torch::jit::Module ExportCertificateModule(const Certificate& cert) {
   const flows::Flow estimator = cert.estimator();
-  if (estimator && estimator->type() != flows::FlowType::kMaf &&
-      estimator->type() != flows::FlowType::kNsf) {
-    // Only MAF's and NSF's TorchScript is written (ModuleSource).
-    throw std::invalid_argument(
-        std::string("export-cert supports MAF and NSF certificates only; this one is ") +
-        flows::FlowTypeName(estimator->type()));
-  }
-  if (!cert.flow && !cert.nsf)
+  if (!estimator)
     throw std::invalid_argument("ExportCertificateModule: the certificate has no flow");
-  const bool is_nsf = !cert.flow;
+  const flows::FlowType type = estimator->type();
   Layout l{};
-  if (!is_nsf) {
-    const flows::MafOptions& o = cert.flow->options();
-    l = Layout{o.features(), o.context_features(), o.transforms(),
-               o.blocks(),   o.batch_norm(),       o.bounded()};
-    l.hidden = o.hidden();
-  } else {
-    const flows::NsfOptions& o = cert.nsf->options();
-    l = Layout{o.features(), o.context_features(), o.transforms(), o.blocks(), false, o.bounded()};
-    l.type = flows::FlowType::kNsf;
-    l.hidden = o.hidden();
-    l.bins = o.bins();
-    l.context_layers = o.context_layers();
-    l.tail_bound = o.tail_bound();
-    l.lu = o.lu_linear() && o.features() > 1;
+  std::vector<double> support_low, support_high;
+  switch (type) {
+    case flows::FlowType::kMaf: {
+      const flows::MafOptions& o = cert.flow->options();
+      l = Layout{o.features(), o.context_features(), o.transforms(),
+                 o.blocks(),   o.batch_norm(),       o.bounded()};
+      l.hidden = o.hidden();
+      support_low = o.support_low();
+      support_high = o.support_high();
+      break;
+    }
+    case flows::FlowType::kNsf: {
+      const flows::NsfOptions& o = cert.nsf->options();
+      l = Layout{o.features(), o.context_features(), o.transforms(), o.blocks(),
+                 false,        o.bounded()};
+      l.hidden = o.hidden();
+      l.bins = o.bins();
+      l.context_layers = o.context_layers();
+      l.tail_bound = o.tail_bound();
+      l.lu = o.lu_linear() && o.features() > 1;
+      support_low = o.support_low();
+      support_high = o.support_high();
+      break;
+    }
+    case flows::FlowType::kMdn: {
+      const flows::MdnOptions& o = cert.mdn->options();
+      // A mixture: no transforms, no blocks.
+      l = Layout{o.features(), o.context_features(), 0, 0, false, o.bounded()};
+      l.hidden = o.hidden();
+      l.components = o.components();
+      support_low = o.support_low();
+      support_high = o.support_high();
+      break;
+    }
   }
-  const std::vector<double>& support_low =
-      is_nsf ? cert.nsf->options().support_low() : cert.flow->options().support_low();
-  const std::vector<double>& support_high =
-      is_nsf ? cert.nsf->options().support_high() : cert.flow->options().support_high();
+  l.type = type;
   if (l.d != cert.space.dim()) {
     throw std::invalid_argument("ExportCertificateModule: the flow has " + std::to_string(l.d) +
                                 " features but the certificate " +
@@ -819,7 +948,8 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
         "ExportCertificateModule: " + std::to_string(cert.context_names.size()) +
         " context names for " + std::to_string(l.c) + " context values");
   }
-  if (l.k < 1) throw std::invalid_argument("ExportCertificateModule: the flow has no transforms");
+  if (l.k < 1 && type != flows::FlowType::kMdn)
+    throw std::invalid_argument("ExportCertificateModule: the flow has no transforms");
   if (l.box_support && (support_low != cert.space.low() || support_high != cert.space.high())) {
     // The module's logit uses box_low / box_high, the certificate's parameter box.
     throw std::invalid_argument(
@@ -831,10 +961,16 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
   }
 
   torch::jit::Module m(kClassName);
-  if (is_nsf) {
-    RegisterNsf(*cert.nsf, l, &m);
-  } else {
-    RegisterMaf(*cert.flow, l, &m);
+  switch (type) {
+    case flows::FlowType::kMaf:
+      RegisterMaf(*cert.flow, l, &m);
+      break;
+    case flows::FlowType::kNsf:
+      RegisterNsf(*cert.nsf, l, &m);
+      break;
+    case flows::FlowType::kMdn:
+      RegisterMdn(*cert.mdn, l, &m);
+      break;
   }
   m.register_buffer("box_low", cert.space.low_tensor().contiguous());
   m.register_buffer("box_high", cert.space.high_tensor().contiguous());
@@ -859,7 +995,8 @@ torch::jit::Module ExportCertificateModule(const Certificate& cert) {
   m.register_attribute("blocks", integer, l.blocks);
   m.register_attribute("batch_norm", c10::BoolType::get(), l.batch_norm);
   m.register_attribute("support", str, std::string(l.box_support ? "box" : "unbounded"));
-  if (is_nsf) {
+  if (type == flows::FlowType::kMdn) m.register_attribute("components", integer, l.components);
+  if (type == flows::FlowType::kNsf) {
     m.register_attribute("bins", integer, l.bins);
     m.register_attribute("tail_bound", real, l.tail_bound);
     m.register_attribute("context_layers", integer, l.context_layers);
