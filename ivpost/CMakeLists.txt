@@ -52,6 +52,7 @@ set(IVPOST_INFERENCE_SOURCES
   inference/certificate.cc
   inference/certificate_export.cc
   inference/distributed_simulator.cc
+  inference/c2st.cc
 )
 set(IVPOST_POLICIES_SOURCES
   policies/torchscript_policy.cc
@@ -60,6 +61,9 @@ set(IVPOST_ENVS_SOURCES
   envs/registry.cc
   envs/analytic/linear_gaussian.cc
   envs/analytic/linear_gaussian_options.cc
+  envs/benchmark/benchmark_options.cc
+  envs/benchmark/benchmark_tasks.cc
+  envs/benchmark/reference.cc
   envs/command/command_options.cc
   envs/command/command_protocol.cc
   envs/command/command_simulator.cc
@@ -119,6 +123,8 @@ set(IVPOST_CLI_SOURCES
   cli/compare.cc
   cli/runs.cc
   cli/diagnose.cc
+  cli/c2st.cc
+  cli/bench_estimators.cc
 )
 
 # What every layer shares: the include root, LibTorch, spdlog (pch.h includes

@@ -52,6 +52,11 @@ void AddBenchPour(CLI::App* bench, Action* action);
 void AddBenchHer(CLI::App* bench, Action* action);
 void AddBenchRollout(CLI::App* bench, Action* action);
 void AddBenchMpi(CLI::App* bench, Action* action);
+/// `bench estimators` (cli/bench_estimators.cc): the estimator ablation (docs/estimators.md).
+void AddBenchEstimators(CLI::App* bench, Action* action);
+
+/// Declares `c2st A.csv B.csv` (cli/c2st.cc): the classifier two-sample test.
+void AddC2st(CLI::App* app, Action* action);
 
 /// Declares `upgrade FILE...` (cli/upgrade.cc): adds the integrity record to old files.
 void AddUpgrade(CLI::App* app, Action* action);

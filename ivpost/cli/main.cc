@@ -652,6 +652,7 @@ void AddBench(CLI::App* app, Action* action) {
   AddBenchHer(bench, action);
   AddBenchRollout(bench, action);
   AddBenchMpi(bench, action);  // cli/bench_mpi.cc
+  AddBenchEstimators(bench, action);  // cli/bench_estimators.cc
 }
 
 /// "bench apt": the chain of subcommands the parser reached (empty: none).
@@ -739,6 +740,7 @@ int main(int argc, char** argv) {
   AddCompare(&app, &action);   // cli/compare.cc
   AddRuns(&app, &action);      // cli/runs.cc
   AddDiagnose(&app, &action);  // cli/diagnose.cc
+  AddC2st(&app, &action);      // cli/c2st.cc
   app.footer(
       "Run 'ivpost COMMAND --help' for a command's options.");  // after the commands: not inherited
 

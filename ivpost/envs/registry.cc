@@ -4,6 +4,7 @@
 #include <stdexcept>
 
 #include "ivpost/envs/analytic/linear_gaussian_options.h"
+#include "ivpost/envs/benchmark/benchmark_options.h"
 #include "ivpost/envs/command/command_options.h"
 #include "ivpost/envs/fetchbox/fetchbox_options.h"
 #include "ivpost/envs/kitchen2d/kitchen2d_options.h"
@@ -19,6 +20,9 @@ std::vector<EnvType>& Registry() {
       LinearGaussianEnvType(),
       Kitchen2dPourEnvType(),
       FetchBoxEnvType(),
+      TwoMoonsEnvType(),
+      SlcpEnvType(),
+      GaussianLinearUniformEnvType(),
   };
   return entries;
 }
