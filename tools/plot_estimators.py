@@ -1,0 +1,118 @@
+#!/usr/bin/python3
+"""The estimator ablation's figure and table from `ivpost bench estimators` (docs/estimators.md).
+
+  plot_estimators.py results/estimators/ablation.csv [--out DIR] [--table F.md]
+
+Writes DIR/estimators_c2st.png (default: the CSV's folder): one panel per task,
+budgets along x, one bar per flow type at the mean C2ST over seeds, the error
+bar one standard deviation over seeds (none for a single seed), the seeds as
+dots, and a dashed line at 0.5 (indistinguishable from the reference). Prints
+the summary table as markdown (mean, std and n of C2ST; mean seconds per run,
+the rounds' simulation + training time) and writes it to --table when given.
+Debian's /usr/bin/python3 with python3-matplotlib and python3-numpy.
+"""
+import argparse
+import csv
+import os
+import sys
+from collections import OrderedDict
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+TASK_ORDER = ["two_moons", "gaussian_linear_uniform", "slcp"]
+FLOW_ORDER = ["maf", "nsf", "mdn"]
+
+
+def budget_key(budget):
+    rounds, sims = budget.split("x")
+    return (int(rounds) * int(sims), int(rounds))
+
+
+def ordered(values, order):
+    known = [v for v in order if v in values]
+    return known + sorted(v for v in values if v not in order)
+
+
+def read(path):
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        sys.exit(f"{path}: no rows")
+    cells = OrderedDict()
+    for r in rows:
+        key = (r["task"], r["budget"], r["flow"])
+        cells.setdefault(key, []).append((float(r["c2st"]), float(r["seconds"])))
+    return cells
+
+
+def summary(cells):
+    lines = ["| task | budget | flow | seeds | C2ST mean | C2ST std | seconds per run |",
+             "|---|---|---|---|---|---|---|"]
+    tasks = ordered({k[0] for k in cells}, TASK_ORDER)
+    for task in tasks:
+        budgets = sorted({k[1] for k in cells if k[0] == task}, key=budget_key)
+        for budget in budgets:
+            flows = ordered({k[2] for k in cells if k[:2] == (task, budget)}, FLOW_ORDER)
+            for flow in flows:
+                v = np.array(cells[(task, budget, flow)])
+                std = f"{v[:, 0].std(ddof=1):.3f}" if len(v) > 1 else "-"
+                lines.append(f"| {task} | {budget} | {flow} | {len(v)} | {v[:, 0].mean():.3f} | "
+                             f"{std} | {v[:, 1].mean():.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(cells, out_png):
+    tasks = ordered({k[0] for k in cells}, TASK_ORDER)
+    flows = ordered({k[2] for k in cells}, FLOW_ORDER)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.6), squeeze=False)
+    width = 0.8 / len(flows)
+    for ax, task in zip(axes[0], tasks):
+        budgets = sorted({k[1] for k in cells if k[0] == task}, key=budget_key)
+        for i, flow in enumerate(flows):
+            for b, budget in enumerate(budgets):
+                v = cells.get((task, budget, flow))
+                if not v:
+                    continue
+                c = np.array([x[0] for x in v])
+                x = b + (i - (len(flows) - 1) / 2) * width
+                ax.bar(x, c.mean(), width * 0.9, color=f"C{i}",
+                       yerr=c.std(ddof=1) if len(c) > 1 else None, capsize=3,
+                       label=flow if b == 0 else None)
+                ax.plot(np.full(len(c), x), c, "k.", markersize=3)
+        ax.axhline(0.5, color="grey", linestyle="--", linewidth=0.8)
+        ax.set_xticks(range(len(budgets)))
+        ax.set_xticklabels([f"{b}\nsimulations" for b in budgets])
+        ax.set_ylim(0.45, 1.0)
+        ax.set_title(task)
+        ax.set_ylabel("C2ST (0.5 = reference)")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("csv")
+    ap.add_argument("--out", help="folder for estimators_c2st.png (default: the CSV's)")
+    ap.add_argument("--table", help="also write the markdown table here")
+    args = ap.parse_args()
+    cells = read(args.csv)
+    out = args.out or os.path.dirname(os.path.abspath(args.csv))
+    os.makedirs(out, exist_ok=True)
+    png = os.path.join(out, "estimators_c2st.png")
+    plot(cells, png)
+    table = summary(cells)
+    sys.stdout.write(table)
+    if args.table:
+        with open(args.table, "w") as f:
+            f.write(table)
+    print(f"wrote {png}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
