@@ -207,6 +207,27 @@ TEST(BenchmarkReference, SlcpDrawsAreSymmetricAndNearTheData) {
                std::invalid_argument);
 }
 
+// Not a unit test (30 s of CPU): SlcpReference's defaults against far longer
+// chains from other inits, at the ablation's seed-1 observation shape. Run
+// with --gtest_also_run_disabled_tests --gtest_filter='*SlcpLongChains*'.
+TEST(BenchmarkReference, DISABLED_SlcpLongChainsAgree) {
+  auto sim = Make("slcp", 5);
+  for (uint64_t seed : {1, 2, 3}) {
+    const at::Tensor theta = UniformTheta(1, 5, 3.0, seed);
+    const at::Tensor xo = sim->simulate(theta, {seed, 0, 0}).to(at::kDouble).reshape({-1});
+    const at::Tensor fast = envs::SlcpReference(xo, Cube(5, 3.0), 2000, seed);
+    envs::SliceOptions slow;
+    slow.chains = 20;
+    slow.burn_in = 20000;
+    slow.thin = 100;
+    slow.init_draws = 200000;
+    const at::Tensor careful = envs::SlcpReference(xo, Cube(5, 3.0), 2000, seed + 100, slow);
+    const double c2st = inference::C2st(careful, fast);
+    std::printf("seed %d: C2ST(long chains, defaults) = %.3f\n", static_cast<int>(seed), c2st);
+    EXPECT_LT(c2st, 0.56);
+  }
+}
+
 // ---- C2ST -------------------------------------------------------------------
 
 at::Tensor Normal(int64_t n, int64_t d, double shift, uint64_t seed) {

@@ -278,8 +278,10 @@ int RunGrid(const Config& cfg_in) {
   int failed = 0, ran = 0, skipped = 0;
   for (const BenchTask* task : tasks) {
     for (const Budget& budget : budgets) {
-      for (const std::string& flow : cfg.flows) {
-        for (const int64_t seed : seeds) {
+      // Seeds outside flows: a grid cut short still compares the flows on
+      // the same observations.
+      for (const int64_t seed : seeds) {
+        for (const std::string& flow : cfg.flows) {
           const std::string key =
               task->name + "," + budget.text + "," + flow + "," + std::to_string(seed);
           if (done.count(key)) {
