@@ -18,6 +18,18 @@ int Lines(const std::string& text) {
   return n;
 }
 
+TEST(C2stCommand, BothCommandsHaveHelp) {
+  for (const std::string args : {"c2st --help", "bench estimators --help"}) {
+    const auto r = testing::Shell(kIvpost + " " + args);
+    EXPECT_EQ(r.code, 0) << args << "\n" << r.out;
+    EXPECT_NE(r.out.find("Usage:"), std::string::npos) << args << "\n" << r.out;
+  }
+  const auto top = testing::Shell(kIvpost + " --help");
+  EXPECT_NE(top.out.find("  c2st "), std::string::npos) << top.out;
+  const auto bench = testing::Shell(kIvpost + " bench --help");
+  EXPECT_NE(bench.out.find("  estimators "), std::string::npos) << bench.out;
+}
+
 TEST(C2stCommand, PrintsTheAccuracyAndNamesABadFile) {
   const auto dir = testing::TempDir("c2st", "cmd");
   {
