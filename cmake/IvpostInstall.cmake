@@ -19,6 +19,7 @@ set(IVPOST_PUBLIC_HEADERS
   experiment/run.h
   experiment/spec.h
   flows/box_support.h
+  flows/standardize.h
   flows/conditional_flow.h
   flows/flow_options.h
   flows/fused_flow.h

@@ -36,6 +36,7 @@ set(IVPOST_FLOWS_SOURCES
   flows/fused/passes.cc
   flows/fused/plan.cc
   flows/box_support.cc
+  flows/standardize.cc
   flows/made.cc
   flows/conditional_flow.cc
   flows/maf.cc

@@ -18,15 +18,18 @@
 #include "ivpost/inference/certificate_export.h"
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/io/csv.h"
+#include "tests/certificate_export_support.h"
 #include "tests/test_support.h"
 
 namespace ivpost::inference {
 namespace {
 namespace fs = std::filesystem;
-
-constexpr float kInf = std::numeric_limits<float>::infinity();
-// As the MAF and NSF export tests: 1e-4 relative (absolute below |log q| = 1).
-constexpr double kLogProbTolerance = 1e-4;
+using export_test::kBoundRows;
+using export_test::kInf;
+using export_test::kLogProbTolerance;
+using export_test::LogProb;
+using export_test::RelDiff;
+using export_test::TestTheta;
 
 // An MDN certificate with seeded weights moved away from sbi's initialisation
 // (so that the components have distinct weights, means and correlations),
@@ -60,39 +63,6 @@ Certificate MakeMdnCertificate(int64_t d, int64_t c, uint64_t seed, bool box_sup
   }
   cert.provenance.name = "unit";
   return cert;
-}
-
-// Rows inside the box, over the box widened by 50% per side (some outside),
-// and for every dimension a row on each bound and one float step beyond.
-at::Tensor TestTheta(const Certificate& cert, at::Generator& gen) {
-  const at::Tensor lo = cert.space.low_tensor(), hi = cert.space.high_tensor();
-  const int64_t d = cert.space.dim();
-  std::vector<at::Tensor> rows = {lo + at::rand({200, d}, gen) * (hi - lo),
-                                  lo - 0.5 * (hi - lo) + 2.0 * at::rand({60, d}, gen) * (hi - lo)};
-  const at::Tensor mid = (0.5 * (lo + hi)).unsqueeze(0);
-  for (int64_t i = 0; i < d; ++i) {
-    at::Tensor at_low = mid.clone(), at_high = mid.clone(), below = mid.clone(),
-               above = mid.clone();
-    at_low[0][i] = lo[i];
-    at_high[0][i] = hi[i];
-    below[0][i] = std::nextafter(lo[i].item<float>(), -kInf);
-    above[0][i] = std::nextafter(hi[i].item<float>(), kInf);
-    rows.insert(rows.end(), {at_low, at_high, below, above});
-  }
-  return at::cat(rows);
-}
-
-// The largest |a - b| / max(1, |b|) over entries finite in both; infinities must match.
-double RelDiff(const at::Tensor& got, const at::Tensor& want) {
-  const at::Tensor g = got.to(at::kDouble), w = want.to(at::kDouble);
-  EXPECT_TRUE(at::equal(at::isfinite(g), at::isfinite(w)));
-  const at::Tensor both = at::isfinite(g) & at::isfinite(w);
-  if (both.sum().item<int64_t>() == 0) return 0.0;
-  return ((g - w).abs() / w.abs().clamp_min(1.0)).masked_select(both).max().item<double>();
-}
-
-at::Tensor LogProb(torch::jit::Module& m, const at::Tensor& theta, const at::Tensor& r) {
-  return m.get_method("log_prob")({theta, r}).toTensor();
 }
 
 at::Tensor Sample(torch::jit::Module& m, int64_t n, const at::Tensor& r, int64_t seed) {
@@ -129,7 +99,7 @@ TEST(CertificateExportMdn, LogProbMatchesNativeInsideOutsideAndOnTheBox) {
         }
         const at::Tensor lp = LogProb(m, theta, r_star);
         for (int64_t i = 0; i < d; ++i) {
-          const int64_t base = 260 + 4 * i;
+          const int64_t base = kBoundRows + 4 * i;
           EXPECT_TRUE(std::isfinite(lp[base].item<float>()));
           EXPECT_TRUE(std::isfinite(lp[base + 1].item<float>()));
           EXPECT_EQ(lp[base + 2].item<float>(), -kInf);
@@ -173,8 +143,9 @@ TEST(CertificateExportMdn, SeededSamplingIsReproducibleAndDrawsTheNativeMixture)
       }
       const at::Tensor score_got = native.LogProb(got, r).to(at::kDouble);
       const at::Tensor score_want = native.LogProb(want, r).to(at::kDouble);
-      const double se = std::sqrt((score_got.var().item<double>() + score_want.var().item<double>()) /
-                                  static_cast<double>(kDraws));
+      const double se =
+          std::sqrt((score_got.var().item<double>() + score_want.var().item<double>()) /
+                    static_cast<double>(kDraws));
       EXPECT_LT(std::abs(score_got.mean().item<double>() - score_want.mean().item<double>()),
                 5.0 * se);
     }

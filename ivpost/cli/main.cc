@@ -651,7 +651,7 @@ void AddBench(CLI::App* app, Action* action) {
   AddBenchPour(bench, action);
   AddBenchHer(bench, action);
   AddBenchRollout(bench, action);
-  AddBenchMpi(bench, action);  // cli/bench_mpi.cc
+  AddBenchMpi(bench, action);         // cli/bench_mpi.cc
   AddBenchEstimators(bench, action);  // cli/bench_estimators.cc
 }
 

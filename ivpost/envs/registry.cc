@@ -16,13 +16,8 @@ namespace {
 // RegisterEnvType added.
 std::vector<EnvType>& Registry() {
   static std::vector<EnvType> entries = {
-      CommandEnvType(),
-      LinearGaussianEnvType(),
-      Kitchen2dPourEnvType(),
-      FetchBoxEnvType(),
-      TwoMoonsEnvType(),
-      SlcpEnvType(),
-      GaussianLinearUniformEnvType(),
+      CommandEnvType(),  LinearGaussianEnvType(), Kitchen2dPourEnvType(),         FetchBoxEnvType(),
+      TwoMoonsEnvType(), SlcpEnvType(),           GaussianLinearUniformEnvType(),
   };
   return entries;
 }

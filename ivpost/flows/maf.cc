@@ -13,21 +13,13 @@
 #include <string>
 
 #include "ivpost/flows/box_support.h"
+#include "ivpost/flows/standardize.h"
 #include "ivpost/util/shape_string.h"
 
 namespace ivpost::flows {
 namespace {
 
 constexpr double kHalfLog2Pi = 0.91893853320467274178;  // 0.5 log(2 pi)
-
-// Per-dimension mean and unbiased std over rows, std floored at min_std.
-std::pair<at::Tensor, at::Tensor> MeanStd(const at::Tensor& x, double min_std) {
-  const at::Tensor xd = x.detach().to(at::kDouble);
-  const at::Tensor mean = xd.mean(0);
-  at::Tensor std = x.size(0) > 1 ? xd.std(0, /*unbiased=*/true) : at::ones_like(mean);
-  std = at::clamp_min(std, min_std);
-  return {mean.to(at::kFloat), std.to(at::kFloat)};
-}
 
 }  // namespace
 

@@ -12,23 +12,13 @@
 
 #include "ivpost/flows/box_support.h"
 #include "ivpost/flows/maf.h"  // kThetaMinStd, kContextMinStd, CheckShape2d
+#include "ivpost/flows/standardize.h"
 #include "ivpost/util/shape_string.h"
 
 namespace ivpost::flows {
 namespace {
 
 constexpr double kHalfLog2Pi = 0.91893853320467274178;  // 0.5 log(2 pi)
-
-// Per-dimension mean and unbiased std over rows, std floored at min_std: the
-// computation of maf.cc's MeanStd (duplicated, as nsf.cc does, so that maf.cc
-// stays untouched).
-std::pair<at::Tensor, at::Tensor> MeanStd(const at::Tensor& x, double min_std) {
-  const at::Tensor xd = x.detach().to(at::kDouble);
-  const at::Tensor mean = xd.mean(0);
-  at::Tensor std = x.size(0) > 1 ? xd.std(0, /*unbiased=*/true) : at::ones_like(mean);
-  std = at::clamp_min(std, min_std);
-  return {mean.to(at::kFloat), std.to(at::kFloat)};
-}
 
 // softplus^-1(1 - kMdnMinDiagonal): the unconstrained diagonal whose A_ii is 1
 // (sbi's _initialize sets the diagonal head's bias to softplus^-1(1 - epsilon)).

@@ -13,6 +13,7 @@
 #include "ivpost/flows/box_support.h"
 #include "ivpost/flows/maf.h"  // kThetaMinStd, kContextMinStd, CheckShape2d
 #include "ivpost/flows/spline.h"
+#include "ivpost/flows/standardize.h"
 #include "ivpost/util/shape_string.h"
 
 namespace ivpost::flows {
@@ -21,17 +22,6 @@ namespace {
 constexpr double kHalfLog2Pi = 0.91893853320467274178;  // 0.5 log(2 pi)
 // nflows LULinear: U_ii = softplus(u_i) + eps, eps = 1e-3.
 constexpr double kLuEpsilon = 1e-3;
-
-// Per-dimension mean and unbiased std over rows, std floored at min_std.
-// The same computation as maf.cc's MeanStd (duplicated rather than moved, so
-// that maf.cc stays untouched).
-std::pair<at::Tensor, at::Tensor> MeanStd(const at::Tensor& x, double min_std) {
-  const at::Tensor xd = x.detach().to(at::kDouble);
-  const at::Tensor mean = xd.mean(0);
-  at::Tensor std = x.size(0) > 1 ? xd.std(0, /*unbiased=*/true) : at::ones_like(mean);
-  std = at::clamp_min(std, min_std);
-  return {mean.to(at::kFloat), std.to(at::kFloat)};
-}
 
 // softplus^-1(1 - eps): the unconstrained diagonal whose U_ii is exactly 1.
 double IdentityDiagonal() { return std::log(std::expm1(1.0 - kLuEpsilon)); }
