@@ -17,6 +17,18 @@ option(IVPOST_BUILD_BENCHMARKS "Build the Google Benchmark binaries" ON)
 include(cmake/IvpostDependencies.cmake)
 include(cmake/IvpostFuzz.cmake)  # IVPOST_FUZZ: libFuzzer harnesses (fuzz/README.md)
 include(cmake/IvpostSanitizers.cmake)  # IVPOST_SANITIZE=address|thread
+
+# lld (Debian's lld, tools/install_deps.sh) links a test binary against
+# LibTorch 6-8x faster than ld.bfd (docs/testing.md, "CI"), and each of the
+# three CI builds links ~50 of them; without lld the default linker is used.
+option(IVPOST_USE_LLD "Link with lld when the compiler accepts -fuse-ld=lld" ON)
+if(IVPOST_USE_LLD)
+  include(CheckLinkerFlag)
+  check_linker_flag(CXX "-fuse-ld=lld" IVPOST_HAVE_LLD)
+  if(IVPOST_HAVE_LLD)
+    add_link_options(-fuse-ld=lld)
+  endif()
+endif()
 include(GNUInstallDirs)
 
 add_subdirectory(ivpost)

@@ -17,10 +17,29 @@ function(ivpost_test_binary name)
   endif()
 endfunction()
 
+# IVPOST_TESTS_PER_BINARY: one ctest test per gtest binary, running all of its
+# tests in one process, instead of one ctest test (and process) per test. Every
+# process start loads LibTorch and runs its operator registrations, which under
+# ASan take about 1 s of CPU (0.4 s in Release), so the ASan stage
+# (tools/test.sh --sanitize=address turns this on) starts 40 processes instead
+# of some 400. The ctest arguments then select binaries (-R test_nsf) and
+# gtest's own GTEST_FILTER variable selects tests (GTEST_FILTER='-*Slow*').
+option(IVPOST_TESTS_PER_BINARY "One ctest test per gtest binary (the sanitizer stage)" OFF)
+
+# ivpost_register_tests(<binary> [ctest properties]...)
+function(ivpost_register_tests name)
+  if(IVPOST_TESTS_PER_BINARY)
+    add_test(NAME ${name} COMMAND ${name})
+    set_tests_properties(${name} PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" ${ARGN})
+  else()
+    gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60
+      PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" ${ARGN})
+  endif()
+endfunction()
+
 function(ivpost_test name)
   ivpost_test_binary(${name} ${ARGN})
-  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60
-    PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1")
+  ivpost_register_tests(${name})
 endfunction()
 
 # Tests that start `mpirun -np 2` (docs/distributed.md; they skip in a build
@@ -28,8 +47,14 @@ endfunction()
 # deadline so that a hang fails.
 function(ivpost_mpi_test name)
   ivpost_test_binary(${name} ${ARGN})
-  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60
-    PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" LABELS mpi TIMEOUT 400 RUN_SERIAL TRUE)
+  # The deadline is per test, or per binary (all of its tests) with
+  # IVPOST_TESTS_PER_BINARY.
+  if(IVPOST_TESTS_PER_BINARY)
+    set(deadline 2400)
+  else()
+    set(deadline 400)
+  endif()
+  ivpost_register_tests(${name} LABELS mpi TIMEOUT ${deadline} RUN_SERIAL TRUE)
 endfunction()
 
 ivpost_test(test_flows test_flows.cc)

@@ -76,6 +76,18 @@ def tracked_paths(root):
     return have
 
 
+def ignored_paths(root, paths):
+    """The subset of paths that git ignores (empty outside git)."""
+    if not paths:
+        return set()
+    try:
+        out = subprocess.run(["git", "-C", root, "check-ignore", "-z", "--stdin"],
+                             input="\0".join(paths).encode(), capture_output=True).stdout.decode()
+    except OSError:
+        return set()
+    return {f for f in out.split("\0") if f}
+
+
 def expand_braces(path):
     m = re.search(r"\{([^{}]*)\}", path)
     if not m:
@@ -220,7 +232,11 @@ class Checker:
         docs = glob.glob(os.path.join(self.root, "docs", "*.md"))
         out += sorted(os.path.relpath(p, self.root) for p in docs)
         runs = glob.glob(os.path.join(self.root, "results", "**", "*.md"), recursive=True)
-        out += sorted(os.path.relpath(p, self.root) for p in runs)
+        runs = sorted(os.path.relpath(p, self.root).replace(os.sep, "/") for p in runs)
+        # Not the Markdown in folders git ignores (a grid's cell runs under
+        # results/estimators/ablation.csv.runs/ while it is running).
+        ignored = ignored_paths(self.root, runs)
+        out += [p for p in runs if p not in ignored]
         return [p.replace(os.sep, "/") for p in out]
 
 

@@ -21,6 +21,7 @@ PACKAGES=(
   clang-format            # tools/check_format.sh (.ci/run); Debian's 14 for bookworm
   libopenmpi-dev openmpi-bin   # optional MPI (mpirun -np K ivpost ...; docs/distributed.md)
   clang libclang-rt-14-dev   # tools/test.sh --sanitize=... and tools/fuzz.sh: ASan, UBSan, TSan, libFuzzer
+  lld                     # the linker of every build (CMakeLists.txt, IVPOST_USE_LLD): 6-8x faster links than ld.bfd
 )
 
 missing=()

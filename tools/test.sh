@@ -4,7 +4,9 @@
 # (e.g. tools/test.sh -E Slow skips the oracle tests that train flows).
 #
 # tools/test.sh --sanitize=address [ctest args]: the whole suite under
-# AddressSanitizer + LeakSanitizer + UndefinedBehaviorSanitizer, in build-asan/.
+# AddressSanitizer + LeakSanitizer + UndefinedBehaviorSanitizer, in build-asan/,
+# one ctest test per test binary (GTEST_FILTER='-*Slow*' tools/test.sh
+# --sanitize=address skips the oracle tests).
 # tools/test.sh --sanitize=thread [ctest args]: the concurrent parts (worker
 # pool, rollout pool and lockstep envs, subprocess and command simulator I/O,
 # progress, HER's episode runner, the fused flow's chunk threads) under
@@ -62,8 +64,15 @@ export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 # IVPOST_FUZZ_BUILD_DIR=build-asan tools/fuzz.sh then builds nothing new.
 fuzz=OFF
 if [ "$sanitize" = address ] && [[ "${CXX:-}" == *clang* ]]; then fuzz=ON; fi
+# Under ASan one ctest test per gtest binary (tests/CMakeLists.txt,
+# IVPOST_TESTS_PER_BINARY: a process start costs about a second there): the
+# ctest arguments select binaries, GTEST_FILTER selects tests. TSan selects
+# single tests with -R below, so it keeps one ctest test per test.
+per_binary=OFF
+if [ "$sanitize" = address ]; then per_binary=ON; fi
 cmake -S . -B "$dir" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DIVPOST_SANITIZE="$sanitize" \
-  -DIVPOST_MPI=OFF -DIVPOST_FUZZ="$fuzz" -DIVPOST_BUILD_TESTS=ON >/dev/null
+  -DIVPOST_MPI=OFF -DIVPOST_FUZZ="$fuzz" -DIVPOST_TESTS_PER_BINARY="$per_binary" \
+  -DIVPOST_BUILD_TESTS=ON >/dev/null
 if [ "$sanitize" = address ]; then
   cmake --build "$dir" -j "$jobs"
   cd "$dir"
