@@ -18,10 +18,12 @@
 #include <limits>
 #include <sstream>
 
+#include "ivpost/flows/nsf.h"
 #include "ivpost/inference/apt_trainer.h"
 #include "ivpost/inference/certificate.h"
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/io/csv.h"
+#include "ivpost/io/verified_archive.h"
 #include "tests/small_certificate.h"
 
 namespace ivpost::inference {
@@ -168,6 +170,69 @@ TEST(Certificate, BadFilesGiveOneClearError) {
   fs::copy_file(dir / "c.pt", dir / "cut.pt");
   fs::resize_file(dir / "cut.pt", size / 2);
   EXPECT_NE(message((dir / "cut.pt").string()).find((dir / "cut.pt").string()), std::string::npos);
+  fs::remove_all(dir);
+}
+
+// A certificate whose metadata disagrees with its weights: the same file with
+// one option of the metadata changed. Every estimator's tensors are checked
+// against the shapes its options give, so the error names the tensor at load,
+// instead of a torch shape error (or a silent misreading) at the first log_prob.
+std::string LoadWithMetadataEdit(const Certificate& c, const fs::path& path,
+                                 const std::string& from, const std::string& to) {
+  SaveCertificate(c, path.string());
+  torch::serialize::InputArchive in = io::LoadVerifiedArchive(path.string(), "?").archive;
+  c10::IValue metadata, version;
+  in.read("metadata", metadata);
+  in.read("format_version", version);
+  std::string text = metadata.toStringRef();
+  const size_t at = text.find(from);
+  if (at == std::string::npos) return "metadata lacks '" + from + "': " + text;
+  text.replace(at, from.size(), to);
+  torch::serialize::OutputArchive out;
+  out.write("format", c10::IValue(std::string("ivpost-certificate")));
+  out.write("format_version", version);
+  out.write("metadata", c10::IValue(text));
+  torch::serialize::OutputArchive flow;
+  c.estimator()->save(flow);
+  out.write("flow", flow);
+  io::SaveVerifiedArchive(out, path.string());
+  try {
+    LoadCertificate(path.string());
+  } catch (const std::runtime_error& e) {
+    return e.what();
+  }
+  return "no error";
+}
+
+TEST(Certificate, WeightsOfOtherShapesThanTheMetadataSaysAreRefusedNamingTheTensor) {
+  const fs::path dir = TempDir("cert_shapes");
+  const Certificate maf = MakeCertificate();
+  const std::string wider = LoadWithMetadataEdit(maf, dir / "maf.pt", "hidden: 16", "hidden: 24");
+  EXPECT_EQ(
+      wider.rfind(
+          (dir / "maf.pt").string() + ": certificate flow weights do not match its options: ", 0),
+      0u)
+      << wider;
+  EXPECT_NE(wider.find("has shape [16"), std::string::npos) << wider;
+  EXPECT_NE(wider.find("expected [24"), std::string::npos) << wider;
+
+  Certificate nsf;
+  nsf.space = maf.space;
+  flows::Nsf flow(flows::NsfOptions(2, 1).hidden(8).transforms(2).bins(4).seed(3));
+  InitializeFlowParameters(*flow, MakeGenerator(3, 0, Stream::kInit));
+  flow->FitStandardization(at::rand({50, 2}), at::rand({50, 1}));
+  nsf.set_estimator(flows::Flow(flow));
+  nsf.condition = {1.0};
+  nsf.context_names = {"reward"};
+  nsf.provenance.name = "unit";
+  const std::string bins = LoadWithMetadataEdit(nsf, dir / "nsf.pt", "bins: 4", "bins: 5");
+  EXPECT_NE(bins.find("do not match its options: "), std::string::npos) << bins;
+  EXPECT_NE(bins.find(", expected ["), std::string::npos) << bins;
+  // The files as saved load.
+  SaveCertificate(maf, (dir / "maf_as_saved.pt").string());
+  SaveCertificate(nsf, (dir / "nsf_as_saved.pt").string());
+  EXPECT_NO_THROW(LoadCertificate((dir / "maf_as_saved.pt").string()));
+  EXPECT_NO_THROW(LoadCertificate((dir / "nsf_as_saved.pt").string()));
   fs::remove_all(dir);
 }
 

@@ -12,6 +12,7 @@
 #include <vector>
 
 #include "ivpost/io/verified_archive.h"
+#include "ivpost/util/shape_string.h"
 
 namespace ivpost::inference {
 namespace {
@@ -394,14 +395,17 @@ static Certificate ReadCertificate(const std::string& path) {
     throw std::runtime_error(path + ": certificate flow options ask for more memory than there is");
   }
   // torch's Module::load replaces each tensor with the file's, whatever its
-  // shape; an MDN's heads are viewed as [K, D] and [K, D, D] from its options,
-  // so a shape that disagrees with them is refused here, naming the tensor,
-  // rather than when the first log_prob reshapes it.
+  // shape. The options (metadata) fix every parameter's and buffer's shape: a
+  // file whose tensors disagree with them (an MDN's heads are viewed as [K, D]
+  // and [K, D, D], a MAF's masks and weights must agree with its theta and
+  // context sizes) is refused here, naming the tensor, rather than failing or
+  // misreading at the first log_prob.
   std::vector<std::pair<std::string, std::vector<int64_t>>> expected_shapes;
-  if (is_mdn) {
-    for (const auto& p : c.mdn->named_parameters()) {
-      expected_shapes.emplace_back(p.key(), p.value().sizes().vec());
-    }
+  for (const auto& p : c.estimator()->named_parameters()) {
+    expected_shapes.emplace_back(p.key(), p.value().sizes().vec());
+  }
+  for (const auto& b : c.estimator()->named_buffers()) {
+    expected_shapes.emplace_back(b.key(), b.value().sizes().vec());
   }
   try {
     torch::serialize::InputArchive flow_archive;
@@ -414,13 +418,17 @@ static Certificate ReadCertificate(const std::string& path) {
     throw std::runtime_error(path +
                              ": certificate flow weights do not match its options: " + e.what());
   }
-  if (is_mdn) {
-    const auto loaded = c.mdn->named_parameters();
+  {
+    const auto parameters = c.estimator()->named_parameters();
+    const auto buffers = c.estimator()->named_buffers();
     for (const auto& [key, shape] : expected_shapes) {
-      const at::Tensor* t = loaded.find(key);
+      const at::Tensor* t = parameters.find(key);
+      if (t == nullptr) t = buffers.find(key);
       if (t == nullptr || t->sizes().vec() != shape) {
-        throw std::runtime_error(path + ": certificate flow weights do not match its options: " +
-                                 key + " has the wrong shape");
+        throw std::runtime_error(
+            path + ": certificate flow weights do not match its options: " + key + " has shape " +
+            (t == nullptr ? std::string("none") : util::ShapeString(t->sizes())) + ", expected " +
+            util::ShapeString(shape));
       }
     }
   }
