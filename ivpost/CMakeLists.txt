@@ -52,6 +52,9 @@ set(IVPOST_INFERENCE_SOURCES
   inference/sequential.cc
   inference/certificate.cc
   inference/certificate_export.cc
+  inference/certificate_export_maf.cc
+  inference/certificate_export_mdn.cc
+  inference/certificate_export_nsf.cc
   inference/distributed_simulator.cc
   inference/c2st.cc
 )

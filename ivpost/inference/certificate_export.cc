@@ -2,7 +2,6 @@
 
 #include <ATen/ATen.h>
 #include <c10/util/Exception.h>
-#include <torch/nn/modules/batchnorm.h>
 
 #include <cmath>
 #include <cstdio>
@@ -11,29 +10,14 @@
 #include <stdexcept>
 #include <vector>
 
-#include "ivpost/flows/mdn.h"
-#include "ivpost/flows/spline.h"
+#include "ivpost/flows/box_support.h"
+#include "ivpost/inference/certificate_export_parts.h"
 #include "ivpost/io/verified_archive.h"
 #include "ivpost/util/atomic_file.h"
 #include "ivpost/util/shape_string.h"
 
 namespace ivpost::inference {
-namespace {
-
-constexpr const char* kClassName = "IvpostCertificate";
-/// Posterior::LogProb's default normaliser sample count (and sbi's).
-constexpr int64_t kAcceptanceSamples = 10000;
-
-// Philox4x32-10 (Salmon et al., SC'11): multipliers and Weyl key increments.
-constexpr uint64_t kPhiloxM0 = 0xD2511F53ULL;
-constexpr uint64_t kPhiloxM1 = 0xCD9E8D57ULL;
-constexpr uint64_t kPhiloxW0 = 0x9E3779B9ULL;
-constexpr uint64_t kPhiloxW1 = 0xBB67AE85ULL;
-constexpr int kPhiloxRounds = 10;
-// nflows LULinear: U_ii = softplus(u_i) + eps (the constant of flows/nsf.cc).
-constexpr double kNsfLuEpsilon = 1e-3;
-
-using util::ShapeString;
+namespace export_detail {
 
 // A TorchScript float literal that reads back to exactly `v` (a literal
 // without '.' or an exponent would be an int).
@@ -44,15 +28,6 @@ std::string FloatLiteral(double v) {
   if (s.find_first_of(".e") == std::string::npos) s += ".0";
   return s;
 }
-
-// What the module stores from the flow, per MADE; weights already masked.
-struct MadeBuffers {
-  at::Tensor input_weight, input_bias;                    // [H, D], [H]
-  at::Tensor context_weight, context_bias;                // [H, C], [H]
-  std::vector<at::Tensor> hidden_weights, hidden_biases;  // blocks x [H, H], [H]
-  std::vector<at::Tensor> bn_scales, bn_shifts;           // blocks x [H] (batch norm only)
-  at::Tensor output_weight, output_bias;                  // [2D, H], [2D]
-};
 
 // A detached, contiguous float32 CPU copy, checked finite.
 at::Tensor FloatCopy(const at::Tensor& t, const std::string& name) {
@@ -74,71 +49,11 @@ at::Tensor Named(const torch::OrderedDict<std::string, at::Tensor>& dict, const 
   return *t;
 }
 
-// nflows' BatchNorm1d at the input of each block, in eval mode:
-//   y = (h - running_mean) / sqrt(running_var + eps) * gamma + beta = h * scale + shift,
-//   scale = gamma / sqrt(running_var + eps), shift = beta - running_mean * scale
-// (the same two terms ATen's CPU batch_norm inference kernel forms).
-std::pair<at::Tensor, at::Tensor> BatchNormAffine(const flows::MadeImpl& made, int64_t block,
-                                                  const std::string& owner) {
-  const std::string name = "batch_norm_" + std::to_string(block);
-  for (const auto& child : made.named_children()) {
-    if (child.key() != name) continue;
-    const auto* bn = child.value()->as<torch::nn::BatchNorm1dImpl>();
-    if (!bn) break;
-    if (!bn->running_mean.defined() || !bn->running_var.defined()) {
-      throw std::invalid_argument("ExportCertificateModule: " + owner + "." + name +
-                                  " has no running statistics (track_running_stats off), so it has "
-                                  "no eval-mode form to export");
-    }
-    const at::Tensor mean = bn->running_mean.detach().to(at::kCPU, at::kDouble);
-    const at::Tensor var = bn->running_var.detach().to(at::kCPU, at::kDouble);
-    const at::Tensor gamma =
-        bn->weight.defined() ? bn->weight.detach().to(at::kCPU, at::kDouble) : at::ones_like(mean);
-    const at::Tensor beta =
-        bn->bias.defined() ? bn->bias.detach().to(at::kCPU, at::kDouble) : at::zeros_like(mean);
-    const at::Tensor scale = gamma / at::sqrt(var + bn->options.eps());
-    return {FloatCopy(scale, owner + "." + name + " scale"),
-            FloatCopy(beta - mean * scale, owner + "." + name + " shift")};
-  }
-  throw std::invalid_argument("ExportCertificateModule: " + owner + " has no BatchNorm1d '" + name +
-                              "'");
-}
-
-MadeBuffers ExtractMade(const flows::MadeImpl& made, int64_t blocks, bool batch_norm, int64_t k) {
-  const std::string owner = "made_" + std::to_string(k);
-  const flows::MadeTensors t = made.Tensors();
-  const auto params = made.named_parameters(/*recurse=*/true);
-  MadeBuffers b;
-  b.input_weight = FloatCopy(t.input_weight * t.input_mask, owner + " input weight");
-  b.input_bias = FloatCopy(t.input_bias, owner + " input bias");
-  b.context_weight = FloatCopy(Named(params, "context.weight", owner), owner + " context weight");
-  b.context_bias = FloatCopy(Named(params, "context.bias", owner), owner + " context bias");
-  if (static_cast<int64_t>(t.hidden_weights.size()) != blocks) {
-    throw std::invalid_argument("ExportCertificateModule: " + owner + " has " +
-                                std::to_string(t.hidden_weights.size()) +
-                                " hidden layers, the options say " + std::to_string(blocks));
-  }
-  for (int64_t j = 0; j < blocks; ++j) {
-    const std::string layer = owner + " hidden_" + std::to_string(j);
-    b.hidden_weights.push_back(
-        FloatCopy(t.hidden_weights[j] * t.hidden_masks[j], layer + " weight"));
-    b.hidden_biases.push_back(FloatCopy(t.hidden_biases[j], layer + " bias"));
-    if (batch_norm) {
-      auto [scale, shift] = BatchNormAffine(made, j, owner);
-      b.bn_scales.push_back(scale);
-      b.bn_shifts.push_back(shift);
-    }
-  }
-  b.output_weight = FloatCopy(t.output_weight * t.output_mask, owner + " output weight");
-  b.output_bias = FloatCopy(t.output_bias, owner + " output bias");
-  return b;
-}
-
 at::Tensor CheckedPermutation(const at::Tensor& p, int64_t d, const std::string& name) {
   if (!p.defined() || p.dim() != 1 || p.size(0) != d) {
     throw std::invalid_argument("ExportCertificateModule: " + name + ": expected [" +
                                 std::to_string(d) + "], got " +
-                                (p.defined() ? ShapeString(p.sizes()) : "undefined"));
+                                (p.defined() ? util::ShapeString(p.sizes()) : "undefined"));
   }
   const at::Tensor copy = p.detach().to(at::kCPU, at::kLong).contiguous().clone();
   if (!at::equal(std::get<0>(copy.sort()), at::arange(d, at::kLong))) {
@@ -148,366 +63,35 @@ at::Tensor CheckedPermutation(const at::Tensor& p, int64_t d, const std::string&
   return copy;
 }
 
-// ---------------------------------------------------------------------------
-// The TorchScript source. Shapes: D = features, C = context features,
-// H = hidden, K = transforms, B = blocks. Everything mirrors flows/maf.cc and
-// flows/made.cc term by term (see the comments there for the maths):
-//   y = (theta - theta_mean) / theta_std
-//   per MADE k: h = tanh(W0' y + b0 + tanh(Wc c' + bc)),
-//               [h = h * bn_scale + bn_shift], h = tanh(Wj' h + bj) (j < B),
-//               [a, t] = Wf' h + bf;  s = softplus(a) + 1e-3;  y = s y + t;
-//               logdet += sum log s;  y = y[:, perm_k]
-//   log q = -0.5 |z|^2 - D/2 log(2 pi) + logdet - sum log theta_std
-// with W' = W * mask and c' = (r - context_mean) / context_std.
-struct Layout {
-  int64_t d, c, k, blocks;
-  bool batch_norm;
-  bool box_support;  // the flow's first map is the box logit (flows/maf.h)
-  flows::FlowType type = flows::FlowType::kMaf;
-  // NSF only (flows/nsf_options.h).
-  int64_t hidden = 0, bins = 0, context_layers = 0;
-  double tail_bound = 0.0;
-  bool lu = false;  // an LU layer after each coupling layer (lu_linear and D >= 2)
-  // MDN only (flows/mdn_options.h): mixture components.
-  int64_t components = 0;
-};
+}  // namespace export_detail
 
-void EmitMade(std::ostringstream& s, const Layout& l, int64_t k) {
-  const std::string m = "self.made_" + std::to_string(k) + "_";
-  s << "def _made_" << k << "(self, y: Tensor, context_term: Tensor) -> Tuple[Tensor, Tensor]:\n"
-    << "    h = torch.tanh(torch.addmm(" << m << "input_bias, y, " << m
-    << "input_weight.t()) + context_term)\n";
-  for (int64_t j = 0; j < l.blocks; ++j) {
-    const std::string hj = m + "hidden_" + std::to_string(j) + "_";
-    if (l.batch_norm) {
-      const std::string bj = m + "bn_" + std::to_string(j) + "_";
-      s << "    h = h * " << bj << "scale + " << bj << "shift\n";
-    }
-    s << "    h = torch.tanh(torch.addmm(" << hj << "bias, h, " << hj << "weight.t()))\n";
-  }
-  s << "    out = torch.addmm(" << m << "output_bias, h, " << m << "output_weight.t())\n"
-    << "    return out.narrow(1, 0, " << l.d << "), out.narrow(1, " << l.d << ", " << l.d
-    << ")\n\n";
-}
+namespace {
 
-// MAF's flow methods: _context_terms (one tanh context term per MADE),
-// _forward (standardised theta -> z, with the log-determinant of the MADEs)
-// and _inverse (z -> theta, the z-scoring and the box undone).
-std::string MafFlowSource(const Layout& l) {
-  const std::string d = std::to_string(l.d);
-  std::ostringstream s;
-  s << "def _context_terms(self, c: Tensor) -> List[Tensor]:\n"
-       "    x = (c - self.context_mean) / self.context_std\n"
-       "    return [";
-  for (int64_t k = 0; k < l.k; ++k) {
-    const std::string m = "self.made_" + std::to_string(k) + "_";
-    s << (k ? ",\n            " : "") << "torch.tanh(torch.addmm(" << m << "context_bias, x, " << m
-      << "context_weight.t()))";
-  }
-  s << "]\n\n";
-  for (int64_t k = 0; k < l.k; ++k) EmitMade(s, l, k);
+using export_detail::CheckedPermutation;
+using export_detail::FloatCopy;
+using export_detail::FloatLiteral;
+using export_detail::kMask32;
+using export_detail::Layout;
+using export_detail::Named;
+using export_detail::RegisterMaf;
+using export_detail::RegisterMdn;
+using export_detail::RegisterNsf;
 
-  s << "def _forward(self, y: Tensor, terms: List[Tensor]) -> Tuple[Tensor, Tensor]:\n"
-       "    logdet = torch.zeros([y.size(0)], dtype=y.dtype, device=y.device)\n";
-  for (int64_t k = 0; k < l.k; ++k) {
-    s << "    a, t = self._made_" << k << "(y, terms[" << k
-      << "])\n"
-         "    s = torch.softplus(a) + "
-      << FloatLiteral(flows::kScaleEpsilon)
-      << "\n"
-         "    y = s * y + t\n"
-         "    logdet = logdet + torch.log(s).sum(1)\n"
-         "    y = y.index_select(1, self.permutation_"
-      << k << ")\n";
-  }
-  s << "    return y, logdet\n\n";
+constexpr const char* kClassName = "IvpostCertificate";
+/// Posterior::LogProb's default normaliser sample count (and sbi's).
+constexpr int64_t kAcceptanceSamples = 10000;
 
-  // Noise -> data: output i of a MADE depends on inputs < i only, so D passes
-  // invert one affine layer exactly (MafImpl::Inverse).
-  s << "def _inverse(self, z: Tensor, terms: List[Tensor]) -> Tensor:\n"
-       "    y = z\n";
-  for (int64_t k = l.k - 1; k >= 0; --k) {
-    s << "    target = y.index_select(1, self.inverse_permutation_" << k
-      << ")\n"
-         "    x = torch.zeros_like(target)\n"
-         "    for i in range("
-      << d
-      << "):\n"
-         "        a, t = self._made_"
-      << k << "(x, terms[" << k
-      << "])\n"
-         "        x = (target - t) / (torch.softplus(a) + "
-      << FloatLiteral(flows::kScaleEpsilon)
-      << ")\n"
-         "    y = x\n";
-  }
-  s << "    y = y * self.theta_std + self.theta_mean\n";
-  if (l.box_support) {
-    s << "    lo = self.box_low.double()\n"
-         "    y = (lo + (self.box_high.double() - lo) * torch.sigmoid(y.double())).float()\n";
-  }
-  s << "    return y\n\n";
+// Philox4x32-10 (Salmon et al., SC'11): multipliers and Weyl key increments.
+constexpr uint64_t kPhiloxM0 = 0xD2511F53ULL;
+constexpr uint64_t kPhiloxM1 = 0xCD9E8D57ULL;
+constexpr uint64_t kPhiloxW0 = 0x9E3779B9ULL;
+constexpr uint64_t kPhiloxW1 = 0xBB67AE85ULL;
+constexpr int kPhiloxRounds = 10;
 
-  return s.str();
-}
-
-// NSF's flow methods, the same three as MAF's, mirroring flows/nsf.cc and
-// flows/spline.cc (RationalQuadraticSplinePlain) op for op; see the comments
-// there for the maths (Durkan et al. 2019, Sec. 3.1 and Appendix A):
-//   _context_terms: [c'] (the z-scored context, shared by every layer);
-//   _conditioner_k: nflows ResidualNet on [y_identity, c'] (D >= 2) or sbi's
-//     context-only net on c' (D = 1), giving 3K - 1 values per transformed
-//     dimension;
-//   _spline: the rational-quadratic spline with identity tails outside +-B;
-//   _forward: per layer k, the coupling spline, then the LU layer
-//     y = L U y + bias (log|det| = the buffer lu_logdet_k);
-//   _inverse: per layer backwards, two triangular solves, the inverse spline.
-std::string NsfFlowSource(const Layout& l) {
-  const std::string d = std::to_string(l.d), c = std::to_string(l.c);
-  const std::string kb = std::to_string(l.bins), km1 = std::to_string(l.bins - 1);
-  const std::string b = FloatLiteral(l.tail_bound), nb = FloatLiteral(-l.tail_bound);
-  // nflows divides the width and height logits by sqrt(hidden) (nsf.cc Coupling).
-  const std::string scale = FloatLiteral(1.0 / std::sqrt(static_cast<double>(l.hidden)));
-  std::ostringstream s;
-  s << "def _context_terms(self, c: Tensor) -> List[Tensor]:\n"
-       "    return [(c - self.context_mean) / self.context_std]\n\n";
-  // Knots() of spline.cc: -B, 2B cumsum(m + (1 - m K) softmax(u)) - B, B.
-  s << "def _knots(self, u: Tensor, min_size: float) -> Tensor:\n"
-       "    sizes = torch.softmax(u, -1) * (1.0 - min_size * "
-    << kb
-    << ") + min_size\n"
-       "    interior = torch.cumsum(sizes, -1).narrow(-1, 0, "
-    << km1 << ") * (2.0 * " << b << ") - " << b
-    << "\n"
-       "    shape = list(sizes.shape)\n"
-       "    shape[-1] = 1\n"
-       "    return torch.cat([torch.full(shape, "
-    << nb << ", dtype=sizes.dtype, device=sizes.device), interior, torch.full(shape, " << b
-    << ", dtype=sizes.dtype, device=sizes.device)], -1)\n\n";
-  // `reverse`, not `inverse`: TorchScript's lexer reads "not inverse" as the operator "not in".
-  s << "def _spline(self, inputs: Tensor, uw: Tensor, uh: Tensor, ud: Tensor, reverse: bool) -> "
-       "Tuple[Tensor, Tensor]:\n"
-       "    inside = (inputs >= "
-    << nb << ") & (inputs <= " << b
-    << ")\n"
-       "    v = torch.where(inside, inputs, torch.zeros_like(inputs))\n"
-       "    x_knots = self._knots(uw, "
-    << FloatLiteral(flows::kMinBinWidth)
-    << ")\n"
-       "    y_knots = self._knots(uh, "
-    << FloatLiteral(flows::kMinBinHeight)
-    << ")\n"
-       "    widths = x_knots.narrow(-1, 1, "
-    << kb << ") - x_knots.narrow(-1, 0, " << kb
-    << ")\n"
-       "    heights = y_knots.narrow(-1, 1, "
-    << kb << ") - y_knots.narrow(-1, 0, " << kb
-    << ")\n"
-       "    shape = list(ud.shape)\n"
-       "    shape[-1] = 1\n"
-       "    one = torch.ones(shape, dtype=ud.dtype, device=ud.device)\n"
-       "    derivatives = torch.cat([one, torch.softplus(ud) + "
-    << FloatLiteral(flows::kMinDerivative)
-    << ", one], -1)\n"
-       "    knots = x_knots\n"
-       "    if reverse:\n"
-       "        knots = y_knots\n"
-       "    bin = (v.unsqueeze(-1) >= knots.narrow(-1, 1, "
-    << km1 << ")).sum(-1).clamp(0, " << km1
-    << ").unsqueeze(-1)\n"
-       "    x_k = x_knots.gather(-1, bin).squeeze(-1)\n"
-       "    w_k = widths.gather(-1, bin).squeeze(-1)\n"
-       "    y_k = y_knots.gather(-1, bin).squeeze(-1)\n"
-       "    h_k = heights.gather(-1, bin).squeeze(-1)\n"
-       "    d_k = derivatives.gather(-1, bin).squeeze(-1)\n"
-       "    d_k1 = derivatives.gather(-1, bin + 1).squeeze(-1)\n"
-       "    s_k = h_k / w_k\n"
-       "    curvature = d_k1 + d_k - 2.0 * s_k\n"
-       "    if not reverse:\n"
-       "        xi = ((v - x_k) / w_k).clamp(0.0, 1.0)\n"
-       "        xi_1m = xi * (1.0 - xi)\n"
-       "        outputs = y_k + h_k * (s_k * xi.pow(2) + d_k * xi_1m) / (s_k + curvature * "
-       "xi_1m)\n"
-       "    else:\n"
-       "        dy = v - y_k\n"
-       "        qa = h_k * (s_k - d_k) + dy * curvature\n"
-       "        qb = h_k * d_k - dy * curvature\n"
-       "        qc = -s_k * dy\n"
-       "        root = torch.sqrt((qb.pow(2) - 4.0 * qa * qc).clamp_min(0.0))\n"
-       "        nonnegative = qb >= 0.0\n"
-       "        small_den = torch.where(nonnegative, -qb - root, -torch.ones_like(qb))\n"
-       "        large_den = torch.where(nonnegative, torch.ones_like(qa), 2.0 * qa)\n"
-       "        xi = torch.where(nonnegative, 2.0 * qc / small_den, (-qb + root) / "
-       "large_den).clamp(0.0, 1.0)\n"
-       "        outputs = x_k + xi * w_k\n"
-       "    xi_1m = xi * (1.0 - xi)\n"
-       "    numerator = s_k.pow(2) * (d_k1 * xi.pow(2) + 2.0 * s_k * xi_1m + d_k * (1.0 - "
-       "xi).pow(2))\n"
-       "    denominator = s_k + curvature * xi_1m\n"
-       "    logdet = torch.log(numerator) - 2.0 * torch.log(denominator)\n"
-       "    if reverse:\n"
-       "        logdet = -logdet\n"
-       "    return torch.where(inside, outputs, inputs), torch.where(inside, logdet, "
-       "torch.zeros_like(logdet))\n\n";
-  const bool context_only = l.d == 1;
-  for (int64_t k = 0; k < l.k; ++k) {
-    const std::string n = "self.nsf_" + std::to_string(k) + "_";
-    s << "def _conditioner_" << k << "(self, y: Tensor, cs: Tensor) -> Tensor:\n";
-    if (context_only) {
-      s << "    h = torch.relu(torch.addmm(" << n << "input_bias, cs, " << n
-        << "input_weight.t()))\n";
-      for (int64_t j = 0; j < l.context_layers; ++j) {
-        const std::string hj = n + "hidden_" + std::to_string(j) + "_";
-        s << "    h = torch.relu(torch.addmm(" << hj << "bias, h, " << hj << "weight.t()))\n";
-      }
-    } else {
-      s << "    h = torch.addmm(" << n << "input_bias, torch.cat([y.index_select(1, " << n
-        << "identity), cs], 1), " << n << "input_weight.t())\n";
-      for (int64_t j = 0; j < l.blocks; ++j) {
-        const std::string bj = n + "block_" + std::to_string(j) + "_";
-        s << "    t = torch.addmm(" << bj << "second_bias, torch.relu(torch.addmm(" << bj
-          << "first_bias, torch.relu(h), " << bj << "first_weight.t())), " << bj
-          << "second_weight.t())\n"
-          << "    h = h + t * torch.sigmoid(torch.addmm(" << bj << "gate_bias, cs, " << bj
-          << "gate_weight.t()))\n";
-      }
-    }
-    s << "    return torch.addmm(" << n << "output_bias, h, " << n << "output_weight.t())\n\n";
-    s << "def _coupling_" << k
-      << "(self, y: Tensor, cs: Tensor, reverse: bool) -> Tuple[Tensor, Tensor]:\n"
-         "    transformed = "
-      << n
-      << "transform\n"
-         "    p = self._conditioner_"
-      << k << "(y, cs).view([y.size(0), transformed.size(0), " << 3 * l.bins - 1
-      << "])\n"
-         "    out, logdet = self._spline(y.index_select(1, transformed), p.narrow(2, 0, "
-      << kb << ") * " << scale << ", p.narrow(2, " << kb << ", " << kb << ") * " << scale
-      << ", p.narrow(2, " << 2 * l.bins << ", " << km1
-      << "), reverse)\n"
-         "    return y.index_copy(1, transformed, out), logdet.sum(1)\n\n";
-  }
-  s << "def _forward(self, y: Tensor, terms: List[Tensor]) -> Tuple[Tensor, Tensor]:\n"
-       "    cs = terms[0].expand([y.size(0), "
-    << c
-    << "])\n"
-       "    logdet = torch.zeros([y.size(0)], dtype=y.dtype, device=y.device)\n";
-  for (int64_t k = 0; k < l.k; ++k) {
-    const std::string n = "self.nsf_" + std::to_string(k) + "_";
-    s << "    y, ld = self._coupling_" << k
-      << "(y, cs, False)\n"
-         "    logdet = logdet + ld\n";
-    if (l.lu) {
-      s << "    y = torch.addmm(" << n << "lu_bias, torch.matmul(y, " << n << "lu_upper.t()), " << n
-        << "lu_lower.t())\n"
-        << "    logdet = logdet + " << n << "lu_logdet\n";
-    }
-  }
-  s << "    return y, logdet\n\n";
-  s << "def _inverse(self, z: Tensor, terms: List[Tensor]) -> Tensor:\n"
-       "    cs = terms[0].expand([z.size(0), "
-    << c
-    << "])\n"
-       "    y = z\n";
-  for (int64_t k = l.k - 1; k >= 0; --k) {
-    const std::string n = "self.nsf_" + std::to_string(k) + "_";
-    if (l.lu) {
-      // y - bias = x U^T L^T: two triangular solves from the right (NsfImpl::Inverse).
-      s << "    w = torch.linalg_solve_triangular(" << n << "lu_lower.t(), y - " << n
-        << "lu_bias, upper=True, left=False, unitriangular=True)\n"
-        << "    y = torch.linalg_solve_triangular(" << n
-        << "lu_upper.t(), w, upper=False, left=False, unitriangular=False)\n";
-    }
-    s << "    y = self._coupling_" << k << "(y, cs, True)[0]\n";
-  }
-  s << "    y = y * self.theta_std + self.theta_mean\n";
-  if (l.box_support) {
-    s << "    lo = self.box_low.double()\n"
-         "    y = (lo + (self.box_high.double() - lo) * torch.sigmoid(y.double())).float()\n";
-  }
-  s << "    return y\n\n";
-  return s.str();
-}
-
-// The MDN's methods (flows/mdn.cc, MixtureStandardized and MixtureLogProb,
-// op for op; see mdn.h for the maths). A mixture is no bijection, so instead
-// of _forward / _inverse it has:
-//   _context_terms: the mixture of each context row, [log weights [R, K],
-//     means [R, K, D], precision factors A [R, K, D, D] (upper triangular),
-//     sum_i log A_ii [R, K]];
-//   _log_density: log q_y(y) of standardised rows y, the logsumexp over the
-//     components of log w_k + log N(y; mu_k, (A_k^T A_k)^-1);
-//   _draw: the component k from a uniform (the inverse of the weights' CDF),
-//     then y = mu_k + A_k^-1 e by a triangular solve, e the normals, and the
-//     z-scoring and the box undone.
-std::string MdnSource(const Layout& l) {
-  const std::string d = std::to_string(l.d), k = std::to_string(l.components);
-  auto linear = [](const std::string& layer, const std::string& x) {
-    return "torch.addmm(self.mdn_" + layer + "_bias, " + x + ", self.mdn_" + layer + "_weight.t())";
-  };
-  std::ostringstream s;
-  s << "def _context_terms(self, c: Tensor) -> List[Tensor]:\n"
-       "    x = (c - self.context_mean) / self.context_std\n"
-       "    h = torch.relu("
-    << linear("hidden_first", "x") << ")\n"
-    << "    h = torch.relu(" << linear("hidden_second", "h") << ")\n"
-    << "    n = h.size(0)\n"
-    << "    log_weights = torch.log_softmax(" << linear("logits", "h") << ", 1)\n"
-    << "    means = " << linear("means", "h") << ".view([n, " << k << ", " << d << "])\n"
-    << "    diagonal = torch.softplus(" << linear("diagonal", "h") << ").view([n, " << k << ", "
-    << d << "]) + " << FloatLiteral(flows::kMdnMinDiagonal) << "\n"
-    << "    log_diagonal = torch.log(diagonal).sum(2)\n"
-    << "    entries = diagonal\n";
-  if (l.d > 1) {
-    s << "    entries = torch.cat([diagonal, " << linear("upper", "h") << ".view([n, " << k << ", "
-      << l.d * (l.d - 1) / 2 << "])], 2)\n";
-  }
-  s << "    factors = torch.zeros([n, " << k << ", " << l.d * l.d
-    << "], dtype=entries.dtype, device=entries.device).index_copy(2, self.mdn_factor_index, "
-       "entries).view([n, "
-    << k << ", " << d << ", " << d << "])\n"
-    << "    return [log_weights, means, factors, log_diagonal]\n\n";
-  constexpr double kHalfLog2Pi = 0.91893853320467274178;
-  s << "def _log_density(self, y: Tensor, terms: List[Tensor]) -> Tensor:\n"
-       "    diff = y.unsqueeze(1) - terms[1]\n"
-       "    whitened = torch.matmul(terms[2], diff.unsqueeze(3)).squeeze(3)\n"
-       "    log_normal = terms[3] - "
-    << FloatLiteral(static_cast<double>(l.d) * kHalfLog2Pi)
-    << " - 0.5 * whitened.pow(2).sum(2)\n"
-       "    return torch.logsumexp(terms[0] + log_normal, 1)\n\n";
-  // Seeded: one 53-bit uniform per row from Philox stream `stream + 2` (the
-  // normals use `stream`; the counters of the two streams never meet).
-  s << "def _uniform(self, rows: int, seed: int, block: int, stream: int) -> Tensor:\n"
-       "    if seed < 0:\n"
-       "        return torch.rand([rows]).double()\n"
-       "    b = torch.arange(block, block + rows)\n"
-       "    x0, x1, x2, x3 = self._philox(b & 4294967295, b >> 32, torch.full_like(b, stream), "
-       "torch.zeros_like(b), seed & 4294967295, (seed >> 32) & 4294967295)\n"
-       "    return ((x0 >> 5) * 67108864 + (x1 >> 6)).double() * 1.1102230246251565e-16\n\n";
-  s << "def _draw(self, rows: int, seed: int, block: int, stream: int, terms: List[Tensor]) -> "
-       "Tuple[Tensor, int]:\n"
-       "    u = self._uniform(rows, seed, block, stream + 2)\n"
-       "    e, next_block = self._normal(rows, seed, block, stream)\n"
-       "    cumulative = torch.cumsum(torch.exp(terms[0][0].double()), 0)\n"
-       "    target = (u.to(cumulative.device) * cumulative[-1]).contiguous()\n"
-       "    pick = torch.searchsorted(cumulative, target, right=True).clamp(0, "
-    << l.components - 1 << ")\n"
-    << "    factors = terms[2][0].index_select(0, pick)\n"
-       "    offset = torch.linalg_solve_triangular(factors, e.unsqueeze(2), upper=True)"
-       ".squeeze(2)\n"
-       "    y = terms[1][0].index_select(0, pick) + offset\n"
-       "    y = y * self.theta_std + self.theta_mean\n";
-  if (l.box_support) {
-    s << "    lo = self.box_low.double()\n"
-         "    y = (lo + (self.box_high.double() - lo) * torch.sigmoid(y.double())).float()\n";
-  }
-  s << "    return y, max(next_block, block + rows)\n\n";
-  return s.str();
-}
+using util::ShapeString;
 
 std::string ModuleSource(const Layout& l) {
   const std::string d = std::to_string(l.d), c = std::to_string(l.c);
-  constexpr const char* kMask32 = "4294967295";
   std::ostringstream s;
 
   // --- input checks -------------------------------------------------------
@@ -754,139 +338,6 @@ c10::List<double> DoubleList(const std::vector<double>& v) { return c10::List<do
 
 c10::List<std::string> StringList(const std::vector<std::string>& v) {
   return c10::List<std::string>(v);
-}
-
-// MAF's buffers: the z-scoring, per MADE the masked weights, biases and permutations.
-void RegisterMaf(const flows::MafImpl& flow, const Layout& l, torch::jit::Module* m) {
-  m->register_buffer("theta_mean", FloatCopy(flow.theta_mean(), "theta_mean"));
-  m->register_buffer("theta_std", FloatCopy(flow.theta_std(), "theta_std"));
-  m->register_buffer("context_mean", FloatCopy(flow.context_mean(), "context_mean"));
-  m->register_buffer("context_std", FloatCopy(flow.context_std(), "context_std"));
-  const auto flow_buffers = flow.named_buffers(/*recurse=*/false);
-  for (int64_t k = 0; k < l.k; ++k) {
-    const std::string p = "made_" + std::to_string(k) + "_";
-    const MadeBuffers b = ExtractMade(*flow.made(k), l.blocks, l.batch_norm, k);
-    m->register_buffer(p + "input_weight", b.input_weight);
-    m->register_buffer(p + "input_bias", b.input_bias);
-    m->register_buffer(p + "context_weight", b.context_weight);
-    m->register_buffer(p + "context_bias", b.context_bias);
-    for (int64_t j = 0; j < l.blocks; ++j) {
-      const std::string h = p + "hidden_" + std::to_string(j) + "_";
-      m->register_buffer(h + "weight", b.hidden_weights[j]);
-      m->register_buffer(h + "bias", b.hidden_biases[j]);
-      if (l.batch_norm) {
-        m->register_buffer(p + "bn_" + std::to_string(j) + "_scale", b.bn_scales[j]);
-        m->register_buffer(p + "bn_" + std::to_string(j) + "_shift", b.bn_shifts[j]);
-      }
-    }
-    m->register_buffer(p + "output_weight", b.output_weight);
-    m->register_buffer(p + "output_bias", b.output_bias);
-    const std::string perm = "permutation_" + std::to_string(k);
-    const std::string inv = "inverse_permutation_" + std::to_string(k);
-    const at::Tensor pk = CheckedPermutation(flow.permutation(k), l.d, perm);
-    const at::Tensor ik = CheckedPermutation(Named(flow_buffers, inv, "the flow"), l.d, inv);
-    if (!at::equal(pk.index_select(0, ik), at::arange(l.d, at::kLong))) {
-      throw std::invalid_argument("ExportCertificateModule: " + inv + " does not invert " + perm);
-    }
-    m->register_buffer(perm, pk);
-    m->register_buffer(inv, ik);
-  }
-}
-
-// NSF's buffers: the z-scoring; per layer k the dimensions it transforms and
-// conditions on, the conditioner's weights and biases as NsfImpl names them,
-// and for the LU layer L and U formed as NsfImpl::LowerUpper forms them, the
-// bias and the constant log|det| = sum log U_ii.
-void RegisterNsf(const flows::NsfImpl& flow, const Layout& l, torch::jit::Module* m) {
-  m->register_buffer("theta_mean", FloatCopy(flow.theta_mean(), "theta_mean"));
-  m->register_buffer("theta_std", FloatCopy(flow.theta_std(), "theta_std"));
-  m->register_buffer("context_mean", FloatCopy(flow.context_mean(), "context_mean"));
-  m->register_buffer("context_std", FloatCopy(flow.context_std(), "context_std"));
-  const auto flow_buffers = flow.named_buffers(/*recurse=*/false);
-  const auto flow_params = flow.named_parameters(/*recurse=*/false);
-  for (int64_t k = 0; k < l.k; ++k) {
-    const std::string index = std::to_string(k), p = "nsf_" + index + "_";
-    const std::string owner = "conditioner_" + index;
-    m->register_buffer(p + "transform",
-                       Named(flow_buffers, "transform_features_" + index, "the flow")
-                           .detach()
-                           .to(at::kCPU, at::kLong)
-                           .contiguous()
-                           .clone());
-    if (l.d > 1) {
-      m->register_buffer(p + "identity",
-                         Named(flow_buffers, "identity_features_" + index, "the flow")
-                             .detach()
-                             .to(at::kCPU, at::kLong)
-                             .contiguous()
-                             .clone());
-    }
-    const auto params = flow.conditioner(k)->named_parameters(/*recurse=*/true);
-    auto linear = [&](const std::string& name, const std::string& buffer) {
-      for (const char* part : {"weight", "bias"}) {
-        m->register_buffer(
-            p + buffer + "_" + part,
-            FloatCopy(Named(params, name + "." + part, owner), owner + " " + name + " " + part));
-      }
-    };
-    linear("input", "input");
-    if (l.d > 1) {
-      for (int64_t j = 0; j < l.blocks; ++j) {
-        const std::string bj = "block_" + std::to_string(j);
-        linear(bj + "_first", bj + "_first");
-        linear(bj + "_second", bj + "_second");
-        linear(bj + "_gate", bj + "_gate");
-      }
-    } else {
-      for (int64_t j = 0; j < l.context_layers; ++j) {
-        linear("hidden_" + std::to_string(j), "hidden_" + std::to_string(j));
-      }
-    }
-    linear("output", "output");
-    if (l.lu) {
-      torch::NoGradGuard no_grad;
-      const at::Tensor lower = Named(flow_params, "lu_lower_" + index, "the flow");
-      const at::Tensor upper = Named(flow_params, "lu_upper_" + index, "the flow");
-      const at::Tensor diag = Named(flow_params, "lu_diag_" + index, "the flow");
-      const at::Tensor u_diag = at::softplus(diag) + kNsfLuEpsilon;
-      m->register_buffer(
-          p + "lu_lower",
-          FloatCopy(at::tril(lower, -1) + at::eye(l.d, lower.options()), "lu_lower_" + index));
-      m->register_buffer(p + "lu_upper",
-                         FloatCopy(at::triu(upper, 1) + at::diag(u_diag), "lu_upper_" + index));
-      m->register_buffer(
-          p + "lu_bias",
-          FloatCopy(Named(flow_params, "lu_bias_" + index, "the flow"), "lu_bias_" + index));
-      m->register_buffer(p + "lu_logdet", FloatCopy(at::log(u_diag).sum(), "lu_diag_" + index));
-    }
-  }
-}
-
-// The MDN's buffers: the z-scoring, the six Linear layers as MdnImpl names
-// them ("mdn_<layer>_weight" / "_bias"; no "upper" for D = 1), and the flat
-// positions of A's diagonal and strictly upper entries (MdnImpl::reset).
-void RegisterMdn(const flows::MdnImpl& mdn, const Layout& l, torch::jit::Module* m) {
-  m->register_buffer("theta_mean", FloatCopy(mdn.theta_mean(), "theta_mean"));
-  m->register_buffer("theta_std", FloatCopy(mdn.theta_std(), "theta_std"));
-  m->register_buffer("context_mean", FloatCopy(mdn.context_mean(), "context_mean"));
-  m->register_buffer("context_std", FloatCopy(mdn.context_std(), "context_std"));
-  const auto params = mdn.named_parameters(/*recurse=*/true);
-  std::vector<std::string> layers = {"hidden_first", "hidden_second", "logits", "means",
-                                     "diagonal"};
-  if (l.d > 1) layers.push_back("upper");
-  for (const std::string& layer : layers) {
-    for (const char* part : {"weight", "bias"}) {
-      const std::string key = layer + "." + part;
-      m->register_buffer("mdn_" + layer + "_" + part,
-                         FloatCopy(Named(params, key, "the MDN"), key));
-    }
-  }
-  std::vector<int64_t> index;
-  for (int64_t i = 0; i < l.d; ++i) index.push_back(i * l.d + i);
-  for (int64_t i = 0; i < l.d; ++i) {
-    for (int64_t j = i + 1; j < l.d; ++j) index.push_back(i * l.d + j);
-  }
-  m->register_buffer("mdn_factor_index", at::tensor(index, at::kLong));
 }
 
 }  // namespace
