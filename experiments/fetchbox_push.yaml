@@ -36,4 +36,7 @@ inference:
   # q(theta | r*) inside the prior stayed ~0.3 in every round, against 4e-4..5e-3
   # from round 3 on with the atomic loss alone (docs/fetchbox.md).
   training: {combined_loss: true}
+  # MAF, the paper's estimator (Sec. 3), which results/ reproduces; a spec
+  # that names no type gets NSF (docs/estimators.md, "The default").
+  flow: {type: maf}
 output: {dir: runs}

@@ -26,4 +26,7 @@ inference:
   rounds: 10
   simulations_per_round: 300
   condition: {rule: max_reward}
+  # MAF, the paper's estimator (Sec. 3), which results/ reproduces; a spec
+  # that names no type gets NSF (docs/estimators.md, "The default").
+  flow: {type: maf}
 output: {dir: runs}

@@ -14,4 +14,7 @@ inference:
   rounds: 3
   simulations_per_round: 1000
   condition: {value: [0.3, -0.4]}   # x_o = A (0.5, -0.4)
+  # MAF, the paper's estimator (Sec. 3), which results/ reproduces; a spec
+  # that names no type gets NSF (docs/estimators.md, "The default").
+  flow: {type: maf}
 output: {dir: runs}

@@ -17,4 +17,7 @@ inference:
   simulations_per_round: 500
   condition: {rule: max_reward}
   training: {max_epochs: 300}
+  # MAF, the paper's estimator (Sec. 3), which results/ reproduces; a spec
+  # that names no type gets NSF (docs/estimators.md, "The default").
+  flow: {type: maf}
 output: {dir: runs}

@@ -347,11 +347,12 @@ std::string WithFlow(const std::string& flow) {
          flow + "\n";
 }
 
-TEST(FlowTypeSpec, DefaultsToMafAndValidatesTheKeysOfEachType) {
+TEST(FlowTypeSpec, DefaultsToNsfAndValidatesTheKeysOfEachType) {
   const experiment::ExperimentSpec plain = experiment::ParseSpec(WithFlow("{hidden: 9}"), "x.yaml");
-  EXPECT_EQ(plain.flow_type, flows::FlowType::kMaf);
-  EXPECT_EQ(experiment::FlowOptionsOf(plain).type, flows::FlowType::kMaf);
-  EXPECT_EQ(plain.resolved_yaml.find("type: maf"), std::string::npos);  // absent means maf
+  EXPECT_EQ(plain.flow_type, flows::FlowType::kNsf);
+  EXPECT_EQ(experiment::FlowOptionsOf(plain).type, flows::FlowType::kNsf);
+  EXPECT_EQ(experiment::FlowOptionsOf(plain).nsf.hidden(), 9);
+  EXPECT_NE(plain.resolved_yaml.find("type: nsf"), std::string::npos);  // the record names it
 
   const experiment::ExperimentSpec nsf = experiment::ParseSpec(
       WithFlow("{type: nsf, hidden: 9, transforms: 3, blocks: 1, bins: 6, tail_bound: 4.5, "
@@ -379,7 +380,7 @@ TEST(FlowTypeSpec, DefaultsToMafAndValidatesTheKeysOfEachType) {
   EXPECT_EQ(SpecError(WithFlow("{type: gmm}")),
             "x.yaml:6: inference.flow.type: unknown flow type 'gmm' (expected one of: maf, nsf, "
             "mdn)");
-  EXPECT_EQ(SpecError(WithFlow("{bins: 8}")),
+  EXPECT_EQ(SpecError(WithFlow("{type: maf, bins: 8}")),
             "x.yaml:6: inference.flow.bins: only used with type: nsf (the type is maf)");
   EXPECT_EQ(SpecError(WithFlow("{type: nsf, batch_norm: true}")),
             "x.yaml:6: inference.flow.batch_norm: only used with type: maf (the type is nsf)");

@@ -707,7 +707,7 @@ TEST(MdnSpec, TypeMdnTakesComponentsAndHiddenAndRefusesTheKeysOfOtherTypes) {
                    experiment::ParseSpec(WithFlow("{type: mdn, support: unbounded}"), "x.yaml"))
                    .mdn.bounded());
 
-  EXPECT_EQ(SpecError(WithFlow("{components: 4}")),
+  EXPECT_EQ(SpecError(WithFlow("{type: maf, components: 4}")),
             "x.yaml:6: inference.flow.components: only used with type: mdn (the type is maf)");
   EXPECT_EQ(SpecError(WithFlow("{type: nsf, components: 4}")),
             "x.yaml:6: inference.flow.components: only used with type: mdn (the type is nsf)");

@@ -94,7 +94,7 @@ class MpiRun : public ::testing::Test {
         << dir_.string() << "]}}\ninference:\n  rounds: " << kRounds
         << "\n  simulations_per_round: " << kPerRound
         << "\n  condition: {value: [0.0]}\n"
-           "  flow: {hidden: 8, transforms: 1}\n  training: {max_epochs: 2}\n";
+           "  flow: {type: maf, hidden: 8, transforms: 1}\n  training: {max_epochs: 2}\n";
   }
   void TearDown() override {
     if (dir_.empty()) return;

@@ -64,7 +64,7 @@ TEST(ResumeSlow, SigkillAtRandomPointsThenResumeGivesTheUninterruptedCertificate
                          "simulator: {type: linear_gaussian, linear_gaussian: {noise_std: 0.3}}\n"
                          "inference:\n  rounds: 4\n  simulations_per_round: 300\n"
                          "  condition: {value: [0.5, -0.5]}\n"
-                         "  flow: {hidden: 20, transforms: 3}\n  training: {max_epochs: 40}\n";
+                         "  flow: {type: maf, hidden: 20, transforms: 3}\n  training: {max_epochs: 40}\n";
   const fs::path ref = dir / "ref";
   ASSERT_EQ(WaitOrKill(Start({"run", spec.string(), "--out", ref.string()}), 300), 0);
 
@@ -119,7 +119,7 @@ TEST(RunDirectory, EventFileHoldsTheDocumentedTagsWithValidCrcs) {
          "simulator: {type: linear_gaussian}\n"
          "inference:\n  rounds: 2\n  simulations_per_round: 100\n"
          "  condition: {value: [0.5]}\n"
-         "  flow: {hidden: 8, transforms: 1}\n  training: {max_epochs: 3}\n";
+         "  flow: {type: maf, hidden: 8, transforms: 1}\n  training: {max_epochs: 3}\n";
   ASSERT_EQ(WaitOrKill(
                 Start({"run", (dir / "spec.yaml").string(), "--out", (dir / "run").string()}), 120),
             0);

@@ -264,26 +264,52 @@ TEST_F(RunDir, ResumeRefusesAChangedModelKeyAndLetsRoundsRiseButNotFall) {
 // unbounded, the default then): it resumes as unbounded although the default
 // is now box support, and its certificate stays unbounded.
 TEST_F(RunDir, ARunOfIvpost01WithoutASupportResumesUnbounded) {
+  // ivpost 0.1 recorded neither the support (unbounded) nor the type (MAF).
   const fs::path run = dir_ / "run";
   ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string() +
-                   " --set inference.flow.support=unbounded")
+                   " --set inference.flow.support=unbounded --set inference.flow.type=maf")
                 .code,
             0);
-  Edit(run / "spec.yaml", "    support: unbounded\n", "");
-  Edit(run / "run.yaml", "      support: unbounded\n", "");
+  for (const char* line : {"    support: unbounded\n", "    type: maf\n"}) {
+    Edit(run / "spec.yaml", line, "");
+    Edit(run / "run.yaml", std::string("  ") + line, "");
+  }
   Edit(run / "spec.yaml", "rounds: 1", "rounds: 2");
   const Result r = Ivpost("run --resume " + run.string());
   ASSERT_EQ(r.code, 0) << r.out;
   EXPECT_NE(r.out.find("resuming " + run.string() + " at round 2/2"), std::string::npos) << r.out;
-  EXPECT_FALSE(
-      inference::LoadCertificate((run / "certificate.pt").string()).flow->options().bounded());
-  // A new run of the same spec file is on the box.
+  const inference::Certificate resumed =
+      inference::LoadCertificate((run / "certificate.pt").string());
+  ASSERT_TRUE(resumed.flow);
+  EXPECT_FALSE(resumed.flow->options().bounded());
+  // A new run of the same spec file is an NSF on the box, and says so.
   ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + (dir_ / "new").string()).code, 0);
-  EXPECT_TRUE(inference::LoadCertificate((dir_ / "new" / "certificate.pt").string())
-                  .flow->options()
-                  .bounded());
-  EXPECT_NE(testing::ReadFile(dir_ / "new" / "spec.yaml").find("    support: box\n"),
-            std::string::npos);
+  const inference::Certificate fresh =
+      inference::LoadCertificate((dir_ / "new" / "certificate.pt").string());
+  ASSERT_TRUE(fresh.nsf);
+  EXPECT_TRUE(fresh.nsf->options().bounded());
+  const std::string recorded = testing::ReadFile(dir_ / "new" / "spec.yaml");
+  EXPECT_NE(recorded.find("  flow:\n    type: nsf\n"), std::string::npos) << recorded;
+  EXPECT_NE(recorded.find("    support: box\n"), std::string::npos) << recorded;
+}
+
+TEST_F(RunDir, ARunOfIvpost02WithoutATypeResumesAsAMaf) {
+  // ivpost 0.2 recorded the support but no type: its estimator was MAF.
+  const fs::path run = dir_ / "run";
+  ASSERT_EQ(
+      Ivpost("run " + spec_.string() + " --out " + run.string() + " --set inference.flow.type=maf")
+          .code,
+      0);
+  Edit(run / "spec.yaml", "    type: maf\n", "");
+  Edit(run / "run.yaml", "      type: maf\n", "");
+  Edit(run / "spec.yaml", "rounds: 1", "rounds: 2");
+  const Result r = Ivpost("run --resume " + run.string());
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("resuming " + run.string() + " at round 2/2"), std::string::npos) << r.out;
+  const inference::Certificate resumed =
+      inference::LoadCertificate((run / "certificate.pt").string());
+  ASSERT_TRUE(resumed.flow);
+  EXPECT_TRUE(resumed.flow->options().bounded());
 }
 
 TEST_F(RunDir, ABrokenRunSpecIsReportedUnderItsOwnPath) {

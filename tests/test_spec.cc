@@ -40,7 +40,7 @@ inference:
   rounds: 4
   simulations_per_round: 50
   condition: {rule: fixed, value: [1.0, 2.0, 3.0]}
-  flow: {transforms: 3, hidden: 20, blocks: 1, batch_norm: true, support: box}
+  flow: {type: maf, transforms: 3, hidden: 20, blocks: 1, batch_norm: true, support: box}
   training:
     batch_size: 32
     learning_rate: 1.0e-3
@@ -305,6 +305,38 @@ TEST(Spec, ARecordedSpecWithoutASupportIsAnUnboundedRunOfIvpost01) {
   EXPECT_EQ(ParseRunSpec(now.resolved_yaml, "run/spec.yaml").resolved_yaml, now.resolved_yaml);
   EXPECT_FALSE(ParseSpec(kMin, "min.yaml", {"inference.flow.support=unbounded"}).flow.bounded());
   EXPECT_EQ(std::string(kDefaultFlowSupport), "box");
+}
+
+TEST(Spec, ASpecWithoutATypeGetsNsfAndARecordedOneWithoutATypeIsAMafRun) {
+  const ExperimentSpec now = ParseSpec(kMin, "min.yaml");
+  EXPECT_EQ(now.flow_type, flows::FlowType::kNsf);
+  EXPECT_EQ(std::string(kDefaultFlowType), "nsf");
+  // Written in first, where the experiment files write it: a spec that names
+  // its type resolves as one given it.
+  EXPECT_NE(now.resolved_yaml.find("flow:\n    type: nsf\n    support: box"), std::string::npos)
+      << now.resolved_yaml;
+  EXPECT_EQ(
+      ParseSpec(std::string(kMin) + "inference: {flow: {type: nsf}}\n", "min.yaml").resolved_yaml,
+      now.resolved_yaml);
+  // The run's record names the type, so a later default does not change it.
+  EXPECT_EQ(ParseRunSpec(now.resolved_yaml, "run/spec.yaml").flow_type, flows::FlowType::kNsf);
+  // A spec.yaml of ivpost 0.2 (a support, no type) and of 0.1 (neither): MAF.
+  const ExperimentSpec v02 =
+      ParseRunSpec(std::string(kMin) + "inference: {flow: {support: box}}\n", "run/spec.yaml");
+  EXPECT_EQ(v02.flow_type, flows::FlowType::kMaf);
+  EXPECT_TRUE(v02.flow.bounded());
+  EXPECT_EQ(ParseRunSpec(kMin, "run/spec.yaml").flow_type, flows::FlowType::kMaf);
+  EXPECT_EQ(ParseSpec(kMin, "min.yaml", {"inference.flow.type=maf"}).flow_type,
+            flows::FlowType::kMaf);
+  // A MAF key in a spec that relied on the old default says what changed.
+  EXPECT_EQ(ErrorOf(std::string(kMin) + "inference: {flow: {batch_norm: true}}\n"),
+            "x.yaml:6: inference.flow.batch_norm: only used with type: maf (the type is nsf, the "
+            "default for a spec that names none since ivpost 0.3; add type: maf for the "
+            "estimator of ivpost 0.2)");
+  // One --set names is not the default.
+  EXPECT_EQ(ErrorOf(std::string(kMin) + "inference: {flow: {batch_norm: true}}\n",
+                    {"inference.flow.type=nsf"}),
+            "x.yaml:6: inference.flow.batch_norm: only used with type: maf (the type is nsf)");
 }
 
 TEST(Spec, ConditionRuleForms) {

@@ -12,7 +12,7 @@ if(NOT CMAKE_BUILD_TYPE)
   set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
 endif()
 
-find_package(ivpost 0.2 CONFIG REQUIRED)
+find_package(ivpost 0.3 CONFIG REQUIRED)
 
 add_executable(consumer main.cc)
 target_link_libraries(consumer PRIVATE ivpost::ivpost)

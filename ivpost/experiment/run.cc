@@ -34,7 +34,7 @@
 #include "ivpost/util/signals.h"
 
 #ifndef IVPOST_VERSION
-#define IVPOST_VERSION "0.2.0"
+#define IVPOST_VERSION "0.3.0"
 #endif
 
 namespace ivpost::experiment {
@@ -251,6 +251,8 @@ YAML::Node ModelKeys(const std::string& resolved_yaml) {
   // (kLegacyFlowSupport); specs parsed now always name theirs.
   if (!n["inference"] || !n["inference"]["flow"] || !n["inference"]["flow"]["support"])
     n["inference"]["flow"]["support"] = kLegacyFlowSupport;
+  // Nor, before ivpost 0.3, a flow type: it was MAF (kLegacyFlowType).
+  if (!n["inference"]["flow"]["type"]) n["inference"]["flow"]["type"] = kLegacyFlowType;
   for (const char* k : {"name", "device", "threads", "output", "base", "diagnostics"}) n.remove(k);
   if (n["simulator"]) {
     n["simulator"].remove("workers");

@@ -208,14 +208,25 @@ void ParseInference(const Doc& root, int64_t context_dim,
     }
     const bool is_nsf = *flow_type == flows::FlowType::kNsf;
     const bool is_mdn = *flow_type == flows::FlowType::kMdn;
+    // A type Build wrote in (line 0, and not from --set, whose line is 0 too)
+    // is the default, which a spec written for ivpost 0.2 or before, where it
+    // was maf, did not expect.
+    const Doc* type_node = f->Find("type");
+    const bool defaulted_type = type_node != nullptr && type_node->origin.line == 0 &&
+                                type_node->origin.file.rfind("--set ", 0) != 0;
+    auto type_is = [&](bool maf_key) {
+      std::string t = std::string(" (the type is ") + flows::FlowTypeName(*flow_type);
+      if (defaulted_type) t += ", the default for a spec that names none since ivpost 0.3";
+      if (defaulted_type && maf_key) t += "; add type: maf for the estimator of ivpost 0.2";
+      return t + ")";
+    };
     // A key of the other type would be silently ignored: refused, naming it.
     if (!is_mdn) {
       for (const char* key : {"batch_norm", "bins", "tail_bound", "context_layers", "lu_linear"}) {
         const bool maf_key = std::string(key) == "batch_norm";
         if (const Doc* d = f->Find(key); d != nullptr && maf_key == is_nsf) {
           Fail(d->key_origin, fp + "." + key,
-               std::string("only used with type: ") + (maf_key ? "maf" : "nsf") + " (the type is " +
-                   (is_nsf ? "nsf" : "maf") + ")");
+               std::string("only used with type: ") + (maf_key ? "maf" : "nsf") + type_is(maf_key));
         }
       }
     }
@@ -231,8 +242,7 @@ void ParseInference(const Doc& root, int64_t context_dim,
                                      ? "maf or nsf"
                                      : "nsf";
         Fail(d->key_origin, fp + "." + key,
-             "only used with type: " + used + " (the type is " + flows::FlowTypeName(*flow_type) +
-                 ")");
+             "only used with type: " + used + type_is(used == "maf"));
       }
     }
     if (const Doc* d = f->Find("components")) mdn->components(GetInt(*d, fp + ".components", 1));
@@ -404,45 +414,60 @@ ExperimentSpec Validate(const Doc& root, const std::string& path) {
   return spec;
 }
 
-// True when inference.flow.support can be added to `root` as a default: the
-// spec is a map whose inference and inference.flow, where present, are maps
-// without a support. (Where they are not, validation reports that instead.)
-bool LacksFlowSupport(const Doc& root) {
+// What a spec that names no inference.flow.type or .support gets.
+struct FlowDefaults {
+  const char* type;
+  const char* support;
+};
+
+// True when the tree names no inference.flow.<key> but could (a map spec
+// whose inference and flow, where present, are maps; other shapes are left to
+// Validate's errors).
+bool LacksFlowKey(const Doc& root, const char* key) {
   if (!root.IsMap() || root.keys.empty()) return false;  // an empty spec is refused as such
   const Doc* i = root.Find("inference");
   if (i == nullptr) return true;
   if (!i->IsMap()) return false;
   const Doc* f = i->Find("flow");
   if (f == nullptr) return true;
-  return f->IsMap() && f->Find("support") == nullptr;
+  return f->IsMap() && f->Find(key) == nullptr;
 }
 
-// Appends inference.flow.support: `value` to a tree that LacksFlowSupport,
-// creating the maps where they are missing, as `--set` would (same key order,
-// so the same resolved YAML).
-void AddFlowSupport(Doc* root, const char* value, const std::string& path) {
+// Writes inference.flow.<key>: `value` into a tree that LacksFlowKey, creating
+// the maps where they are missing, as `--set` would; the type goes first in
+// the flow map and the support last, where the experiment files write them,
+// so that a spec naming its type and one given it here resolve alike.
+void AddFlowKey(Doc* root, const char* key, const char* value, bool first,
+                const std::string& path) {
   const Origin here{path, 0};
   Doc* node = root;
-  for (const char* key : {"inference", "flow"}) {
-    Doc* child = node->Find(key);
+  for (const char* level : {"inference", "flow"}) {
+    Doc* child = node->Find(level);
     if (child == nullptr) {
-      node->keys.push_back(key);
+      node->keys.push_back(level);
       node->items.push_back(Doc{Doc::Kind::kMap, "", true, {}, {}, here, here});
       child = &node->items.back();
     }
     node = child;
   }
-  node->keys.push_back("support");
-  node->items.push_back(Doc{Doc::Kind::kScalar, value, true, {}, {}, here, here});
+  Doc item{Doc::Kind::kScalar, value, true, {}, {}, here, here};
+  if (first) {
+    node->keys.insert(node->keys.begin(), key);
+    node->items.insert(node->items.begin(), std::move(item));
+  } else {
+    node->keys.push_back(key);
+    node->items.push_back(std::move(item));
+  }
 }
 
-// `default_support` when the merged tree names no inference.flow.support,
-// written into the tree: the resolved spec a run records then names its
-// support, whatever the default of a later ivpost.
+// The defaults for a merged tree that names no inference.flow.type or
+// .support, written into the tree: the resolved spec a run records then names
+// both, whatever the defaults of a later ivpost.
 ExperimentSpec Build(const std::string& text, const std::string& path,
-                     const std::vector<std::string>& overrides, const char* default_support) {
+                     const std::vector<std::string>& overrides, const FlowDefaults& defaults) {
   Doc root = MergedTree(text, path, overrides);
-  if (LacksFlowSupport(root)) AddFlowSupport(&root, default_support, path);
+  if (LacksFlowKey(root, "type")) AddFlowKey(&root, "type", defaults.type, true, path);
+  if (LacksFlowKey(root, "support")) AddFlowKey(&root, "support", defaults.support, false, path);
   ExperimentSpec spec = Validate(root, path);
   spec.source_path = path;
   spec.resolved_yaml = ResolvedYaml(root, path);
@@ -455,16 +480,16 @@ ExperimentSpec LoadSpec(const std::string& path, const std::vector<std::string>&
   std::string text, reason;
   if (!ReadText(path, &text, &reason))
     throw SpecError(OneLine(path + ": cannot read spec file: " + reason));
-  return Build(text, path, overrides, kDefaultFlowSupport);
+  return Build(text, path, overrides, {kDefaultFlowType, kDefaultFlowSupport});
 }
 
 ExperimentSpec ParseSpec(const std::string& yaml_text, const std::string& path,
                          const std::vector<std::string>& overrides) {
-  return Build(yaml_text, path, overrides, kDefaultFlowSupport);
+  return Build(yaml_text, path, overrides, {kDefaultFlowType, kDefaultFlowSupport});
 }
 
 ExperimentSpec ParseRunSpec(const std::string& yaml_text, const std::string& path) {
-  return Build(yaml_text, path, {}, kLegacyFlowSupport);
+  return Build(yaml_text, path, {}, {kLegacyFlowType, kLegacyFlowSupport});
 }
 
 SpecKind DetectSpecKind(const std::string& path) {

@@ -42,8 +42,8 @@ struct ExperimentSpec {
   std::vector<ParameterSpec> parameters;
   envs::SimulatorSpec simulator;
   flows::MafOptions flow;  ///< features/context_features are filled from parameters/simulator
-  /// inference.flow.type (absent: maf, so that specs written before NSF keep
-  /// their meaning). `flow` carries the keys both types share (features,
+  /// inference.flow.type (absent: kDefaultFlowType, nsf; absent from a spec a
+  /// run recorded: maf, kLegacyFlowType). `flow` carries the keys both types share (features,
   /// context_features, seed, support, hidden, transforms, blocks) whatever the
   /// type; for nsf, `nsf_flow` carries them too, with NSF's own keys; for
   /// mdn, `mdn_flow` carries features, context_features, seed, support and
@@ -95,9 +95,18 @@ ExperimentSpec ParseSpec(const std::string& yaml_text, const std::string& path,
 inline constexpr const char* kDefaultFlowSupport = "box";
 inline constexpr const char* kLegacyFlowSupport = "unbounded";
 
+/// The estimator of a spec that names no inference.flow.type
+/// (docs/estimators.md, "The default"): NSF, the one estimator within 0.02
+/// C2ST of the best on every benchmark task measured. ivpost 0.2 and before
+/// had MAF and recorded no type; every spec parsed now records its type in
+/// `resolved_yaml`, so a recorded spec without one is a MAF run.
+inline constexpr const char* kDefaultFlowType = "nsf";
+inline constexpr const char* kLegacyFlowType = "maf";
+
 /// Parses a spec that a run directory recorded (its spec.yaml, or run.yaml's
 /// started_spec): as ParseSpec, but with no inference.flow.support it is an
-/// ivpost 0.1 run, whose flow is unbounded.
+/// ivpost 0.1 run, whose flow is unbounded, and with no inference.flow.type a
+/// run of ivpost 0.2 or before, whose flow is a MAF.
 ExperimentSpec ParseRunSpec(const std::string& yaml_text, const std::string& path);
 
 // ---- Added by the spec parser (spec.cc) ------------------------------------
