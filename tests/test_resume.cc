@@ -59,12 +59,13 @@ TEST(ResumeSlow, SigkillAtRandomPointsThenResumeGivesTheUninterruptedCertificate
   fs::remove_all(dir);
   fs::create_directories(dir);
   const fs::path spec = dir / "spec.yaml";
-  std::ofstream(spec) << "name: kill\nseed: 9\nparameters:\n  - {name: a, low: -3, high: 3}\n"
-                         "  - {name: b, low: -3, high: 3}\n"
-                         "simulator: {type: linear_gaussian, linear_gaussian: {noise_std: 0.3}}\n"
-                         "inference:\n  rounds: 4\n  simulations_per_round: 300\n"
-                         "  condition: {value: [0.5, -0.5]}\n"
-                         "  flow: {type: maf, hidden: 20, transforms: 3}\n  training: {max_epochs: 40}\n";
+  std::ofstream(spec)
+      << "name: kill\nseed: 9\nparameters:\n  - {name: a, low: -3, high: 3}\n"
+         "  - {name: b, low: -3, high: 3}\n"
+         "simulator: {type: linear_gaussian, linear_gaussian: {noise_std: 0.3}}\n"
+         "inference:\n  rounds: 4\n  simulations_per_round: 300\n"
+         "  condition: {value: [0.5, -0.5]}\n"
+         "  flow: {type: maf, hidden: 20, transforms: 3}\n  training: {max_epochs: 40}\n";
   const fs::path ref = dir / "ref";
   ASSERT_EQ(WaitOrKill(Start({"run", spec.string(), "--out", ref.string()}), 300), 0);
 
