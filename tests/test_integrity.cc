@@ -49,6 +49,15 @@ TEST(Sha256, MatchesTheFipsExampleVectors) {
             "248d6a61d20638b8e5c026930c3e6039a33ce45964ff2167f6ecedd419db06c1");
   EXPECT_EQ(util::Sha256Hex(std::string(1000000, 'a')),
             "cdc76e5c9914fb9281a1c7e284d73e67f1809a48a497200e046d39ccc7112cd0");
+  // An empty record's storage can be nullptr (a zero-element tensor, as an
+  // NSF with one parameter saves): nothing is read (UBSan checks the memcpy).
+  {
+    util::Sha256 h;
+    h.Update("ab", 2);
+    h.Update(nullptr, 0);
+    h.Update("c", 1);
+    EXPECT_EQ(h.HexDigest(), util::Sha256Hex("abc"));
+  }
   // Fed in uneven pieces: the same digest.
   const std::string msg(1000, 'x');
   for (size_t piece : {1, 3, 55, 56, 63, 64, 65, 999}) {

@@ -64,6 +64,9 @@ void Sha256::Block(const uint8_t* p) {
 }
 
 void Sha256::Update(const void* data, size_t n) {
+  // An empty record (a zero-element tensor's storage) may come as nullptr,
+  // which memcpy must not be given even with a zero size (C11 7.24.1p2).
+  if (n == 0) return;
   const auto* p = static_cast<const uint8_t*>(data);
   length_ += n;
   if (buffered_ > 0) {
