@@ -63,6 +63,23 @@ at::Tensor CheckedPermutation(const at::Tensor& p, int64_t d, const std::string&
   return copy;
 }
 
+void EmitToTheta(std::ostringstream& s, const Layout& l) {
+  s << "    y = y * self.theta_std + self.theta_mean\n";
+  if (l.box_support) {
+    s << "    lo = self.box_low.double()\n"
+         "    y = (lo + (self.box_high.double() - lo) * torch.sigmoid(y.double())).float()\n";
+  }
+}
+
+void RegisterZScoring(const at::Tensor& theta_mean, const at::Tensor& theta_std,
+                      const at::Tensor& context_mean, const at::Tensor& context_std,
+                      torch::jit::Module* m) {
+  m->register_buffer("theta_mean", FloatCopy(theta_mean, "theta_mean"));
+  m->register_buffer("theta_std", FloatCopy(theta_std, "theta_std"));
+  m->register_buffer("context_mean", FloatCopy(context_mean, "context_mean"));
+  m->register_buffer("context_std", FloatCopy(context_std, "context_std"));
+}
+
 }  // namespace export_detail
 
 namespace {

@@ -163,11 +163,7 @@ std::string MafFlowSource(const Layout& l) {
       << ")\n"
          "    y = x\n";
   }
-  s << "    y = y * self.theta_std + self.theta_mean\n";
-  if (l.box_support) {
-    s << "    lo = self.box_low.double()\n"
-         "    y = (lo + (self.box_high.double() - lo) * torch.sigmoid(y.double())).float()\n";
-  }
+  EmitToTheta(s, l);
   s << "    return y\n\n";
 
   return s.str();
@@ -175,10 +171,7 @@ std::string MafFlowSource(const Layout& l) {
 
 // MAF's buffers: the z-scoring, per MADE the masked weights, biases and permutations.
 void RegisterMaf(const flows::MafImpl& flow, const Layout& l, torch::jit::Module* m) {
-  m->register_buffer("theta_mean", FloatCopy(flow.theta_mean(), "theta_mean"));
-  m->register_buffer("theta_std", FloatCopy(flow.theta_std(), "theta_std"));
-  m->register_buffer("context_mean", FloatCopy(flow.context_mean(), "context_mean"));
-  m->register_buffer("context_std", FloatCopy(flow.context_std(), "context_std"));
+  RegisterZScoring(flow.theta_mean(), flow.theta_std(), flow.context_mean(), flow.context_std(), m);
   const auto flow_buffers = flow.named_buffers(/*recurse=*/false);
   for (int64_t k = 0; k < l.k; ++k) {
     const std::string p = "made_" + std::to_string(k) + "_";

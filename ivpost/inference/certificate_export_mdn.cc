@@ -78,12 +78,8 @@ std::string MdnSource(const Layout& l) {
     << "    factors = terms[2][0].index_select(0, pick)\n"
        "    offset = torch.linalg_solve_triangular(factors, e.unsqueeze(2), upper=True)"
        ".squeeze(2)\n"
-       "    y = terms[1][0].index_select(0, pick) + offset\n"
-       "    y = y * self.theta_std + self.theta_mean\n";
-  if (l.box_support) {
-    s << "    lo = self.box_low.double()\n"
-         "    y = (lo + (self.box_high.double() - lo) * torch.sigmoid(y.double())).float()\n";
-  }
+       "    y = terms[1][0].index_select(0, pick) + offset\n";
+  EmitToTheta(s, l);
   s << "    return y, max(next_block, block + rows)\n\n";
   return s.str();
 }
@@ -92,10 +88,7 @@ std::string MdnSource(const Layout& l) {
 // them ("mdn_<layer>_weight" / "_bias"; no "upper" for D = 1), and the flat
 // positions of A's diagonal and strictly upper entries (MdnImpl::reset).
 void RegisterMdn(const flows::MdnImpl& mdn, const Layout& l, torch::jit::Module* m) {
-  m->register_buffer("theta_mean", FloatCopy(mdn.theta_mean(), "theta_mean"));
-  m->register_buffer("theta_std", FloatCopy(mdn.theta_std(), "theta_std"));
-  m->register_buffer("context_mean", FloatCopy(mdn.context_mean(), "context_mean"));
-  m->register_buffer("context_std", FloatCopy(mdn.context_std(), "context_std"));
+  RegisterZScoring(mdn.theta_mean(), mdn.theta_std(), mdn.context_mean(), mdn.context_std(), m);
   const auto params = mdn.named_parameters(/*recurse=*/true);
   std::vector<std::string> layers = {"hidden_first", "hidden_second", "logits", "means",
                                      "diagonal"};

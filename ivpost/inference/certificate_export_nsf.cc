@@ -186,11 +186,7 @@ std::string NsfFlowSource(const Layout& l) {
     }
     s << "    y = self._coupling_" << k << "(y, cs, True)[0]\n";
   }
-  s << "    y = y * self.theta_std + self.theta_mean\n";
-  if (l.box_support) {
-    s << "    lo = self.box_low.double()\n"
-         "    y = (lo + (self.box_high.double() - lo) * torch.sigmoid(y.double())).float()\n";
-  }
+  EmitToTheta(s, l);
   s << "    return y\n\n";
   return s.str();
 }
@@ -200,10 +196,7 @@ std::string NsfFlowSource(const Layout& l) {
 // and for the LU layer L and U formed as NsfImpl::LowerUpper forms them, the
 // bias and the constant log|det| = sum log U_ii.
 void RegisterNsf(const flows::NsfImpl& flow, const Layout& l, torch::jit::Module* m) {
-  m->register_buffer("theta_mean", FloatCopy(flow.theta_mean(), "theta_mean"));
-  m->register_buffer("theta_std", FloatCopy(flow.theta_std(), "theta_std"));
-  m->register_buffer("context_mean", FloatCopy(flow.context_mean(), "context_mean"));
-  m->register_buffer("context_std", FloatCopy(flow.context_std(), "context_std"));
+  RegisterZScoring(flow.theta_mean(), flow.theta_std(), flow.context_mean(), flow.context_std(), m);
   const auto flow_buffers = flow.named_buffers(/*recurse=*/false);
   const auto flow_params = flow.named_parameters(/*recurse=*/false);
   for (int64_t k = 0; k < l.k; ++k) {

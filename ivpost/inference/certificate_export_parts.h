@@ -10,6 +10,7 @@
 #include <torch/ordered_dict.h>
 
 #include <cstdint>
+#include <sstream>
 #include <string>
 
 #include "ivpost/flows/flow_options.h"
@@ -49,6 +50,14 @@ at::Tensor Named(const torch::OrderedDict<std::string, at::Tensor>& dict, const 
                  const std::string& owner);
 // p as a long CPU copy, checked to be a permutation of 0..d-1.
 at::Tensor CheckedPermutation(const at::Tensor& p, int64_t d, const std::string& name);
+
+// Emits the lines that take standardised rows `y` back to theta: the
+// z-scoring undone, then the box's sigmoid (box support).
+void EmitToTheta(std::ostringstream& s, const Layout& l);
+// Registers the z-scoring buffers every estimator's source reads.
+void RegisterZScoring(const at::Tensor& theta_mean, const at::Tensor& theta_std,
+                      const at::Tensor& context_mean, const at::Tensor& context_std,
+                      torch::jit::Module* m);
 
 // Each estimator's flow methods, which the shared log_prob and sample call:
 // MAF and NSF define _context_terms, _forward and _inverse; the MDN
