@@ -69,6 +69,23 @@ class RunDir : public ::testing::Test {
     ::unsetenv("IVPOST_TOOLS_DIR");
     fs::remove_all(dir_);
   }
+  // A one-round run made with `sets`, whose recorded spec then loses `lines`
+  // (spec.yaml's indentation; run.yaml's started spec is two deeper), as an
+  // older ivpost recorded it, then resumed for a second round: its certificate.
+  inference::Certificate ResumedAsRecordedBefore(const std::string& sets,
+                                                 const std::vector<std::string>& lines) {
+    const fs::path run = dir_ / "run";
+    EXPECT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string() + " " + sets).code, 0);
+    for (const std::string& line : lines) {
+      Edit(run / "spec.yaml", line, "");
+      Edit(run / "run.yaml", "  " + line, "");
+    }
+    Edit(run / "spec.yaml", "rounds: 1", "rounds: 2");
+    const Result r = Ivpost("run --resume " + run.string());
+    EXPECT_EQ(r.code, 0) << r.out;
+    EXPECT_NE(r.out.find("resuming " + run.string() + " at round 2/2"), std::string::npos) << r.out;
+    return inference::LoadCertificate((run / "certificate.pt").string());
+  }
   fs::path dir_, spec_;
 };
 
@@ -265,21 +282,9 @@ TEST_F(RunDir, ResumeRefusesAChangedModelKeyAndLetsRoundsRiseButNotFall) {
 // is now box support, and its certificate stays unbounded.
 TEST_F(RunDir, ARunOfIvpost01WithoutASupportResumesUnbounded) {
   // ivpost 0.1 recorded neither the support (unbounded) nor the type (MAF).
-  const fs::path run = dir_ / "run";
-  ASSERT_EQ(Ivpost("run " + spec_.string() + " --out " + run.string() +
-                   " --set inference.flow.support=unbounded --set inference.flow.type=maf")
-                .code,
-            0);
-  for (const char* line : {"    support: unbounded\n", "    type: maf\n"}) {
-    Edit(run / "spec.yaml", line, "");
-    Edit(run / "run.yaml", std::string("  ") + line, "");
-  }
-  Edit(run / "spec.yaml", "rounds: 1", "rounds: 2");
-  const Result r = Ivpost("run --resume " + run.string());
-  ASSERT_EQ(r.code, 0) << r.out;
-  EXPECT_NE(r.out.find("resuming " + run.string() + " at round 2/2"), std::string::npos) << r.out;
-  const inference::Certificate resumed =
-      inference::LoadCertificate((run / "certificate.pt").string());
+  const inference::Certificate resumed = ResumedAsRecordedBefore(
+      "--set inference.flow.support=unbounded --set inference.flow.type=maf",
+      {"    support: unbounded\n", "    type: maf\n"});
   ASSERT_TRUE(resumed.flow);
   EXPECT_FALSE(resumed.flow->options().bounded());
   // A new run of the same spec file is an NSF on the box, and says so.
@@ -295,19 +300,8 @@ TEST_F(RunDir, ARunOfIvpost01WithoutASupportResumesUnbounded) {
 
 TEST_F(RunDir, ARunOfIvpost02WithoutATypeResumesAsAMaf) {
   // ivpost 0.2 recorded the support but no type: its estimator was MAF.
-  const fs::path run = dir_ / "run";
-  ASSERT_EQ(
-      Ivpost("run " + spec_.string() + " --out " + run.string() + " --set inference.flow.type=maf")
-          .code,
-      0);
-  Edit(run / "spec.yaml", "    type: maf\n", "");
-  Edit(run / "run.yaml", "      type: maf\n", "");
-  Edit(run / "spec.yaml", "rounds: 1", "rounds: 2");
-  const Result r = Ivpost("run --resume " + run.string());
-  ASSERT_EQ(r.code, 0) << r.out;
-  EXPECT_NE(r.out.find("resuming " + run.string() + " at round 2/2"), std::string::npos) << r.out;
   const inference::Certificate resumed =
-      inference::LoadCertificate((run / "certificate.pt").string());
+      ResumedAsRecordedBefore("--set inference.flow.type=maf", {"    type: maf\n"});
   ASSERT_TRUE(resumed.flow);
   EXPECT_TRUE(resumed.flow->options().bounded());
 }
