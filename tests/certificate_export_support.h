@@ -1,6 +1,7 @@
-// What the NSF and MDN export tests share (test_certificate_export_nsf.cc,
-// test_certificate_export_mdn.cc): the theta rows they evaluate, the relative
-// difference they bound, and the module's log_prob.
+// What the export tests share (test_certificate_export.cc,
+// test_certificate_export_nsf.cc, test_certificate_export_mdn.cc): the theta
+// rows they evaluate, the relative difference they bound, and the module's
+// log_prob.
 #pragma once
 
 #include <gtest/gtest.h>
@@ -15,7 +16,7 @@
 namespace ivpost::inference::export_test {
 
 constexpr float kInf = std::numeric_limits<float>::infinity();
-// As the MAF export tests: 1e-4 relative (absolute below |log q| = 1).
+// The tolerance the export asks for: 1e-4 relative (absolute below |log q| = 1).
 constexpr double kLogProbTolerance = 1e-4;
 // TestTheta's first rows on and beside the bounds: per dimension i, rows
 // kBoundRows + 4 i .. + 3 are on low, on high, a float step below low and

@@ -22,6 +22,7 @@
 #include "ivpost/inference/certificate_export.h"
 #include "ivpost/inference/random_streams.h"
 #include "ivpost/io/csv.h"
+#include "tests/certificate_export_support.h"
 #include "tests/test_support.h"
 
 namespace ivpost::inference {
@@ -32,7 +33,10 @@ using testing::kPython;
 using testing::PythonHasTorch;
 using testing::Shell;
 using Result = testing::ShellResult;
-constexpr float kInf = std::numeric_limits<float>::infinity();
+using export_test::kBoundRows;
+using export_test::kInf;
+using export_test::kLogProbTolerance;
+using export_test::LogProb;
 
 fs::path TempDir(const std::string& name) { return testing::TempDir("export", name); }
 
@@ -94,10 +98,6 @@ torch::jit::Module SaveAndLoad(const Certificate& cert, const fs::path& path) {
   return torch::jit::load(path.string());
 }
 
-at::Tensor LogProb(torch::jit::Module& m, const at::Tensor& theta, const at::Tensor& r) {
-  return m.get_method("log_prob")({theta, r}).toTensor();
-}
-
 at::Tensor Sample(torch::jit::Module& m, int64_t n, const at::Tensor& r, int64_t seed,
                   int64_t max_proposals = -1) {
   return m.get_method("sample")({n, r, seed, max_proposals}).toTensor();
@@ -145,34 +145,18 @@ Diff Compare(const at::Tensor& got, const at::Tensor& want) {
   return d;
 }
 
-// Rows inside the box, rows over the box widened by 50% per side (some
-// outside), rows exactly on the float bounds (inside: the box is closed), one
-// float step beyond them (outside), and a NaN row (outside).
+// The shared rows (tests/certificate_export_support.h: inside the box, over the
+// box widened by 50% per side, on and one float step beside each bound), with
+// the two corners low and high before the bound rows (so those start at
+// kBoundRows + 2) and a NaN row (outside) last.
 at::Tensor TestTheta(const Certificate& cert, at::Generator& gen) {
+  const at::Tensor shared = export_test::TestTheta(cert, gen);
   const at::Tensor lo = cert.space.low_tensor(), hi = cert.space.high_tensor();
-  const int64_t d = cert.space.dim();
-  std::vector<at::Tensor> rows = {lo + at::rand({200, d}, gen) * (hi - lo),
-                                  lo - 0.5 * (hi - lo) + 2.0 * at::rand({60, d}, gen) * (hi - lo)};
-  const at::Tensor mid = (0.5 * (lo + hi)).unsqueeze(0);
-  rows.push_back(lo.unsqueeze(0));
-  rows.push_back(hi.unsqueeze(0));
-  for (int64_t i = 0; i < d; ++i) {
-    at::Tensor at_low = mid.clone(), at_high = mid.clone(), below = mid.clone(),
-               above = mid.clone();
-    at_low[0][i] = lo[i];
-    at_high[0][i] = hi[i];
-    below[0][i] = std::nextafter(lo[i].item<float>(), -kInf);
-    above[0][i] = std::nextafter(hi[i].item<float>(), kInf);
-    rows.insert(rows.end(), {at_low, at_high, below, above});
-  }
-  at::Tensor nan_row = mid.clone();
+  at::Tensor nan_row = (0.5 * (lo + hi)).unsqueeze(0);
   nan_row[0][0] = std::numeric_limits<float>::quiet_NaN();
-  rows.push_back(nan_row);
-  return at::cat(rows);
+  return at::cat({shared.narrow(0, 0, kBoundRows), lo.unsqueeze(0), hi.unsqueeze(0),
+                  shared.narrow(0, kBoundRows, shared.size(0) - kBoundRows), nan_row});
 }
-
-// The tolerance the task asks for: 1e-4 relative (absolute below |log q| = 1).
-constexpr double kLogProbTolerance = 1e-4;
 
 TEST(CertificateExport, LogProbMatchesNativeInsideOutsideAndOnTheBox) {
   const fs::path dir = TempDir("logprob");
@@ -208,7 +192,7 @@ TEST(CertificateExport, LogProbMatchesNativeInsideOutsideAndOnTheBox) {
         // The box is closed, and its bounds are the float32 values of low/high.
         const at::Tensor lp = LogProb(m, theta, r_star);
         for (int64_t i = 0; i < d; ++i) {
-          const int64_t base = 262 + 4 * i;
+          const int64_t base = kBoundRows + 2 + 4 * i;
           EXPECT_TRUE(std::isfinite(lp[base].item<float>()));
           EXPECT_TRUE(std::isfinite(lp[base + 1].item<float>()));
           EXPECT_EQ(lp[base + 2].item<float>(), -kInf);
