@@ -10,7 +10,6 @@ if(NOT CMAKE_BUILD_TYPE)
 endif()
 
 option(IVPOST_BUILD_TESTS "Build the GoogleTest suite" ON)
-option(IVPOST_BUILD_BENCHMARKS "Build the Google Benchmark binaries" ON)
 
 # All third-party code comes from Debian packages; cmake/IvpostDependencies.cmake
 # holds every find_package call in one place.

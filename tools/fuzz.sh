@@ -57,7 +57,7 @@ if [ ! -f "$BUILD/CMakeCache.txt" ]; then
   # Debug: no NDEBUG, so the assertions of the headers stay on; the harness
   # flags' -O1 (cmake/IvpostFuzz.cmake) still optimises.
   CC=clang CXX=clang++ cmake -S "$ROOT" -B "$BUILD" -G Ninja -DCMAKE_BUILD_TYPE=Debug \
-    -DIVPOST_FUZZ=ON -DIVPOST_MPI=OFF -DIVPOST_BUILD_TESTS=OFF -DIVPOST_BUILD_BENCHMARKS=OFF \
+    -DIVPOST_FUZZ=ON -DIVPOST_MPI=OFF -DIVPOST_BUILD_TESTS=OFF \
     "${launcher[@]}"
 fi
 cmake --build "$BUILD" -j "${IVPOST_BUILD_JOBS:-$(nproc)}" \

@@ -11,7 +11,7 @@ PACKAGES=(
   libtorch-dev            # LibTorch 1.13 (CPU)
   libopenblas0-openmp     # without it torch uses the reference BLAS: ~20x slower dense layers
   libyaml-cpp-dev libspdlog-dev libfmt-dev
-  libgtest-dev libgmock-dev libbenchmark-dev
+  libgtest-dev libgmock-dev
   libmujoco-dev libqhull-dev   # libmujoco-dev's CMake config references libqhull
   libbox2d-dev zlib1g-dev        # zlib: kitchen2d PNG snapshots
   libcli11-dev nlohmann-json3-dev  # header only: the ivpost command line, its JSON output
