@@ -7,8 +7,11 @@ Writes DIR/estimators_c2st.png (default: the CSV's folder): one panel per task,
 budgets along x, one bar per flow type at the mean C2ST over seeds, the error
 bar one standard deviation over seeds (none for a single seed), the seeds as
 dots, and a dashed line at 0.5 (indistinguishable from the reference). Prints
-the summary table as markdown (mean, std and n of C2ST; mean seconds per run,
-the rounds' simulation + training time) and writes it to --table when given.
+as markdown the summary table (mean, std and n of C2ST; mean seconds per run,
+the rounds' simulation + training time), the gap table (per task and budget,
+each flow's mean C2ST minus the best flow's; the issue's default rule), and
+with --per-seed one table per task and budget of each seed's C2ST and seconds;
+writes them to --table when given.
 Debian's /usr/bin/python3 with python3-matplotlib and python3-numpy.
 """
 import argparse
@@ -45,7 +48,7 @@ def read(path):
     cells = OrderedDict()
     for r in rows:
         key = (r["task"], r["budget"], r["flow"])
-        cells.setdefault(key, []).append((float(r["c2st"]), float(r["seconds"])))
+        cells.setdefault(key, []).append((float(r["c2st"]), float(r["seconds"]), int(r["seed"])))
     return cells
 
 
@@ -63,6 +66,56 @@ def summary(cells):
                 lines.append(f"| {task} | {budget} | {flow} | {len(v)} | {v[:, 0].mean():.3f} | "
                              f"{std} | {v[:, 1].mean():.1f} |")
     return "\n".join(lines) + "\n"
+
+
+def task_budgets(cells):
+    for task in ordered({k[0] for k in cells}, TASK_ORDER):
+        for budget in sorted({k[1] for k in cells if k[0] == task}, key=budget_key):
+            yield task, budget, ordered({k[2] for k in cells if k[:2] == (task, budget)},
+                                        FLOW_ORDER)
+
+
+def gaps(cells):
+    """How far each flow's mean C2ST is above the best flow's, per task and budget."""
+    flows = ordered({k[2] for k in cells}, FLOW_ORDER)
+    lines = ["| task | budget | seeds (" + ", ".join(flows) + ") | best (mean C2ST) | " +
+             " | ".join(flows) + " |", "|---|---|---|---|" + "---|" * len(flows)]
+    for task, budget, present in task_budgets(cells):
+        means = {f: np.mean([v[0] for v in cells[(task, budget, f)]]) for f in present}
+        best = min(means, key=means.get)
+        seeds = ", ".join(str(len(cells.get((task, budget, f), []))) for f in flows)
+        cols = []
+        for f in flows:
+            if f not in means:
+                cols.append("-")
+            elif f == best:
+                cols.append("0")
+            else:
+                cols.append(f"+{means[f] - means[best]:.3f}")
+        lines.append(f"| {task} | {budget} | {seeds} | {best} ({means[best]:.3f}) | " +
+                     " | ".join(cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def per_seed(cells):
+    """One table per task and budget: each seed's C2ST and seconds per flow."""
+    out = []
+    for task, budget, flows in task_budgets(cells):
+        by_seed = {}
+        for f in flows:
+            for c2st, seconds, seed in cells[(task, budget, f)]:
+                by_seed.setdefault(seed, {})[f] = (c2st, seconds)
+        out.append(f"{task}, {budget}:\n")
+        out.append("| seed | " + " | ".join(f"{f} C2ST" for f in flows) + " | " +
+                   " | ".join(f"{f} s" for f in flows) + " |")
+        out.append("|---|" + "---|" * (2 * len(flows)))
+        for seed in sorted(by_seed):
+            row = by_seed[seed]
+            c = [f"{row[f][0]:.3f}" if f in row else "-" for f in flows]
+            t = [f"{row[f][1]:.1f}" if f in row else "-" for f in flows]
+            out.append(f"| {seed} | " + " | ".join(c) + " | " + " | ".join(t) + " |")
+        out.append("")
+    return "\n".join(out)
 
 
 def plot(cells, out_png):
@@ -99,14 +152,18 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("csv")
     ap.add_argument("--out", help="folder for estimators_c2st.png (default: the CSV's)")
-    ap.add_argument("--table", help="also write the markdown table here")
+    ap.add_argument("--table", help="also write the markdown tables here")
+    ap.add_argument("--per-seed", action="store_true",
+                    help="also print each seed's C2ST and seconds, per task and budget")
     args = ap.parse_args()
     cells = read(args.csv)
     out = args.out or os.path.dirname(os.path.abspath(args.csv))
     os.makedirs(out, exist_ok=True)
     png = os.path.join(out, "estimators_c2st.png")
     plot(cells, png)
-    table = summary(cells)
+    table = summary(cells) + "\n" + gaps(cells)
+    if args.per_seed:
+        table += "\n" + per_seed(cells)
     sys.stdout.write(table)
     if args.table:
         with open(args.table, "w") as f:
