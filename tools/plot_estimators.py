@@ -142,8 +142,10 @@ def plot(cells, out_png):
         ax.set_ylim(0.45, 1.0)
         ax.set_title(task)
         ax.set_ylabel("C2ST (0.5 = reference)")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
+    # One legend for all panels, beside them: inside a panel it covers bars.
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="center right", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1 - 0.9 / (4.2 * len(tasks)), 1))
     fig.savefig(out_png, dpi=120)
     plt.close(fig)
 
@@ -167,7 +169,10 @@ def main():
     sys.stdout.write(table)
     if args.table:
         with open(args.table, "w") as f:
-            f.write(table)
+            f.write(f"# The estimator ablation, from {os.path.basename(args.csv)}\n\n"
+                    "Written by `tools/plot_estimators.py` (docs/estimators.md, \"Measured\"): "
+                    "C2ST over seeds per task, budget and flow; the gap to the best flow; "
+                    "seconds are the rounds' time of one run.\n\n" + table)
     print(f"wrote {png}", file=sys.stderr)
 
 
