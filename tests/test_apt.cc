@@ -1,6 +1,8 @@
 // APT against analytic posteriors (oracles), and the sequential loop's
 // determinism and resume behaviour.
 #include <gtest/gtest.h>
+#include <spdlog/sinks/ringbuffer_sink.h>
+#include <spdlog/spdlog.h>
 
 #include <filesystem>
 
@@ -226,6 +228,47 @@ TEST(Sequential, ProposalsAfterRoundZeroStayInsideThePriorAndRoundsAreRecorded) 
   EXPECT_EQ(s.data().round().max().item<int64_t>(), 2);
   EXPECT_FALSE(summaries[0].training.atomic);
   EXPECT_TRUE(summaries[1].training.atomic);
+}
+
+// The same x as `inner`, declared a reward (Simulator's default).
+class AsReward : public Simulator {
+ public:
+  explicit AsReward(Simulator& inner) : inner_(inner) {}
+  at::Tensor simulate(const at::Tensor& theta, const BatchInfo& b) override {
+    return inner_.simulate(theta, b);
+  }
+  int64_t output_dim() const override { return inner_.output_dim(); }
+  std::string name() const override { return inner_.name(); }
+
+ private:
+  Simulator& inner_;
+};
+
+// A fixed r* above every simulation: a reward simulator gets the warning that
+// q(theta | r*) is an extrapolation; an observation simulator (linear_gaussian,
+// x_o never reached exactly) does not.
+TEST(Sequential, WarnsOfAnUnreachedFixedConditionOnlyForRewards) {
+  envs::LinearGaussianSimulator observation(TaskSpec(), 2);
+  ASSERT_FALSE(observation.x_is_reward());
+  AsReward reward(observation);
+  SequentialOptions o = SmallLoop();
+  o.rounds = 1;
+  o.condition.value = {50.0, 50.0};
+  const flows::MafOptions fo = flows::MafOptions(2, 2).hidden(10).transforms(1).seed(2);
+  const auto warnings = [&](Simulator& sim) {
+    auto sink = std::make_shared<spdlog::sinks::ringbuffer_sink_mt>(64);
+    auto previous = spdlog::default_logger();
+    spdlog::set_default_logger(std::make_shared<spdlog::logger>("unreached_test", sink));
+    SequentialInference s(Space(), sim, fo, o);
+    s.Run();
+    spdlog::set_default_logger(previous);
+    int n = 0;
+    for (const auto& line : sink->last_formatted())
+      n += line.find("none of the 200 simulations so far reached r*") != std::string::npos;
+    return n;
+  };
+  EXPECT_EQ(warnings(reward), 1);
+  EXPECT_EQ(warnings(observation), 0);
 }
 
 class FailingSimulator : public Simulator {

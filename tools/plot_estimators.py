@@ -52,27 +52,24 @@ def read(path):
     return cells
 
 
-def summary(cells):
-    lines = ["| task | budget | flow | seeds | C2ST mean | C2ST std | seconds per run |",
-             "|---|---|---|---|---|---|---|"]
-    tasks = ordered({k[0] for k in cells}, TASK_ORDER)
-    for task in tasks:
-        budgets = sorted({k[1] for k in cells if k[0] == task}, key=budget_key)
-        for budget in budgets:
-            flows = ordered({k[2] for k in cells if k[:2] == (task, budget)}, FLOW_ORDER)
-            for flow in flows:
-                v = np.array(cells[(task, budget, flow)])
-                std = f"{v[:, 0].std(ddof=1):.3f}" if len(v) > 1 else "-"
-                lines.append(f"| {task} | {budget} | {flow} | {len(v)} | {v[:, 0].mean():.3f} | "
-                             f"{std} | {v[:, 1].mean():.1f} |")
-    return "\n".join(lines) + "\n"
-
-
 def task_budgets(cells):
+    """(task, budget, the flows measured there), in the tables' order."""
     for task in ordered({k[0] for k in cells}, TASK_ORDER):
         for budget in sorted({k[1] for k in cells if k[0] == task}, key=budget_key):
             yield task, budget, ordered({k[2] for k in cells if k[:2] == (task, budget)},
                                         FLOW_ORDER)
+
+
+def summary(cells):
+    lines = ["| task | budget | flow | seeds | C2ST mean | C2ST std | seconds per run |",
+             "|---|---|---|---|---|---|---|"]
+    for task, budget, flows in task_budgets(cells):
+        for flow in flows:
+            v = np.array(cells[(task, budget, flow)])
+            std = f"{v[:, 0].std(ddof=1):.3f}" if len(v) > 1 else "-"
+            lines.append(f"| {task} | {budget} | {flow} | {len(v)} | {v[:, 0].mean():.3f} | "
+                         f"{std} | {v[:, 1].mean():.1f} |")
+    return "\n".join(lines) + "\n"
 
 
 def gaps(cells):

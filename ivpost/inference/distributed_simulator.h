@@ -84,6 +84,7 @@ class DistributedSimulator : public Simulator {
   at::Tensor simulate(const at::Tensor& theta, const BatchInfo& batch) override;
   int64_t output_dim() const override { return local_->output_dim(); }
   std::string name() const override { return local_->name(); }
+  bool x_is_reward() const override { return local_->x_is_reward(); }
 
   const DistributedRoundStats& last_stats() const { return last_; }
 

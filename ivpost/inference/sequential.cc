@@ -136,9 +136,10 @@ std::vector<RoundSummary> SequentialInference::Run(SequentialObserver* observer)
 
     condition_ = ChooseCondition(options_.condition, data_);
     s.condition = condition_;
-    if (options_.condition.kind == ConditionRule::Kind::kFixed) {
+    if (options_.condition.kind == ConditionRule::Kind::kFixed && simulator_.x_is_reward()) {
       // A fixed r* that no simulation has reached makes q(theta | r*) an
-      // extrapolation of the flow, not a posterior: say so every round.
+      // extrapolation of the flow, not a posterior: say so every round. (An
+      // observation x_o is never reached exactly, so not for those.)
       const at::Tensor valid = data_.ValidIndices(0);
       const at::Tensor x = data_.x().index_select(0, valid);
       const at::Tensor r = at::tensor(condition_, at::kDouble).to(at::kFloat);

@@ -35,6 +35,13 @@ class Simulator {
   virtual int64_t output_dim() const = 0;
   /// Short name for logs ("command", "linear_gaussian", ...).
   virtual std::string name() const = 0;
+  /// Whether x is a reward, the paper's r (Sec. 3.1: the instances "that will
+  /// yield high reward"; a run asks for r >= r*), rather than an observation to condition
+  /// on, as the benchmark tasks' and the linear-Gaussian oracle's x are: no
+  /// simulation of those equals x_o, and x >= x_o in every column means
+  /// nothing. Only the warning about a fixed r* that no simulation reached
+  /// reads it (SequentialInference::Run).
+  virtual bool x_is_reward() const { return true; }
 };
 
 /// A simulator that cannot continue (not a single failed rollout).

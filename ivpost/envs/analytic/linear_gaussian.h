@@ -16,6 +16,7 @@ class LinearGaussianSimulator : public inference::Simulator {
   at::Tensor simulate(const at::Tensor& theta, const inference::BatchInfo& batch) override;
   int64_t output_dim() const override { return matrix_.size(0); }
   std::string name() const override { return "linear_gaussian"; }
+  bool x_is_reward() const override { return false; }
 
   const at::Tensor& matrix() const { return matrix_; }  ///< A, float64 [C, D]
   const at::Tensor& offset() const { return offset_; }  ///< b, float64 [C]

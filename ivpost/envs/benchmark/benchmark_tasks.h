@@ -22,6 +22,7 @@ class TwoMoonsSimulator : public inference::Simulator {
   at::Tensor simulate(const at::Tensor& theta, const inference::BatchInfo& batch) override;
   int64_t output_dim() const override { return 2; }
   std::string name() const override { return "two_moons"; }
+  bool x_is_reward() const override { return false; }
 };
 
 /// SLCP, "simple likelihood, complex posterior" (sbibm slcp, Appendix T.4;
@@ -36,6 +37,7 @@ class SlcpSimulator : public inference::Simulator {
   at::Tensor simulate(const at::Tensor& theta, const inference::BatchInfo& batch) override;
   int64_t output_dim() const override { return 2 * kDraws; }
   std::string name() const override { return "slcp"; }
+  bool x_is_reward() const override { return false; }
 };
 
 /// SLCP's log-likelihood log p(x | theta) (theta [5], x [8], both plain
