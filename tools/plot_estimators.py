@@ -11,7 +11,8 @@ as markdown the summary table (mean, std and n of C2ST; mean seconds per run,
 the rounds' simulation + training time), the gap table (per task and budget,
 each flow's mean C2ST minus the best flow's; the issue's default rule), and
 with --per-seed one table per task and budget of each seed's C2ST and seconds;
-writes them to --table when given.
+writes them to --table when given. --compare OLD.csv also prints, per cell
+both tables have, how the seeds they share moved from OLD to this one.
 Debian's /usr/bin/python3 with python3-matplotlib and python3-numpy.
 """
 import argparse
@@ -115,6 +116,25 @@ def per_seed(cells):
     return "\n".join(out)
 
 
+def compare(cells, old):
+    """Per task, budget and flow in both tables: the shared seeds, how many gave
+    the same C2ST, the largest change of one seed, and both means over them."""
+    lines = ["| task | budget | flow | shared seeds | same C2ST | largest change | "
+             "mean before | mean now |", "|---|---|---|---|---|---|---|---|"]
+    for task, budget, flows in task_budgets(cells):
+        for flow in flows:
+            before = {seed: c for c, _, seed in old.get((task, budget, flow), [])}
+            now = {seed: c for c, _, seed in cells[(task, budget, flow)] if seed in before}
+            if not now:
+                continue
+            same = sum(1 for seed, c in now.items() if c == before[seed])
+            largest = max(abs(c - before[seed]) for seed, c in now.items())
+            lines.append(f"| {task} | {budget} | {flow} | {len(now)} | {same} | {largest:.4f} | "
+                         f"{np.mean([before[seed] for seed in now]):.3f} | "
+                         f"{np.mean(list(now.values())):.3f} |")
+    return "\n".join(lines) + "\n"
+
+
 def plot(cells, out_png):
     tasks = ordered({k[0] for k in cells}, TASK_ORDER)
     flows = ordered({k[2] for k in cells}, FLOW_ORDER)
@@ -154,6 +174,8 @@ def main():
     ap.add_argument("--table", help="also write the markdown tables here")
     ap.add_argument("--per-seed", action="store_true",
                     help="also print each seed's C2ST and seconds, per task and budget")
+    ap.add_argument("--compare", metavar="OLD.csv",
+                    help="also print how the seeds this table shares with OLD.csv moved")
     args = ap.parse_args()
     cells = read(args.csv)
     out = args.out or os.path.dirname(os.path.abspath(args.csv))
@@ -170,6 +192,8 @@ def main():
                     "Written by `tools/plot_estimators.py` (docs/estimators.md, \"Measured\"): "
                     "C2ST over seeds per task, budget and flow; the gap to the best flow; "
                     "seconds are the rounds' time of one run.\n\n" + table)
+    if args.compare:
+        sys.stdout.write(f"\nAgainst {args.compare}:\n\n" + compare(cells, read(args.compare)))
     print(f"wrote {png}", file=sys.stderr)
 
 
